@@ -1,0 +1,181 @@
+"""`evfleet`: the command-line front door.
+
+Every command takes `--config FILE` (TOML or JSON). A bad argument, option or file exits 2 with
+one readable line on stderr — never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from typer.exceptions import TyperException
+
+from common.config import Case, Config, ConfigError, load_config
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="evfleet: an EV-fleet charging aggregator that learns when to charge which car.",
+)
+out = Console()
+err = Console(stderr=True)
+
+
+class UserError(Exception):
+    """A mistake in what the user asked for; shown as one line, exit code 2."""
+
+
+ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", "-c", help="TOML or JSON file overriding the defaults.")
+]
+
+
+class SimulateOptions(BaseModel):
+    """The validated options of `evfleet simulate`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    case: Case
+    policy: str
+    days: int = Field(ge=1, le=3650)
+    seed: int | None = Field(default=None, ge=0)
+    evs: int | None = Field(default=None, gt=0, le=1_000_000)
+    out: Path
+
+
+def _validated(model: type[BaseModel], **values: object) -> BaseModel:
+    try:
+        return model.model_validate(values)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        raise UserError(f"--{'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+
+
+def _config(path: Path | None, seed: int | None = None, case: Case | None = None,
+            evs: int | None = None) -> Config:
+    cfg = load_config(path)
+    cfg = cfg.with_overrides(seed=seed, case=case.value if case is not None else None)
+    return cfg.with_fleet_size(evs) if evs is not None else cfg
+
+
+@app.command("config")
+def config_cmd(config: ConfigOpt = None) -> None:
+    """Print the effective configuration (defaults overridden by --config) as JSON."""
+    out.print_json(json.dumps(_config(config).model_dump(mode="json")))
+
+
+@app.command()
+def simulate(
+    case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
+    policy: Annotated[str, typer.Option(help="uncontrolled, latest, random or greedy.")] = "greedy",
+    days: Annotated[int, typer.Option(help="Days to simulate.")] = 3,
+    seed: Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")] = None,
+    evs: Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")] = None,
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory for summary.json, trace.csv, the PNG.")] = Path(
+        "out/simulate"
+    ),
+    config: ConfigOpt = None,
+) -> None:
+    """Simulate DAYS days of a case under a policy, in process; write the results to --out."""
+    from common.policy import make_policy
+    from common.results import plot_last_day, write_summary, write_trace
+    from common.simulator import simulate as run
+
+    opts = _validated(SimulateOptions, case=case, policy=policy, days=days, seed=seed, evs=evs, out=out_dir)
+    cfg = _config(config, opts.seed, opts.case, opts.evs)
+    try:
+        pol = make_policy(opts.policy)
+    except ValueError as exc:
+        raise UserError(f"--policy: {exc}") from None
+    opts.out.mkdir(parents=True, exist_ok=True)
+    with _progress() as bar:
+        task = bar.add_task(f"{opts.case.value}/{opts.policy}", total=opts.days)
+        result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task))
+    write_summary(result, cfg, opts.out / "summary.json")
+    write_trace(result, opts.out / "trace.csv")
+    plot_last_day(result, opts.out / "power_last_day.png")
+    _day_table(result)
+    out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'}, {opts.out / 'power_last_day.png'}")
+
+
+@app.command()
+def calibrate(
+    days: Annotated[int, typer.Option(min=2, help="Days to simulate (day 0 is skipped).")] = 14,
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory for calibration.json and .png.")] = Path(
+        "out/calibration"
+    ),
+    config: ConfigOpt = None,
+) -> None:
+    """Measure the commute model (energy, plug-in shares, SOC drop, PV) against real Caltech sessions."""
+    from common.calibration import calibrate as measure
+    from common.calibration import format_calibration, plot_calibration
+
+    cfg = _config(config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _progress() as bar:
+        bar.add_task("calibrating", total=None)
+        report = measure(cfg, days=days)
+    (out_dir / "calibration.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    plot_calibration(report, out_dir / "calibration.png")
+    out.print(format_calibration(report))
+    out.print(f"wrote {out_dir / 'calibration.json'}, {out_dir / 'calibration.png'}")
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=err, transient=True, disable=not err.is_terminal,
+    )
+
+
+def _day_table(result: object) -> None:
+    from common.simulator import SimResult
+
+    assert isinstance(result, SimResult)
+    pv = result.case is Case.pv
+    table = Table(title=f"{result.case.value} case under {result.policy}")
+    cols = ["day", "reward", "energy kWh", "forced", "misses"]
+    cols += ["PV kWh", "PV used", "weather/I2"] if pv else ["ref kWh", "RMSE kW"]
+    for c in cols:
+        table.add_column(c, justify="right")
+    for d in result.days:
+        row = [str(d.day), f"{d.reward:,.1f}", f"{d.energy_kwh:,.1f}", str(d.forced), str(d.deadline_misses)]
+        if pv:
+            util = "—" if d.pv_utilisation is None else f"{d.pv_utilisation:.1%}"
+            row += [f"{d.pv_kwh:,.1f}", util, f"{d.weather_class}/{d.forecast_class}"]
+        else:
+            row += [f"{d.reference_kwh:,.1f}", f"{d.tracking_rmse_kw:.2f}"]
+        table.add_row(*row)
+    out.print(table)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the app, turning every user mistake into one line and exit 2."""
+    command = typer.main.get_command(app)
+    try:
+        code = command.main(args=argv, prog_name="evfleet", standalone_mode=False)
+    except typer.Abort:
+        print("evfleet: aborted", file=sys.stderr)
+        sys.exit(130)
+    except TyperException as exc:  # usage errors and bad parameters
+        message = exc.format_message()
+        if message:  # an empty one is "no arguments: help shown"
+            print(f"evfleet: error: {message}", file=sys.stderr)
+        sys.exit(2)
+    except (UserError, ConfigError) as exc:
+        print(f"evfleet: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""The aggregator's view of the fleet: the latest report of every EV, nothing else.
+
+The in-process simulator and the aggregator service both feed this class, so the state the
+learner sees is built from the same observation either way (DESIGN.md §4): an EV on the road
+reports nothing, so its last reported energies stand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Report:
+    """What stations report at one instant, one entry per EV.
+
+    Energies and departure are meaningful only where `plugged`: an EV on the road reports
+    nothing. `soc` is informative only (NaN where a station cannot read it); the state never
+    uses it.
+    """
+
+    plugged: np.ndarray
+    departure_min: np.ndarray  # absolute simulated minutes
+    energy_needed_kwh: np.ndarray  # to the stay's target
+    energy_to_full_kwh: np.ndarray
+    max_power_kw: np.ndarray
+    soc: np.ndarray
+
+
+class FleetView:
+    """Arrays over the EVs the aggregator knows, in a fixed order (index = EV slot).
+
+    `tie_rank` orders EVs for dispatch ties ("ties by id"): the in-process fleet's slot order is
+    its id order; a service that learns EVs as they appear sets the rank of their ids.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.known = np.zeros(n, dtype=bool)
+        self.plugged = np.zeros(n, dtype=bool)
+        self.departure_min = np.zeros(n)
+        self.energy_needed_kwh = np.zeros(n)
+        self.energy_to_full_kwh = np.zeros(n)
+        self.max_power_kw = np.zeros(n)
+        self.tie_rank = np.arange(n)
+
+    def apply(self, report: Report, idx: np.ndarray | None = None) -> None:
+        """Apply the reports of the EVs at `idx` (all when None); `report` arrays match `idx`.
+
+        Energies and departure of an unplugged EV are kept as last reported.
+        """
+        ids = np.arange(self.n) if idx is None else np.asarray(idx)
+        p = np.asarray(report.plugged, dtype=bool)
+        self.known[ids] = True
+        self.plugged[ids] = p
+        live = ids[p]
+        self.departure_min[live] = report.departure_min[p]
+        self.energy_needed_kwh[live] = report.energy_needed_kwh[p]
+        self.energy_to_full_kwh[live] = report.energy_to_full_kwh[p]
+        self.max_power_kw[live] = report.max_power_kw[p]

@@ -1,0 +1,236 @@
+"""The in-process simulator: the fleet, its stations and the aggregator's loop in one process.
+
+`FleetSim` follows Gymnasium's contract without depending on it: `reset()` returns the first
+`Decision`, `step(action)` holds the action for one control step (its simulation steps) and
+returns the summed reward and the next `Decision`. Time runs on across days; a day's trace and
+summary are closed when its last control step is done.
+
+Within a control step, an EV that plugs in between decisions is held idle until the next one,
+unless it is already critical: then it charges at once and counts as forced. (A station never
+commanded at all charges at full power — the fail-safe of DESIGN.md §8 — which only happens
+when the aggregator is lost, never here.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from common.config import Case, Config
+from common.dispatch import dispatch
+from common.fleet import Fleet
+from common.observation import FleetView
+from common.policy import Decision, Policy
+from common.rewards import reference_kw, reward
+from common.state import FleetSets, PVHistory, build_state, feature_names, fleet_sets
+
+TRACE_COLUMNS: tuple[str, ...] = (
+    "day", "step", "minute", "fleet_kw", "signal_kw", "n_min", "n_max", "action", "forced",
+    "n_plugged", "n_charging", "reward",
+)
+
+
+@dataclass(frozen=True)
+class DaySummary:
+    """One simulated day, as reported in `summary.json` and the CLI table."""
+
+    day: int
+    reward: float
+    energy_kwh: float  # into batteries
+    forced: int  # EV-steps charged because the EV was critical
+    deadline_misses: int
+    departures: int
+    shortfall_kwh: float
+    pv_kwh: float | None = None
+    pv_used_kwh: float | None = None
+    pv_utilisation: float | None = None
+    reference_kwh: float | None = None
+    tracking_rmse_kw: float | None = None
+    weather_class: int | None = None
+    forecast_class: int | None = None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class _DayTrace:
+    n_steps: int
+    cols: dict[str, np.ndarray] = field(init=False)
+
+    def __post_init__(self) -> None:
+        ints = {"day", "step", "minute", "n_min", "n_max", "action", "forced", "n_plugged", "n_charging"}
+        self.cols = {c: np.zeros(self.n_steps, dtype=np.int64 if c in ints else np.float64) for c in TRACE_COLUMNS}
+
+
+class FleetSim:
+    """One fleet, one case, simulated step by step under any policy."""
+
+    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | None = None) -> None:
+        """`fleet` replaces the default `Fleet(config)` (an instrumented one, say)."""
+        self.config = config
+        self.case = Case(case) if case is not None else config.case
+        self.features = feature_names(self.case)
+        t = config.time
+        self.step_min, self.spc, self.steps_per_day = t.sim_step_min, t.steps_per_control, t.steps_per_day
+        self.dt_h = self.step_min / 60.0
+        self.fleet = fleet if fleet is not None else Fleet(config)
+        self.expected_daily_kwh = self.fleet.params.expected_daily_kwh
+        self.reference = (
+            None if self.case is Case.pv else reference_kw(config, self.case, self.expected_daily_kwh)
+        )
+        self._pv_source = None
+        if self.case is Case.pv:
+            from common.pv import make_pv_source
+
+            self._pv_source = make_pv_source(config)
+        self.days: list[DaySummary] = []
+        self.traces: list[dict[str, np.ndarray]] = []
+        self.on_day_end: Callable[[DaySummary], None] | None = None
+
+    # -- Gymnasium-style contract -------------------------------------------------------------
+
+    def reset(self) -> Decision:
+        self.fleet.reset()
+        self.view = FleetView(self.fleet.n)
+        self.pv_history = PVHistory(self.config)
+        self.days, self.traces = [], []
+        self._begin_day(0)
+        self._advance()  # nothing is due at the epoch, but the rule is the same
+        self._decision = self._decide()
+        return self._decision
+
+    def step(self, action: int) -> tuple[Decision, float, dict]:
+        """Hold `action` for one control step; return (next decision, reward, info).
+
+        `info["day_summary"]` is set when this step closed a day.
+        """
+        d = self._decision
+        on = dispatch(d.sets, self.view, int(action))
+        forced_on = d.sets.critical.copy()
+        commanded = self.view.plugged.copy()
+        total = 0.0
+        info: dict = {}
+        for s in range(self.spc):
+            if s > 0:
+                # EVs that arrived since the decision: idle, unless critical already.
+                arrived = self._advance()
+                new = arrived & ~commanded
+                if new.any():
+                    sets = fleet_sets(self.view, self.fleet.now, self.config)
+                    late = new & sets.critical
+                    on |= late
+                    forced_on |= late
+                    commanded |= new
+            total += self._charge_step(on, forced_on, d, int(action))
+        if self._k == 0:
+            info["day_summary"] = self._close_day()
+            self._begin_day(self._day + 1)
+        self._advance()
+        self._decision = self._decide()
+        return self._decision, total, info
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _advance(self) -> np.ndarray:
+        """Apply the departures and arrivals due now, refresh the observation; who arrived."""
+        departed, arrived = self.fleet.advance_events()
+        self._misses += departed.misses
+        self._departures += departed.count
+        self._shortfall += departed.shortfall_kwh
+        self.view.apply(self.fleet.report())
+        return arrived
+
+    def _charge_step(self, on: np.ndarray, forced_on: np.ndarray, d: Decision, action: int) -> float:
+        k = self._k
+        plugged = self.fleet.plugged
+        fleet_kw = self.fleet.charge(on)
+        charging = self.fleet.power_kw > 0
+        signal = self._pv_today[k] if self.case is Case.pv else self.reference[k]
+        r = float(reward(self.case, fleet_kw, signal))
+        c = self._trace.cols
+        c["step"][k], c["minute"][k] = k, k * self.step_min
+        c["fleet_kw"][k], c["signal_kw"][k], c["reward"][k] = fleet_kw, signal, r
+        c["n_min"][k], c["n_max"][k], c["action"][k] = d.n_min, d.n_max, action
+        c["forced"][k] = np.count_nonzero(charging & forced_on)
+        c["n_plugged"][k], c["n_charging"][k] = np.count_nonzero(plugged), np.count_nonzero(charging)
+        if self.case is Case.pv:
+            self.pv_history.push(signal)  # the sample of this step is seen from the next on
+        self.fleet.tick()
+        self._k += 1
+        if self._k == self.steps_per_day:
+            self._k = 0
+        return r
+
+    def _decide(self) -> Decision:
+        now = self.fleet.now
+        sets: FleetSets = fleet_sets(self.view, now, self.config)
+        if self.case is Case.pv:
+            state = build_state(self.view, sets, self.config, self.case, self.pv_history, self._forecast)
+            signal = np.full(self.spc, self.pv_history.latest_kw())
+        else:
+            state = build_state(self.view, sets, self.config, self.case)
+            signal = self.reference[self._k : self._k + self.spc]
+        return Decision(self.case, self._day, now, state, self.features, sets, self.view, signal, self.step_min)
+
+    def _begin_day(self, day: int) -> None:
+        self._day, self._k = day, 0
+        self._trace = _DayTrace(self.steps_per_day)
+        self._trace.cols["day"][:] = day
+        self._misses = self._departures = 0
+        self._shortfall = 0.0
+        self._weather = self._forecast = None
+        if self._pv_source is not None:
+            pv_day = self._pv_source.day(day)
+            self._pv_today = pv_day.kw
+            self._weather, self._forecast = pv_day.weather_class, pv_day.forecast_class
+
+    def _close_day(self) -> DaySummary:
+        c = self._trace.cols
+        energy = float(c["fleet_kw"].sum() * self.dt_h)
+        extra: dict = {}
+        if self.case is Case.pv:
+            pv_kwh = float(c["signal_kw"].sum() * self.dt_h)
+            used = float(np.minimum(c["signal_kw"], c["fleet_kw"]).sum() * self.dt_h)
+            extra = dict(pv_kwh=pv_kwh, pv_used_kwh=used, pv_utilisation=used / pv_kwh if pv_kwh > 0 else None,
+                         weather_class=self._weather, forecast_class=self._forecast)
+        else:
+            err = c["signal_kw"] - c["fleet_kw"]
+            extra = dict(reference_kwh=float(c["signal_kw"].sum() * self.dt_h),
+                         tracking_rmse_kw=float(np.sqrt(np.mean(err**2))))
+        summary = DaySummary(
+            day=self._day, reward=float(c["reward"].sum()), energy_kwh=energy, forced=int(c["forced"].sum()),
+            deadline_misses=self._misses, departures=self._departures, shortfall_kwh=self._shortfall, **extra,
+        )
+        self.days.append(summary)
+        self.traces.append(c)
+        if self.on_day_end is not None:
+            self.on_day_end(summary)
+        return summary
+
+
+@dataclass
+class SimResult:
+    case: Case
+    policy: str
+    days: list[DaySummary]
+    trace: dict[str, np.ndarray]
+    expected_daily_kwh: float
+
+
+def simulate(config: Config, policy: Policy, days: int, case: Case | None = None,
+             on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
+    """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries."""
+    if days < 1:
+        raise ValueError("days must be at least 1")
+    sim = FleetSim(config, case)
+    policy.reset(config, sim.case)
+    decision = sim.reset()
+    sim.on_day_end = on_day_end
+    for _ in range(days * config.time.controls_per_day):
+        decision, _, _ = sim.step(policy.act(decision))
+    trace = {c: np.concatenate([t[c] for t in sim.traces]) for c in TRACE_COLUMNS}
+    return SimResult(sim.case, policy.name, list(sim.days), trace, sim.expected_daily_kwh)
+

@@ -1,0 +1,28 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import Config
+from common.observation import FleetView, Report
+
+
+@pytest.fixture
+def config() -> Config:
+    return Config(seed=7)
+
+
+def make_view(rows: list[dict]) -> FleetView:
+    """A FleetView from hand-written EV reports (missing keys: unplugged, zero energies)."""
+    n = len(rows)
+    view = FleetView(n)
+
+    def col(key: str, default: float) -> np.ndarray:
+        return np.array([r.get(key, default) for r in rows], dtype=float)
+
+    plugged = np.array([r.get("plugged", True) for r in rows], dtype=bool)
+    # Unplugged rows carry their last reported energies, as the aggregator would hold them.
+    view.apply(Report(np.ones(n, bool), col("departure", 0), col("needed", 0), col("to_full", 0),
+                      col("power", 5.0), np.full(n, np.nan)))
+    view.plugged[:] = plugged
+    return view
