@@ -126,7 +126,7 @@ def calibrate(
         report = measure(cfg, days=days)
     (out_dir / "calibration.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     plot_calibration(report, out_dir / "calibration.png")
-    out.print(format_calibration(report))
+    out.print(format_calibration(report), soft_wrap=True, markup=False, highlight=False)
     out.print(f"wrote {out_dir / 'calibration.json'}, {out_dir / 'calibration.png'}")
 
 

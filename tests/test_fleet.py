@@ -113,7 +113,7 @@ def test_energy_conservation_over_days(policy) -> None:
     assert sim.fleet.soc.max() <= 1.0 + 1e-12 and sim.fleet.soc.min() >= 0.0
 
 
-@pytest.mark.parametrize("case", [Case.load, Case.ramp])
+@pytest.mark.parametrize("case", list(Case))
 @pytest.mark.parametrize("policy", BASELINES)
 def test_no_deadline_miss_when_feasible(case, policy) -> None:
     r = simulate(Config(seed=2), make_policy(policy), 3, case)
