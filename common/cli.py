@@ -158,6 +158,15 @@ def _day_table(result: object) -> None:
     out.print(table)
 
 
+def _register_service_commands() -> None:
+    from services.cli import register
+
+    register(app)
+
+
+_register_service_commands()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the app, turning every user mistake into one line and exit 2."""
     command = typer.main.get_command(app)

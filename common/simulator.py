@@ -19,12 +19,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from common.config import Case, Config
-from common.dispatch import dispatch
+from common.control import Commands, Controller
 from common.fleet import Fleet
-from common.observation import FleetView
 from common.policy import Decision, Policy
 from common.rewards import reference_kw, reward
-from common.state import FleetSets, PVHistory, build_state, feature_names, fleet_sets
+from common.state import feature_names
 
 TRACE_COLUMNS: tuple[str, ...] = (
     "day", "step", "minute", "fleet_kw", "signal_kw", "n_min", "n_max", "action", "forced",
@@ -94,12 +93,12 @@ class FleetSim:
 
     def reset(self) -> Decision:
         self.fleet.reset()
-        self.view = FleetView(self.fleet.n)
-        self.pv_history = PVHistory(self.config)
+        self.control = Controller(self.config, self.case, self.fleet.n, self.expected_daily_kwh)
+        self.view = self.control.view
         self.days, self.traces = [], []
         self._begin_day(0)
         self._advance()  # nothing is due at the epoch, but the rule is the same
-        self._decision = self._decide()
+        self._decision = self.control.decide(self.fleet.now)
         return self._decision
 
     def step(self, action: int) -> tuple[Decision, float, dict]:
@@ -108,45 +107,35 @@ class FleetSim:
         `info["day_summary"]` is set when this step closed a day.
         """
         d = self._decision
-        on = dispatch(d.sets, self.view, int(action))
-        forced_on = d.sets.critical.copy()
-        commanded = self.view.plugged.copy()
+        commands = self.control.command(d, int(action))
         total = 0.0
         info: dict = {}
         for s in range(self.spc):
             if s > 0:
-                # EVs that arrived since the decision: idle, unless critical already.
-                arrived = self._advance()
-                new = arrived & ~commanded
-                if new.any():
-                    sets = fleet_sets(self.view, self.fleet.now, self.config)
-                    late = new & sets.critical
-                    on |= late
-                    forced_on |= late
-                    commanded |= new
-            total += self._charge_step(on, forced_on, d, int(action))
+                self._advance()
+                self.control.admit_arrivals(commands, self.fleet.now)
+            total += self._charge_step(commands, d, int(action))
         if self._k == 0:
             info["day_summary"] = self._close_day()
             self._begin_day(self._day + 1)
         self._advance()
-        self._decision = self._decide()
+        self._decision = self.control.decide(self.fleet.now)
         return self._decision, total, info
 
     # -- internals ------------------------------------------------------------------------
 
-    def _advance(self) -> np.ndarray:
-        """Apply the departures and arrivals due now, refresh the observation; who arrived."""
-        departed, arrived = self.fleet.advance_events()
+    def _advance(self) -> None:
+        """Apply the departures and arrivals due now and refresh the observation."""
+        departed, _ = self.fleet.advance_events()
         self._misses += departed.misses
         self._departures += departed.count
         self._shortfall += departed.shortfall_kwh
         self.view.apply(self.fleet.report())
-        return arrived
 
-    def _charge_step(self, on: np.ndarray, forced_on: np.ndarray, d: Decision, action: int) -> float:
+    def _charge_step(self, commands: Commands, d: Decision, action: int) -> float:
         k = self._k
         plugged = self.fleet.plugged
-        fleet_kw = self.fleet.charge(on)
+        fleet_kw = self.fleet.charge(commands.on)
         charging = self.fleet.power_kw > 0
         signal = self._pv_today[k] if self.case is Case.pv else self.reference[k]
         r = float(reward(self.case, fleet_kw, signal))
@@ -154,26 +143,15 @@ class FleetSim:
         c["step"][k], c["minute"][k] = k, k * self.step_min
         c["fleet_kw"][k], c["signal_kw"][k], c["reward"][k] = fleet_kw, signal, r
         c["n_min"][k], c["n_max"][k], c["action"][k] = d.n_min, d.n_max, action
-        c["forced"][k] = np.count_nonzero(charging & forced_on)
+        c["forced"][k] = np.count_nonzero(charging & commands.forced)
         c["n_plugged"][k], c["n_charging"][k] = np.count_nonzero(plugged), np.count_nonzero(charging)
         if self.case is Case.pv:
-            self.pv_history.push(signal)  # the sample of this step is seen from the next on
+            self.control.observe_pv(signal)  # the sample of this step is seen from the next on
         self.fleet.tick()
         self._k += 1
         if self._k == self.steps_per_day:
             self._k = 0
         return r
-
-    def _decide(self) -> Decision:
-        now = self.fleet.now
-        sets: FleetSets = fleet_sets(self.view, now, self.config)
-        if self.case is Case.pv:
-            state = build_state(self.view, sets, self.config, self.case, self.pv_history, self._forecast)
-            signal = np.full(self.spc, self.pv_history.latest_kw())
-        else:
-            state = build_state(self.view, sets, self.config, self.case)
-            signal = self.reference[self._k : self._k + self.spc]
-        return Decision(self.case, self._day, now, state, self.features, sets, self.view, signal, self.step_min)
 
     def _begin_day(self, day: int) -> None:
         self._day, self._k = day, 0
@@ -186,6 +164,7 @@ class FleetSim:
             pv_day = self._pv_source.day(day)
             self._pv_today = pv_day.kw
             self._weather, self._forecast = pv_day.weather_class, pv_day.forecast_class
+        self.control.begin_day(day, self._forecast)
 
     def _close_day(self) -> DaySummary:
         c = self._trace.cols
