@@ -78,12 +78,31 @@ def register(name: str) -> Callable[[Callable[..., Policy]], Callable[..., Polic
 def policy_names() -> list[str]:
     import common.baselines  # noqa: F401 - registers the baselines
 
-    return sorted(_REGISTRY)
+    return sorted([*_REGISTRY, "fqi"])
 
 
 def make_policy(name: str, **options: object) -> Policy:
     """A policy by name (`evfleet simulate --policy NAME`)."""
     names = policy_names()
+    if name == "fqi":
+        raise ValueError("policy fqi is loaded from a model file: use resolve_policy(..., model=PATH)")
     if name not in _REGISTRY:
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(names)}")
     return _REGISTRY[name](**options)
+
+
+def resolve_policy(name: str | None, config: Config, case: Case, model: object | None = None) -> Policy:
+    """The policy a command asked for: a baseline by name, or `fqi` from a model file.
+
+    Raises ValueError (a baseline that does not exist, fqi without a model) or
+    `common.qmodel.ModelError` (a model that cannot be used for this case).
+    """
+    if model is not None and name not in (None, "fqi"):
+        raise ValueError(f"a model file is given, so the policy is fqi, not {name!r}")
+    if model is not None or name == "fqi":
+        if model is None:
+            raise ValueError("policy fqi needs a model file (--model PATH)")
+        from common.fqi import load_policy
+
+        return load_policy(model, config, case)
+    return make_policy(name or "greedy")
