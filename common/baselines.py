@@ -43,10 +43,14 @@ class RandomPolicy(Policy):
     def reset(self, config: Config, case: Case) -> None:
         self._rng = stream(config.seed, "policy", self.stream_key)
 
-    def act(self, decision: Decision) -> int:
+    @property
+    def generator(self) -> np.random.Generator:
         if self._rng is None:
-            raise RuntimeError("RandomPolicy.reset() must be called before act()")
-        return int(self._rng.integers(decision.n_min, decision.n_max + 1))
+            raise RuntimeError(f"{type(self).__name__}.reset() must be called before act()")
+        return self._rng
+
+    def act(self, decision: Decision) -> int:
+        return int(self.generator.integers(decision.n_min, decision.n_max + 1))
 
 
 @register("greedy")

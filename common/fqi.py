@@ -25,10 +25,10 @@ import numpy as np
 from scipy import sparse
 from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
+from common.baselines import RandomPolicy
 from common.config import Case, Config
 from common.forest import FlatForest
-from common.policy import Decision, Policy
-from common.rng import stream
+from common.policy import Decision
 
 REGRESSORS = ("extra_trees", "random_forest")
 
@@ -284,26 +284,19 @@ def greedy_action(forest: FlatForest, state: np.ndarray, n_min: int, n_max: int)
     return n_min + int(np.argmax(q_values(forest, state, n_min, n_max)))
 
 
-class FQIPolicy(Policy):
-    """Acts by exact argmax of a Q-function over H_t, ε-greedily with ε from the day's schedule."""
+class FQIPolicy(RandomPolicy):
+    """Acts by exact argmax of a Q-function over H_t; explores ε of the time (uniform in H_t)."""
 
     name = "fqi"
 
     def __init__(self, forest: FlatForest | None = None, epsilon: float = 0.0, stream_key: int = 1) -> None:
+        super().__init__(stream_key)
         self.forest = forest
         self.epsilon = epsilon
-        self.stream_key = stream_key
-        self._rng: np.random.Generator | None = None
-
-    def reset(self, config: Config, case: Case) -> None:
-        self._rng = stream(config.seed, "policy", self.stream_key)
 
     def act(self, decision: Decision) -> int:
-        if self._rng is None:
-            raise RuntimeError("FQIPolicy.reset() must be called before act()")
-        explore = self.forest is None or (self.epsilon > 0 and self._rng.random() < self.epsilon)
-        if explore:
-            return int(self._rng.integers(decision.n_min, decision.n_max + 1))
+        if self.forest is None or (self.epsilon > 0 and self.generator.random() < self.epsilon):
+            return super().act(decision)
         return greedy_action(self.forest, decision.state, decision.n_min, decision.n_max)
 
 

@@ -92,7 +92,8 @@ def evaluate(config: Config, case: Case, model: QModel | None, days: int, policy
 
 
 def write_training_outputs(result: TrainResult, out: Path) -> list[Path]:
-    """model.npz, snapshots/day_DDD.npz, training_log.csv and training.png (the paper's Fig. 4)."""
+    """model.npz, snapshots/day_DDD.npz, training_log.csv, convergence.csv (C_d^k of every iteration)
+    and training.png (the paper's Fig. 4)."""
     out = Path(out)
     paths = [out / "model.npz", out / "training_log.csv", out / "training.png"]
     result.model.save(paths[0])
@@ -105,6 +106,17 @@ def write_training_outputs(result: TrainResult, out: Path) -> list[Path]:
         w.writerow(DayLog.columns())
         for e in result.log:
             w.writerow(["" if (v := getattr(e, c)) is None else v for c in DayLog.columns()])
+    conv = out / "convergence.csv"
+    with conv.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["day", "iteration", "mean_best_q", "convergence"])
+        for day, rep in enumerate(result.fit_reports):
+            # C^k compares Q̄^k with Q̄^(k−1); the first Q̄ of a day has nothing before it that day.
+            lag = len(rep.mean_best_q) - len(rep.convergence)
+            for k, q in enumerate(rep.mean_best_q):
+                c = rep.convergence[k - lag] if k >= lag else ""
+                w.writerow([day, k, q, c])
+    paths.append(conv)
     plot_training(result.log, paths[2], result.model.case)
     return paths
 
