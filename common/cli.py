@@ -265,4 +265,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # `python -m common.cli` runs this file as __main__ and again as common.cli (imported by the
+    # service commands): use the imported one, so its UserError is the one caught.
+    from common.cli import main as _main
+
+    _main()

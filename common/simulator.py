@@ -55,7 +55,9 @@ class DaySummary:
 
 
 @dataclass
-class _DayTrace:
+class DayTrace:
+    """One day's trace columns, one entry per simulation step."""
+
     n_steps: int
     cols: dict[str, np.ndarray] = field(init=False)
 
@@ -155,7 +157,7 @@ class FleetSim:
 
     def _begin_day(self, day: int) -> None:
         self._day, self._k = day, 0
-        self._trace = _DayTrace(self.steps_per_day)
+        self._trace = DayTrace(self.steps_per_day)
         self._trace.cols["day"][:] = day
         self._misses = self._departures = 0
         self._shortfall = 0.0
@@ -168,26 +170,33 @@ class FleetSim:
 
     def _close_day(self) -> DaySummary:
         c = self._trace.cols
-        energy = float(c["fleet_kw"].sum() * self.dt_h)
-        extra: dict = {}
-        if self.case is Case.pv:
-            pv_kwh = float(c["signal_kw"].sum() * self.dt_h)
-            used = float(np.minimum(c["signal_kw"], c["fleet_kw"]).sum() * self.dt_h)
-            extra = dict(pv_kwh=pv_kwh, pv_used_kwh=used, pv_utilisation=used / pv_kwh if pv_kwh > 0 else None,
-                         weather_class=self._weather, forecast_class=self._forecast)
-        else:
-            err = c["signal_kw"] - c["fleet_kw"]
-            extra = dict(reference_kwh=float(c["signal_kw"].sum() * self.dt_h),
-                         tracking_rmse_kw=float(np.sqrt(np.mean(err**2))))
-        summary = DaySummary(
-            day=self._day, reward=float(c["reward"].sum()), energy_kwh=energy, forced=int(c["forced"].sum()),
-            deadline_misses=self._misses, departures=self._departures, shortfall_kwh=self._shortfall, **extra,
-        )
+        summary = day_summary(self.case, self._day, c, self.dt_h, self._misses, self._departures, self._shortfall,
+                              self._weather, self._forecast)
         self.days.append(summary)
         self.traces.append(c)
         if self.on_day_end is not None:
             self.on_day_end(summary)
         return summary
+
+
+def day_summary(case: Case, day: int, cols: dict[str, np.ndarray], dt_h: float, misses: int, departures: int,
+                shortfall_kwh: float, weather: int | None = None, forecast: int | None = None) -> DaySummary:
+    """A day's figures from its trace columns and departures (the simulator and the aggregator alike)."""
+    c = cols
+    extra: dict = {}
+    if case is Case.pv:
+        pv_kwh = float(c["signal_kw"].sum() * dt_h)
+        used = float(np.minimum(c["signal_kw"], c["fleet_kw"]).sum() * dt_h)
+        extra = dict(pv_kwh=pv_kwh, pv_used_kwh=used, pv_utilisation=used / pv_kwh if pv_kwh > 0 else None,
+                     weather_class=weather, forecast_class=forecast)
+    else:
+        err = c["signal_kw"] - c["fleet_kw"]
+        extra = dict(reference_kwh=float(c["signal_kw"].sum() * dt_h), tracking_rmse_kw=float(np.sqrt(np.mean(err**2))))
+    return DaySummary(
+        day=day, reward=float(c["reward"].sum()), energy_kwh=float(c["fleet_kw"].sum() * dt_h),
+        forced=int(c["forced"].sum()), deadline_misses=misses, departures=departures, shortfall_kwh=shortfall_kwh,
+        **extra,
+    )
 
 
 @dataclass

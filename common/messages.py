@@ -1,0 +1,228 @@
+"""The wire contract of DESIGN.md §8: pydantic models, a msgpack codec and the JSON Schema export.
+
+Every message is a msgpack map with `v` (schema version), `seq` (per publisher, increasing) and
+`time` (epoch seconds; simulated time in sim mode). The field names are the contract a station
+gateway in any language codes against; `evfleet schema --out DIR` writes one JSON Schema per
+message. Decoding bytes that are not a valid message raises `MessageError`, always with a reason.
+
+Time stamps (*our choice*, the same for every interval quantity):
+
+- `EVStatus.time` is the instant the status describes; `power_kw` is the mean power the EV drew
+  over the metering interval that ended then (one simulation step in sim mode), so an EV that
+  has just unplugged still reports the energy of its last interval.
+- `PVSample.time` is the *start* of the interval `[time, time + interval_s)` whose mean power it
+  carries; a consumer uses it once the interval has ended.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+import msgpack
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+SCHEMA_VERSION = 1
+
+# An id becomes one chunk of a key expression: no '/', and none of zenoh's wildcard or
+# verbatim characters, or a station could subscribe or publish for other EVs by accident.
+_ID_PATTERN = r"^[A-Za-z0-9_.:@+=-]{1,128}$"
+_ID_RE = re.compile(_ID_PATTERN)
+Id = Annotated[str, Field(pattern=_ID_PATTERN, description="One key-expression chunk: no '/', '*', '$', '?', '#'.")]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class MessageError(ValueError):
+    """Bytes that are not a valid message of the expected type; the message says why.
+
+    `reason` is a short bucket for counting rejections (`Telemetry.rejected`).
+    """
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class Message(BaseModel):
+    """Fields every message carries."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    kind: ClassVar[str] = "message"
+
+    v: Literal[1] = Field(default=SCHEMA_VERSION, description="Schema version.")
+    seq: int = Field(ge=0, description="Per-publisher sequence number, increasing.")
+    time: float = Field(description="Epoch seconds (simulated time in sim mode).")
+
+
+class EVStatus(Message):
+    """Station → aggregator, every step: what a station knows about the EV plugged into it."""
+
+    kind: ClassVar[str] = "ev_status"
+
+    ev_id: Id
+    station_id: Id
+    plugged: bool
+    departure: float | None = Field(default=None, description="Declared departure, epoch s (when plugged).")
+    energy_needed_kwh: NonNeg = Field(description="Energy still needed to reach this stay's target.")
+    energy_to_full_kwh: NonNeg = Field(description="Energy to a full battery.")
+    power_kw: NonNeg = Field(description="Mean power drawn over the metering interval that ended at `time`.")
+    max_power_kw: NonNeg = Field(description="The most the station can deliver to this EV.")
+    soc: float | None = Field(default=None, ge=0, le=1, description="0–1, or null where the station cannot read it.")
+
+
+class PVSample(Message):
+    """PV feed → aggregator: the mean output over `[time, time + interval_s)`."""
+
+    kind: ClassVar[str] = "pv_sample"
+
+    feed_id: Id
+    power_kw: NonNeg
+    interval_s: float = Field(gt=0, description="Length of the averaged interval, seconds.")
+    weather_class: int | None = Field(
+        default=None, ge=1, le=3, description="Day-ahead forecast class of the local day containing `time`."
+    )
+    observed_class: int | None = Field(
+        default=None, ge=1, le=3, description="The day's true weather class where the feed knows it (replay, model)."
+    )
+
+
+class ChargeCommand(Message):
+    """Aggregator → station: charge at `power_kw` until `valid_until`; then fall back to full power."""
+
+    kind: ClassVar[str] = "charge_command"
+
+    ev_id: Id
+    power_kw: NonNeg
+    forced: bool = Field(description="Charging because the EV is critical (it must charge now).")
+    valid_until: float = Field(description="Epoch s; after it the station charges at full power (fail-safe).")
+
+
+class Tick(Message):
+    """Simulator → all (sim mode): simulation step `step` starts at `time`; its statuses precede it.
+
+    The simulator also reports the truth of the departures at this instant (for the run's summary);
+    `end` marks the tick after the last simulated step. The aggregator answers each tick with a
+    `Tick` on the ack key once its commands for that step are out (lockstep).
+    """
+
+    kind: ClassVar[str] = "tick"
+
+    step: int = Field(ge=0)
+    end: bool = False
+    departures: int | None = Field(default=None, ge=0, description="EVs that unplugged at this instant.")
+    deadline_misses: int | None = Field(default=None, ge=0, description="… of which below their stay's target.")
+    shortfall_kwh: float | None = Field(default=None, ge=0, description="Energy the missed departures lacked.")
+    statuses: int | None = Field(default=None, ge=0, description="Status messages published for this step.")
+    commands: int | None = Field(default=None, ge=0, description="On the ack key: commands published for this step.")
+
+
+class Telemetry(Message):
+    """Aggregator → monitors, once per simulation step, when its reward is known."""
+
+    kind: ClassVar[str] = "telemetry"
+
+    step: int = Field(ge=0, description="Simulation step index the figures describe (starting at `time`).")
+    day: int = Field(ge=0)
+    state: dict[str, float] = Field(description="The state of the decision in force: feature name → value.")
+    action: int = Field(ge=0)
+    n_min: int = Field(ge=0)
+    n_max: int = Field(ge=0)
+    fleet_kw: NonNeg
+    reference_kw: float | None = None
+    pv_kw: float | None = None
+    reward: float
+    forced: int = Field(ge=0, description="EVs charging because critical.")
+    n_plugged: int = Field(ge=0)
+    n_charging: int = Field(ge=0)
+    policy: str
+    rejected: dict[str, int] = Field(default_factory=dict, description="Messages rejected so far: reason → count.")
+
+
+class EVStatusBatch(Message):
+    """Gateway → aggregator: the statuses of many stations at one instant in one message.
+
+    An optional fast path for gateways (and the simulator) that serve thousands of stations; each
+    item is a complete `EVStatus`. A gateway that sends batches receives its commands batched.
+    """
+
+    kind: ClassVar[str] = "ev_status_batch"
+
+    gateway_id: Id
+    statuses: list[EVStatus]
+
+
+class ChargeCommandBatch(Message):
+    """Aggregator → gateway: the commands of the gateway's EVs for one step, in one message."""
+
+    kind: ClassVar[str] = "charge_command_batch"
+
+    gateway_id: Id
+    commands: list[ChargeCommand]
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch,
+)
+M = TypeVar("M", bound=Message)
+
+
+def encode(message: Message) -> bytes:
+    """A message as msgpack bytes (a map of its fields)."""
+    return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+
+
+def pack(fields: dict[str, Any]) -> bytes:
+    """msgpack of a field map built by trusted code (the simulator's hot path skips the model).
+
+    Only for maps produced from already-valid data; everything received is still decoded with
+    `decode`, which validates.
+    """
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+def decode(data: bytes | bytearray | memoryview, model: type[M]) -> M:
+    """Validate bytes as a `model`; raise `MessageError` with a reason otherwise."""
+    try:
+        raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise MessageError(f"not msgpack: {type(exc).__name__}: {exc}", "not_msgpack") from None
+    if not isinstance(raw, dict):
+        raise MessageError(f"not a map but {type(raw).__name__}", "not_a_map")
+    v = raw.get("v")
+    if v != SCHEMA_VERSION:
+        raise MessageError(f"unsupported schema version {v!r} (expected {SCHEMA_VERSION})", "version")
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        where = ".".join(str(p) for p in e["loc"]) or model.kind
+        raise MessageError(f"invalid {model.kind}: {where}: {e['msg']}", f"invalid_{model.kind}") from None
+
+
+def valid_id(text: str) -> bool:
+    return bool(_ID_RE.match(text))
+
+
+def json_schemas() -> dict[str, dict]:
+    """The JSON Schema of every message, by kind."""
+    out = {}
+    for model in MESSAGE_TYPES:
+        schema = model.model_json_schema(mode="validation")
+        schema["$id"] = f"https://evfleet.dev/schema/v{SCHEMA_VERSION}/{model.kind}.json"
+        schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+        schema["x-encoding"] = "msgpack map of the properties"
+        out[model.kind] = schema
+    return out
+
+
+def write_schemas(out_dir: Path) -> list[Path]:
+    """Write `<kind>.schema.json` for every message into `out_dir`; return the paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for kind, schema in json_schemas().items():
+        path = out_dir / f"{kind}.schema.json"
+        path.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        paths.append(path)
+    return paths

@@ -1,0 +1,281 @@
+"""The aggregator's loop without the bus: messages in, commands and telemetry out.
+
+It drives `common.control.Controller` with FleetSim's call order, tick by tick:
+
+    tick k:  statuses(k) → close step k−1 (fleet power from the statuses' `power_kw`, reward with
+             the reference or the PV sample of k−1, PV sample k−1 observed) → close the day /
+             begin the next (forecast from the PV sample of k) → departures of tick k counted →
+             decide (control step) or admit arrivals → commands.
+
+So `evfleet up --speed 0` and `evfleet simulate` produce the same trajectory. The EVs are learned
+from their statuses: a slot per EV id, in order of first appearance (the simulator's id order);
+the view grows when an EV never seen appears.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.commute import draw_ev_params
+from common.config import Case, Config
+from common.control import Commands, Controller
+from common.messages import ChargeCommand, EVStatus, PVSample, Telemetry, Tick
+from common.observation import FleetView, Report
+from common.policy import Decision, Policy
+from common.rewards import reward
+from common.simulator import TRACE_COLUMNS, DaySummary, DayTrace, SimResult, day_summary
+from services.clock import SimClock
+
+
+@dataclass
+class StepOutput:
+    """What one tick makes the aggregator say."""
+
+    commands: list[tuple[str | None, ChargeCommand]] = field(default_factory=list)  # (gateway or None, cmd)
+    telemetry: Telemetry | None = None
+    day_summary: DaySummary | None = None
+
+
+@dataclass
+class Transition:
+    """One control step of experience (s, a, r, s', H') for `--learn`."""
+
+    day: int
+    state: np.ndarray
+    action: int
+    reward: float
+    next_state: np.ndarray
+    next_n_min: int
+    next_n_max: int
+
+
+class AggregatorCore:
+    """Fleet view from statuses, state, policy, dispatch and the run's records."""
+
+    def __init__(self, config: Config, case: Case, policy: Policy, n_slots: int | None = None) -> None:
+        self.config, self.case, self.policy = config, Case(case), policy
+        policy.reset(config, self.case)
+        self.expected_daily_kwh = draw_ev_params(config).expected_daily_kwh
+        n = n_slots if n_slots is not None else config.fleet.n_evs
+        self.control = Controller(config, self.case, n, self.expected_daily_kwh)
+        t = config.time
+        self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
+        self.dt_h = self.step_min / 60.0
+        self.validity_min = t.control_step_min + self.step_min / 2  # a little more than a control step
+        self.clock = SimClock(config)
+        self.ids: list[str] = []
+        self.slot_of: dict[str, int] = {}
+        self.gateway: list[str | None] = []
+        self.power = np.zeros(n)
+        self._pending: dict[int, EVStatus] = {}
+        self.pv: dict[int, PVSample] = {}
+        self.rejected: dict[str, int] = {}
+        self.days: list[DaySummary] = []
+        self.traces: list[dict[str, np.ndarray]] = []
+        self.decision: Decision | None = None
+        self.commands: Commands | None = None
+        self.action = 0
+        self._row: dict[str, int] = {}
+        self._seq = 0
+        self._day = -1
+        self._trace: DayTrace | None = None
+        self._misses = self._departures = 0
+        self._shortfall = 0.0
+        self._weather: int | None = None
+        self._forecast: int | None = None
+        self._reward_acc = 0.0
+        self._prev: tuple[int, np.ndarray, int] | None = None  # (day, state, action) of the last control step
+        self.on_transition: Callable[[Transition], None] | None = None
+        self.on_day_end: Callable[[DaySummary], None] | None = None
+
+    @property
+    def view(self) -> FleetView:
+        return self.control.view
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    # -- inputs ------------------------------------------------------------------------------
+
+    def on_status(self, msg: EVStatus, gateway: str | None = None) -> None:
+        slot = self.slot_of.get(msg.ev_id)
+        if slot is None:
+            slot = self._new_slot(msg.ev_id)
+        self.gateway[slot] = gateway
+        self._pending[slot] = msg  # the latest status of the step wins
+
+    def on_pv(self, msg: PVSample) -> None:
+        self.pv[self.clock.step_of(msg.time)] = msg
+
+    def _new_slot(self, ev_id: str) -> int:
+        slot = len(self.ids)
+        if slot == self.view.n:
+            self._grow(max(16, 2 * self.view.n))
+        self.ids.append(ev_id)
+        self.slot_of[ev_id] = slot
+        self.gateway.append(None)
+        # "Ties by id": the rank of every known id in sorted order (ids are zero-padded in the sim).
+        known = len(self.ids)
+        order = sorted(range(known), key=self.ids.__getitem__)
+        rank = np.empty(known, dtype=np.int64)
+        rank[order] = np.arange(known)
+        self.view.tie_rank[:known] = rank
+        self.view.tie_rank[known:] = np.arange(known, self.view.n)
+        return slot
+
+    def _grow(self, n: int) -> None:
+        old, new = self.view, FleetView(n)
+        m = old.n
+        for name in ("known", "plugged", "departure_min", "energy_needed_kwh", "energy_to_full_kwh", "max_power_kw"):
+            getattr(new, name)[:m] = getattr(old, name)
+        self.control.view = new
+        self.power = np.concatenate([self.power, np.zeros(n - m)])
+        if self.commands is not None:
+            pad = np.zeros(n - m, dtype=bool)
+            for name in ("on", "forced", "commanded"):
+                setattr(self.commands, name, np.concatenate([getattr(self.commands, name), pad]))
+
+    def _apply_pending(self) -> None:
+        self.power[:] = 0.0
+        if not self._pending:
+            return
+        idx = np.fromiter(self._pending.keys(), dtype=np.int64, count=len(self._pending))
+        msgs = list(self._pending.values())
+        self._pending = {}
+        epoch = self.clock.epoch_s
+        dep = np.array([m.departure if m.departure is not None else epoch for m in msgs], dtype=np.float64)
+        report = Report(
+            plugged=np.array([m.plugged for m in msgs], dtype=bool),
+            departure_min=(dep - epoch) / 60.0,
+            energy_needed_kwh=np.array([m.energy_needed_kwh for m in msgs], dtype=np.float64),
+            energy_to_full_kwh=np.array([m.energy_to_full_kwh for m in msgs], dtype=np.float64),
+            max_power_kw=np.array([m.max_power_kw for m in msgs], dtype=np.float64),
+            soc=np.array([np.nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
+        )
+        self.view.apply(report, idx)
+        self.power[idx] = np.array([m.power_kw for m in msgs], dtype=np.float64)
+
+    # -- the tick -------------------------------------------------------------------------------
+
+    def needs_pv(self, tick: Tick) -> bool:
+        """Lockstep: a PV-case tick waits for the PV sample of its step (not the closing tick)."""
+        return self.case is Case.pv and not tick.end and tick.step not in self.pv
+
+    def on_tick(self, tick: Tick) -> StepOutput:
+        k = tick.step
+        out = StepOutput()
+        self._apply_pending()
+        if k > 0:
+            out.telemetry, out.day_summary = self._close_step(k - 1)
+        if tick.end:
+            self._finish_learning(None)
+            return out
+        if k % self.spd == 0:
+            self._begin_day(k // self.spd, k)
+        self._departures += tick.departures or 0
+        self._misses += tick.deadline_misses or 0
+        self._shortfall += tick.shortfall_kwh or 0.0
+        now = k * self.step_min
+        if k % self.spc == 0:
+            d = self.control.decide(now)
+            self._finish_learning(d)
+            self.decision = d
+            self.action = int(self.policy.act(d))
+            self.commands = self.control.command(d, self.action)
+            self._prev = (self._day, d.state, self.action)
+            self._reward_acc = 0.0
+            slots = np.flatnonzero(self.commands.commanded)
+        else:
+            assert self.commands is not None
+            slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now))
+        self._row = {"n_plugged": int(np.count_nonzero(self.view.plugged))}
+        out.commands = self._commands_for(slots)
+        for p in [s for s in self.pv if s < k - 1]:
+            del self.pv[p]
+        return out
+
+    def _commands_for(self, slots: np.ndarray) -> list[tuple[str | None, ChargeCommand]]:
+        assert self.commands is not None and self.decision is not None
+        until = self.clock.epoch(self.decision.now_min + self.validity_min)
+        on, forced, pmax = self.commands.on, self.commands.forced, self.view.max_power_kw
+        out = []
+        for s in slots.tolist():
+            self._seq += 1
+            cmd = ChargeCommand.model_construct(  # built from validated state: skip re-validation
+                v=1, seq=self._seq, time=self.clock.epoch(self.decision.now_min), ev_id=self.ids[s],
+                power_kw=float(pmax[s]) if on[s] else 0.0, forced=bool(forced[s]), valid_until=until,
+            )
+            out.append((self.gateway[s], cmd))
+        return out
+
+    def _begin_day(self, day: int, k: int) -> None:
+        self._day = day
+        self._trace = DayTrace(self.spd)
+        self._trace.cols["day"][:] = day
+        self._misses = self._departures = 0
+        self._shortfall = 0.0
+        self._weather = self._forecast = None
+        if self.case is Case.pv:
+            sample = self.pv[k]
+            self._weather, self._forecast = sample.observed_class, sample.weather_class
+        self.control.begin_day(day, self._forecast)
+
+    def _close_step(self, k: int) -> tuple[Telemetry, DaySummary | None]:
+        """Step k has been charged: its fleet power is in the statuses that just arrived."""
+        assert self._trace is not None and self.decision is not None and self.commands is not None
+        i = k % self.spd
+        fleet_kw = float(self.power.sum())
+        charging = self.power > 0
+        signal = self.pv[k].power_kw if self.case is Case.pv else self.control.reference_at(k * self.step_min)
+        r = float(reward(self.case, fleet_kw, signal))
+        self._reward_acc += r
+        d = self.decision
+        forced = int(np.count_nonzero(charging & self.commands.forced))
+        c = self._trace.cols
+        c["step"][i], c["minute"][i] = i, i * self.step_min
+        c["fleet_kw"][i], c["signal_kw"][i], c["reward"][i] = fleet_kw, signal, r
+        c["n_min"][i], c["n_max"][i], c["action"][i] = d.n_min, d.n_max, self.action
+        c["forced"][i] = forced
+        c["n_plugged"][i], c["n_charging"][i] = self._row["n_plugged"], np.count_nonzero(charging)
+        if self.case is Case.pv:
+            self.control.observe_pv(signal)  # the sample of step k is seen from step k+1 on
+        self._seq += 1
+        tel = Telemetry(
+            seq=self._seq, time=self.clock.step_epoch(k), step=k, day=self._day,
+            state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
+            n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
+            pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced,
+            n_plugged=self._row["n_plugged"], n_charging=int(np.count_nonzero(charging)),
+            policy=self.policy.name, rejected=dict(self.rejected),
+        )
+        summary = self._close_day() if i == self.spd - 1 else None
+        return tel, summary
+
+    def _finish_learning(self, nxt: Decision | None) -> None:
+        """Emit the transition of the control step that just ended (s' = the new decision's state)."""
+        if self._prev is None or self.on_transition is None:
+            return
+        if nxt is None:  # the run ends: no successor state is known, so the step is not recorded
+            self._prev = None
+            return
+        day, s, a = self._prev
+        self.on_transition(Transition(day, s, a, self._reward_acc, nxt.state, nxt.n_min, nxt.n_max))
+
+    def _close_day(self) -> DaySummary:
+        assert self._trace is not None
+        c = self._trace.cols
+        summary = day_summary(self.case, self._day, c, self.dt_h, self._misses, self._departures, self._shortfall,
+                              self._weather, self._forecast)
+        self.days.append(summary)
+        self.traces.append(c)
+        if self.on_day_end is not None:
+            self.on_day_end(summary)
+        return summary
+
+    def result(self) -> SimResult:
+        trace = {c: np.concatenate([t[c] for t in self.traces]) if self.traces else np.zeros(0)
+                 for c in TRACE_COLUMNS}
+        return SimResult(self.case, self.policy.name, list(self.days), trace, self.expected_daily_kwh)

@@ -1,0 +1,154 @@
+"""`evfleet up`: a router and the three services as separate processes, run, stopped cleanly.
+
+Children are started with `subprocess` (never forked from a process holding a zenoh session),
+each in its own session so that Ctrl-C reaches only `up`, which then stops them in order:
+SIGTERM (they close their sessions in `finally`), then SIGKILL after a grace period. Every child
+talks to the router on 127.0.0.1 at a free port, so parallel runs never meet.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.config import Case, Config
+
+GRACE_S = 5.0
+
+
+@dataclass
+class UpOptions:
+    case: Case
+    policy: str | None
+    model: Path | None
+    days: int
+    speed: float
+    out: Path
+    seed: int | None = None
+    evs: int | None = None
+    batch: bool = False
+    port: int | None = None
+    config: Path | None = None
+    site: str = "up"
+    timeout_s: float | None = None  # whole-run limit (tests); None: no limit
+
+
+class ServiceError(RuntimeError):
+    """A child process failed; the message names it and quotes its last log line."""
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services", *args]
+
+
+def _common(opts: UpOptions, endpoint: str) -> list[str]:
+    args = ["--site", opts.site, "--connect", endpoint]
+    if opts.config is not None:
+        args += ["--config", str(opts.config)]
+    if opts.seed is not None:
+        args += ["--seed", str(opts.seed)]
+    if opts.evs is not None:
+        args += ["--evs", str(opts.evs)]
+    return args
+
+
+def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
+    """The `evfleet` invocations `up` starts, in start order (the simulator last: it waits for the others)."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = _common(opts, endpoint)
+    choice = ["--policy", opts.policy] if opts.policy is not None else ["--model", str(opts.model)]
+    sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), *common]
+    if opts.batch:
+        sim.append("--batch")
+    router_args = ["router", "--listen", endpoint]
+    if opts.config is not None:
+        router_args += ["--config", str(opts.config)]
+    return {
+        "router": _cmd(*router_args),
+        "aggregator": _cmd("aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common),
+        "pv_feed": _cmd("pv-feed", *common),
+        "charger_sim": _cmd(*sim),
+    }
+
+
+def _tail(path: Path, lines: int = 3) -> str:
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(text[-lines:])
+
+
+def _stop(procs: dict[str, subprocess.Popen]) -> None:
+    # Reverse start order: the router goes last so that the others can still close cleanly.
+    for p in reversed(list(procs.values())):
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + GRACE_S
+    for p in reversed(list(procs.values())):
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_services(opts: UpOptions, on_poll=None) -> None:
+    """Start everything, wait for the three services to finish, stop the router. Raises ServiceError."""
+    from common.bus import free_port
+
+    port = opts.port or free_port()
+    opts.out.mkdir(parents=True, exist_ok=True)
+    logs = opts.out / "logs"
+    logs.mkdir(exist_ok=True)
+    procs: dict[str, subprocess.Popen] = {}
+    files = []
+    try:
+        for name, cmd in service_commands(opts, port).items():
+            log = (logs / f"{name}.log").open("w", encoding="utf-8")
+            files.append(log)
+            procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                           start_new_session=True)
+        started = time.monotonic()
+        services = [n for n in procs if n != "router"]
+        while True:
+            for name, p in procs.items():
+                code = p.poll()
+                if code not in (None, 0) or (name == "router" and code is not None):
+                    raise ServiceError(f"{name} exited with code {code}: {_tail(logs / f'{name}.log')}")
+            if all(procs[n].poll() == 0 for n in services):
+                break
+            if opts.timeout_s is not None and time.monotonic() - started > opts.timeout_s:
+                raise ServiceError(f"the run did not finish in {opts.timeout_s:g} s")
+            if on_poll is not None:
+                on_poll()
+            time.sleep(0.05)
+    finally:
+        _stop(procs)
+        for f in files:
+            f.close()
+
+
+def run_up(opts: UpOptions, config: Config) -> None:
+    """`evfleet up`: run, then print the day table like `evfleet simulate`."""
+    from common.cli import _day_table, _progress, out
+    from common.simulator import DaySummary, SimResult
+
+    with _progress() as bar:
+        bar.add_task(f"{opts.case.value} over the bus", total=None)
+        try:
+            run_services(opts)
+        except ServiceError as exc:  # a failure of the run, not of the request: exit 1
+            print(f"evfleet: error: {exc}", file=sys.stderr)
+            raise SystemExit(1) from None
+        except KeyboardInterrupt:
+            print("evfleet: interrupted; services stopped", file=sys.stderr)
+            raise SystemExit(130) from None
+    summary = json.loads((opts.out / "summary.json").read_text(encoding="utf-8"))
+    days = [DaySummary(**d) for d in summary["per_day"]]
+    _day_table(SimResult(opts.case, summary["policy"], days, {}, summary["expected_daily_kwh"]))
+    out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'} (logs in {opts.out / 'logs'})")

@@ -1,0 +1,34 @@
+"""`evfleet up --speed 0` reproduces `evfleet simulate` exactly: same actions, rewards, files."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from common.config import Case, Config
+from common.policy import make_policy
+from common.results import write_summary, write_trace
+from common.simulator import simulate
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("case", list(Case), ids=lambda c: c.value)
+def test_up_equals_simulate(case, tmp_path):
+    days, seed, policy = 2, 3, "greedy"
+    out = tmp_path / "up"
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "up", "--case", case.value, "--policy", policy, "--days", str(days),
+         "--seed", str(seed), "--speed", "0", "--out", str(out)],
+        capture_output=True, text=True, timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    assert "under greedy" in proc.stdout  # the day table is printed
+    config = Config().with_overrides(seed=seed, case=case.value)
+    ref = simulate(config, make_policy(policy), days, case)
+    write_summary(ref, config, tmp_path / "summary.json")
+    write_trace(ref, tmp_path / "trace.csv")
+    assert (out / "trace.csv").read_text() == (tmp_path / "trace.csv").read_text()
+    assert (out / "summary.json").read_text() == (tmp_path / "summary.json").read_text()
