@@ -108,12 +108,13 @@ def draw_day(config: Config, params: EVParams, day: int) -> DaySchedule:
 
 
 def initial_soc(config: Config, params: EVParams) -> np.ndarray:
-    """SOC at the epoch: each EV left home full yesterday, did not charge at work, drove home.
+    """SOC at the epoch: each EV left work full yesterday evening and drove home.
 
-    That is the steady state of charging only what is needed (the `latest` baseline), the most
-    demanding night a policy can inherit.
+    A night that a policy with foresight meets from the purchased night energy (case 0 buys 40% of
+    the day's energy, about 0.8 trips per EV, for 00:00–06:00; this night needs one trip), so day 0
+    is an ordinary day rather than a catch-up of yesterday's work charge.
     """
-    used = params.trip_kwh * (_energy_factor(config, "initial", 0) + _energy_factor(config, "initial", 1))
+    used = params.trip_kwh * _energy_factor(config, "initial", 1)
     return np.clip(1.0 - used / config.fleet.battery_kwh, 0.0, 1.0)
 
 
