@@ -236,13 +236,15 @@ def _day_table(result: object) -> None:
     out.print(table)
 
 
-def _register_service_commands() -> None:
-    from services.cli import register
+def _register_commands() -> None:
+    from common.cli_eval import register as register_evaluation
+    from services.cli import register as register_services
 
-    register(app)
+    register_evaluation(app)
+    register_services(app)
 
 
-_register_service_commands()
+_register_commands()
 
 
 def main(argv: list[str] | None = None) -> None:
