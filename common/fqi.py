@@ -118,6 +118,17 @@ def _group_max(q: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class _Frozen:
+    """A grown ensemble with its structure frozen: refresh = b @ y, Q(candidates) = a @ value."""
+
+    model: ExtraTreesRegressor | RandomForestRegressor
+    forest: FlatForest
+    b: sparse.csr_matrix
+    a: sparse.csr_matrix
+    has: np.ndarray
+
+
+@dataclass
 class FitReport:
     """What one call of `fit` did; `convergence[k]` is C^k of DESIGN.md §6."""
 
@@ -138,13 +149,17 @@ class FittedQIteration:
     n_estimators, min_samples_leaf, max_features: of the ensemble.
     gamma: discount. n_iterations: K, iterations per fit.
     exact: regrow the trees at every iteration from Q⁰ = 0 (the paper's plain algorithm).
+    warm_start: (fast learner) start a fit from the previous fit's Q instead of Q⁰ = 0.
+    regrow: (fast learner) how many times a fit grows new trees, spread over its K iterations;
+        between growths only the leaf values are refreshed.
     random_state: seeds the ensembles (day d uses random_state + d).
     n_jobs: for growing and applying the trees.
     """
 
     def __init__(self, regressor: str = "extra_trees", n_estimators: int = 50, gamma: float = 0.95,
                  n_iterations: int = 25, min_samples_leaf: int = 1, max_features: float | None = 1.0,
-                 exact: bool = False, random_state: int = 0, n_jobs: int = -1) -> None:
+                 exact: bool = False, warm_start: bool = True, regrow: int = 1, random_state: int = 0,
+                 n_jobs: int = -1) -> None:
         self.regressor = regressor
         self.n_estimators = n_estimators
         self.gamma = gamma
@@ -152,6 +167,8 @@ class FittedQIteration:
         self.min_samples_leaf = min_samples_leaf
         self.max_features = max_features
         self.exact = exact
+        self.warm_start = warm_start
+        self.regrow = regrow
         self.random_state = random_state
         self.n_jobs = n_jobs
         self.forest_: FlatForest | None = None
@@ -161,7 +178,8 @@ class FittedQIteration:
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in ("regressor", "n_estimators", "gamma", "n_iterations",
-                                               "min_samples_leaf", "max_features", "exact", "random_state")}
+                                               "min_samples_leaf", "max_features", "exact", "warm_start", "regrow",
+                                               "random_state")}
 
     def _ensemble(self, seed: int) -> ExtraTreesRegressor | RandomForestRegressor:
         kw = dict(n_estimators=self.n_estimators, min_samples_leaf=self.min_samples_leaf,
@@ -207,22 +225,22 @@ class FittedQIteration:
         self._model = model
         self.forest_ = FlatForest.from_sklearn(model)
 
-    def _fit_fast(self, x: np.ndarray, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, seed: int,
-                  report: FitReport) -> None:
-        # Iteration 1 starts from the previous day's Q (warm start), or Q⁰ = 0. The old
-        # transitions' best values under it are known from yesterday; only today's are new.
-        if self._model is None:
-            y = r
-        else:
-            known = self._best.size
-            if known > r.size:
-                raise ValueError("experience shrank since the last fit: fit a new learner")
-            first = starts[known] if known < r.size else cand.shape[0]
-            new = _group_max(_predict(self._model, self.forest_, cand[first:]), starts[known:] - first) \
-                if first < cand.shape[0] else np.zeros(0)
-            prev_best = np.concatenate([self._best, new])
-            self._log(report, prev_best)
-            y = r + self.gamma * prev_best
+    def _warm_targets(self, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, report: FitReport) -> np.ndarray:
+        """y¹ from the previous fit's Q: its best values for old transitions, a predict for new ones."""
+        if self._model is None or not self.warm_start:
+            return r
+        known = self._best.size
+        if known > r.size:
+            raise ValueError("experience shrank since the last fit: fit a new learner")
+        first = starts[known] if known < r.size else cand.shape[0]
+        new = _group_max(_predict(self._model, self.forest_, cand[first:]), starts[known:] - first) \
+            if first < cand.shape[0] else np.zeros(0)
+        prev_best = np.concatenate([self._best, new])
+        self._log(report, prev_best)
+        return r + self.gamma * prev_best
+
+    def _grow(self, x: np.ndarray, y: np.ndarray, cand: np.ndarray, seed: int) -> _Frozen:
+        """Grow an ensemble on (x, y) and the sparse maps that refresh and evaluate its leaves."""
         model = self._ensemble(seed).fit(x, y)
         forest = FlatForest.from_sklearn(model)
         offsets = forest.roots[None, :]
@@ -237,23 +255,35 @@ class FittedQIteration:
         has = leaf_weight > 0
         scale = np.zeros(n_nodes)
         scale[has] = 1.0 / leaf_weight[has]
-        b = sparse.diags(scale) @ b
         # Q(cand) = mean over trees of the leaf values: A @ value
         a = sparse.csr_matrix(
             (np.full(cand_leaf.size, 1.0 / n_trees), cand_leaf.ravel(), np.arange(0, cand_leaf.size + 1, n_trees)),
             shape=(cand.shape[0], n_nodes),
         )
-        value = forest.value  # the grown trees' leaves already hold Q^1 = B @ y
-        best = _group_max(a @ value, starts)
-        self._log(report, best)
-        for _ in range(self.n_iterations - 1):  # iterations 2…K: refresh the leaves only
-            value = np.where(has, b @ (r + self.gamma * best), value)
-            best = _group_max(a @ value, starts)
+        return _Frozen(model, forest, sparse.diags(scale) @ b, a, has)
+
+    def _fit_fast(self, x: np.ndarray, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, seed: int,
+                  report: FitReport) -> None:
+        y = self._warm_targets(r, cand, starts, report)
+        k = self.n_iterations
+        grow_at = set(np.unique(np.round(np.linspace(0, k - 1, max(1, min(self.regrow, k)))).astype(int)).tolist())
+        frozen: _Frozen | None = None
+        value = np.zeros(0)
+        for i in range(k):
+            if i in grow_at:
+                frozen = self._grow(x, y, cand, seed + 7919 * i)
+                value = frozen.forest.value  # the grown leaves already hold B @ y
+            else:
+                assert frozen is not None
+                value = np.where(frozen.has, frozen.b @ y, value)  # refresh the leaves only
+            best = _group_max(frozen.a @ value, starts)
             self._log(report, best)
+            y = r + self.gamma * best
+        assert frozen is not None
         self._best = best
-        forest.value = value
-        self._model = model
-        self.forest_ = forest
+        frozen.forest.value = value
+        self._model = frozen.model
+        self.forest_ = frozen.forest
 
     @staticmethod
     def _inbag_weights(model: object, n: int) -> np.ndarray:
