@@ -190,7 +190,7 @@ class Inbox:
     q: queue.Queue = field(default_factory=queue.Queue)
     rejected: dict[str, int] = field(default_factory=dict)
 
-    def handler(self, model: type[Message], tag: str) -> Callable[[zenoh.Sample], None]:
+    def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 msg = decode(sample.payload.to_bytes(), model)
@@ -206,7 +206,8 @@ class Inbox:
         return self.q.get(timeout=timeout)
 
 
-def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message], tag: str) -> zenoh.Subscriber:
+def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message] | tuple[type[Message], ...],
+              tag: str) -> zenoh.Subscriber:
     return session.declare_subscriber(key, inbox.handler(model, tag))
 
 

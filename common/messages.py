@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 SCHEMA_VERSION = 1
 
@@ -162,8 +163,115 @@ class ChargeCommandBatch(Message):
     commands: list[ChargeCommand]
 
 
+# -- columnar batches: the fast path for large gateways -------------------------------------------
+#
+# One message carries many EVs column by column: ids as lists of strings, numbers as msgpack `bin`
+# holding n little-endian float64 (or n uint8 for booleans), NaN where the per-EV message has null.
+# Validation is vectorised (lengths, finiteness, ranges): no per-EV model is built on either side.
+
+F64 = np.dtype("<f8")
+
+
+def f64_bytes(values: np.ndarray) -> bytes:
+    """A column as the wire's n little-endian float64."""
+    return np.ascontiguousarray(values, dtype=F64).tobytes()
+
+
+def u8_bytes(values: np.ndarray) -> bytes:
+    return np.ascontiguousarray(values, dtype=np.uint8).tobytes()
+
+
+def _column(data: bytes, dtype: np.dtype, n: int, name: str) -> np.ndarray:
+    if len(data) != n * np.dtype(dtype).itemsize:
+        raise ValueError(f"{name}: {len(data)} bytes for {n} EVs (expected {n} × {np.dtype(dtype).itemsize})")
+    return np.frombuffer(data, dtype=dtype)
+
+
+_F64_DOC = "n little-endian float64 as msgpack bin"
+
+
+class EVStatusColumns(Message):
+    """Gateway → aggregator: the statuses of n EVs at one instant, column by column (`EVStatus` per index).
+
+    Numbers are msgpack `bin` of n little-endian float64 (`plugged`: n uint8, 0 or 1); NaN stands for
+    null (`departure` of an unplugged EV, `soc` a station cannot read). A gateway that sends these
+    receives `ChargeCommandColumns`.
+    """
+
+    kind: ClassVar[str] = "ev_status_columns"
+
+    gateway_id: Id
+    ev_id: list[Id] = Field(description="The EVs, one per index of every column.")
+    station_id: list[Id]
+    plugged: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
+    departure: bytes = Field(description=_F64_DOC + "; epoch s, NaN when unplugged.")
+    energy_needed_kwh: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    energy_to_full_kwh: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    max_power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    soc: bytes = Field(description=_F64_DOC + ", 0–1 or NaN.")
+
+    @model_validator(mode="after")
+    def _check_columns(self) -> EVStatusColumns:
+        n = len(self.ev_id)
+        if len(self.station_id) != n:
+            raise ValueError(f"station_id: {len(self.station_id)} ids for {n} EVs")
+        plugged = _column(self.plugged, np.uint8, n, "plugged")
+        if np.any(plugged > 1):
+            raise ValueError("plugged: not 0 or 1")
+        for name in ("energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw"):
+            col = _column(getattr(self, name), F64, n, name)
+            if not np.all(np.isfinite(col) & (col >= 0)):
+                raise ValueError(f"{name}: not a finite number ≥ 0")
+        dep = _column(self.departure, F64, n, "departure")
+        if np.any(np.isinf(dep)):
+            raise ValueError("departure: infinite")
+        soc = _column(self.soc, F64, n, "soc")
+        if np.any((soc < 0) | (soc > 1)):  # NaN (null) compares false
+            raise ValueError("soc: outside 0–1")
+        return self
+
+    def column(self, name: str) -> np.ndarray:
+        """A numeric column as a read-only numpy array (bool for `plugged`)."""
+        n = len(self.ev_id)
+        if name == "plugged":
+            return _column(self.plugged, np.uint8, n, name).astype(bool)
+        return _column(getattr(self, name), F64, n, name)
+
+
+class ChargeCommandColumns(Message):
+    """Aggregator → gateway: the commands of n of its EVs for one step, column by column."""
+
+    kind: ClassVar[str] = "charge_command_columns"
+
+    gateway_id: Id
+    ev_id: list[Id]
+    power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    forced: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
+    valid_until: bytes = Field(description=_F64_DOC + "; epoch s.")
+
+    @model_validator(mode="after")
+    def _check_columns(self) -> ChargeCommandColumns:
+        n = len(self.ev_id)
+        power = _column(self.power_kw, F64, n, "power_kw")
+        if not np.all(np.isfinite(power) & (power >= 0)):
+            raise ValueError("power_kw: not a finite number ≥ 0")
+        if np.any(_column(self.forced, np.uint8, n, "forced") > 1):
+            raise ValueError("forced: not 0 or 1")
+        if not np.all(np.isfinite(_column(self.valid_until, F64, n, "valid_until"))):
+            raise ValueError("valid_until: not finite")
+        return self
+
+    def column(self, name: str) -> np.ndarray:
+        n = len(self.ev_id)
+        if name == "forced":
+            return _column(self.forced, np.uint8, n, name).astype(bool)
+        return _column(getattr(self, name), F64, n, name)
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
-    EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch,
+    EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch, EVStatusColumns,
+    ChargeCommandColumns,
 )
 M = TypeVar("M", bound=Message)
 
@@ -182,8 +290,12 @@ def pack(fields: dict[str, Any]) -> bytes:
     return msgpack.packb(fields, use_bin_type=True)
 
 
-def decode(data: bytes | bytearray | memoryview, model: type[M]) -> M:
-    """Validate bytes as a `model`; raise `MessageError` with a reason otherwise."""
+def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Message], ...]) -> M:
+    """Validate bytes as a `model`; raise `MessageError` with a reason otherwise.
+
+    `model` may be a tuple of types sharing a key (a gateway's list and columnar batches): the first
+    whose field names cover the map's keys is used.
+    """
     try:
         raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
@@ -193,6 +305,8 @@ def decode(data: bytes | bytearray | memoryview, model: type[M]) -> M:
     v = raw.get("v")
     if v != SCHEMA_VERSION:
         raise MessageError(f"unsupported schema version {v!r} (expected {SCHEMA_VERSION})", "version")
+    if isinstance(model, tuple):
+        model = next((m for m in model if raw.keys() <= m.model_fields.keys()), model[0])
     try:
         return model.model_validate(raw)
     except ValidationError as exc:

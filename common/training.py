@@ -7,12 +7,17 @@ simulator runs on across days, so the fleet a day starts with is the one the pre
 from __future__ import annotations
 
 import csv
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from common.config import Case, Config
+from common.forest import FlatForest
 from common.fqi import Experience, FitReport, FittedQIteration, FQIPolicy, epsilon
+from common.policy import Decision
 from common.qmodel import QModel
 from common.simulator import DaySummary, FleetSim, simulate
 
@@ -44,33 +49,71 @@ class TrainResult:
     experience: Experience | None = None
 
 
+class OnlineTrainer:
+    """The pieces of Algorithm 1 that any loop producing transitions shares: `train()` in process and
+    the aggregator's `--learn` over the bus.
+
+    The acting policy is an `FQIPolicy` on the `policy` stream 1: day 0 random (no Q yet), day d
+    ε_d-greedy on the Q of the last finished refit. `record` adds a transition; `fit` refits the
+    learner on experience (all so far by default) and returns the report and a frozen `QModel`;
+    `install` swaps the acting Q in one reference assignment under a lock, so a refit running in
+    another thread never exposes a half-built Q to `act`.
+    """
+
+    def __init__(self, config: Config, case: Case, features: tuple[str, ...], learner: FittedQIteration) -> None:
+        self.config, self.case, self.features, self.learner = config, Case(case), tuple(features), learner
+        self.policy = FQIPolicy(forest=None, epsilon=1.0)
+        self.policy.reset(config, self.case)
+        self.experience = Experience(len(self.features))
+        self._lock = threading.Lock()
+
+    def begin_day(self, day: int) -> None:
+        self.policy.epsilon = epsilon(day)
+
+    def act(self, decision: Decision) -> int:
+        with self._lock:
+            return self.policy.act(decision)
+
+    def record(self, state: np.ndarray, action: int, reward: float, next_state: np.ndarray, next_n_min: int,
+               next_n_max: int) -> None:
+        self.experience.add(state, action, reward, next_state, next_n_min, next_n_max)
+
+    def fit(self, trained_days: int, experience: Experience | None = None) -> tuple[FitReport, QModel]:
+        """Refit on `experience` (default: all recorded); the acting Q is not touched (see `install`)."""
+        report = self.learner.fit(self.experience if experience is None else experience)
+        model = QModel.from_learner(self.learner, self.config, self.case, self.features, trained_days=trained_days)
+        return report, model
+
+    def install(self, forest: FlatForest) -> None:
+        with self._lock:
+            self.policy.forest = forest
+
+
 def train(config: Config, case: Case, days: int, learner: FittedQIteration,
           snapshot_days: tuple[int, ...] = (), on_day: Callable[[DayLog], None] | None = None) -> TrainResult:
     """Train for `days` days; the returned model is Q after the last day's fit."""
     if days < 1:
         raise ValueError("days must be at least 1")
     sim = FleetSim(config, case)
-    policy = FQIPolicy(forest=None, epsilon=1.0)
-    policy.reset(config, case)
+    trainer = OnlineTrainer(config, sim.case, sim.features, learner)
+    policy, exp = trainer.policy, trainer.experience
     decision = sim.reset()
-    exp = Experience(len(sim.features))
     log: list[DayLog] = []
     snapshots: dict[int, QModel] = {}
     reports: list[FitReport] = []
     model: QModel | None = None
     for day in range(days):
-        policy.epsilon = epsilon(day)
+        trainer.begin_day(day)
         summary: DaySummary | None = None
         while summary is None:
-            action = policy.act(decision)
+            action = trainer.act(decision)
             nxt, reward, info = sim.step(action)
-            exp.add(decision.state, action, reward, nxt.state, nxt.n_min, nxt.n_max)
+            trainer.record(decision.state, action, reward, nxt.state, nxt.n_min, nxt.n_max)
             decision = nxt
             summary = info.get("day_summary")
-        report = learner.fit(exp)
+        report, model = trainer.fit(trained_days=day + 1)
         reports.append(report)
-        policy.forest = learner.forest_
-        model = QModel.from_learner(learner, config, case, sim.features, trained_days=day + 1)
+        trainer.install(learner.forest_)
         if day in snapshot_days:
             snapshots[day] = model
         entry = DayLog(day, policy.epsilon if day else 1.0, summary.reward, summary.pv_utilisation, summary.forced,

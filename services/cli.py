@@ -20,6 +20,36 @@ ConnectOpt = Annotated[
 ModeOpt = Annotated[str, typer.Option("--mode", envvar="EVFLEET_MODE", help="Zenoh mode: client or peer.")]
 SeedOpt = Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")]
 EvsOpt = Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")]
+LearnOpt = Annotated[bool, typer.Option("--learn", help="Record every transition (SQLite) and refit Q at the end of "
+                                        "each day: day 0 random, then ε-greedy on the last refit (Algorithm 1).")]
+TreesOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: trees in the ensemble.")]
+IterOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: K, Q-iterations per refit.")]
+GammaOpt = Annotated[float, typer.Option(min=0, max=0.999999, help="--learn: discount factor.")]
+RegressorOpt = Annotated[str, typer.Option(help="--learn: extra_trees or random_forest.")]
+
+
+def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, regressor, trees, iterations, gamma):
+    """`--learn`: the store, trainer and refitter (services.aggregator.learn), or a one-line UserError."""
+    from common.cli import UserError
+    from common.fqi import REGRESSORS, FittedQIteration
+    from services.aggregator.learn import Learning, StoreError
+
+    if model is not None or policy not in (None, "random", "fqi"):
+        raise UserError("--learn acts with the learner (day 0 random, then FQI): give no --model, "
+                        "and --policy random or none")
+    if regressor not in REGRESSORS:
+        raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
+    if store is None and out_dir is None:
+        raise UserError("--learn needs --out DIR or --store FILE")
+    store = store or out_dir / "experience.sqlite"
+    model_out = model_out or (out_dir or store.parent) / "model.npz"
+    learner = FittedQIteration(regressor=regressor, n_estimators=trees, gamma=gamma, n_iterations=iterations,
+                               random_state=cfg.seed)
+    try:
+        return Learning(cfg, case, learner, store, run, model_out, sync,
+                        log=lambda m: typer.echo(f"aggregator: {m}", err=True))
+    except StoreError as exc:
+        raise UserError(f"--store: {exc}") from None
 
 
 def _bus(site: str, connect: list[str] | None, mode: str = "client"):
@@ -132,6 +162,8 @@ def register(app: typer.Typer) -> None:
         speed: Annotated[float, typer.Option(min=0, help="0: lockstep, as fast as possible; X: X× real time.")] = 0.0,
         batch: Annotated[bool, typer.Option(help="One batched status message per step (large fleets).")] = False,
         wait_for: Annotated[str, typer.Option(help="Services to wait for before step 0.")] = "aggregator,pv_feed",
+        ack_timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for each step's ack (a lockstep "
+                                                   "refit holds the ack of a day's first step).")] = 60.0,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -145,7 +177,7 @@ def register(app: typer.Typer) -> None:
 
         cfg = _config(config, seed, None, evs)
         bus = _bus(site, connect, mode)
-        opts = SimOptions(days=days, speed=speed, batch=batch,
+        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()))
         stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
         typer.echo(f"charger_sim: {stats['steps']} steps, {stats['statuses']} statuses out, "
@@ -183,6 +215,24 @@ def register(app: typer.Typer) -> None:
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
         out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
         feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
+        learn: LearnOpt = False,
+        store: Annotated[Path | None, typer.Option(help="--learn: the SQLite experience store "
+                                                   "(default OUT/experience.sqlite).")] = None,
+        model_out: Annotated[Path | None, typer.Option(help="--learn: where each refit's model is saved "
+                                                       "(default OUT/model.npz).")] = None,
+        run: Annotated[str | None, typer.Option(help="--learn: the run's key in the store (default: the site).")]
+        = None,
+        sync_refit: Annotated[bool, typer.Option(help="--learn: the decision after a day's end waits for its refit "
+                                                 "(lockstep, reproducible); off: control never waits.")] = True,
+        regressor: RegressorOpt = "extra_trees",
+        trees: TreesOpt = 50,
+        iterations: IterOpt = 25,
+        gamma: GammaOpt = 0.95,
+        live: Annotated[bool, typer.Option("--live", help="Wall clock, real stations: act every control step of "
+                                           "wall time on the latest status of every EV (no simulator tick).")]
+        = False,
+        period: Annotated[float | None, typer.Option(min=0.01, help="--live: control period in seconds (default: "
+                                                     "the config's control step).")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -191,13 +241,37 @@ def register(app: typer.Typer) -> None:
         config: ConfigOpt = None,
     ) -> None:
         """Keep the fleet view from statuses, act with a policy, command every plugged EV."""
-        from common.cli import _config
+        from common.cli import UserError, _config
         from services.aggregator.service import AggregatorOptions, run_aggregator, write_results
 
         cfg = _config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
-        pol = _policy(policy, model, cfg, case)
-        result = _service_errors(lambda: run_aggregator(cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id)))
+        if live:
+            if learn:
+                raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
+            from services.aggregator.live import LiveOptions, run_live
+
+            pol = _policy(policy, model, cfg, case)
+            n = _service_errors(lambda: run_live(cfg, bus, case, pol, LiveOptions(feed_id=feed_id, period_s=period)))
+            typer.echo(f"aggregator: {n} control steps (live)", err=True)
+            return
+        learning = None
+        if learn:
+            learning = _learning(cfg, case, policy, model, out_dir, store, model_out, run or site, sync_refit,
+                                 regressor, trees, iterations, gamma)
+            pol = learning.policy
+        else:
+            pol = _policy(policy, model, cfg, case)
+        try:
+            result = _service_errors(lambda: run_aggregator(
+                cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id),
+                core_hook=None if learning is None else lambda c: setattr(c, "on_transition", learning.on_transition)))
+        finally:
+            if learning is not None:
+                learning.close()
+        if learning is not None:
+            typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
+                       f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
         if out_dir is not None:
             write_results(result, cfg, out_dir)
         for d in result.days:
@@ -216,16 +290,32 @@ def register(app: typer.Typer) -> None:
         evs: EvsOpt = None,
         batch: Annotated[bool, typer.Option(help="Batched statuses and commands (large fleets).")] = False,
         port: Annotated[int | None, typer.Option(help="Router port on 127.0.0.1 (default: a free one).")] = None,
+        learn: LearnOpt = False,
+        regressor: RegressorOpt = "extra_trees",
+        trees: TreesOpt = 50,
+        iterations: IterOpt = 25,
+        gamma: GammaOpt = 0.95,
         config: ConfigOpt = None,
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
-        from common.cli import _config
+        from common.cli import UserError, _config
         from services.runner import UpOptions, run_up
 
         cfg = _config(config, seed, case, evs)
-        _policy(policy, model, cfg, case)  # fail fast, before any process starts
+        if learn:
+            from common.fqi import REGRESSORS
+
+            if model is not None or policy not in (None, "random", "fqi"):
+                raise UserError("--learn acts with the learner (day 0 random, then FQI): give no --model, "
+                                "and --policy random or none")
+            if regressor not in REGRESSORS:
+                raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
+            policy = "random"
+        else:
+            _policy(policy, model, cfg, case)  # fail fast, before any process starts
+        learner = (regressor, trees, iterations, gamma) if learn else None
         run_up(UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
-                         evs=evs, batch=batch, port=port, config=config), cfg)
+                         evs=evs, batch=batch, port=port, config=config, learn=learner), cfg)
 
     @app.command()
     def monitor(

@@ -35,6 +35,7 @@ class UpOptions:
     config: Path | None = None
     site: str = "up"
     timeout_s: float | None = None  # whole-run limit (tests); None: no limit
+    learn: tuple[str, int, int, float] | None = None  # --learn: (regressor, trees, iterations, gamma)
 
 
 class ServiceError(RuntimeError):
@@ -64,12 +65,20 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), *common]
     if opts.batch:
         sim.append("--batch")
+    agg = ["aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common]
+    if opts.learn is not None:
+        regressor, trees, iterations, gamma = opts.learn
+        # Lockstep (--speed 0): a day's first decision waits for the refit, so the simulator waits
+        # for its ack longer; paced runs never wait for a refit.
+        agg += ["--learn", "--regressor", regressor, "--trees", str(trees), "--iterations", str(iterations),
+                "--gamma", repr(gamma), "--sync-refit" if opts.speed == 0 else "--no-sync-refit"]
+        sim += ["--ack-timeout", "3600"]
     router_args = ["router", "--listen", endpoint]
     if opts.config is not None:
         router_args += ["--config", str(opts.config)]
     return {
         "router": _cmd(*router_args),
-        "aggregator": _cmd("aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common),
+        "aggregator": _cmd(*agg),
         "pv_feed": _cmd("pv-feed", *common),
         "charger_sim": _cmd(*sim),
     }

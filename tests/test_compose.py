@@ -51,3 +51,17 @@ def test_up_starts_valid_invocations(tmp_path):
     for cmd in service_commands(opts, 7447).values():
         args = cmd[3:]  # after python -m services
         group.get_command(None, args[0]).make_context(args[0], list(args[1:]))
+
+
+def test_up_learn_starts_valid_invocations(tmp_path):
+    from common.config import Case
+    from services.runner import UpOptions, service_commands
+
+    opts = UpOptions(case=Case.load, policy="random", model=None, days=1, speed=0.0, out=tmp_path, seed=1, evs=50,
+                     learn=("extra_trees", 5, 5, 0.95))
+    cmds = service_commands(opts, 7447)
+    assert "--learn" in cmds["aggregator"] and "--sync-refit" in cmds["aggregator"]
+    group = typer.main.get_command(app)
+    for cmd in cmds.values():
+        args = cmd[3:]
+        group.get_command(None, args[0]).make_context(args[0], list(args[1:]))

@@ -3,21 +3,27 @@ from __future__ import annotations
 import json
 
 import msgpack
+import numpy as np
 import pytest
 
 from common.messages import (
     MESSAGE_TYPES,
     ChargeCommand,
+    ChargeCommandBatch,
+    ChargeCommandColumns,
     EVStatus,
     EVStatusBatch,
+    EVStatusColumns,
     MessageError,
     PVSample,
     Telemetry,
     Tick,
     decode,
     encode,
+    f64_bytes,
     json_schemas,
     pack,
+    u8_bytes,
     write_schemas,
 )
 
@@ -77,3 +83,52 @@ def test_schema_export(tmp_path):
                  "energy_to_full_kwh", "power_kw", "max_power_kw", "soc"):
         assert name in schema["properties"]
     assert set(json_schemas()) == {m.kind for m in MESSAGE_TYPES}
+
+
+def _columns(n: int = 3, **over) -> dict:
+    ids = [f"ev-{i}" for i in range(n)]
+    nan = float("nan")
+    fields = {"v": 1, "seq": 1, "time": 10.0, "gateway_id": "gw", "ev_id": ids, "station_id": [f"s-{e}" for e in ids],
+              "plugged": u8_bytes(np.arange(n) % 2 == 0), "departure": f64_bytes([100.0, nan, 300.0][:n]),
+              "energy_needed_kwh": f64_bytes(np.ones(n)), "energy_to_full_kwh": f64_bytes(np.full(n, 2.0)),
+              "power_kw": f64_bytes(np.zeros(n)), "max_power_kw": f64_bytes(np.full(n, 5.0)),
+              "soc": f64_bytes([0.5, nan, 1.0][:n])}
+    return fields | over
+
+
+def test_columnar_status_round_trip_and_columns():
+    msg = decode(pack(_columns()), EVStatusColumns)
+    assert msg.column("plugged").tolist() == [True, False, True]
+    assert msg.column("departure")[0] == 100.0 and np.isnan(msg.column("departure")[1])
+    assert msg.column("max_power_kw").tolist() == [5.0] * 3
+    raw = msgpack.unpackb(pack(_columns()))
+    assert isinstance(raw["power_kw"], bytes) and len(raw["power_kw"]) == 3 * 8  # msgpack bin of <f8
+
+
+@pytest.mark.parametrize("over", [
+    {"power_kw": f64_bytes([1.0, 2.0])},  # wrong length
+    {"energy_needed_kwh": f64_bytes([1.0, -1.0, 0.0])},  # negative
+    {"max_power_kw": f64_bytes([1.0, float("nan"), 0.0])},  # NaN where null is not allowed
+    {"soc": f64_bytes([0.5, 1.5, 0.0])},  # out of range
+    {"plugged": bytes([0, 2, 1])},  # not a boolean
+    {"station_id": ["a", "b"]},  # ids and columns disagree
+    {"ev_id": ["a", "b/c", "d"]},  # an id that is not a key chunk
+])
+def test_columnar_status_is_validated_vectorised(over):
+    with pytest.raises(MessageError) as info:
+        decode(pack(_columns(**over)), EVStatusColumns)
+    assert info.value.reason == "invalid_ev_status_columns"
+
+
+def test_columnar_commands_and_shared_key_decoding():
+    cmd = {"v": 1, "seq": 2, "time": 0.0, "gateway_id": "gw", "ev_id": ["a", "b"], "power_kw": f64_bytes([5.0, 0.0]),
+           "forced": u8_bytes([True, False]), "valid_until": f64_bytes([1500.0, 1500.0])}
+    both = (ChargeCommandBatch, ChargeCommandColumns)
+    msg = decode(pack(cmd), both)
+    assert isinstance(msg, ChargeCommandColumns) and msg.column("forced").tolist() == [True, False]
+    batch = ChargeCommandBatch(seq=1, time=0.0, gateway_id="gw", commands=[SAMPLES[2]])
+    assert decode(encode(batch), both) == batch  # the list batch on the same key still decodes
+    with pytest.raises(MessageError):
+        decode(pack(cmd | {"valid_until": f64_bytes([float("inf"), 0.0])}), both)
+    status = decode(pack(_columns()), (EVStatusBatch, EVStatusColumns))
+    assert isinstance(status, EVStatusColumns)

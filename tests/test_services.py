@@ -25,6 +25,9 @@ def evfleet(*args: str) -> subprocess.CompletedProcess:
     ["up", "--case", "pv", "--policy", "greedy", "--model", "m.json"],
     ["aggregator", "--policy", "greedy", "--site", "bad/site"],
     ["up", "--case", "pv", "--policy", "greedy", "--config", "/nonexistent.toml"],
+    ["up", "--case", "load", "--policy", "greedy", "--learn", "--days", "1"],
+    ["aggregator", "--live", "--learn", "--policy", "random", "--out", "x"],
+    ["aggregator", "--learn", "--policy", "random"],
 ])
 def test_bad_arguments_exit_2_with_one_line(args):
     proc = evfleet(*args)

@@ -16,25 +16,45 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from common.commute import draw_ev_params
 from common.config import Case, Config
 from common.control import Commands, Controller
-from common.messages import ChargeCommand, EVStatus, PVSample, Telemetry, Tick
+from common.messages import EVStatus, EVStatusColumns, PVSample, Telemetry, Tick, f64_bytes, u8_bytes
 from common.observation import FleetView, Report
 from common.policy import Decision, Policy
 from common.rewards import reward
 from common.simulator import TRACE_COLUMNS, DaySummary, DayTrace, SimResult, day_summary
 from services.clock import SimClock
 
+LIVE_DEFAULT_CLASS = 2  # live PV case before any forecast: the middle weather class (our choice)
+
+
+class Command(NamedTuple):
+    """A `ChargeCommand`'s fields, built from validated state (the hot path: no model per EV)."""
+
+    v: int
+    seq: int
+    time: float
+    ev_id: str
+    power_kw: float
+    forced: bool
+    valid_until: float
+
 
 @dataclass
 class StepOutput:
     """What one tick makes the aggregator say."""
 
-    commands: list[tuple[str | None, ChargeCommand]] = field(default_factory=list)  # (gateway or None, cmd)
+    commands: list[tuple[str | None, Command]] = field(default_factory=list)  # (gateway or None, cmd)
+    columns: list[dict] = field(default_factory=list)  # ChargeCommandColumns field maps, one per columnar gateway
+
+    @property
+    def n_commands(self) -> int:
+        return len(self.commands) + sum(len(c["ev_id"]) for c in self.columns)
     telemetry: Telemetry | None = None
     day_summary: DaySummary | None = None
 
@@ -44,6 +64,7 @@ class Transition:
     """One control step of experience (s, a, r, s', H') for `--learn`."""
 
     day: int
+    step: int  # control-step index within the day (0 … controls per day − 1): with `day`, the store's key
     state: np.ndarray
     action: int
     reward: float
@@ -70,7 +91,11 @@ class AggregatorCore:
         self.slot_of: dict[str, int] = {}
         self.gateway: list[str | None] = []
         self.power = np.zeros(n)
+        self.col_gw = np.full(n, -1, dtype=np.int64)  # columnar gateway of each slot (index into col_names), −1 none
+        self.col_names: list[str] = []
+        self._col_slots: dict[str, tuple[list[str], np.ndarray]] = {}  # gateway → (its last id list, slots)
         self._pending: dict[int, EVStatus] = {}
+        self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
         self.pv: dict[int, PVSample] = {}
         self.rejected: dict[str, int] = {}
         self.days: list[DaySummary] = []
@@ -79,6 +104,9 @@ class AggregatorCore:
         self.commands: Commands | None = None
         self.action = 0
         self._row: dict[str, int] = {}
+        self._columns: list[dict] = []
+        self._ranks_stale = False
+        self._live_pv: PVSample | None = None  # live: the latest PV sample
         self._seq = 0
         self._day = -1
         self._trace: DayTrace | None = None
@@ -87,7 +115,7 @@ class AggregatorCore:
         self._weather: int | None = None
         self._forecast: int | None = None
         self._reward_acc = 0.0
-        self._prev: tuple[int, np.ndarray, int] | None = None  # (day, state, action) of the last control step
+        self._prev: tuple[int, int, np.ndarray, int] | None = None  # (day, control index, state, action)
         self.on_transition: Callable[[Transition], None] | None = None
         self.on_day_end: Callable[[DaySummary], None] | None = None
 
@@ -105,26 +133,59 @@ class AggregatorCore:
         if slot is None:
             slot = self._new_slot(msg.ev_id)
         self.gateway[slot] = gateway
+        self.col_gw[slot] = -1
         self._pending[slot] = msg  # the latest status of the step wins
+
+    def on_status_columns(self, msg: EVStatusColumns) -> None:
+        """A columnar batch: slots resolved once per id list (a gateway sends the same list every step)."""
+        gw = msg.gateway_id
+        cached = self._col_slots.get(gw)
+        if cached is not None and cached[0] == msg.ev_id:
+            idx = cached[1]
+        else:
+            new = [e for e in dict.fromkeys(msg.ev_id) if e not in self.slot_of]
+            if new:
+                self._new_slots(new)
+            idx = np.fromiter((self.slot_of[e] for e in msg.ev_id), dtype=np.int64, count=len(msg.ev_id))
+            if gw not in self.col_names:
+                self.col_names.append(gw)
+            code = self.col_names.index(gw)
+            for s in idx.tolist():
+                self.gateway[s] = None
+            self.col_gw[idx] = code
+            self._col_slots[gw] = (list(msg.ev_id), idx)
+        self._pending_cols.append((idx, msg))
 
     def on_pv(self, msg: PVSample) -> None:
         self.pv[self.clock.step_of(msg.time)] = msg
 
     def _new_slot(self, ev_id: str) -> int:
-        slot = len(self.ids)
-        if slot == self.view.n:
-            self._grow(max(16, 2 * self.view.n))
-        self.ids.append(ev_id)
-        self.slot_of[ev_id] = slot
-        self.gateway.append(None)
+        self._new_slots([ev_id])
+        return self.slot_of[ev_id]
+
+    def _new_slots(self, ev_ids: list[str]) -> None:
+        """Slots for EVs never seen, in the given order; the tie ranks are recomputed once."""
+        need = len(self.ids) + len(ev_ids)
+        if need > self.view.n:
+            n = max(16, self.view.n)
+            while n < need:
+                n *= 2
+            self._grow(n)
+        for ev_id in ev_ids:
+            self.slot_of[ev_id] = len(self.ids)
+            self.ids.append(ev_id)
+            self.gateway.append(None)
+        self._ranks_stale = True  # recomputed once before the view is used (10,000 new EVs: one sort)
+
+    def _rank_ids(self) -> None:
         # "Ties by id": the rank of every known id in sorted order (ids are zero-padded in the sim).
+        self._ranks_stale = False
         known = len(self.ids)
         order = sorted(range(known), key=self.ids.__getitem__)
         rank = np.empty(known, dtype=np.int64)
         rank[order] = np.arange(known)
         self.view.tie_rank[:known] = rank
         self.view.tie_rank[known:] = np.arange(known, self.view.n)
-        return slot
 
     def _grow(self, n: int) -> None:
         old, new = self.view, FleetView(n)
@@ -133,13 +194,34 @@ class AggregatorCore:
             getattr(new, name)[:m] = getattr(old, name)
         self.control.view = new
         self.power = np.concatenate([self.power, np.zeros(n - m)])
+        self.col_gw = np.concatenate([self.col_gw, np.full(n - m, -1, dtype=np.int64)])
         if self.commands is not None:
             pad = np.zeros(n - m, dtype=bool)
             for name in ("on", "forced", "commanded"):
                 setattr(self.commands, name, np.concatenate([getattr(self.commands, name), pad]))
 
-    def _apply_pending(self) -> None:
-        self.power[:] = 0.0
+    def _apply_pending(self, keep_power: bool = False) -> None:
+        if not keep_power:  # lockstep: an EV that does not report this step draws nothing
+            self.power[:] = 0.0
+        self._apply_pending_statuses()
+        if self._ranks_stale:
+            self._rank_ids()
+        epoch = self.clock.epoch_s
+        for idx, msg in self._pending_cols:
+            dep = msg.column("departure")
+            report = Report(
+                plugged=msg.column("plugged"),
+                departure_min=(np.where(np.isnan(dep), epoch, dep) - epoch) / 60.0,  # null ↔ NaN, as per-EV
+                energy_needed_kwh=msg.column("energy_needed_kwh"),
+                energy_to_full_kwh=msg.column("energy_to_full_kwh"),
+                max_power_kw=msg.column("max_power_kw"),
+                soc=msg.column("soc"),
+            )
+            self.view.apply(report, idx)
+            self.power[idx] = msg.column("power_kw")
+        self._pending_cols = []
+
+    def _apply_pending_statuses(self) -> None:
         if not self._pending:
             return
         idx = np.fromiter(self._pending.keys(), dtype=np.int64, count=len(self._pending))
@@ -161,8 +243,10 @@ class AggregatorCore:
     # -- the tick -------------------------------------------------------------------------------
 
     def needs_pv(self, tick: Tick) -> bool:
-        """Lockstep: a PV-case tick waits for the PV sample of its step (not the closing tick)."""
-        return self.case is Case.pv and not tick.end and tick.step not in self.pv
+        """Lockstep: a PV-case tick waits for the PV sample of its step (the closing tick only when learning:
+        the last transition's s' needs the next day's forecast)."""
+        return (self.case is Case.pv and tick.step not in self.pv
+                and (not tick.end or (self.on_transition is not None and self._prev is not None)))
 
     def on_tick(self, tick: Tick) -> StepOutput:
         k = tick.step
@@ -171,6 +255,11 @@ class AggregatorCore:
         if k > 0:
             out.telemetry, out.day_summary = self._close_step(k - 1)
         if tick.end:
+            if self.on_transition is not None and self._prev is not None and k % self.spc == 0:
+                # The closing statuses are the state the last control step led to: its s'.
+                if k % self.spd == 0:
+                    self._begin_day(k // self.spd, k)
+                self._finish_learning(self.control.decide(k * self.step_min))
             self._finish_learning(None)
             return out
         if k % self.spd == 0:
@@ -185,30 +274,98 @@ class AggregatorCore:
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
-            self._prev = (self._day, d.state, self.action)
+            self._prev = (self._day, (k % self.spd) // self.spc, d.state, self.action)
             self._reward_acc = 0.0
             slots = np.flatnonzero(self.commands.commanded)
         else:
             assert self.commands is not None
             slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now))
         self._row = {"n_plugged": int(np.count_nonzero(self.view.plugged))}
+        self._columns: list[dict] = []
         out.commands = self._commands_for(slots)
+        out.columns = self._columns
         for p in [s for s in self.pv if s < k - 1]:
             del self.pv[p]
         return out
 
-    def _commands_for(self, slots: np.ndarray) -> list[tuple[str | None, ChargeCommand]]:
+    def _commands_for(self, slots: np.ndarray, now_s: float | None = None,
+                      until: float | None = None) -> list[tuple[str | None, Command]]:
         assert self.commands is not None and self.decision is not None
-        until = self.clock.epoch(self.decision.now_min + self.validity_min)
+        if until is None:
+            until = self.clock.epoch(self.decision.now_min + self.validity_min)
         on, forced, pmax = self.commands.on, self.commands.forced, self.view.max_power_kw
         out = []
-        for s in slots.tolist():
-            self._seq += 1
-            cmd = ChargeCommand.model_construct(  # built from validated state: skip re-validation
-                v=1, seq=self._seq, time=self.clock.epoch(self.decision.now_min), ev_id=self.ids[s],
-                power_kw=float(pmax[s]) if on[s] else 0.0, forced=bool(forced[s]), valid_until=until,
-            )
-            out.append((self.gateway[s], cmd))
+        codes = self.col_gw[slots]
+        columnar = codes >= 0
+        now = self.clock.epoch(self.decision.now_min) if now_s is None else now_s
+        if columnar.any():
+            for code in np.unique(codes[columnar]).tolist():
+                sel = slots[codes == code]
+                self._seq += 1
+                self._columns.append({
+                    "v": 1, "seq": self._seq, "time": now, "gateway_id": self.col_names[code],
+                    "ev_id": [self.ids[s] for s in sel.tolist()],
+                    "power_kw": f64_bytes(np.where(on[sel], pmax[sel], 0.0)), "forced": u8_bytes(forced[sel]),
+                    "valid_until": f64_bytes(np.full(sel.size, until)),
+                })
+            slots = slots[~columnar]
+        ids, gateway = self.ids, self.gateway
+        seq = self._seq
+        for s, is_on, is_forced, p in zip(slots.tolist(), on[slots].tolist(), forced[slots].tolist(),
+                                         pmax[slots].tolist(), strict=True):
+            seq += 1
+            out.append((gateway[s], Command(1, seq, now, ids[s], p if is_on else 0.0, is_forced, until)))
+        self._seq = seq
+        return out
+
+    # -- live (wall clock, no tick) ---------------------------------------------------------------
+
+    def on_pv_live(self, msg: PVSample) -> None:
+        """Live: a PV sample is history as soon as it arrives (feeds publish an interval once it has ended)."""
+        self.control.observe_pv(msg.power_kw)
+        self._live_pv = msg
+
+    def control_live(self, now_s: float, validity_s: float) -> StepOutput:
+        """Live: one control step at wall time `now_s` on the latest status of every EV.
+
+        The same Controller calls as a lockstep control step (decide → act → command every plugged
+        EV); the telemetry's figures are those of the instant (latest reported power, the reference
+        or the latest PV sample), and commands are valid for `validity_s` seconds.
+        """
+        self._apply_pending(keep_power=True)
+        now_min = int(self.clock.minutes(now_s) // 1)
+        day = now_min // (self.spd * self.step_min)
+        pv = self._live_pv
+        forecast = pv.weather_class if pv is not None else None
+        if self.case is Case.pv and forecast is None:
+            forecast = LIVE_DEFAULT_CLASS  # no forecast yet (no feed, or one without it): assume partly cloudy
+        if day != self._day or forecast != self.control.forecast_class:
+            self._day = day
+            self.control.begin_day(day, forecast)
+        d = self.control.decide(now_min)
+        self.decision = d
+        self.action = int(self.policy.act(d))
+        self.commands = self.control.command(d, self.action)
+        out = StepOutput()
+        self._columns = []
+        out.commands = self._commands_for(np.flatnonzero(self.commands.commanded), now_s, now_s + validity_s)
+        out.columns = self._columns
+        fleet_kw = float(self.power.sum())
+        charging = self.power > 0
+        if self.case is Case.pv:
+            signal = pv.power_kw if pv is not None else 0.0
+        else:
+            signal = self.control.reference_at(now_min)
+        self._seq += 1
+        out.telemetry = Telemetry(
+            seq=self._seq, time=now_s, step=max(0, now_min // self.step_min), day=max(0, day),
+            state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
+            n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
+            pv_kw=signal if self.case is Case.pv else None, reward=float(reward(self.case, fleet_kw, signal)),
+            forced=int(np.count_nonzero(charging & self.commands.forced)),
+            n_plugged=int(np.count_nonzero(self.view.plugged)), n_charging=int(np.count_nonzero(charging)),
+            policy=self.policy.name, rejected=dict(self.rejected),
+        )
         return out
 
     def _begin_day(self, day: int, k: int) -> None:
@@ -261,8 +418,9 @@ class AggregatorCore:
         if nxt is None:  # the run ends: no successor state is known, so the step is not recorded
             self._prev = None
             return
-        day, s, a = self._prev
-        self.on_transition(Transition(day, s, a, self._reward_acc, nxt.state, nxt.n_min, nxt.n_max))
+        day, i, s, a = self._prev
+        self._prev = None
+        self.on_transition(Transition(day, i, s, a, self._reward_acc, nxt.state, nxt.n_min, nxt.n_max))
 
     def _close_day(self) -> DaySummary:
         assert self._trace is not None

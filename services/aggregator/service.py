@@ -12,10 +12,10 @@ import zenoh
 
 from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, ev_id_of, open_session, put, subscribe
 from common.config import Case, Config
-from common.messages import ChargeCommand, EVStatus, EVStatusBatch, PVSample, Tick, encode, pack
+from common.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample, Tick, encode, pack
 from common.policy import Policy
 from common.simulator import DaySummary, SimResult
-from services.aggregator.core import AggregatorCore, StepOutput
+from services.aggregator.core import AggregatorCore, Command, StepOutput
 
 SERVICE = "aggregator"
 
@@ -28,20 +28,22 @@ class AggregatorOptions:
 
 
 def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, tel_pub: zenoh.Publisher) -> int:
-    batches: dict[str, list[ChargeCommand]] = {}
+    batches: dict[str, list[Command]] = {}
     for gateway, cmd in out.commands:
         if gateway is None:
-            put(session, keys.cmd(cmd.ev_id), pack(cmd.model_dump(mode="python")))
+            put(session, keys.cmd(cmd.ev_id), pack(cmd._asdict()))
         else:
             batches.setdefault(gateway, []).append(cmd)
     for gateway, cmds in batches.items():
         put(session, keys.gateway_cmd(gateway), pack({
             "v": 1, "seq": cmds[-1].seq, "time": cmds[0].time, "gateway_id": gateway,
-            "commands": [c.model_dump(mode="python") for c in cmds],
+            "commands": [c._asdict() for c in cmds],
         }))
+    for cols in out.columns:
+        put(session, keys.gateway_cmd(cols["gateway_id"]), pack(cols))
     if out.telemetry is not None:
         tel_pub.put(encode(out.telemetry))
-    return len(out.commands)
+    return out.n_commands
 
 
 def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: AggregatorOptions,
@@ -57,7 +59,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     with open_session(bus) as session:
         subs = [
             subscribe(session, keys.all_status, inbox, EVStatus, "status"),
-            subscribe(session, keys.all_gateway_status, inbox, EVStatusBatch, "batch"),
+            subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
             subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
             subscribe(session, keys.clock, inbox, Tick, "tick"),
         ]
@@ -81,8 +83,11 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     core.on_status(msg)
                     got_status += 1
                 elif tag == "batch":
-                    for s in msg.statuses:
-                        core.on_status(s, msg.gateway_id)
+                    if isinstance(msg, EVStatusColumns):
+                        core.on_status_columns(msg)
+                    else:
+                        for s in msg.statuses:
+                            core.on_status(s, msg.gateway_id)
                     got_status += 1
                 elif tag == "pv":
                     if msg.feed_id == opts.feed_id:

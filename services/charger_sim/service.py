@@ -22,7 +22,7 @@ import zenoh
 from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, ev_id_of, open_session, put, subscribe, wait_alive
 from common.config import Config
 from common.fleet import HOME, TO_WORK, Fleet
-from common.messages import ChargeCommand, ChargeCommandBatch, Tick, pack
+from common.messages import ChargeCommand, ChargeCommandBatch, ChargeCommandColumns, Tick, f64_bytes, pack, u8_bytes
 from services.clock import Pacer, SimClock
 
 SERVICE = "charger_sim"
@@ -38,7 +38,7 @@ def ev_ids(n: int) -> list[str]:
 class SimOptions:
     days: int
     speed: float = 0.0  # 0: lockstep as fast as possible; X: lockstep paced at X× real time
-    batch: bool = False  # one EVStatusBatch per step instead of one EVStatus per EV
+    batch: bool = False  # one EVStatusColumns per step instead of one EVStatus per EV
     gateway_id: str = "sim"
     ack_timeout_s: float = 60.0
     start_timeout_s: float = 60.0
@@ -58,6 +58,10 @@ class Stations:
         self.cmd_on = np.zeros(self.n, dtype=bool)
         self.cmd_until = np.full(self.n, -np.inf)
         self.rejected: dict[str, int] = {}
+        self._cmd_ids: tuple[list[str], np.ndarray] | None = None
+        self._home_ids = np.array(["home-" + e for e in self.ids], dtype=object)
+        self._work_ids = np.array(["work-" + e for e in self.ids], dtype=object)
+        self._station_ids: tuple[np.ndarray, list[str]] | None = None
 
     def apply(self, cmd: ChargeCommand) -> bool:
         i = self.index.get(cmd.ev_id)
@@ -68,6 +72,38 @@ class Stations:
         self.cmd_on[i] = cmd.power_kw > 0
         self.cmd_until[i] = cmd.valid_until
         return True
+
+    def apply_columns(self, msg: ChargeCommandColumns) -> int:
+        """A columnar command batch, vectorised; returns how many commands it carried."""
+        ids = msg.ev_id
+        if self._cmd_ids is None or self._cmd_ids[0] != ids:
+            idx = np.array([self.index.get(e, -1) for e in ids], dtype=np.int64)
+            self._cmd_ids = (list(ids), idx)
+        idx = self._cmd_ids[1]
+        known = idx >= 0
+        if not known.all():
+            self.rejected["unknown_ev"] = self.rejected.get("unknown_ev", 0) + int(np.count_nonzero(~known))
+        self.cmd_on[idx[known]] = msg.column("power_kw")[known] > 0
+        self.cmd_until[idx[known]] = msg.column("valid_until")[known]
+        return len(ids)
+
+    def status_columns(self, seq: int, gateway_id: str) -> dict:
+        """Every EV's status now as one `EVStatusColumns` field map (no per-EV work but the station ids)."""
+        f = self.fleet
+        rep = f.report()
+        home = (f.location == HOME) | (f.location == TO_WORK)
+        if self._station_ids is None or not np.array_equal(self._station_ids[0], home):
+            self._station_ids = (home.copy(), np.where(home, self._home_ids, self._work_ids).tolist())
+        plugged = rep.plugged
+        return {
+            "v": 1, "seq": seq, "time": self.clock.epoch(f.now), "gateway_id": gateway_id, "ev_id": self.ids,
+            "station_id": self._station_ids[1], "plugged": u8_bytes(plugged),
+            "departure": f64_bytes(np.where(plugged, self.clock.epoch_s + rep.departure_min * 60.0, np.nan)),
+            "energy_needed_kwh": f64_bytes(rep.energy_needed_kwh),
+            "energy_to_full_kwh": f64_bytes(rep.energy_to_full_kwh),
+            "power_kw": f64_bytes(f.power_kw), "max_power_kw": f64_bytes(rep.max_power_kw),
+            "soc": f64_bytes(np.where(plugged, rep.soc, np.nan)),
+        }
 
     def status_fields(self, seq0: int) -> list[dict]:
         """Every EV's status now, as field maps (built column-wise: 10,000 EVs per step)."""
@@ -115,7 +151,8 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     with open_session(bus) as session:
         subs = [
             subscribe(session, keys.all_cmd, inbox, ChargeCommand, "cmd"),
-            subscribe(session, keys.gateway_cmd(opts.gateway_id), inbox, ChargeCommandBatch, "batch"),
+            subscribe(session, keys.gateway_cmd(opts.gateway_id), inbox, (ChargeCommandBatch, ChargeCommandColumns),
+                      "batch"),
             subscribe(session, keys.ack, inbox, Tick, "ack"),
         ]
         token = session.liveliness().declare_token(keys.alive(SERVICE))
@@ -127,18 +164,17 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             received = 0  # commands applied since the last ack
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
-                fields = st.status_fields(seq)
-                seq += len(fields)
                 if opts.batch:
-                    status_pub.put(pack({"v": 1, "seq": seq, "time": fields[0]["time"] if fields else 0.0,
-                                         "gateway_id": opts.gateway_id, "statuses": fields}))
+                    status_pub.put(pack(st.status_columns(seq, opts.gateway_id)))
                     seq += 1
                     n_status = 1
                 else:
+                    fields = st.status_fields(seq)
+                    seq += len(fields)
                     for f in fields:
                         put(session, keys.status(f["ev_id"]), pack(f))
                     n_status = len(fields)
-                stats["statuses"] += len(fields)
+                stats["statuses"] += st.n
                 tick = Tick(seq=seq, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
                             deadline_misses=departed.misses, shortfall_kwh=departed.shortfall_kwh,
                             statuses=n_status)
@@ -163,6 +199,8 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                             st.rejected["key_mismatch"] = st.rejected.get("key_mismatch", 0) + 1
                         st.apply(msg)
                         received += 1  # counted even if rejected, as the ack counts what was sent
+                    elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
+                        received += st.apply_columns(msg)
                     elif tag == "batch":
                         for c in msg.commands:
                             st.apply(c)

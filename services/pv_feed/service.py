@@ -91,6 +91,14 @@ class PVFeed:
         self._day: tuple[int, object] | None = None
         self._seq = 0
 
+    def warm_up(self) -> None:
+        """Build the model and day 0 now, before joining the lockstep (the first step stays fast)."""
+        if self.csv is None and self._day is None:
+            from common.pv import make_pv_source
+
+            self._source = make_pv_source(self._config)
+            self._day = (0, self._source.day(0))
+
     def sample(self, step: int) -> PVSample:
         start = self.clock.step_epoch(step)
         self._seq += 1
@@ -113,6 +121,7 @@ class PVFeed:
 def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     """Answer every tick with its step's PV sample until the closing tick; return samples sent."""
     feed = PVFeed(config, opts)
+    feed.warm_up()
     keys = Keys(bus.site)
     inbox = Inbox()
     sent = 0
@@ -127,10 +136,11 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                 except queue.Empty:
                     raise BusTimeoutError(f"pv_feed: no tick in {timeout:g} s") from None
                 timeout = opts.step_timeout_s
-                if tick.end:
-                    break
+                # The closing tick's sample too: a learning aggregator needs its forecast (the last s').
                 put(session, keys.pv(opts.feed_id), feed.sample(tick.step))
                 sent += 1
+                if tick.end:
+                    break
         finally:
             token.undeclare()
             sub.undeclare()

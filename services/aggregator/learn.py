@@ -1,0 +1,234 @@
+"""`--learn`: the paper's Algorithm 1 live — record every transition durably, refit at day end, swap Q.
+
+- **Store** (`ExperienceStore`): SQLite (stdlib), WAL, one row per control step keyed by
+  `(run, day, step)` with `step` the control-step index within the day, inserted with
+  `INSERT OR IGNORE` and committed at once: a transition is never duplicated, and an aggregator
+  restarted on the same file carries on (`load` gives the experience back in order, bit-exact:
+  states are stored as float64 bytes).
+- **Protocol** (`common.training.OnlineTrainer`, shared with `train()`): day 0 random, day d
+  ε_d-greedy on the Q of the last finished refit.
+- **Refit** (`Refitter`): `FittedQIteration.fit` on a snapshot of all experience, in a background
+  thread; the new Q is installed by one reference assignment under the trainer's lock and saved
+  with `QModel.save` (atomic rename). In lockstep (`sync=True`, `--speed 0`) the decision that
+  follows a day's last transition waits for that day's refit — the simulator waits for the
+  decision's ack, so the next day starts on the new Q, exactly as in `train()`. Otherwise
+  (`--speed X`, live) control never waits: the swap happens whenever the refit ends, and a day
+  that ends while a refit is running is folded into the next one (which fits on everything).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Case, Config
+from common.fqi import Experience, FittedQIteration
+from common.policy import Decision, Policy
+from common.training import OnlineTrainer
+from services.aggregator.core import Transition
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run TEXT PRIMARY KEY, case_name TEXT NOT NULL, features TEXT NOT NULL, config_digest TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS transitions (
+    run TEXT NOT NULL, day INTEGER NOT NULL, step INTEGER NOT NULL,
+    state BLOB NOT NULL, action INTEGER NOT NULL, reward REAL NOT NULL, next_state BLOB NOT NULL,
+    next_n_min INTEGER NOT NULL, next_n_max INTEGER NOT NULL, recorded_at REAL NOT NULL,
+    PRIMARY KEY (run, day, step)
+) WITHOUT ROWID;
+"""
+
+
+class StoreError(RuntimeError):
+    """An experience store that belongs to another case or feature set."""
+
+
+class ExperienceStore:
+    """Durable transitions of one run (site) in SQLite; safe to reopen and append to."""
+
+    def __init__(self, path: Path, run: str, config: Config, case: Case, features: tuple[str, ...]) -> None:
+        self.path, self.run, self.n_features = Path(path), run, len(features)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(self.path, timeout=30.0)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: a commit survives a crash of the process
+        self.db.executescript(SCHEMA)
+        row = self.db.execute("SELECT case_name, features FROM runs WHERE run = ?", (run,)).fetchone()
+        if row is None:
+            with self.db:
+                self.db.execute("INSERT INTO runs VALUES (?, ?, ?, ?)",
+                                (run, Case(case).value, json.dumps(list(features)), config.digest()))
+        elif row != (Case(case).value, json.dumps(list(features))):
+            raise StoreError(f"{self.path}: run {run!r} was recorded for case {row[0]} with features {row[1]}")
+
+    def add(self, t: Transition) -> bool:
+        """Record one transition; False when (run, day, step) is already there (a replay)."""
+        with self.db:
+            cur = self.db.execute(
+                "INSERT OR IGNORE INTO transitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (self.run, t.day, t.step, np.asarray(t.state, dtype="<f8").tobytes(), int(t.action), float(t.reward),
+                 np.asarray(t.next_state, dtype="<f8").tobytes(), int(t.next_n_min), int(t.next_n_max), time.time()),
+            )
+        return cur.rowcount == 1
+
+    def count(self) -> int:
+        return int(self.db.execute("SELECT COUNT(*) FROM transitions WHERE run = ?", (self.run,)).fetchone()[0])
+
+    def recorded_keys(self) -> list[tuple[int, int]]:
+        return [tuple(r) for r in self.db.execute(
+            "SELECT day, step FROM transitions WHERE run = ? ORDER BY day, step", (self.run,))]
+
+    def load(self) -> Experience:
+        """All transitions of the run, in (day, step) order."""
+        exp = Experience(self.n_features)
+        for s, a, r, s2, lo, hi in self.db.execute(
+                "SELECT state, action, reward, next_state, next_n_min, next_n_max FROM transitions "
+                "WHERE run = ? ORDER BY day, step", (self.run,)):
+            exp.add(np.frombuffer(s, dtype="<f8"), a, r, np.frombuffer(s2, dtype="<f8"), lo, hi)
+        return exp
+
+    def close(self) -> None:
+        self.db.close()
+
+
+def snapshot(exp: Experience) -> Experience:
+    """A copy of the first `exp.n` transitions (the fit thread's own, while the loop appends)."""
+    out = Experience(exp.n_features, capacity=max(1, exp.n))
+    for name in ("_s", "_s2", "_a", "_r", "_h2"):
+        getattr(out, name)[: exp.n] = getattr(exp, name)[: exp.n]
+    out.n = exp.n
+    return out
+
+
+class Refitter:
+    """Runs `trainer.fit` in a background thread on request; installs and saves each new Q."""
+
+    def __init__(self, trainer: OnlineTrainer, model_path: Path | None, sync: bool, log=print) -> None:
+        self.trainer, self.model_path, self.sync, self.log = trainer, model_path, sync, log
+        self.reports: list = []
+        self.model = None
+        self.error: BaseException | None = None
+        self._cv = threading.Condition()
+        self._want: tuple[int, int, Experience] | None = None  # (request id, trained days, experience)
+        self._requested = self._done = 0
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="refit", daemon=True)
+        self._thread.start()
+
+    def request(self, trained_days: int) -> None:
+        """Refit on all experience so far; in sync mode return once the new Q is installed."""
+        snap = snapshot(self.trainer.experience)
+        with self._cv:
+            self._raise()
+            self._requested += 1
+            self._want = (self._requested, trained_days, snap)
+            self._cv.notify_all()
+        if self.sync:
+            self.wait()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        with self._cv:
+            ok = self._cv.wait_for(lambda: self._done >= self._requested or self.error is not None, timeout)
+            self._raise()
+            return ok
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise RuntimeError(f"refit failed: {self.error!r}") from self.error
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._want is not None or self._closing)
+                if self._want is None:
+                    return
+                rid, days, exp = self._want
+                self._want = None
+            try:
+                report, model = self.trainer.fit(days, exp)
+                self.trainer.install(model.forest)  # one reference assignment under the lock
+                if self.model_path is not None:
+                    model.save(self.model_path)
+                self.log(f"refit: {exp.n} transitions, {days} day(s), {report.seconds:.2f} s"
+                         + (f", C {report.convergence[-1]:.2e}" if report.convergence else ""))
+            except BaseException as exc:  # surfaced in the control loop at its next request / close
+                with self._cv:
+                    self.error = exc
+                    self._cv.notify_all()
+                return
+            with self._cv:
+                self.reports.append(report)
+                self.model = model
+                self._done = rid
+                self._cv.notify_all()
+
+    def close(self, timeout: float | None = None) -> None:
+        """Finish the pending refit (the run's last), then stop the thread."""
+        try:
+            self.wait(timeout)
+        finally:
+            with self._cv:
+                self._closing = True
+                self._cv.notify_all()
+            self._thread.join(timeout)
+
+
+class LearningPolicy(Policy):
+    """The trainer's ε-greedy FQI policy, with the day's ε set from the decision."""
+
+    name = "fqi-learn"
+
+    def __init__(self, trainer: OnlineTrainer) -> None:
+        self.trainer = trainer
+        self._day: int | None = None
+
+    def reset(self, config: Config, case: Case) -> None:
+        self.trainer.policy.reset(config, case)
+        self._day = None
+
+    def act(self, decision: Decision) -> int:
+        if decision.day != self._day:
+            self._day = decision.day
+            self.trainer.begin_day(decision.day)
+        return self.trainer.act(decision)
+
+
+class Learning:
+    """Wires store, trainer and refitter onto an `AggregatorCore` (its `on_transition` hook)."""
+
+    def __init__(self, config: Config, case: Case, learner: FittedQIteration, store_path: Path, run: str,
+                 model_path: Path | None, sync: bool, log=print) -> None:
+        from common.state import feature_names
+
+        self.features = feature_names(Case(case))
+        self.cpd = config.time.controls_per_day
+        self.trainer = OnlineTrainer(config, case, self.features, learner)
+        self.policy = LearningPolicy(self.trainer)
+        self.store = ExperienceStore(store_path, run, config, case, self.features)
+        self.refitter = Refitter(self.trainer, model_path, sync, log)
+        self.recorded = self.replayed = 0
+        past = self.store.load()  # a restart carries on from what is recorded (issue 6)
+        if past.n:
+            self.trainer.experience = past
+            self.refitter.request(len({d for d, _ in self.store.recorded_keys()}))
+
+    def on_transition(self, t: Transition) -> None:
+        if self.store.add(t):
+            self.trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+            self.recorded += 1
+        else:
+            self.replayed += 1
+        if t.step == self.cpd - 1:  # the day's last control step: refit on everything (Algorithm 1)
+            self.refitter.request(t.day + 1)
+
+    def close(self, timeout: float | None = None) -> None:
+        try:
+            self.refitter.close(timeout)
+        finally:
+            self.store.close()
