@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import zenoh
 
-from common.bus import BusConfig, Inbox, Keys, ev_id_of, open_session, subscribe
+from common.bus import BusConfig, Inbox, Keys, open_session, subscribe
 from common.config import Case, Config
 from common.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
 from common.policy import Policy
 from services.aggregator.core import AggregatorCore
-from services.aggregator.service import SERVICE, _publish
+from services.aggregator.service import SERVICE, _publish, take_statuses
 
 
 @dataclass
@@ -91,17 +91,8 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
 
 
 def _take(core: AggregatorCore, opts: LiveOptions, tag: str, key: str, msg) -> None:
-    if tag == "status":
-        if ev_id_of(key) != msg.ev_id:
-            core.reject("key_mismatch")
-        else:
-            core.on_status(msg)
-    elif tag == "batch":
-        if isinstance(msg, EVStatusColumns):
-            core.on_status_columns(msg)
-        else:
-            for s in msg.statuses:
-                core.on_status(s, msg.gateway_id)
+    if tag in ("status", "batch"):
+        take_statuses(core, tag, key, msg)
     elif tag == "pv":
         if msg.feed_id == opts.feed_id:
             core.on_pv_live(msg)

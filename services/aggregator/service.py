@@ -27,6 +27,24 @@ class AggregatorOptions:
     step_timeout_s: float = 60.0  # between the messages of a run
 
 
+def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
+    """Apply one station message (a status or a gateway batch); 1 if it counts as a status message.
+
+    A status published under another EV's key is rejected and not counted (lockstep and live alike).
+    """
+    if tag == "status":
+        if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined]
+            core.reject("key_mismatch")
+            return 0
+        core.on_status(msg)  # type: ignore[arg-type]
+    elif isinstance(msg, EVStatusColumns):
+        core.on_status_columns(msg)
+    else:
+        for s in msg.statuses:  # type: ignore[attr-defined]
+            core.on_status(s, msg.gateway_id)  # type: ignore[attr-defined]
+    return 1
+
+
 def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, tel_pub: zenoh.Publisher) -> int:
     batches: dict[str, list[Command]] = {}
     for gateway, cmd in out.commands:
@@ -76,19 +94,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                 except queue.Empty:
                     raise BusTimeoutError(f"aggregator: no message from the simulator in {timeout:g} s") from None
                 timeout = opts.step_timeout_s
-                if tag == "status":
-                    if ev_id_of(key) != msg.ev_id:
-                        core.reject("key_mismatch")
-                        continue
-                    core.on_status(msg)
-                    got_status += 1
-                elif tag == "batch":
-                    if isinstance(msg, EVStatusColumns):
-                        core.on_status_columns(msg)
-                    else:
-                        for s in msg.statuses:
-                            core.on_status(s, msg.gateway_id)
-                    got_status += 1
+                if tag in ("status", "batch"):
+                    got_status += take_statuses(core, tag, key, msg)
                 elif tag == "pv":
                     if msg.feed_id == opts.feed_id:
                         core.on_pv(msg)
