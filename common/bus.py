@@ -140,6 +140,15 @@ class Keys:
         """Liveliness token of a running service (lockstep start waits for them)."""
         return f"{self.base}/alive/{service}"
 
+    def station_alive(self, source_id: str) -> str:
+        """Liveliness token of a station or gateway: `source_id` is the `station_id` of its per-EV
+        statuses, or the `gateway_id` of its batches. Its EVs count as unavailable once it is gone."""
+        return f"{self.base}/alive/station/{source_id}"
+
+    @property
+    def all_station_alive(self) -> str:
+        return f"{self.base}/alive/station/*"
+
 
 def ev_id_of(key: str) -> str:
     """The `<ev_id>` chunk of `…/ev/<ev_id>/status` or `…/cmd/<ev_id>`."""

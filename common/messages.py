@@ -139,6 +139,10 @@ class Telemetry(Message):
     n_charging: int = Field(ge=0)
     policy: str
     rejected: dict[str, int] = Field(default_factory=dict, description="Messages rejected so far: reason → count.")
+    flags: dict[str, str] = Field(
+        default_factory=dict,
+        description="Degraded conditions in force: what (pv, policy, stations) → one line on why and since when.",
+    )
 
 
 class EVStatusBatch(Message):

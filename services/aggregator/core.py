@@ -90,6 +90,7 @@ class AggregatorCore:
         self.ids: list[str] = []
         self.slot_of: dict[str, int] = {}
         self.gateway: list[str | None] = []
+        self.source: list[str] = []  # presence id of each slot: the station_id, or the gateway_id of its batches
         self.power = np.zeros(n)
         self.col_gw = np.full(n, -1, dtype=np.int64)  # columnar gateway of each slot (index into col_names), −1 none
         self.col_names: list[str] = []
@@ -98,6 +99,7 @@ class AggregatorCore:
         self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
         self.pv: dict[int, PVSample] = {}
         self.rejected: dict[str, int] = {}
+        self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
         self.days: list[DaySummary] = []
         self.traces: list[dict[str, np.ndarray]] = []
         self.decision: Decision | None = None
@@ -133,6 +135,7 @@ class AggregatorCore:
         if slot is None:
             slot = self._new_slot(msg.ev_id)
         self.gateway[slot] = gateway
+        self.source[slot] = gateway if gateway is not None else msg.station_id
         self.col_gw[slot] = -1
         self._pending[slot] = msg  # the latest status of the step wins
 
@@ -152,9 +155,29 @@ class AggregatorCore:
             code = self.col_names.index(gw)
             for s in idx.tolist():
                 self.gateway[s] = None
+                self.source[s] = gw
             self.col_gw[idx] = code
             self._col_slots[gw] = (list(msg.ev_id), idx)
         self._pending_cols.append((idx, msg))
+
+    def drop_sources(self, source_ids: set[str] | frozenset[str]) -> int:
+        """Stations or gateways that are gone (presence): their EVs count as unplugged until they report again.
+
+        Returns how many plugged EVs this made unavailable. Statuses of theirs still pending are dropped
+        too (they were sent before the station died).
+        """
+        if not source_ids:
+            return 0
+        slots = np.array([s for s, src in enumerate(self.source) if src in source_ids], dtype=np.int64)
+        if slots.size == 0:
+            return 0
+        for s in slots.tolist():
+            self._pending.pop(s, None)
+        self._pending_cols = [(idx, m) for idx, m in self._pending_cols if m.gateway_id not in source_ids]
+        n = int(np.count_nonzero(self.view.plugged[slots]))
+        self.view.plugged[slots] = False
+        self.power[slots] = 0.0
+        return n
 
     def on_pv(self, msg: PVSample) -> None:
         self.pv[self.clock.step_of(msg.time)] = msg
@@ -175,6 +198,7 @@ class AggregatorCore:
             self.slot_of[ev_id] = len(self.ids)
             self.ids.append(ev_id)
             self.gateway.append(None)
+            self.source.append("")
         self._ranks_stale = True  # recomputed once before the view is used (10,000 new EVs: one sort)
 
     def _rank_ids(self) -> None:
@@ -364,7 +388,7 @@ class AggregatorCore:
             pv_kw=signal if self.case is Case.pv else None, reward=float(reward(self.case, fleet_kw, signal)),
             forced=int(np.count_nonzero(charging & self.commands.forced)),
             n_plugged=int(np.count_nonzero(self.view.plugged)), n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=dict(self.rejected),
+            policy=self.policy.name, rejected=dict(self.rejected), flags=dict(self.flags),
         )
         return out
 
@@ -406,7 +430,7 @@ class AggregatorCore:
             n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
             pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced,
             n_plugged=self._row["n_plugged"], n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=dict(self.rejected),
+            policy=self.policy.name, rejected=dict(self.rejected), flags=dict(self.flags),
         )
         summary = self._close_day() if i == self.spd - 1 else None
         return tel, summary
