@@ -17,14 +17,17 @@ from __future__ import annotations
 import contextlib
 import json
 import queue
+import re
 import socket
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
+from common.guard import RateLimitedLog, Rejections, SourceGuard
 from common.messages import Message, MessageError, decode, encode
 
 DEFAULT_PORT = 7447
@@ -32,7 +35,15 @@ ROOT = "evfleet"
 
 
 class BusConfig(BaseModel):
-    """How a process joins the bus. Not part of the run's `Config` (its digest must not depend on ports)."""
+    """How a process joins the bus. Not part of the run's `Config` (its digest must not depend on ports).
+
+    Security (docs/security.md): `username`/`password` authenticate to the router (zenoh usrpwd);
+    `tls_root_ca` verifies the router's certificate on `tls/` endpoints; `tls_cert` + `tls_key` are
+    this process's own certificate (a client's mTLS identity, a router's listening certificate).
+    `zenoh_config_file` is a zenoh JSON5/JSON/YAML file used as the base (the router's ACL, its
+    credentials dictionary, its TLS listener); the fields here are inserted on top of it, and an
+    empty `connect`/`listen` then keeps the file's endpoints.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -44,20 +55,79 @@ class BusConfig(BaseModel):
     connect_timeout_ms: int = Field(
         default=-1, ge=-1, description="How long to wait for the router at start-up; -1 waits forever."
     )
+    # ':' separates user and password in the router's dictionary file, so it cannot be in a name.
+    username: str | None = Field(default=None, pattern=r"^[^:\s]{1,128}$", description="usrpwd user name.")
+    password: SecretStr | None = Field(default=None, description="usrpwd password (never printed).")
+    tls_root_ca: Path | None = Field(default=None, description="CA certificate (PEM) that signed the router's.")
+    tls_cert: Path | None = Field(default=None, description="This process's certificate (PEM); with tls_key.")
+    tls_key: Path | None = Field(default=None, description="The private key (PEM) of tls_cert.")
+    zenoh_config_file: Path | None = Field(default=None, description="A zenoh config file to start from.")
+
+    @field_validator("tls_root_ca", "tls_cert", "tls_key", "zenoh_config_file")
+    @classmethod
+    def _file_exists(cls, path: Path | None) -> Path | None:
+        # Checked here, not left to zenoh: a client that cannot read its CA would retry the router
+        # forever (connect_timeout_ms -1) without saying why.
+        if path is not None and not path.is_file():
+            raise ValueError(f"no such file {path}")
+        return path
+
+    @model_validator(mode="after")
+    def _pairs(self) -> BusConfig:
+        if (self.username is None) != (self.password is None):
+            raise ValueError("a user name needs a password and a password needs a user name")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("a TLS certificate needs its private key and a key needs its certificate")
+        return self
+
+    @staticmethod
+    def one_line(exc: BaseException) -> str:
+        """A zenoh error as one line, without its Rust source locations."""
+        text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+        return " ".join(text.split()) or type(exc).__name__
 
     def zenoh_config(self) -> zenoh.Config:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
-        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        """The zenoh configuration; a base file or value zenoh refuses raises a one-line ValueError."""
+        base = self.zenoh_config_file
+        try:
+            conf = zenoh.Config.from_file(str(base)) if base is not None else zenoh.Config()
+        except zenoh.ZError as exc:
+            raise ValueError(f"{base}: {self.one_line(exc)}") from None
+
+        def put(key: str, value: object) -> None:
+            try:
+                conf.insert_json5(key, json.dumps(value))
+            except zenoh.ZError as exc:
+                raise ValueError(f"{key}: {self.one_line(exc)}") from None
+
+        put("mode", self.mode)
+        if self.connect or base is None:
+            put("connect/endpoints", list(self.connect))
+        if self.listen or base is None:
+            put("listen/endpoints", list(self.listen))
+        put("scouting/multicast/enabled", self.multicast_scouting)
         if self.mode != "router":
-            conf.insert_json5("connect/timeout_ms", json.dumps(self.connect_timeout_ms))
+            put("connect/timeout_ms", self.connect_timeout_ms)
+        if self.username is not None and self.password is not None:
+            put("transport/auth/usrpwd/user", self.username)
+            put("transport/auth/usrpwd/password", self.password.get_secret_value())
+        tls = "transport/link/tls/"
+        if self.tls_root_ca is not None:
+            put(tls + "root_ca_certificate", str(self.tls_root_ca))
+        if self.tls_cert is not None and self.tls_key is not None:
+            if self.mode != "router":
+                # A client presents its certificate only with enable_mtls (verified with zenoh 1.10).
+                put(tls + "connect_certificate", str(self.tls_cert))
+                put(tls + "connect_private_key", str(self.tls_key))
+                put(tls + "enable_mtls", True)
+            if self.mode != "client":
+                put(tls + "listen_certificate", str(self.tls_cert))
+                put(tls + "listen_private_key", str(self.tls_key))
         return conf
 
 
-def router_config(listen: str, site: str = "demo") -> BusConfig:
-    return BusConfig(site=site, mode="router", connect=(), listen=(listen,))
+def router_config(listen: str, site: str = "demo", zenoh_config_file: Path | None = None) -> BusConfig:
+    return BusConfig(site=site, mode="router", connect=(), listen=(listen,), zenoh_config_file=zenoh_config_file)
 
 
 def free_port() -> int:
@@ -69,8 +139,17 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
-    """A zenoh session that is always closed, however the block ends."""
-    session = zenoh.open(bus.zenoh_config())
+    """A zenoh session that is always closed, however the block ends.
+
+    When zenoh cannot open it — no router within `connect_timeout_ms` (a refused password or
+    client certificate looks the same: zenoh retries, then times out), a TLS file it cannot use,
+    a port in use — raises `BusTimeoutError` with one line, which the services print and exit 1.
+    """
+    conf = bus.zenoh_config()
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BusTimeoutError(f"cannot open the zenoh session: {BusConfig.one_line(exc)}") from None
     try:
         yield session
     finally:
@@ -189,30 +268,63 @@ class Sequencer:
 # -- receiving -----------------------------------------------------------------------------
 
 
-@dataclass
 class Inbox:
-    """Samples of several subscriptions, decoded, in one unbounded queue (zenoh never blocks on us).
+    """Samples of several subscriptions, admitted and decoded, in one unbounded queue (zenoh never blocks on us).
 
-    Undecodable payloads are counted by reason in `rejected`, never raised into zenoh's thread.
+    Every sample passes `common.guard` (flood cap per source, decode, per-source `seq` order)
+    in zenoh's thread; a rejected one is counted by reason in `rejected` and logged at a bounded
+    rate, never raised into zenoh's thread. `rejected` may be shared with the loop's own checks
+    (the aggregator's telemetry carries one count for all).
     """
 
-    q: queue.Queue = field(default_factory=queue.Queue)
-    rejected: dict[str, int] = field(default_factory=dict)
+    def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
+                 guard: SourceGuard | None = None, log: RateLimitedLog | None = None) -> None:
+        self.q: queue.Queue = queue.Queue()
+        self.rejected = rejected if rejected is not None else Rejections()
+        self.guard = guard or SourceGuard()
+        self.log = log or RateLimitedLog(name)
+        self.accepted = 0
+
+    def reject(self, reason: str, source: str, detail: str) -> None:
+        self.rejected.add(reason)
+        self.log(reason, source, detail)
+
+    def admit(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
+        """The decoded message, or None when rejected (counted and logged)."""
+        if not self.guard.count(key):
+            self.rejected.add("flood")  # counted and logged without decoding: a flood must stay cheap
+            self.log("flood", key, f"more than {self.guard.raw_limit} samples in one step")
+            return None
+        try:
+            msg = decode(data, model)
+        except MessageError as exc:
+            self.reject(exc.reason, key, str(exc))
+            return None
+        reason = self.guard.order(key, msg.seq, msg.time)
+        if reason is not None:
+            self.reject(reason, key, f"seq {msg.seq} at time {msg.time:.0f}")
+            return None
+        if not self.guard.count_valid(key):
+            self.reject("flood", key, f"more than {self.guard.flood_limit} messages in one step")
+            return None
+        self.accepted += 1
+        return msg
 
     def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), model)
-            except MessageError as exc:
-                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-                return
-            self.q.put((tag, str(sample.key_expr), msg))
+            key = str(sample.key_expr)
+            msg = self.admit(key, sample.payload.to_bytes(), model)
+            if msg is not None:
+                self.q.put((tag, key, msg))
 
         return on_sample
 
     def get(self, timeout: float | None = None) -> tuple[str, str, Message]:
         """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
         return self.q.get(timeout=timeout)
+
+    def new_window(self) -> None:
+        self.guard.new_window()
 
 
 def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message] | tuple[type[Message], ...],
@@ -245,3 +357,39 @@ def wait_alive(session: zenoh.Session, keys: Keys, services: list[str], timeout_
                 missing.discard(seen.get(timeout=left))
             except queue.Empty:
                 continue
+
+
+class LivelinessWatch:
+    """Which liveliness tokens under a key expression are up now, and since when each went down.
+
+    Callbacks run on zenoh's threads; reads are lock-free snapshots. `history=True` so tokens
+    declared before we subscribed are seen.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] | None = None) -> None:
+        import threading
+        import time
+
+        self._clock = clock or time.monotonic
+        self._lock = threading.Lock()
+        self.up: set[str] = set()
+        self.down_since: dict[str, float] = {}  # last chunk of the token key → when it dropped
+        self.changes = 0
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            self.changes += 1
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.up = self.up | {name}
+                self.down_since.pop(name, None)
+            else:
+                self.up = self.up - {name}
+                self.down_since[name] = self._clock()
+
+    def alive(self, name: str) -> bool:
+        return name in self.up
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()

@@ -23,6 +23,7 @@ import numpy as np
 from common.commute import draw_ev_params
 from common.config import Case, Config
 from common.control import Commands, Controller
+from common.guard import Rejections
 from common.messages import EVStatus, EVStatusColumns, PVSample, Telemetry, Tick, f64_bytes, u8_bytes
 from common.observation import FleetView, Report
 from common.policy import Decision, Policy
@@ -30,7 +31,8 @@ from common.rewards import reward
 from common.simulator import TRACE_COLUMNS, DaySummary, DayTrace, SimResult, day_summary
 from services.clock import SimClock
 
-LIVE_DEFAULT_CLASS = 2  # live PV case before any forecast: the middle weather class (our choice)
+LIVE_DEFAULT_CLASS = 2  # PV case without any forecast: the middle weather class (our choice)
+PV_HOLD_MIN = 60.0  # PV feed silent: hold its last value this long (minutes), then 0 kW (our choice)
 
 
 class Command(NamedTuple):
@@ -98,7 +100,7 @@ class AggregatorCore:
         self._pending: dict[int, EVStatus] = {}
         self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
         self.pv: dict[int, PVSample] = {}
-        self.rejected: dict[str, int] = {}
+        self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
         self.days: list[DaySummary] = []
         self.traces: list[dict[str, np.ndarray]] = []
@@ -118,6 +120,9 @@ class AggregatorCore:
         self._forecast: int | None = None
         self._reward_acc = 0.0
         self._prev: tuple[int, int, np.ndarray, int] | None = None  # (day, control index, state, action)
+        self._last_k: int | None = None  # the last tick seen (None: none yet, a core that may join mid-run)
+        self.pv_hold_min = PV_HOLD_MIN
+        self._pv_last: tuple[int, PVSample] | None = None
         self.on_transition: Callable[[Transition], None] | None = None
         self.on_day_end: Callable[[DaySummary], None] | None = None
 
@@ -126,7 +131,7 @@ class AggregatorCore:
         return self.control.view
 
     def reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.rejected.add(reason)
 
     # -- inputs ------------------------------------------------------------------------------
 
@@ -268,15 +273,21 @@ class AggregatorCore:
 
     def needs_pv(self, tick: Tick) -> bool:
         """Lockstep: a PV-case tick waits for the PV sample of its step (the closing tick only when learning:
-        the last transition's s' needs the next day's forecast)."""
+        the last transition's s' needs the next day's forecast). The service stops waiting when the
+        feed is gone; the step then runs on `_pv_at`'s held value."""
         return (self.case is Case.pv and tick.step not in self.pv
                 and (not tick.end or (self.on_transition is not None and self._prev is not None)))
 
     def on_tick(self, tick: Tick) -> StepOutput:
+        """One lockstep step. A core that starts mid-run (a restarted aggregator) joins at any tick: it
+        closes no step it did not see begin, starts the day's trace where it is, and commands from its
+        first control step on (until then the stations keep their last commands, then the fail-safe)."""
         k = tick.step
         out = StepOutput()
         self._apply_pending()
-        if k > 0:
+        joined = self._last_k is not None and self._last_k == k - 1
+        self._last_k = k
+        if k > 0 and joined and self.decision is not None:
             out.telemetry, out.day_summary = self._close_step(k - 1)
         if tick.end:
             if self.on_transition is not None and self._prev is not None and k % self.spc == 0:
@@ -286,7 +297,7 @@ class AggregatorCore:
                 self._finish_learning(self.control.decide(k * self.step_min))
             self._finish_learning(None)
             return out
-        if k % self.spd == 0:
+        if k % self.spd == 0 or k // self.spd != self._day:
             self._begin_day(k // self.spd, k)
         self._departures += tick.departures or 0
         self._misses += tick.deadline_misses or 0
@@ -301,12 +312,13 @@ class AggregatorCore:
             self._prev = (self._day, (k % self.spd) // self.spc, d.state, self.action)
             self._reward_acc = 0.0
             slots = np.flatnonzero(self.commands.commanded)
+        elif self.commands is None:  # joined between two control steps: nothing decided yet
+            slots = np.zeros(0, dtype=np.int64)
         else:
-            assert self.commands is not None
             slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now))
         self._row = {"n_plugged": int(np.count_nonzero(self.view.plugged))}
         self._columns: list[dict] = []
-        out.commands = self._commands_for(slots)
+        out.commands = self._commands_for(slots) if slots.size else []
         out.columns = self._columns
         for p in [s for s in self.pv if s < k - 1]:
             del self.pv[p]
@@ -376,10 +388,7 @@ class AggregatorCore:
         out.columns = self._columns
         fleet_kw = float(self.power.sum())
         charging = self.power > 0
-        if self.case is Case.pv:
-            signal = pv.power_kw if pv is not None else 0.0
-        else:
-            signal = self.control.reference_at(now_min)
+        signal = self._live_pv_kw(now_s) if self.case is Case.pv else self.control.reference_at(now_min)
         self._seq += 1
         out.telemetry = Telemetry(
             seq=self._seq, time=now_s, step=max(0, now_min // self.step_min), day=max(0, day),
@@ -388,9 +397,25 @@ class AggregatorCore:
             pv_kw=signal if self.case is Case.pv else None, reward=float(reward(self.case, fleet_kw, signal)),
             forced=int(np.count_nonzero(charging & self.commands.forced)),
             n_plugged=int(np.count_nonzero(self.view.plugged)), n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=dict(self.rejected), flags=dict(self.flags),
+            policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
         )
         return out
+
+    def _live_pv_kw(self, now_s: float) -> float:
+        """Live: the latest PV sample's power; a feed silent past its interval is held for `pv_hold_min`,
+        then taken as 0 kW, flagged in telemetry either way."""
+        pv = self._live_pv
+        if pv is None:
+            self.flags["pv"] = "no PV sample yet: 0 kW"
+            return 0.0
+        silent_min = (now_s - (pv.time + 2 * pv.interval_s)) / 60.0  # a sample is due one interval after its end
+        if silent_min <= 0:
+            self.flags.pop("pv", None)
+            return pv.power_kw
+        held = silent_min <= self.pv_hold_min
+        self.flags["pv"] = (f"feed silent for {silent_min:.0f} min: holding {pv.power_kw:.1f} kW" if held else
+                            f"feed silent for {silent_min:.0f} min (> {self.pv_hold_min:g} held): 0 kW")
+        return pv.power_kw if held else 0.0
 
     def _begin_day(self, day: int, k: int) -> None:
         self._day = day
@@ -400,9 +425,32 @@ class AggregatorCore:
         self._shortfall = 0.0
         self._weather = self._forecast = None
         if self.case is Case.pv:
-            sample = self.pv[k]
+            sample = self._pv_at(k)
             self._weather, self._forecast = sample.observed_class, sample.weather_class
+            if self._forecast is None:  # no feed, or one without forecasts: assume partly cloudy
+                self._forecast = LIVE_DEFAULT_CLASS
         self.control.begin_day(day, self._forecast)
+
+    def _pv_at(self, k: int) -> PVSample:
+        """The PV sample of step k; without one (feed gone) the last one, held for `pv_hold_min`, then 0 kW.
+
+        Either degraded case is flagged in telemetry (`flags["pv"]`) until a sample arrives again.
+        """
+        sample = self.pv.get(k)
+        if sample is not None:
+            self._pv_last = (k, sample)
+            self.flags.pop("pv", None)
+            return sample
+        t = self.clock.step_epoch(k)
+        if self._pv_last is None:
+            self.flags["pv"] = "no PV sample yet: 0 kW"
+            return PVSample(seq=0, time=t, feed_id="-", power_kw=0.0, interval_s=self.step_min * 60.0)
+        k0, last = self._pv_last
+        silent_min = (k - k0) * self.step_min
+        held = silent_min <= self.pv_hold_min
+        self.flags["pv"] = (f"feed silent for {silent_min} min: holding {last.power_kw:.1f} kW" if held else
+                            f"feed silent for {silent_min} min (> {self.pv_hold_min:g} held): 0 kW")
+        return last.model_copy(update={"time": t, "power_kw": last.power_kw if held else 0.0})
 
     def _close_step(self, k: int) -> tuple[Telemetry, DaySummary | None]:
         """Step k has been charged: its fleet power is in the statuses that just arrived."""
@@ -410,7 +458,7 @@ class AggregatorCore:
         i = k % self.spd
         fleet_kw = float(self.power.sum())
         charging = self.power > 0
-        signal = self.pv[k].power_kw if self.case is Case.pv else self.control.reference_at(k * self.step_min)
+        signal = self._pv_at(k).power_kw if self.case is Case.pv else self.control.reference_at(k * self.step_min)
         r = float(reward(self.case, fleet_kw, signal))
         self._reward_acc += r
         d = self.decision
@@ -430,7 +478,7 @@ class AggregatorCore:
             n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
             pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced,
             n_plugged=self._row["n_plugged"], n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=dict(self.rejected), flags=dict(self.flags),
+            policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
         )
         summary = self._close_day() if i == self.spd - 1 else None
         return tel, summary

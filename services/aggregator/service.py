@@ -3,21 +3,43 @@
 from __future__ import annotations
 
 import queue
+import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
-from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, ev_id_of, open_session, put, subscribe
+from common.bus import (
+    BusConfig,
+    BusTimeoutError,
+    Inbox,
+    Keys,
+    LivelinessWatch,
+    ev_id_of,
+    open_session,
+    put,
+    subscribe,
+)
 from common.config import Case, Config
-from common.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample, Tick, encode, pack
+from common.messages import (
+    EVStatus,
+    EVStatusBatch,
+    EVStatusColumns,
+    MessageError,
+    PVSample,
+    Tick,
+    decode,
+    encode,
+    pack,
+)
 from common.policy import Policy
 from common.simulator import DaySummary, SimResult
 from services.aggregator.core import AggregatorCore, Command, StepOutput
 
 SERVICE = "aggregator"
+JOIN_QUIET_S = 0.3  # joining mid-run: how long to let in-flight statuses arrive before asking the stations
 
 
 @dataclass
@@ -25,6 +47,8 @@ class AggregatorOptions:
     feed_id: str = "site"
     start_timeout_s: float = 120.0  # until the first tick
     step_timeout_s: float = 60.0  # between the messages of a run
+    pv_wait_s: float = 5.0  # a live PV feed whose sample is this late: the step goes on without it (held value)
+    flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
 
 
 def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
@@ -67,13 +91,18 @@ def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, tel_pub: zenoh
 def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: AggregatorOptions,
                    core_hook: Callable[[AggregatorCore], None] | None = None,
                    on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
-    """Serve one lockstep run (until the simulator's closing tick); return its records."""
+    """Serve one lockstep run (until the simulator's closing tick); return its records.
+
+    Started while a run is going on (a restart), it joins at the next tick: the statuses of that step
+    it missed come from the stations' queryable (`recover_statuses`).
+    """
     core = AggregatorCore(config, case, policy)
     core.on_day_end = on_day_end
+    core.flags.update(opts.flags)
     if core_hook is not None:
         core_hook(core)
     keys = Keys(bus.site)
-    inbox = Inbox()
+    inbox = Inbox(SERVICE, rejected=core.rejected)
     with open_session(bus) as session:
         subs = [
             subscribe(session, keys.all_status, inbox, EVStatus, "status"),
@@ -81,47 +110,110 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
             subscribe(session, keys.clock, inbox, Tick, "tick"),
         ]
+        services = LivelinessWatch(session, keys.alive("*"))
         tel_pub = session.declare_publisher(keys.telemetry, congestion_control=zenoh.CongestionControl.DROP)
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
             seq = 0
-            got_status = 0  # status messages since the last tick
+            got: dict[float, int] = {}  # status messages counted by the instant they describe
             tick: Tick | None = None
+            first = True  # no tick served yet: a tick short of statuses means we joined mid-step
             timeout = opts.start_timeout_s
+            pv_wait_since: float | None = None
+            join_since: float | None = None
+            recovered = False
             while True:
+                wait = timeout
+                if pv_wait_since is not None:
+                    wait = max(0.0, pv_wait_since + opts.pv_wait_s - time.monotonic())
+                elif join_since is not None and not recovered:
+                    wait = JOIN_QUIET_S
                 try:
-                    tag, key, msg = inbox.get(timeout=timeout)
+                    tag, key, msg = inbox.get(timeout=wait)
                 except queue.Empty:
-                    raise BusTimeoutError(f"aggregator: no message from the simulator in {timeout:g} s") from None
+                    if pv_wait_since is None and (join_since is None or recovered):
+                        raise BusTimeoutError(f"aggregator: no message from the simulator in {timeout:g} s") from None
+                    tag = None  # waited on purpose (a late PV sample, a quiet moment to recover in)
                 timeout = opts.step_timeout_s
                 if tag in ("status", "batch"):
-                    got_status += take_statuses(core, tag, key, msg)
+                    if take_statuses(core, tag, key, msg):
+                        got[msg.time] = got.get(msg.time, 0) + 1
                 elif tag == "pv":
                     if msg.feed_id == opts.feed_id:
                         core.on_pv(msg)
                     else:
                         core.reject("unknown_feed")
                 elif tag == "tick":
-                    tick = msg
-                if tick is None or got_status < (tick.statuses or 0) or core.needs_pv(tick):
+                    tick = msg  # a newer tick replaces one we could not serve (the stations moved on)
+                if tick is None:
                     continue
+                need = tick.statuses or 0
+                if first and got.get(tick.time, 0) < need and not recovered:
+                    # Joining: the step's statuses may still be on their way (subscriptions deliver on
+                    # threads of their own), or were sent before we subscribed: ask the stations for
+                    # them once things are quiet. A tick the stations did not wait for is simply
+                    # replaced by the next one.
+                    if join_since is None:
+                        join_since = time.monotonic()
+                    if time.monotonic() - join_since < JOIN_QUIET_S:
+                        continue
+                    got[tick.time] = got.get(tick.time, 0) + recover_statuses(session, keys, inbox, core, tick.time)
+                    recovered = True
+                if got.get(tick.time, 0) < need:
+                    continue
+                # Wait for the step's PV sample unless the feed is known gone (its token dropped); a
+                # feed never seen may be one whose token has not reached us yet, so it gets pv_wait_s.
+                if core.needs_pv(tick) and "pv_feed" not in services.down_since:
+                    if pv_wait_since is None:
+                        pv_wait_since = time.monotonic()
+                    if time.monotonic() - pv_wait_since < opts.pv_wait_s:
+                        continue
+                pv_wait_since = None
+                if first and tick.step > 0:
+                    print(f"aggregator: joined the run at step {tick.step}", file=sys.stderr, flush=True)
                 out = core.on_tick(tick)
+                first = False
                 n = _publish(session, keys, out, tel_pub)
                 seq += 1
                 put(session, keys.ack, Tick(seq=seq, time=tick.time, step=tick.step, end=tick.end, commands=n))
-                got_status -= tick.statuses or 0
+                inbox.new_window()
+                got = {t: n for t, n in got.items() if t > tick.time}
                 if tick.end:
                     break
                 tick = None
         finally:
             token.undeclare()
+            services.undeclare()
             for s in subs:
                 s.undeclare()
             tel_pub.undeclare()
             time.sleep(0)  # let zenoh flush the last ack before the session closes
-    for reason, count in inbox.rejected.items():
-        core.rejected[reason] = core.rejected.get(reason, 0) + count
     return core.result()
+
+
+def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: AggregatorCore, at: float,
+                     timeout_s: float = 5.0) -> int:
+    """Ask the stations' queryables for the statuses of the instant `at`; apply those not yet seen.
+
+    Returns how many status messages that added (the lockstep count). Replies pass the same
+    checks as published samples; one already received is skipped without counting it as rejected.
+    """
+    added = 0
+    for selector in (keys.all_status, keys.all_gateway_status):
+        replies = [r.ok for r in session.get(selector, timeout=timeout_s) if r.ok is not None]
+        for sample in sorted(replies, key=lambda r: str(r.key_expr)):
+            key = str(sample.key_expr)
+            tag = "status" if selector == keys.all_status else "batch"
+            model = EVStatus if tag == "status" else (EVStatusBatch, EVStatusColumns)
+            try:
+                msg = decode(sample.payload.to_bytes(), model)
+            except MessageError as exc:
+                inbox.reject(exc.reason, key, str(exc))
+                continue
+            if msg.time != at or inbox.guard.order(key, msg.seq, msg.time) is not None:
+                continue  # another instant, or already received on the subscription
+            added += take_statuses(core, tag, key, msg)
+    return added
 
 
 def write_results(result: SimResult, config: Config, out_dir: Path) -> None:

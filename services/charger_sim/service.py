@@ -5,6 +5,12 @@ plug-in or unplug is seen at once), publish the tick, wait (lockstep) for the ag
 charge under the commands in force, advance. An EV whose command has expired or never came
 charges at full power: the fail-safe of DESIGN.md §8.
 
+Without an aggregator (its liveliness token gone: killed, restarting) the stations do not wait:
+they run on the fail-safe, at the run's pace (or `absent_step_s` per step), and wait for acks
+again once the token is back. A queryable answers with the statuses last published, so an
+aggregator that (re)joins mid-run recovers its fleet view at once. The gateway declares its
+presence token (`Keys.station_alive`).
+
 The order of calls on `Fleet` is FleetSim's (events → report → decide → charge → tick), so the
 trajectory is the in-process one.
 """
@@ -19,10 +25,20 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, ev_id_of, open_session, put, subscribe, wait_alive
+from common.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, subscribe, wait_alive
 from common.config import Config
 from common.fleet import HOME, TO_WORK, Fleet
-from common.messages import ChargeCommand, ChargeCommandBatch, ChargeCommandColumns, Tick, f64_bytes, pack, u8_bytes
+from common.guard import Rejections
+from common.messages import (
+    ChargeCommand,
+    ChargeCommandBatch,
+    ChargeCommandColumns,
+    Tick,
+    encode,
+    f64_bytes,
+    pack,
+    u8_bytes,
+)
 from services.clock import Pacer, SimClock
 
 SERVICE = "charger_sim"
@@ -40,9 +56,10 @@ class SimOptions:
     speed: float = 0.0  # 0: lockstep as fast as possible; X: lockstep paced at X× real time
     batch: bool = False  # one EVStatusColumns per step instead of one EVStatus per EV
     gateway_id: str = "sim"
-    ack_timeout_s: float = 60.0
+    ack_timeout_s: float = 60.0  # an aggregator that is up but silent this long: the step runs on the fail-safe
     start_timeout_s: float = 60.0
     wait_for: tuple[str, ...] = ("aggregator",)
+    absent_step_s: float = 0.0  # least wall time of a step without an aggregator (speed 0 would race ahead)
 
 
 class Stations:
@@ -57,7 +74,7 @@ class Stations:
         self.clock = SimClock(config)
         self.cmd_on = np.zeros(self.n, dtype=bool)
         self.cmd_until = np.full(self.n, -np.inf)
-        self.rejected: dict[str, int] = {}
+        self.rejected = Rejections()
         self._cmd_ids: tuple[list[str], np.ndarray] | None = None
         self._home_ids = np.array(["home-" + e for e in self.ids], dtype=object)
         self._work_ids = np.array(["work-" + e for e in self.ids], dtype=object)
@@ -66,7 +83,7 @@ class Stations:
     def apply(self, cmd: ChargeCommand) -> bool:
         i = self.index.get(cmd.ev_id)
         if i is None:
-            self.rejected["unknown_ev"] = self.rejected.get("unknown_ev", 0) + 1
+            self.rejected.add("unknown_ev")
             return False
         # On/off chargers: any positive power is "charge" (at the charger's power).
         self.cmd_on[i] = cmd.power_kw > 0
@@ -82,7 +99,7 @@ class Stations:
         idx = self._cmd_ids[1]
         known = idx >= 0
         if not known.all():
-            self.rejected["unknown_ev"] = self.rejected.get("unknown_ev", 0) + int(np.count_nonzero(~known))
+            self.rejected.add("unknown_ev", int(np.count_nonzero(~known)))
         self.cmd_on[idx[known]] = msg.column("power_kw")[known] > 0
         self.cmd_until[idx[known]] = msg.column("valid_until")[known]
         return len(ids)
@@ -134,6 +151,19 @@ class Stations:
         return kw
 
 
+class LastStatuses:
+    """What was last published, for the queryable: (key, payload) pairs, swapped whole each step."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[str, bytes]] = []
+
+    def on_query(self, query: zenoh.Query) -> None:
+        sel = zenoh.KeyExpr(str(query.key_expr))
+        for key, payload in self.items:  # one reference read: the list of one step
+            if sel.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, payload)
+
+
 def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                     on_step: Callable[[int, int], None] | None = None,
                     probe: Callable[[int, float, float], None] | None = None) -> dict:
@@ -145,9 +175,11 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     spd = config.time.steps_per_day
     total = opts.days * spd
     pacer = Pacer(config.time.sim_step_min * 60.0, opts.speed)
-    inbox = Inbox()
+    inbox = Inbox("charger_sim", rejected=st.rejected)
+    last = LastStatuses()
     seq = 0
-    stats = {"statuses": 0, "commands": 0, "steps": 0}
+    stats = {"statuses": 0, "commands": 0, "steps": 0, "orphan_steps": 0, "ack_timeouts": 0, "departures": 0,
+             "deadline_misses": 0, "shortfall_kwh": 0.0}
     with open_session(bus) as session:
         subs = [
             subscribe(session, keys.all_cmd, inbox, ChargeCommand, "cmd"),
@@ -155,7 +187,11 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                       "batch"),
             subscribe(session, keys.ack, inbox, Tick, "ack"),
         ]
-        token = session.liveliness().declare_token(keys.alive(SERVICE))
+        queryable = session.declare_queryable(
+            keys.gateway_status(opts.gateway_id) if opts.batch else keys.all_status, last.on_query)
+        agg = LivelinessWatch(session, keys.alive("aggregator"))
+        tokens = [session.liveliness().declare_token(keys.alive(SERVICE)),
+                  session.liveliness().declare_token(keys.station_alive(opts.gateway_id))]
         try:
             wait_alive(session, keys, list(opts.wait_for), opts.start_timeout_s)
             status_pub = session.declare_publisher(
@@ -164,51 +200,48 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             received = 0  # commands applied since the last ack
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
+                stats["departures"] += departed.count
+                stats["deadline_misses"] += departed.misses
+                stats["shortfall_kwh"] += departed.shortfall_kwh
                 if opts.batch:
-                    status_pub.put(pack(st.status_columns(seq, opts.gateway_id)))
+                    payload = pack(st.status_columns(seq, opts.gateway_id))
+                    last.items = [(keys.gateway_status(opts.gateway_id), payload)]
+                    status_pub.put(payload)
                     seq += 1
                     n_status = 1
                 else:
                     fields = st.status_fields(seq)
                     seq += len(fields)
-                    for f in fields:
-                        put(session, keys.status(f["ev_id"]), pack(f))
+                    items = [(keys.status(f["ev_id"]), pack(f)) for f in fields]
+                    last.items = items
+                    for key, payload in items:
+                        session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                     n_status = len(fields)
                 stats["statuses"] += st.n
                 tick = Tick(seq=seq, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
                             deadline_misses=departed.misses, shortfall_kwh=departed.shortfall_kwh,
                             statuses=n_status)
                 seq += 1
-                put(session, keys.clock, tick)
+                # Decided as the tick goes out: an aggregator whose token is up now has subscribed
+                # before it (zenoh keeps a session's declarations in order), so it will see this tick.
+                present = agg.alive("aggregator")
+                session.put(keys.clock, encode(tick), congestion_control=zenoh.CongestionControl.BLOCK)
                 t_tick = time.perf_counter()
                 if k == total:
                     break
-                # Lockstep: the step's commands (counted by the ack) before charging.
-                acked: int | None = None
-                deadline = time.monotonic() + opts.ack_timeout_s
-                while acked is None or received < acked:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        raise BusTimeoutError(f"no ack from the aggregator for step {k} in {opts.ack_timeout_s:g} s")
-                    try:
-                        tag, key, msg = inbox.get(timeout=left)
-                    except queue.Empty:
-                        continue
-                    if tag == "cmd":
-                        if ev_id_of(key) != msg.ev_id:
-                            st.rejected["key_mismatch"] = st.rejected.get("key_mismatch", 0) + 1
-                        st.apply(msg)
-                        received += 1  # counted even if rejected, as the ack counts what was sent
-                    elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
-                        received += st.apply_columns(msg)
-                    elif tag == "batch":
-                        for c in msg.commands:
-                            st.apply(c)
-                        received += len(msg.commands)
-                    elif tag == "ack" and msg.step == k:
-                        acked = msg.commands or 0
-                received -= acked
-                stats["commands"] += acked
+                if present:
+                    acked, received = _await_ack(inbox, st, agg, k, received, opts.ack_timeout_s)
+                else:
+                    acked = None
+                inbox.new_window()
+                if acked is None:  # no aggregator: this step runs on the fail-safe
+                    stats["orphan_steps"] += 1
+                    stats["ack_timeouts"] += present
+                    received = 0
+                    if opts.absent_step_s > 0:
+                        time.sleep(opts.absent_step_s)
+                else:
+                    stats["commands"] += acked
                 if probe is not None:
                     probe(k, t_tick, time.perf_counter())
                 pacer.wait(k + 1)
@@ -217,8 +250,62 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 if on_step is not None:
                     on_step(k, total)
         finally:
-            token.undeclare()
+            for t in tokens:
+                t.undeclare()
+            agg.undeclare()
+            queryable.undeclare()
             for s in subs:
                 s.undeclare()
-    stats["rejected"] = dict(st.rejected) | inbox.rejected
+    stats["rejected"] = st.rejected.snapshot()
     return stats
+
+
+def _await_ack(inbox: Inbox, st: Stations, agg: LivelinessWatch, k: int, received: int,
+               timeout_s: float) -> tuple[int | None, int]:
+    """Apply commands until the aggregator's ack of step `k` and all it counts have arrived.
+
+    Returns (commands acked, commands received beyond them); (None, 0) when the aggregator went
+    away or stayed silent for `timeout_s` — the caller runs the step on the fail-safe.
+    """
+    acked: int | None = None
+    deadline = time.monotonic() + timeout_s
+    while acked is None or received < acked:
+        left = deadline - time.monotonic()
+        if left <= 0 or (acked is None and not agg.alive("aggregator")):
+            if acked is None and not agg.alive("aggregator"):
+                _drain(inbox, st)  # what it sent before it died still applies
+            return None, 0
+        try:
+            tag, key, msg = inbox.get(timeout=min(left, 0.2))
+        except queue.Empty:
+            continue
+        if tag == "cmd":
+            if ev_id_of(key) != msg.ev_id:  # a command for one EV on another's key: forged or broken
+                st.rejected.add("key_mismatch")
+                continue
+            st.apply(msg)
+            received += 1
+        elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
+            received += st.apply_columns(msg)
+        elif tag == "batch":
+            for c in msg.commands:
+                st.apply(c)
+            received += len(msg.commands)
+        elif tag == "ack" and msg.step == k:
+            acked = msg.commands or 0
+    return acked, received - acked
+
+
+def _drain(inbox: Inbox, st: Stations) -> None:
+    while True:
+        try:
+            tag, key, msg = inbox.q.get_nowait()
+        except queue.Empty:
+            return
+        if tag == "cmd" and ev_id_of(key) == msg.ev_id:
+            st.apply(msg)
+        elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
+            st.apply_columns(msg)
+        elif tag == "batch":
+            for c in msg.commands:
+                st.apply(c)
