@@ -114,8 +114,10 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     assert len(rows) == len(stored)  # no transition twice
     expected = _expected_keys(acks, total)
     assert stored == expected  # none lost, none invented
-    orphan = total - len({k for _, k in acks if k < total})
-    assert orphan == stats["orphan_steps"]
+    # Steps nobody acked ran on the fail-safe. A rejoining aggregator may answer a tick or two the
+    # stations sent before its token reached them (they did not wait for those).
+    unacked = total - len({k for _, k in acks if k < total})
+    assert stats["orphan_steps"] - 3 <= unacked <= stats["orphan_steps"]
 
     log2 = (tmp_path / "agg2.log").read_text()
     before = len(_expected_keys([a for a in acks if a[1] <= KILL_AT], KILL_AT + 1)) - 1  # the first's, minus its last
