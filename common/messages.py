@@ -3,7 +3,8 @@
 Every message is a msgpack map with `v` (schema version), `seq` (per publisher, increasing) and
 `time` (epoch seconds; simulated time in sim mode). The field names are the contract a station
 gateway in any language codes against; `evfleet schema --out DIR` writes one JSON Schema per
-message. Decoding bytes that are not a valid message raises `MessageError`, always with a reason.
+message. Decoding bytes that are not a valid message raises `MessageError`, always with a reason
+from `REASONS` (the bucket telemetry counts) and a human message naming the field.
 
 Time stamps (*our choice*, the same for every interval quantity):
 
@@ -12,6 +13,12 @@ Time stamps (*our choice*, the same for every interval quantity):
   has just unplugged still reports the energy of its last interval.
 - `PVSample.time` is the *start* of the interval `[time, time + interval_s)` whose mean power it
   carries; a consumer uses it once the interval has ended.
+
+Beyond types and ranges the models check what a broken or hostile sender could otherwise slip into
+the aggregator's state (*our choice*): a plugged EV declares a departure, not before the status's
+`time`; it needs no more energy than fits; a command is not expired when sent; ids are unique
+within a batch; numbers stay within bounds that keep every sum over a fleet finite and every
+integer within msgpack's int64; lists and maps have a size cap.
 """
 
 from __future__ import annotations
@@ -24,8 +31,80 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
 
 SCHEMA_VERSION = 1
+
+# -- bounds ---------------------------------------------------------------------------------------
+#
+# Sanity bounds, not physics: far beyond any real vehicle or site, so only a unit error or a hostile
+# sender reaches them, yet small enough that sums over a million EVs and their squares (rewards)
+# stay finite, and that every time stamp converts to a datetime in any zone (the monitor does).
+
+INT64_MAX = 2**63 - 1  # msgpack's and numpy's integers: a bigger seq or count cannot be stored or packed
+MAX_TIME_S = 1e11  # epoch seconds, about year 5138
+MAX_EV_KW = 1e4  # one EV: 10 MW (megawatt charging peaks at 3.75 MW)
+MAX_EV_KWH = 1e4  # one EV: 10 MWh (the largest truck packs hold about 1 MWh)
+MAX_SITE_KW = 1e9  # one PV feed: 1 TW
+MAX_BATCH = 1_000_000  # EVs in one batch: the CLI's fleet limit (`--evs`), as the simulator sends one batch
+MAX_ENTRIES = 1_000  # entries of a telemetry map (a handful of features, reasons, flags)
+MAX_TEXT = 4_096  # characters of a telemetry string (a policy name may carry a model path)
+ENERGY_TOL_KWH = 1e-6  # energy_needed may exceed energy_to_full by float noise, no more
+
+# -- rejection reasons ----------------------------------------------------------------------------
+
+REASONS: dict[str, str] = {
+    "not_msgpack": "the bytes are not one msgpack object",
+    "not_a_map": "msgpack, but not a map",
+    "version": "`v` is missing or not a supported schema version",
+    "unknown_field": "a key the message type does not have",
+    "missing_field": "a required key is absent",
+    "wrong_type": "a value of the wrong type (a string for a number, a boolean byte other than 0 or 1, …)",
+    "out_of_range": "a number outside its range: negative, NaN or infinite, SOC outside 0–1, beyond a bound",
+    "invalid_id": "an id that is not one key-expression chunk (1–128 of A-Z a-z 0-9 _ . : @ + = -)",
+    "too_large": "a list, map or string beyond its size cap",
+    "column_length": "columnar batch: a column or id list whose length disagrees with `ev_id`",
+    "duplicate_id": "a batch names the same EV twice",
+    "departure_missing": "a plugged EV without a departure (null, or NaN in a column)",
+    "departure_past": "a plugged EV whose departure is before the status's `time`",
+    "inconsistent": "a plugged EV that needs more energy (`energy_needed_kwh`) than fits (`energy_to_full_kwh`)",
+    "expired": "a command whose `valid_until` is before its `time`",
+    "invalid_value": "any other invalid value",
+}
+
+# pydantic's error types → our reasons; `_reason` adds the *_type / *_parsing families and the fallback.
+_PYDANTIC_REASONS = {
+    "extra_forbidden": "unknown_field",
+    "missing": "missing_field",
+    "int_from_float": "wrong_type",
+    "greater_than": "out_of_range",
+    "greater_than_equal": "out_of_range",
+    "less_than": "out_of_range",
+    "less_than_equal": "out_of_range",
+    "finite_number": "out_of_range",
+    "string_pattern_mismatch": "invalid_id",  # only ids have a pattern
+    "too_long": "too_large",
+    "string_too_long": "too_large",
+    "literal_error": "version",  # only `v` is a literal (a batch item's, the outer one is checked first)
+}
+
+
+def _reason(error_type: str) -> str:
+    if error_type in REASONS:  # raised by our validators with the reason as its type
+        return error_type
+    if error_type in _PYDANTIC_REASONS:
+        return _PYDANTIC_REASONS[error_type]
+    if error_type.endswith(("_type", "_parsing")):
+        return "wrong_type"
+    return "invalid_value"
+
+
+def _error(reason: str, detail: str) -> PydanticCustomError:
+    """A validation error whose pydantic type is our reason (the detail goes through the context so
+    that braces in it are not read as a template)."""
+    assert reason in REASONS, reason
+    return PydanticCustomError(reason, "{detail}", {"detail": detail})
+
 
 # An id becomes one chunk of a key expression: no '/', and none of zenoh's wildcard or
 # verbatim characters, or a station could subscribe or publish for other EVs by accident.
@@ -33,15 +112,20 @@ _ID_PATTERN = r"^[A-Za-z0-9_.:@+=-]{1,128}$"
 _ID_RE = re.compile(_ID_PATTERN)
 Id = Annotated[str, Field(pattern=_ID_PATTERN, description="One key-expression chunk: no '/', '*', '$', '?', '#'.")]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
+Epoch = Annotated[float, Field(ge=0, le=MAX_TIME_S, allow_inf_nan=False)]
+EVPower = Annotated[float, Field(ge=0, le=MAX_EV_KW, allow_inf_nan=False)]
+EVEnergy = Annotated[float, Field(ge=0, le=MAX_EV_KWH, allow_inf_nan=False)]
+Text = Annotated[str, Field(max_length=MAX_TEXT)]
 
 
 class MessageError(ValueError):
     """Bytes that are not a valid message of the expected type; the message says why.
 
-    `reason` is a short bucket for counting rejections (`Telemetry.rejected`).
+    `reason` is a short bucket for counting rejections (`Telemetry.rejected`), one of `REASONS`.
     """
 
-    def __init__(self, message: str, reason: str = "invalid") -> None:
+    def __init__(self, message: str, reason: str = "invalid_value") -> None:
         super().__init__(message)
         self.reason = reason
 
@@ -53,24 +137,67 @@ class Message(BaseModel):
     kind: ClassVar[str] = "message"
 
     v: Literal[1] = Field(default=SCHEMA_VERSION, description="Schema version.")
-    seq: int = Field(ge=0, description="Per-publisher sequence number, increasing.")
-    time: float = Field(description="Epoch seconds (simulated time in sim mode).")
+    seq: Count = Field(description="Per-publisher sequence number, increasing.")
+    time: Epoch = Field(description="Epoch seconds (simulated time in sim mode).")
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def _check_unique(ids: list[str], name: str) -> None:
+    if len(set(ids)) == len(ids):  # the common case: one C-speed pass
+        return
+    seen: set[str] = set()
+    for e in ids:
+        if e in seen:
+            raise _error("duplicate_id", f"{name}: {e!r} more than once")
+        seen.add(e)
+
+
+def _check_stay(time: float, departure: float | None, needed: float, to_full: float, at: str = "") -> None:
+    """What a plugged EV must declare: a departure, not in the past, and a need that fits the battery.
+
+    Why reject rather than repair: the aggregator reads a null departure as the epoch (an EV long
+    overdue: forced at once, and its freedom drags the state's Fr features), and a departure in
+    the past the same way; both are a station's error that would steer the whole fleet's decision.
+    """
+    if departure is None:
+        raise _error("departure_missing", f"departure{at}: null for a plugged EV")
+    if departure < time:
+        raise _error("departure_past", f"departure{at}: {departure!r} is before time {time!r}")
+    if needed > to_full + ENERGY_TOL_KWH:
+        raise _error("inconsistent", f"energy_needed_kwh{at}: {needed!r} > energy_to_full_kwh {to_full!r}")
 
 
 class EVStatus(Message):
-    """Station → aggregator, every step: what a station knows about the EV plugged into it."""
+    """Station → aggregator, every step: what a station knows about the EV plugged into it.
+
+    Plugged, it must give a `departure` not before `time` and `energy_needed_kwh` ≤ `energy_to_full_kwh`;
+    unplugged, its departure and energies are ignored (the aggregator keeps the last plugged ones).
+    """
 
     kind: ClassVar[str] = "ev_status"
 
     ev_id: Id
     station_id: Id
     plugged: bool
-    departure: float | None = Field(default=None, description="Declared departure, epoch s (when plugged).")
-    energy_needed_kwh: NonNeg = Field(description="Energy still needed to reach this stay's target.")
-    energy_to_full_kwh: NonNeg = Field(description="Energy to a full battery.")
-    power_kw: NonNeg = Field(description="Mean power drawn over the metering interval that ended at `time`.")
-    max_power_kw: NonNeg = Field(description="The most the station can deliver to this EV.")
+    departure: Epoch | None = Field(
+        default=None, description="Declared departure, epoch s; required, and not before `time`, when plugged."
+    )
+    energy_needed_kwh: EVEnergy = Field(
+        description="Energy still needed to reach this stay's target (at most `energy_to_full_kwh`)."
+    )
+    energy_to_full_kwh: EVEnergy = Field(description="Energy to a full battery.")
+    power_kw: EVPower = Field(description="Mean power drawn over the metering interval that ended at `time`.")
+    max_power_kw: EVPower = Field(description="The most the station can deliver to this EV.")
     soc: float | None = Field(default=None, ge=0, le=1, description="0–1, or null where the station cannot read it.")
+
+    @model_validator(mode="after")
+    def _check_plugged(self) -> EVStatus:
+        if self.plugged:
+            _check_stay(self.time, self.departure, self.energy_needed_kwh, self.energy_to_full_kwh)
+        return self
 
 
 class PVSample(Message):
@@ -79,7 +206,7 @@ class PVSample(Message):
     kind: ClassVar[str] = "pv_sample"
 
     feed_id: Id
-    power_kw: NonNeg
+    power_kw: float = Field(ge=0, le=MAX_SITE_KW)
     interval_s: float = Field(gt=0, description="Length of the averaged interval, seconds.")
     weather_class: int | None = Field(
         default=None, ge=1, le=3, description="Day-ahead forecast class of the local day containing `time`."
@@ -95,9 +222,17 @@ class ChargeCommand(Message):
     kind: ClassVar[str] = "charge_command"
 
     ev_id: Id
-    power_kw: NonNeg
+    power_kw: EVPower
     forced: bool = Field(description="Charging because the EV is critical (it must charge now).")
-    valid_until: float = Field(description="Epoch s; after it the station charges at full power (fail-safe).")
+    valid_until: Epoch = Field(
+        description="Epoch s, not before `time`; after it the station charges at full power (fail-safe)."
+    )
+
+    @model_validator(mode="after")
+    def _check_validity(self) -> ChargeCommand:
+        if self.valid_until < self.time:
+            raise _error("expired", f"valid_until: {self.valid_until!r} is before time {self.time!r}")
+        return self
 
 
 class Tick(Message):
@@ -110,13 +245,13 @@ class Tick(Message):
 
     kind: ClassVar[str] = "tick"
 
-    step: int = Field(ge=0)
+    step: Count
     end: bool = False
-    departures: int | None = Field(default=None, ge=0, description="EVs that unplugged at this instant.")
-    deadline_misses: int | None = Field(default=None, ge=0, description="… of which below their stay's target.")
+    departures: Count | None = Field(default=None, description="EVs that unplugged at this instant.")
+    deadline_misses: Count | None = Field(default=None, description="… of which below their stay's target.")
     shortfall_kwh: float | None = Field(default=None, ge=0, description="Energy the missed departures lacked.")
-    statuses: int | None = Field(default=None, ge=0, description="Status messages published for this step.")
-    commands: int | None = Field(default=None, ge=0, description="On the ack key: commands published for this step.")
+    statuses: Count | None = Field(default=None, description="Status messages published for this step.")
+    commands: Count | None = Field(default=None, description="On the ack key: commands published for this step.")
 
 
 class Telemetry(Message):
@@ -124,23 +259,28 @@ class Telemetry(Message):
 
     kind: ClassVar[str] = "telemetry"
 
-    step: int = Field(ge=0, description="Simulation step index the figures describe (starting at `time`).")
-    day: int = Field(ge=0)
-    state: dict[str, float] = Field(description="The state of the decision in force: feature name → value.")
-    action: int = Field(ge=0)
-    n_min: int = Field(ge=0)
-    n_max: int = Field(ge=0)
+    step: Count = Field(description="Simulation step index the figures describe (starting at `time`).")
+    day: Count
+    state: dict[Text, float] = Field(
+        max_length=MAX_ENTRIES, description="The state of the decision in force: feature name → value."
+    )
+    action: Count
+    n_min: Count
+    n_max: Count
     fleet_kw: NonNeg
     reference_kw: float | None = None
     pv_kw: float | None = None
     reward: float
-    forced: int = Field(ge=0, description="EVs charging because critical.")
-    n_plugged: int = Field(ge=0)
-    n_charging: int = Field(ge=0)
-    policy: str
-    rejected: dict[str, int] = Field(default_factory=dict, description="Messages rejected so far: reason → count.")
-    flags: dict[str, str] = Field(
+    forced: Count = Field(description="EVs charging because critical.")
+    n_plugged: Count
+    n_charging: Count
+    policy: Text
+    rejected: dict[Text, Count] = Field(
+        default_factory=dict, max_length=MAX_ENTRIES, description="Messages rejected so far: reason → count."
+    )
+    flags: dict[Text, Text] = Field(
         default_factory=dict,
+        max_length=MAX_ENTRIES,
         description="Degraded conditions in force: what (pv, policy, stations) → one line on why and since when.",
     )
 
@@ -149,13 +289,19 @@ class EVStatusBatch(Message):
     """Gateway → aggregator: the statuses of many stations at one instant in one message.
 
     An optional fast path for gateways (and the simulator) that serve thousands of stations; each
-    item is a complete `EVStatus`. A gateway that sends batches receives its commands batched.
+    item is a complete `EVStatus`, each EV at most once. A gateway that sends batches receives its
+    commands batched.
     """
 
     kind: ClassVar[str] = "ev_status_batch"
 
     gateway_id: Id
-    statuses: list[EVStatus]
+    statuses: list[EVStatus] = Field(max_length=MAX_BATCH)
+
+    @model_validator(mode="after")
+    def _check_ids(self) -> EVStatusBatch:
+        _check_unique([s.ev_id for s in self.statuses], "statuses.ev_id")
+        return self
 
 
 class ChargeCommandBatch(Message):
@@ -164,14 +310,20 @@ class ChargeCommandBatch(Message):
     kind: ClassVar[str] = "charge_command_batch"
 
     gateway_id: Id
-    commands: list[ChargeCommand]
+    commands: list[ChargeCommand] = Field(max_length=MAX_BATCH)
+
+    @model_validator(mode="after")
+    def _check_ids(self) -> ChargeCommandBatch:
+        _check_unique([c.ev_id for c in self.commands], "commands.ev_id")
+        return self
 
 
 # -- columnar batches: the fast path for large gateways -------------------------------------------
 #
 # One message carries many EVs column by column: ids as lists of strings, numbers as msgpack `bin`
 # holding n little-endian float64 (or n uint8 for booleans), NaN where the per-EV message has null.
-# Validation is vectorised (lengths, finiteness, ranges): no per-EV model is built on either side.
+# Validation is vectorised and checks what the per-EV models check, with the same reasons: no
+# per-EV model is built on either side.
 
 F64 = np.dtype("<f8")
 
@@ -186,53 +338,93 @@ def u8_bytes(values: np.ndarray) -> bytes:
 
 
 def _column(data: bytes, dtype: np.dtype, n: int, name: str) -> np.ndarray:
-    if len(data) != n * np.dtype(dtype).itemsize:
-        raise ValueError(f"{name}: {len(data)} bytes for {n} EVs (expected {n} × {np.dtype(dtype).itemsize})")
+    size = np.dtype(dtype).itemsize
+    if len(data) != n * size:
+        raise _error("column_length", f"{name}: {len(data)} bytes for {n} EVs (expected {n} × {size})")
     return np.frombuffer(data, dtype=dtype)
 
 
+def _bool_column(data: bytes, n: int, name: str) -> np.ndarray:
+    col = _column(data, np.uint8, n, name)
+    bad = col > 1
+    if bad.any():
+        i = _first(bad)
+        raise _error("wrong_type", f"{name}[{i}]: {int(col[i])} is not 0 or 1")
+    return col.astype(bool)
+
+
+def _bounded_column(data: bytes, n: int, name: str, high: float) -> np.ndarray:
+    """A float64 column of finite numbers in [0, high] (no null)."""
+    col = _column(data, F64, n, name)
+    bad = ~((col >= 0) & (col <= high))  # NaN compares false: rejected too
+    if bad.any():
+        i = _first(bad)
+        raise _error("out_of_range", f"{name}[{i}]: {float(col[i])!r} is not a number in [0, {high:g}]")
+    return col
+
+
+def _check_lengths(ids: list[str], other: list[str], name: str) -> None:
+    if len(other) != len(ids):
+        raise _error("column_length", f"{name}: {len(other)} ids for {len(ids)} EVs")
+
+
 _F64_DOC = "n little-endian float64 as msgpack bin"
+_KW_DOC = f", kW in [0, {MAX_EV_KW:g}]"
+_KWH_DOC = f", kWh in [0, {MAX_EV_KWH:g}]"
 
 
 class EVStatusColumns(Message):
     """Gateway → aggregator: the statuses of n EVs at one instant, column by column (`EVStatus` per index).
 
     Numbers are msgpack `bin` of n little-endian float64 (`plugged`: n uint8, 0 or 1); NaN stands for
-    null (`departure` of an unplugged EV, `soc` a station cannot read). A gateway that sends these
-    receives `ChargeCommandColumns`.
+    null (`departure` of an unplugged EV, `soc` a station cannot read). Each EV at most once; the
+    checks of `EVStatus` hold per index. A gateway that sends these receives `ChargeCommandColumns`.
     """
 
     kind: ClassVar[str] = "ev_status_columns"
 
     gateway_id: Id
-    ev_id: list[Id] = Field(description="The EVs, one per index of every column.")
-    station_id: list[Id]
+    ev_id: list[Id] = Field(max_length=MAX_BATCH, description="The EVs, one per index of every column.")
+    station_id: list[Id] = Field(max_length=MAX_BATCH)
     plugged: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
-    departure: bytes = Field(description=_F64_DOC + "; epoch s, NaN when unplugged.")
-    energy_needed_kwh: bytes = Field(description=_F64_DOC + ", ≥ 0.")
-    energy_to_full_kwh: bytes = Field(description=_F64_DOC + ", ≥ 0.")
-    power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
-    max_power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    departure: bytes = Field(
+        description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], NaN when unplugged, not before `time` when plugged."
+    )
+    energy_needed_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ", at most `energy_to_full_kwh` when plugged.")
+    energy_to_full_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ".")
+    power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
+    max_power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
     soc: bytes = Field(description=_F64_DOC + ", 0–1 or NaN.")
 
     @model_validator(mode="after")
     def _check_columns(self) -> EVStatusColumns:
-        n = len(self.ev_id)
-        if len(self.station_id) != n:
-            raise ValueError(f"station_id: {len(self.station_id)} ids for {n} EVs")
-        plugged = _column(self.plugged, np.uint8, n, "plugged")
-        if np.any(plugged > 1):
-            raise ValueError("plugged: not 0 or 1")
-        for name in ("energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw"):
-            col = _column(getattr(self, name), F64, n, name)
-            if not np.all(np.isfinite(col) & (col >= 0)):
-                raise ValueError(f"{name}: not a finite number ≥ 0")
-        dep = _column(self.departure, F64, n, "departure")
-        if np.any(np.isinf(dep)):
-            raise ValueError("departure: infinite")
+        ids = self.ev_id
+        n = len(ids)
+        _check_lengths(ids, self.station_id, "station_id")
+        _check_unique(ids, "ev_id")
+        plugged = _bool_column(self.plugged, n, "plugged")
+        needed = _bounded_column(self.energy_needed_kwh, n, "energy_needed_kwh", MAX_EV_KWH)
+        to_full = _bounded_column(self.energy_to_full_kwh, n, "energy_to_full_kwh", MAX_EV_KWH)
+        _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
+        _bounded_column(self.max_power_kw, n, "max_power_kw", MAX_EV_KW)
         soc = _column(self.soc, F64, n, "soc")
-        if np.any((soc < 0) | (soc > 1)):  # NaN (null) compares false
-            raise ValueError("soc: outside 0–1")
+        bad = (soc < 0) | (soc > 1)  # NaN (null) compares false; ±inf is caught
+        if bad.any():
+            i = _first(bad)
+            raise _error("out_of_range", f"soc[{i}] ({ids[i]!r}): {float(soc[i])!r} is outside 0–1")
+        dep = _column(self.departure, F64, n, "departure")
+        null = np.isnan(dep)
+        bad = ~null & ~((dep >= 0) & (dep <= MAX_TIME_S))
+        if bad.any():
+            i = _first(bad)
+            raise _error("out_of_range", f"departure[{i}] ({ids[i]!r}): {float(dep[i])!r} is not an epoch in range")
+        # The per-EV checks of a plugged EV, vectorised; the first offender is named, in the per-EV order.
+        missing, past = plugged & null, plugged & (dep < self.time)
+        over = plugged & (needed > to_full + ENERGY_TOL_KWH)
+        if missing.any() or past.any() or over.any():
+            i = _first(missing | past | over)
+            value = None if null[i] else float(dep[i])
+            _check_stay(self.time, value, float(needed[i]), float(to_full[i]), f"[{i}] ({ids[i]!r})")
         return self
 
     def column(self, name: str) -> np.ndarray:
@@ -249,21 +441,23 @@ class ChargeCommandColumns(Message):
     kind: ClassVar[str] = "charge_command_columns"
 
     gateway_id: Id
-    ev_id: list[Id]
-    power_kw: bytes = Field(description=_F64_DOC + ", ≥ 0.")
+    ev_id: list[Id] = Field(max_length=MAX_BATCH)
+    power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
     forced: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
-    valid_until: bytes = Field(description=_F64_DOC + "; epoch s.")
+    valid_until: bytes = Field(description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], not before `time`.")
 
     @model_validator(mode="after")
     def _check_columns(self) -> ChargeCommandColumns:
-        n = len(self.ev_id)
-        power = _column(self.power_kw, F64, n, "power_kw")
-        if not np.all(np.isfinite(power) & (power >= 0)):
-            raise ValueError("power_kw: not a finite number ≥ 0")
-        if np.any(_column(self.forced, np.uint8, n, "forced") > 1):
-            raise ValueError("forced: not 0 or 1")
-        if not np.all(np.isfinite(_column(self.valid_until, F64, n, "valid_until"))):
-            raise ValueError("valid_until: not finite")
+        ids = self.ev_id
+        n = len(ids)
+        _check_unique(ids, "ev_id")
+        _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
+        _bool_column(self.forced, n, "forced")
+        until = _bounded_column(self.valid_until, n, "valid_until", MAX_TIME_S)
+        expired = until < self.time
+        if expired.any():
+            i = _first(expired)
+            raise _error("expired", f"valid_until[{i}] ({ids[i]!r}): {float(until[i])!r} is before time {self.time!r}")
         return self
 
     def column(self, name: str) -> np.ndarray:
@@ -295,7 +489,7 @@ def pack(fields: dict[str, Any]) -> bytes:
 
 
 def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Message], ...]) -> M:
-    """Validate bytes as a `model`; raise `MessageError` with a reason otherwise.
+    """Validate bytes as a `model`; raise `MessageError` with a reason from `REASONS` otherwise.
 
     `model` may be a tuple of types sharing a key (a gateway's list and columnar batches): the first
     whose field names cover the map's keys is used.
@@ -307,20 +501,23 @@ def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Mes
     if not isinstance(raw, dict):
         raise MessageError(f"not a map but {type(raw).__name__}", "not_a_map")
     v = raw.get("v")
-    if v != SCHEMA_VERSION:
+    if type(v) is not int or v != SCHEMA_VERSION:  # not True or 1.0: a version is an integer
         raise MessageError(f"unsupported schema version {v!r} (expected {SCHEMA_VERSION})", "version")
     if isinstance(model, tuple):
         model = next((m for m in model if raw.keys() <= m.model_fields.keys()), model[0])
     try:
-        return model.model_validate(raw)
+        # Strict: a wire value must already have its field's msgpack type (an integer passes for a
+        # number, nothing else converts: no "3" for 3, no 1 for true, no str for bin), as the schema says.
+        return model.model_validate(raw, strict=True)
     except ValidationError as exc:
-        e = exc.errors()[0]
-        where = ".".join(str(p) for p in e["loc"]) or model.kind
-        raise MessageError(f"invalid {model.kind}: {where}: {e['msg']}", f"invalid_{model.kind}") from None
+        e = exc.errors(include_url=False, include_input=False)[0]
+        where = ".".join(str(p) for p in e["loc"])
+        msg = f"{where}: {e['msg']}" if where else e["msg"]  # our model-level errors name the field themselves
+        raise MessageError(f"invalid {model.kind}: {msg}", _reason(e["type"])) from None
 
 
 def valid_id(text: str) -> bool:
-    return bool(_ID_RE.match(text))
+    return bool(_ID_RE.fullmatch(text))  # fullmatch: `$` alone would let a trailing newline through
 
 
 def json_schemas() -> dict[str, dict]:

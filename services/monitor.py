@@ -30,7 +30,7 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
                 console: Console | None = None) -> int:
     """Print one line per telemetry message; stop after `count` or `idle_timeout_s` of silence."""
     console = console or Console()
-    inbox = Inbox()
+    inbox = Inbox("monitor")
     n = 0
     with open_session(bus) as session:
         sub = subscribe(session, Keys(bus.site).telemetry, inbox, Telemetry, "tel")

@@ -75,7 +75,8 @@ def test_failsafe_full_power_without_valid_command():
     assert not (st.fleet.power_kw > 0).any()
     st.charge()  # the commands expired (now + 60 s < the next step): full power again
     assert (st.fleet.power_kw > 0).any()
-    assert not st.apply(ChargeCommand(seq=0, time=now, ev_id="stranger", power_kw=5, forced=False, valid_until=0))
+    assert not st.apply(ChargeCommand(seq=0, time=now, ev_id="stranger", power_kw=5, forced=False,
+                                   valid_until=now + 60))
     assert st.rejected == {"unknown_ev": 1}
 
 

@@ -506,6 +506,7 @@ class AggregatorCore:
         return summary
 
     def result(self) -> SimResult:
+        """The run's records (the days this core saw, so a partial first day after a restart)."""
         trace = {c: np.concatenate([t[c] for t in self.traces]) if self.traces else np.zeros(0)
                  for c in TRACE_COLUMNS}
         return SimResult(self.case, self.policy.name, list(self.days), trace, self.expected_daily_kwh)

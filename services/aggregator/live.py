@@ -7,16 +7,22 @@ same `AggregatorCore.control_live` → `Controller` calls as lockstep, publishes
 plugged EV (valid for a control step plus half a simulation step, scaled with the period) and the
 telemetry. A station whose command expires charges at full power, so a lost aggregator never
 strands a driver. The period is injectable (`--period`, tests) and so is the clock.
+
+Presence (`services.aggregator.presence`): before every control step the EVs of a station or
+gateway whose liveliness token has been gone for longer than `presence_grace_s` are taken as
+unavailable (`AggregatorCore.drop_sources`) and named in `flags["stations"]`; a router restart
+(every token drops at once, our own link too) declares nobody gone.
 """
 
 from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 
@@ -25,7 +31,15 @@ from common.config import Case, Config
 from common.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
 from common.policy import Policy
 from services.aggregator.core import AggregatorCore
+from services.aggregator.presence import Presence, PresenceState
 from services.aggregator.service import SERVICE, _publish, take_statuses
+
+# 30 s: a dead station's EVs are out at the next control step (20 min) all the same, while a
+# router restart (the clients are back ≤ ~4 s after it listens again: zenoh's retry backoff) or a
+# wallbox's quick reboot is never taken for a death. Wall seconds, not scaled with `--period`: it
+# is about the bus, not about control.
+PRESENCE_GRACE_S = 30.0
+NAMES_SHOWN = 10  # a flag or log line names at most this many stations (a site-wide outage stays one line)
 
 
 @dataclass
@@ -35,21 +49,26 @@ class LiveOptions:
     align: bool | None = None  # fire on multiples of the period of wall time (default: when the period is the config's)
     max_steps: int | None = None  # stop after this many control steps (tests); None: until stopped
     stop: threading.Event | None = None
+    presence_grace_s: float = PRESENCE_GRACE_S  # a station's token gone this long (wall s): its EVs are unavailable
+    flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
 
 
 def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: LiveOptions,
              now: Callable[[], float] = time.time, on_step: Callable[[AggregatorCore], None] | None = None) -> int:
     """Control on the wall clock until stopped (Ctrl-C, `opts.stop`, `opts.max_steps`); return the steps run."""
     core = AggregatorCore(config, case, policy)
+    core.flags.update(opts.flags)
     control_s = config.time.control_step_min * 60.0
     period = opts.period_s or control_s
     validity_s = period * core.validity_min / config.time.control_step_min
     align = opts.align if opts.align is not None else opts.period_s is None
     stop = opts.stop or threading.Event()
     keys = Keys(bus.site)
-    inbox = Inbox()
+    inbox = Inbox(SERVICE, rejected=core.rejected)  # one rejection count in telemetry
     steps = 0
     with open_session(bus) as session:
+        presence = Presence(session, keys, opts.presence_grace_s)
+        watch = _PresenceLog(opts.presence_grace_s)
         subs = [
             subscribe(session, keys.all_status, inbox, EVStatus, "status"),
             subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
@@ -75,7 +94,10 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                         _take(core, opts, *inbox.q.get_nowait())
                     except queue.Empty:
                         break
+                # After the drain: statuses a dead station sent before dying are dropped with it.
+                watch.apply(core, presence, time.monotonic())
                 _publish(session, keys, core.control_live(now(), validity_s), tel_pub)
+                inbox.new_window()  # the guard's flood caps are per control step
                 steps += 1
                 if on_step is not None:
                     on_step(core)
@@ -84,10 +106,54 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                     t_next = time.monotonic() + period
         finally:
             token.undeclare()
+            presence.close()
             for s in subs:
                 s.undeclare()
             tel_pub.undeclare()
     return steps
+
+
+def _names(ids: set[str]) -> str:
+    shown = sorted(ids)[:NAMES_SHOWN]
+    more = len(ids) - len(shown)
+    return ", ".join(shown) + (f", … (+{more} more)" if more else "")
+
+
+class _PresenceLog:
+    """Presence → the core (drop, flag) once per control step; one stderr line per change, never per step."""
+
+    def __init__(self, grace_s: float, write: Callable[[str], None] | None = None) -> None:
+        self.grace_s = grace_s
+        self.write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.gone: set[str] = set()
+        self.outages = 0
+        self.link_up = True
+
+    def apply(self, core: AggregatorCore, presence: PresenceState, now_mono: float) -> set[str]:
+        gone = presence.gone(now_mono)
+        dropped = core.drop_sources(gone)  # every step: EVs stay out even if a stray status came in
+        if gone:
+            core.flags["stations"] = f"{len(gone)} gone > {self.grace_s:g} s: {_names(gone)}"
+        else:
+            core.flags.pop("stations", None)
+        new, back = gone - self.gone, self.gone - gone
+        if new:
+            what = f"station {_names(new)}" if len(new) == 1 else f"{len(new)} stations ({_names(new)})"
+            self.write(f"{SERVICE}: presence: {what} gone (no liveliness token for > {self.grace_s:g} s): "
+                       f"{dropped} plugged EV(s) now unavailable")
+        if back:
+            what = f"station {_names(back)}" if len(back) == 1 else f"{len(back)} stations ({_names(back)})"
+            self.write(f"{SERVICE}: presence: {what} back (token returned; EVs count again as they report)")
+        self.gone = gone
+        # The link as of this step: one line when it is lost, one when it is back (an outage that began
+        # and ended between two steps gets only the second), however often zenoh reported it.
+        link_up, outages, last_s = presence.link_status()
+        if not link_up and (self.link_up or outages != self.outages):
+            self.write(f"{SERVICE}: presence: router link lost; station absence not counted until it is back")
+        elif link_up and (not self.link_up or outages != self.outages):
+            self.write(f"{SERVICE}: presence: router link back after {last_s:.1f} s without it")
+        self.link_up, self.outages = link_up, outages
+        return gone
 
 
 def _take(core: AggregatorCore, opts: LiveOptions, tag: str, key: str, msg) -> None:

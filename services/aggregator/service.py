@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import queue
 import sys
 import time
@@ -188,6 +189,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                 s.undeclare()
             tel_pub.undeclare()
             time.sleep(0)  # let zenoh flush the last ack before the session closes
+    rejected = json.dumps(core.rejected.snapshot(), sort_keys=True)
+    print(f"aggregator: {inbox.accepted} messages accepted, rejected {rejected}", file=sys.stderr, flush=True)
     return core.result()
 
 

@@ -178,7 +178,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     inbox = Inbox("charger_sim", rejected=st.rejected)
     last = LastStatuses()
     seq = 0
-    stats = {"statuses": 0, "commands": 0, "steps": 0, "orphan_steps": 0, "ack_timeouts": 0, "departures": 0,
+    stats = {"statuses": 0, "commands": 0, "steps": 0, "orphan_steps": 0, "ack_lost": 0, "departures": 0,
              "deadline_misses": 0, "shortfall_kwh": 0.0}
     with open_session(bus) as session:
         subs = [
@@ -198,6 +198,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 keys.gateway_status(opts.gateway_id), congestion_control=zenoh.CongestionControl.BLOCK
             ) if opts.batch else None
             received = 0  # commands applied since the last ack
+            latencies: list[float] = []  # tick out → ack in, seconds, of every acked step
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
                 stats["departures"] += departed.count
@@ -236,12 +237,13 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 inbox.new_window()
                 if acked is None:  # no aggregator: this step runs on the fail-safe
                     stats["orphan_steps"] += 1
-                    stats["ack_timeouts"] += present
+                    stats["ack_lost"] += present  # it went away (or went silent) during the step
                     received = 0
                     if opts.absent_step_s > 0:
                         time.sleep(opts.absent_step_s)
                 else:
                     stats["commands"] += acked
+                    latencies.append(time.perf_counter() - t_tick)
                 if probe is not None:
                     probe(k, t_tick, time.perf_counter())
                 pacer.wait(k + 1)
@@ -257,6 +259,11 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             for s in subs:
                 s.undeclare()
     stats["rejected"] = st.rejected.snapshot()
+    stats["accepted"] = inbox.accepted
+    if latencies:
+        ms = np.asarray(latencies) * 1000.0
+        stats["ack_ms"] = {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
+                           "max": float(ms.max())}
     return stats
 
 

@@ -123,7 +123,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     feed = PVFeed(config, opts)
     feed.warm_up()
     keys = Keys(bus.site)
-    inbox = Inbox()
+    inbox = Inbox(SERVICE)
     sent = 0
     with open_session(bus) as session:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")
