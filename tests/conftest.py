@@ -1,5 +1,9 @@
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -26,3 +30,16 @@ def make_view(rows: list[dict]) -> FleetView:
                       col("power", 5.0), np.full(n, np.nan)))
     view.plugged[:] = plugged
     return view
+
+
+def start_service(*args: str, log: Path) -> subprocess.Popen:
+    """`python -m services ARGS` as a real process of its own (kill -9 tests), output into `log`."""
+    return subprocess.Popen([sys.executable, "-m", "services", *args], stdin=subprocess.DEVNULL,
+                            stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def kill_all(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.kill()
+            p.wait()

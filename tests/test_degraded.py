@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from common.messages import PVSample
 from common.policy import make_policy
 from common.training import train
 from services.aggregator.core import PV_HOLD_MIN, AggregatorCore
+from tests.conftest import kill_all, start_service
 
 
 def _sample(k: int, core: AggregatorCore, kw: float) -> PVSample:
@@ -55,11 +55,6 @@ def test_live_pv_is_held_then_zero():
     assert core._live_pv_kw(1000.0 + 1200 + (PV_HOLD_MIN + 1) * 60) == 0.0 and "0 kW" in core.flags["pv"]
 
 
-def _service(*args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services", *args], stdin=subprocess.DEVNULL,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
-
-
 def _run(tmp_path: Path, agg_args: list[str], case: str, kill_pv_at: int | None = None,
          days: int = 1) -> tuple[list[dict], int]:
     """Router, aggregator, PV feed and stations as processes; returns (telemetry seen, aggregator exit code)."""
@@ -70,10 +65,10 @@ def _run(tmp_path: Path, agg_args: list[str], case: str, kill_pv_at: int | None 
     tel: list[dict] = []
     procs: list[subprocess.Popen] = []
     try:
-        procs.append(_service("router", "--listen", ep, log=tmp_path / "router.log"))
+        procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
         time.sleep(0.5)
         with open_session(BusConfig(site=site, connect=(ep,))) as z:
-            pv = _service("pv-feed", *common, log=tmp_path / "pv.log")
+            pv = start_service("pv-feed", *common, log=tmp_path / "pv.log")
             procs.append(pv)
             killed = threading.Event()
 
@@ -86,19 +81,17 @@ def _run(tmp_path: Path, agg_args: list[str], case: str, kill_pv_at: int | None 
             subs = [z.declare_subscriber(Keys(site).ack, on_ack),
                     z.declare_subscriber(Keys(site).telemetry,
                                          lambda s: tel.append(msgpack.unpackb(s.payload.to_bytes())))]
-            agg = _service("aggregator", "--case", case, *agg_args, *common, log=tmp_path / "agg.log")
+            agg = start_service("aggregator", "--case", case, *agg_args, *common, log=tmp_path / "agg.log")
             procs.append(agg)
-            sim = _service("charger-sim", "--days", str(days), "--speed", "60000", *common, log=tmp_path / "sim.log")
+            sim = start_service("charger-sim", "--days", str(days), "--speed", "60000", *common,
+                                log=tmp_path / "sim.log")
             procs.append(sim)
             assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text() + (tmp_path / "agg.log").read_text()
             code = agg.wait(60)
             for s in subs:
                 s.undeclare()
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs)
     return tel, code
 
 

@@ -12,10 +12,8 @@ import os
 import signal
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -27,16 +25,12 @@ from common.policy import make_policy
 from services.aggregator.core import AggregatorCore
 from services.aggregator.service import recover_statuses
 from services.charger_sim.service import LastStatuses, Stations
+from tests.conftest import kill_all, start_service
 
 SITE = "restart"
 DAYS = 3
 SPD, SPC = 144, 2
 KILL_AT = SPD + 41  # an ack of a simulation step between two control steps, on day 1
-
-
-def _service(*args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services", *args], stdin=subprocess.DEVNULL,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _expected_keys(acks: list[tuple[int, int]], total: int) -> set[tuple[int, int]]:
@@ -69,10 +63,10 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     acks: list[tuple[int, int]] = []
     killed = threading.Event()
     try:
-        procs.append(_service("router", "--listen", ep, log=tmp_path / "router.log"))
+        procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
         time.sleep(0.5)
         with open_session(BusConfig(site=SITE, connect=(ep,))) as z:
-            first = _service(*agg_args, log=tmp_path / "agg1.log")
+            first = start_service(*agg_args, log=tmp_path / "agg1.log")
             procs.append(first)
 
             def on_ack(sample) -> None:
@@ -84,23 +78,20 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
 
             sub = z.declare_subscriber(Keys(SITE).ack, on_ack)
             # 0.02 s per step; without an aggregator the stations go on at that pace.
-            sim = _service("charger-sim", "--days", str(DAYS), "--speed", "30000", "--wait-for", "aggregator",
+            sim = start_service("charger-sim", "--days", str(DAYS), "--speed", "30000", "--wait-for", "aggregator",
                            "--ack-timeout", "30", "--stats", str(tmp_path / "sim.json"), *common,
                            log=tmp_path / "sim.log")
             procs.append(sim)
             assert killed.wait(120), (tmp_path / "agg1.log").read_text()
             first.wait(10)
             time.sleep(1.0)  # the stations run on the fail-safe meanwhile
-            second = _service(*agg_args, log=tmp_path / "agg2.log")
+            second = start_service(*agg_args, log=tmp_path / "agg2.log")
             procs.append(second)
             assert sim.wait(180) == 0, (tmp_path / "sim.log").read_text()
             assert second.wait(60) == 0, (tmp_path / "agg2.log").read_text()
             sub.undeclare()
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs)
 
     stats = json.loads((tmp_path / "sim.json").read_text())
     assert stats["deadline_misses"] == 0 and stats["departures"] > 0
