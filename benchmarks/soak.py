@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.bus import BusConfig, Inbox, Keys, free_port, open_session  # noqa: E402
+from common.guard import RateLimitedLog  # noqa: E402
 from common.messages import Tick  # noqa: E402
 from services.chaos import Sprayer  # noqa: E402
 
@@ -65,7 +66,7 @@ def lived_keys(acks: list[tuple[int, int]], total: int, spd: int, spc: int) -> s
 
 
 def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: float, out: Path,
-         seed: int = 1) -> dict:
+         seed: int = 1, per_ev: bool = False) -> dict:
     from common.config import Config
 
     t = Config().time
@@ -96,7 +97,8 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
             first = _service(agg_args, out / "aggregator.1.log")
             procs.append(first)
 
-            guard = Inbox("soak")  # the sprayer damages and replays acks too: read them as a service would
+            # The sprayer damages and replays acks too: read them as a service would (quietly).
+            guard = Inbox("soak", log=RateLimitedLog("soak", write=lambda line: None))
 
             def on_ack(sample) -> None:
                 m = guard.admit(str(sample.key_expr), sample.payload.to_bytes(), Tick)
@@ -109,7 +111,7 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
 
             sub = z.declare_subscriber(Keys(SITE).ack, on_ack)
             sprayer.start()
-            sim = _service(["charger-sim", "--days", str(days), "--speed", "0", "--batch",
+            sim = _service(["charger-sim", "--days", str(days), "--speed", "0", *([] if per_ev else ["--batch"]),
                             "--absent-step", str(ABSENT_STEP_S), "--ack-timeout", "120",
                             "--stats", str(out / "stations.json"), *common],
                            out / "charger_sim.log")
@@ -147,7 +149,8 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
     expected = lived_keys(acks, total, spd, spc)
     stored = {tuple(r) for r in rows}
     return {
-        "evs": evs, "days": days, "steps": total, "garbage_ratio": garbage, "wall_s": round(wall, 1),
+        "evs": evs, "days": days, "steps": total, "messages": "per EV" if per_ev else "columnar batches",
+        "garbage_ratio": garbage, "wall_s": round(wall, 1),
         "garbage_sent": spray.sent, "real_messages_seen_by_sprayer": spray.seen,
         "aggregator_2": {"accepted": agg_accepted, "rejected": agg_rejected},
         "stations": {"accepted": st["accepted"], "rejected": st["rejected"]},
@@ -167,16 +170,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kill-at", type=int, default=None, help="step whose ack triggers the kill (odd)")
     p.add_argument("--outage", type=float, default=3.0, help="seconds between the kill and the restart")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--per-ev", action="store_true", help="one status message per EV and step (not batches)")
     p.add_argument("--out", type=Path, default=None, help="keep logs and soak.json here")
     a = p.parse_args(argv)
     if a.evs < 1 or a.days < 1 or not 0 <= a.garbage <= 10:
         p.error("--evs and --days must be ≥ 1, --garbage within 0–10")
     out = a.out or Path(tempfile.mkdtemp(prefix="evfleet-soak-"))
-    r = soak(a.evs, a.days, a.garbage, a.kill_at, a.outage, out, a.seed)
+    r = soak(a.evs, a.days, a.garbage, a.kill_at, a.outage, out, a.seed, a.per_ev)
     (out / "soak.json").write_text(json.dumps(r, indent=2) + "\n")
     nan = float("nan")
     ack = r["ack_ms"] or {}
-    print(f"soak: {r['evs']} EVs, {r['days']} days ({r['steps']} steps) in {r['wall_s']} s; logs in {out}")
+    print(f"soak: {r['evs']} EVs, {r['days']} days ({r['steps']} steps), {r['messages']}, in {r['wall_s']} s; "
+          f"logs in {out}")
     print(f"  garbage sent          {r['garbage_sent']} ({r['garbage_ratio']:.0%} of "
           f"{r['real_messages_seen_by_sprayer']} real messages seen)")
     for side in ("aggregator_2", "stations"):
