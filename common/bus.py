@@ -144,12 +144,29 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
     When zenoh cannot open it — no router within `connect_timeout_ms` (a refused password or
     client certificate looks the same: zenoh retries, then times out), a TLS file it cannot use,
     a port in use — raises `BusTimeoutError` with one line, which the services print and exit 1.
+
+    Waiting forever (`connect_timeout_ms` -1) is done in bounded attempts: a signal handler
+    cannot run while zenoh.open blocks in Rust, so one unbounded open ignored SIGTERM (docker
+    stop) and said nothing while a wrong password kept it out. Between attempts SIGTERM is
+    handled and, once, a line says what we wait for.
     """
-    conf = bus.zenoh_config()
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        raise BusTimeoutError(f"cannot open the zenoh session: {BusConfig.one_line(exc)}") from None
+    import sys
+
+    forever = bus.mode != "router" and bus.connect_timeout_ms == -1
+    attempt = bus.model_copy(update={"connect_timeout_ms": 2000}) if forever else bus
+    warned = False
+    while True:
+        try:
+            session = zenoh.open(attempt.zenoh_config())
+            break
+        except zenoh.ZError as exc:
+            reason = BusConfig.one_line(exc)
+            if not (forever and "Timeout" in reason):
+                raise BusTimeoutError(f"cannot open the zenoh session: {reason}") from None
+            if not warned:
+                warned = True
+                print(f"evfleet: waiting for the router at {', '.join(bus.connect)} (a refused user name, "
+                      "password or client certificate also looks like this)", file=sys.stderr, flush=True)
     try:
         yield session
     finally:

@@ -52,7 +52,50 @@ def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, re
         raise UserError(f"--store: {exc}") from None
 
 
+# Where each BusConfig field comes from, for one-line errors: options, or (credentials) the
+# environment — secrets never go on the command line, where `ps` shows them to every user.
+_BUS_SOURCES = {"site": "--site", "mode": "--mode", "connect": "--connect", "listen": "--listen",
+                "username": "EVFLEET_USER", "password": "EVFLEET_PASSWORD", "tls_root_ca": "EVFLEET_TLS_CA",
+                "tls_cert": "EVFLEET_TLS_CERT", "tls_key": "EVFLEET_TLS_KEY", "zenoh_config_file": "--zenoh-config"}
+
+
+def _bus_error(exc) -> str:
+    """The first error of a BusConfig ValidationError as one line, named by where the value came from."""
+    e = exc.errors()[0]
+    msg = str(e["msg"]).removeprefix("Value error, ")
+    loc = e["loc"]
+    return f"{_BUS_SOURCES.get(str(loc[0]), loc[0])}: {msg}" if loc else msg
+
+
+def _bus_credentials() -> dict:
+    """BusConfig's credential fields from the environment (docs/security.md); unset ones are left out."""
+    import os
+
+    from common.cli import UserError
+
+    env = {k: os.environ.get(k, "").strip() for k in (
+        "EVFLEET_USER", "EVFLEET_PASSWORD", "EVFLEET_PASSWORD_FILE", "EVFLEET_TLS_CA", "EVFLEET_TLS_CERT",
+        "EVFLEET_TLS_KEY")}
+    password = os.environ.get("EVFLEET_PASSWORD") or None  # taken verbatim: a password may hold spaces
+    if password is not None and env["EVFLEET_PASSWORD_FILE"]:
+        raise UserError("set one of EVFLEET_PASSWORD or EVFLEET_PASSWORD_FILE, not both")
+    if env["EVFLEET_PASSWORD_FILE"]:
+        path = Path(env["EVFLEET_PASSWORD_FILE"])
+        try:
+            # One line: a trailing newline (echo > file, docker secrets) is not part of the password.
+            password = path.read_text(encoding="utf-8").rstrip("\r\n")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"EVFLEET_PASSWORD_FILE: cannot read {path}: {exc.strerror or exc}") from None
+        if not password:
+            raise UserError(f"EVFLEET_PASSWORD_FILE: {path} is empty")
+    fields = {"username": env["EVFLEET_USER"] or None, "password": password,
+              "tls_root_ca": env["EVFLEET_TLS_CA"] or None, "tls_cert": env["EVFLEET_TLS_CERT"] or None,
+              "tls_key": env["EVFLEET_TLS_KEY"] or None}
+    return {k: v for k, v in fields.items() if v is not None}
+
+
 def _bus(site: str, connect: list[str] | None, mode: str = "client"):
+    """The service's BusConfig from its options and the EVFLEET_USER / _PASSWORD[_FILE] / _TLS_* environment."""
     from pydantic import ValidationError
 
     from common.bus import DEFAULT_PORT, BusConfig
@@ -62,10 +105,14 @@ def _bus(site: str, connect: list[str] | None, mode: str = "client"):
     for c in connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]:
         eps += [e.strip() for e in c.split(",") if e.strip()]  # the env var may hold a list
     try:
-        return BusConfig(site=site, mode=mode, connect=tuple(eps))
+        bus = BusConfig(site=site, mode=mode, connect=tuple(eps), **_bus_credentials())
     except ValidationError as exc:
-        e = exc.errors()[0]
-        raise UserError(f"--{e['loc'][0]}: {e['msg']}") from None
+        raise UserError(_bus_error(exc)) from None
+    try:
+        bus.zenoh_config()  # a value zenoh refuses fails here, before the service starts
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return bus
 
 
 def _policy(policy: str | None, model: Path | None, config, case):
@@ -91,6 +138,22 @@ def _policy(policy: str | None, model: Path | None, config, case):
         return load_policy(model, config, case)
     except Exception as exc:  # a file the learner cannot read is the user's to fix, in one line
         raise UserError(f"--model: {model}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+
+
+def _service_policy(policy: str | None, model: Path | None, config, case):
+    """The aggregator service's policy and its start-up flags: a model it cannot use (missing, corrupt,
+    for another case) is not a crash but the greedy fallback, said in the log and in every telemetry."""
+    from common.cli import UserError
+
+    try:
+        return _policy(policy, model, config, case), {}
+    except UserError as exc:
+        if model is None:
+            raise
+        from common.policy import make_policy
+
+        typer.echo(f"aggregator: {exc}; acting with the greedy fallback", err=True)
+        return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
 
 
 def _terminate_on_sigterm() -> None:
@@ -133,25 +196,43 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def router(
         listen: Annotated[list[str] | None, typer.Option(envvar="EVFLEET_LISTEN",
-                                                         help="Endpoint to listen on (repeatable).")] = None,
+                                                         help="Endpoint to listen on (repeatable; default "
+                                                         "tcp/0.0.0.0:7447, or the --zenoh-config file's).")] = None,
+        zenoh_config: Annotated[Path | None, typer.Option(
+            "--zenoh-config", envvar="EVFLEET_ZENOH_CONFIG",
+            help="A zenoh JSON5 config to start from, e.g. the router.json5 of `evfleet secure-profile` "
+                 "(user/password, access control, TLS); --listen, if given, replaces its endpoints.")] = None,
         config: ConfigOpt = None,
     ) -> None:
         """Run a Zenoh router in Python (no separate binary) until Ctrl-C or SIGTERM."""
+        import json
         import threading
+
+        from pydantic import ValidationError
 
         from common.bus import DEFAULT_PORT, BusConfig, open_session
         from common.cli import UserError, _config
 
         _config(config)
-        eps = tuple(listen or [f"tcp/0.0.0.0:{DEFAULT_PORT}"])
+        # With a config file and no --listen, the file's endpoints stand (a secure profile listens on tls/).
+        eps = tuple(listen or ([] if zenoh_config is not None else [f"tcp/0.0.0.0:{DEFAULT_PORT}"]))
         try:
-            bus = BusConfig(mode="router", connect=(), listen=eps)
+            bus = BusConfig(mode="router", connect=(), listen=eps, zenoh_config_file=zenoh_config)
+        except ValidationError as exc:
+            raise UserError(_bus_error(exc)) from None
+        try:
+            conf = bus.zenoh_config()
         except ValueError as exc:
-            raise UserError(f"--listen: {exc}") from None
+            raise UserError(f"--zenoh-config: {exc}" if zenoh_config is not None else f"--listen: {exc}") from None
+        file_eps = json.loads(conf.get_json("listen/endpoints"))  # a list, or a list per mode
+        shown = ", ".join(eps) or (", ".join(file_eps) if isinstance(file_eps, list) else json.dumps(file_eps))
+        acl = json.loads(conf.get_json("access_control/enabled"))
+        users = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) is not None
 
         def body() -> None:
             with open_session(bus):
-                typer.echo(f"evfleet router listening on {', '.join(eps)}", err=True)
+                typer.echo(f"evfleet router listening on {shown} (access control {'on' if acl else 'off'}, "
+                           f"user/password {'required' if users else 'off'})", err=True)
                 threading.Event().wait()
 
         _service_errors(body)
@@ -164,6 +245,9 @@ def register(app: typer.Typer) -> None:
         wait_for: Annotated[str, typer.Option(help="Services to wait for before step 0.")] = "aggregator,pv_feed",
         ack_timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for each step's ack (a lockstep "
                                                    "refit holds the ack of a day's first step).")] = 60.0,
+        absent_step: Annotated[float, typer.Option(min=0, help="Least wall seconds per step while no aggregator is "
+                                                   "up (the stations run on the fail-safe meanwhile).")] = 0.0,
+        stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the run's counters here (JSON).")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -177,11 +261,18 @@ def register(app: typer.Typer) -> None:
 
         cfg = _config(config, seed, None, evs)
         bus = _bus(site, connect, mode)
-        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout,
+        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()))
         stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
-        typer.echo(f"charger_sim: {stats['steps']} steps, {stats['statuses']} statuses out, "
-                   f"{stats['commands']} commands in, rejected {stats['rejected']}", err=True)
+        typer.echo(f"charger_sim: {stats['steps']} steps ({stats['orphan_steps']} without an aggregator), "
+                   f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
+                   f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures, "
+                   f"rejected {stats['rejected']}", err=True)
+        if stats_out is not None:
+            import json
+
+            stats_out.parent.mkdir(parents=True, exist_ok=True)
+            stats_out.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
     @app.command("pv-feed")
     def pv_feed(
@@ -233,6 +324,8 @@ def register(app: typer.Typer) -> None:
         = False,
         period: Annotated[float | None, typer.Option(min=0.01, help="--live: control period in seconds (default: "
                                                      "the config's control step).")] = None,
+        presence_grace: Annotated[float, typer.Option(min=0, help="--live: seconds a station's liveliness token may "
+                                                      "be gone before its EVs count as unavailable.")] = 30.0,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -251,8 +344,9 @@ def register(app: typer.Typer) -> None:
                 raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
             from services.aggregator.live import LiveOptions, run_live
 
-            pol = _policy(policy, model, cfg, case)
-            n = _service_errors(lambda: run_live(cfg, bus, case, pol, LiveOptions(feed_id=feed_id, period_s=period)))
+            pol, flags = _service_policy(policy, model, cfg, case)
+            opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags)
+            n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
             typer.echo(f"aggregator: {n} control steps (live)", err=True)
             return
         learning = None
@@ -260,11 +354,12 @@ def register(app: typer.Typer) -> None:
             learning = _learning(cfg, case, policy, model, out_dir, store, model_out, run or site, sync_refit,
                                  regressor, trees, iterations, gamma)
             pol = learning.policy
+            flags = {}
         else:
-            pol = _policy(policy, model, cfg, case)
+            pol, flags = _service_policy(policy, model, cfg, case)
         try:
             result = _service_errors(lambda: run_aggregator(
-                cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id),
+                cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id, flags=flags),
                 core_hook=None if learning is None else lambda c: setattr(c, "on_transition", learning.on_transition)))
         finally:
             if learning is not None:
@@ -338,3 +433,5 @@ def register(app: typer.Typer) -> None:
         zone = ZoneInfo(cfg.time.timezone)
         n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout))
         typer.echo(f"monitor: {n} telemetry messages", err=True)
+
+    __import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile

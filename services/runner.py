@@ -9,6 +9,7 @@ talks to the router on 127.0.0.1 at a free port, so parallel runs never meet.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -18,6 +19,8 @@ from pathlib import Path
 from common.config import Case, Config
 
 GRACE_S = 5.0
+BUS_ENV = ("EVFLEET_USER", "EVFLEET_PASSWORD", "EVFLEET_PASSWORD_FILE", "EVFLEET_TLS_CA", "EVFLEET_TLS_CERT",
+           "EVFLEET_TLS_KEY", "EVFLEET_ZENOH_CONFIG", "EVFLEET_CONNECT", "EVFLEET_LISTEN", "EVFLEET_SITE")
 
 
 @dataclass
@@ -84,6 +87,12 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     }
 
 
+def _local_env() -> dict[str, str]:
+    """The children's environment without a deployment's bus credentials: `up`'s router is an open one
+    on loopback, and a client presenting a user or certificate cannot join it (docs/security.md)."""
+    return {k: v for k, v in os.environ.items() if k not in BUS_ENV}
+
+
 def _tail(path: Path, lines: int = 3) -> str:
     try:
         text = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
@@ -121,7 +130,7 @@ def run_services(opts: UpOptions, on_poll=None) -> None:
             log = (logs / f"{name}.log").open("w", encoding="utf-8")
             files.append(log)
             procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                           start_new_session=True)
+                                           start_new_session=True, env=_local_env())
         started = time.monotonic()
         services = [n for n in procs if n != "router"]
         while True:

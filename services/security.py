@@ -1,0 +1,516 @@
+"""`evfleet secure-profile`: a router config with user/password auth and access control, and TLS.
+
+What it writes into `--out DIR` (docs/security.md; nothing in DIR is needed by `evfleet up`):
+
+    router/router.json5      the router's zenoh config: listen endpoints, usrpwd with the dictionary
+                             below, access_control (default deny, one policy per user), TLS
+    router/credentials.txt   `user:password` per line (0600): the only copy the router needs
+    router/cert.pem, key.pem the router's certificate and key (--tls), ca.pem (--mtls: verifies clients)
+    env/<user>.env           one per user (0600): EVFLEET_SITE, _CONNECT, _USER, _PASSWORD, _TLS_*
+    clients/<user>/          ca.pem (--tls); cert.pem, key.pem with CN = user (--mtls)
+    ca/ca.pem, ca/ca.key     the profile's CA (--tls); reused when the profile is regenerated, so
+                             rotating passwords does not change what clients trust. Keep ca.key offline.
+
+Paths inside the files are under `--mount` (default: DIR itself), where DIR will be seen by the
+processes (e.g. /etc/evfleet in containers).
+
+Roles (B = evfleet/<site>; "subscribe K" is declare_subscriber K into the router and put K out of it;
+"watch" is a liveliness subscriber):
+
+- aggregator: put B/cmd/**, B/gateway/*/cmd, B/telemetry, B/clock/ack; token B/alive/aggregator;
+  subscribe B/ev/*/status, B/gateway/*/status, B/pv/*, B/clock; watch B/alive/**; query
+  B/ev/*/status, B/gateway/*/status (a restarted aggregator's recovery).
+- pv_feed: put B/pv/*; token B/alive/pv_feed; subscribe B/clock (it answers the simulator's ticks).
+- monitor: subscribe B/telemetry; nothing else.
+- simulator (only with --simulator; charger-sim in sim mode): put B/ev/*/status, B/gateway/*/status,
+  B/clock; tokens B/alive/charger_sim, B/alive/station/*; subscribe B/cmd/*, B/gateway/*/cmd,
+  B/clock/ack; watch B/alive/**; answer queries (queryable, replies) on B/ev/*/status, B/gateway/*/status.
+- station <id>: put B/ev/<each of its EVs>/status (and B/gateway/<id>/status if a gateway); token
+  B/alive/station/<id>; subscribe B/cmd/<each of its EVs> (and B/gateway/<id>/cmd). No queryable:
+  zenoh checks that a query's key expression is *included* in the rule, so the aggregator's
+  `ev/*/status` would never reach a rule for one station's EVs (verified with zenoh 1.10).
+
+zenoh's ACL filters by message type and flow at the router: `ingress` is what a client sends to
+the router, `egress` what the router forwards to it. A subscriber needs both its
+`declare_subscriber` in and the `put`s out; a rule carries one list of flows for all its
+messages, so "in" and "out" are separate rules (one rule with both flows would let a subscriber
+publish too). Denied messages are dropped silently at the router.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import re
+import secrets
+import shutil
+import subprocess
+import tempfile
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from common.bus import DEFAULT_PORT, ROOT
+from common.messages import Id
+
+# A user name becomes a usrpwd name (no ':'), a key chunk (alive/station/<id>), a certificate CN
+# and a file name: the site's alphabet satisfies all four.
+NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+UserId = Annotated[str, Field(pattern=NAME_PATTERN)]
+SERVICE_USERS = ("aggregator", "pv_feed", "monitor", "simulator")
+CA_DAYS = 3650
+LEAF_DAYS = 825  # the longest validity browsers accept for a server certificate; rotate before
+
+
+class StationEntry(BaseModel):
+    """One station (or gateway): its user name and the EVs it reports for."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: UserId = Field(description="The station_id of its statuses, or the gateway_id of its batches; its user name.")
+    evs: list[Id] = Field(min_length=1, description="The EV ids it serves.")
+    gateway: bool = Field(default=False,
+                          description="Also sends batches on gateway/<id>/status and gets gateway/<id>/cmd.")
+
+    @field_validator("evs")
+    @classmethod
+    def _unique(cls, evs: list[str]) -> list[str]:
+        dup = sorted({e for e in evs if evs.count(e) > 1})
+        if dup:
+            raise ValueError(f"EV listed twice: {', '.join(dup)}")
+        return evs
+
+
+class StationsFile(BaseModel):
+    """The `--stations` file: `{"stations": [{"id": ..., "evs": [...], "gateway": false}, ...]}` (JSON or TOML)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    stations: list[StationEntry] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _disjoint(self) -> StationsFile:
+        seen_ids: set[str] = set()
+        owner: dict[str, str] = {}
+        for st in self.stations:
+            if st.id in SERVICE_USERS:
+                raise ValueError(f"station id {st.id!r} is a service's user name ({', '.join(SERVICE_USERS)})")
+            if st.id in seen_ids:
+                raise ValueError(f"station id {st.id!r} listed twice")
+            seen_ids.add(st.id)
+            for ev in st.evs:
+                if ev in owner:
+                    raise ValueError(f"EV {ev!r} belongs to both {owner[ev]!r} and {st.id!r}")
+                owner[ev] = st.id
+        return self
+
+
+def load_stations(path: Path) -> StationsFile:
+    """The validated stations file; ValueError with one line on any problem."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        kind = "TOML" if path.suffix.lower() == ".toml" else "JSON"
+        raise ValueError(f"{path}: not valid {kind}: {str(exc).splitlines()[0]}") from None
+    try:
+        return StationsFile.model_validate(data)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        where = ".".join(str(p) for p in e["loc"])
+        msg = str(e["msg"]).removeprefix("Value error, ")
+        raise ValueError(f"{path}: {where + ': ' if where else ''}{msg}") from None
+
+
+# -- roles and the access-control block -------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Role:
+    """What one user may do on the bus (key expressions, already under evfleet/<site>)."""
+
+    user: str
+    kind: str
+    put: tuple[str, ...] = ()
+    tokens: tuple[str, ...] = ()
+    subscribe: tuple[str, ...] = ()
+    watch: tuple[str, ...] = ()
+    ask: tuple[str, ...] = ()  # may query these (and get the replies)
+    answer: tuple[str, ...] = ()  # may declare a queryable here and reply on these keys
+
+
+def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
+    """Every user of the profile, least privilege first: a station only for its own EVs."""
+    b = f"{ROOT}/{site}"
+    out = [
+        Role("aggregator", "aggregator",
+             put=(f"{b}/cmd/**", f"{b}/gateway/*/cmd", f"{b}/telemetry", f"{b}/clock/ack"),
+             tokens=(f"{b}/alive/aggregator",),
+             subscribe=(f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/pv/*", f"{b}/clock"),
+             watch=(f"{b}/alive/**",),
+             # A restarted aggregator asks the simulator's queryable for the statuses it missed.
+             ask=(f"{b}/ev/*/status", f"{b}/gateway/*/status")),
+        # pv_feed answers the simulator's ticks (sim mode), so it subscribes to the clock.
+        Role("pv_feed", "pv_feed", put=(f"{b}/pv/*",), tokens=(f"{b}/alive/pv_feed",), subscribe=(f"{b}/clock",)),
+        Role("monitor", "monitor", subscribe=(f"{b}/telemetry",)),
+    ]
+    if simulator:
+        # charger_sim in sim mode is every station at once and drives the clock: it can speak for
+        # every EV, so it is only in profiles that ask for it (`evfleet up`-like runs, docker sim).
+        out.append(Role("simulator", "simulator",
+                        put=(f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/clock"),
+                        tokens=(f"{b}/alive/charger_sim", f"{b}/alive/station/*"),
+                        subscribe=(f"{b}/cmd/*", f"{b}/gateway/*/cmd", f"{b}/clock/ack"),
+                        watch=(f"{b}/alive/**",),
+                        answer=(f"{b}/ev/*/status", f"{b}/gateway/*/status")))
+    for st in stations.stations:
+        gw_put = (f"{b}/gateway/{st.id}/status",) if st.gateway else ()
+        gw_sub = (f"{b}/gateway/{st.id}/cmd",) if st.gateway else ()
+        out.append(Role(st.id, "gateway" if st.gateway else "station",
+                        put=tuple(f"{b}/ev/{ev}/status" for ev in st.evs) + gw_put,
+                        tokens=(f"{b}/alive/station/{st.id}",),
+                        subscribe=tuple(f"{b}/cmd/{ev}" for ev in st.evs) + gw_sub))
+    return out
+
+
+def _rule(rule_id: str, flow: str, messages: list[str], keys: tuple[str, ...]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": list(keys)}
+
+
+def access_control(all_roles: list[Role], bind_certificates: bool) -> dict:
+    """zenoh 1.x `access_control`: default deny, one subject and one policy per user.
+
+    With `bind_certificates` (mTLS) a subject is the user name AND the certificate CN (zenoh
+    matches every attribute of a subject), so a password is worthless without its certificate.
+    """
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    for r in all_roles:
+        mine: list[dict] = []
+        if r.put:
+            mine.append(_rule(f"{r.user}/put", "ingress", ["put"], r.put))
+        if r.tokens:
+            mine.append(_rule(f"{r.user}/token", "ingress", ["liveliness_token"], r.tokens))
+        if r.subscribe:
+            mine.append(_rule(f"{r.user}/subscribe", "ingress", ["declare_subscriber"], r.subscribe))
+            mine.append(_rule(f"{r.user}/receive", "egress", ["put"], r.subscribe))
+        if r.watch:
+            # What a watcher sees is filtered by liveliness_token out (denying liveliness_query did
+            # not stop a liveliness get in zenoh 1.10.2); it is allowed in case a version enforces it.
+            mine.append(_rule(f"{r.user}/watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                              r.watch))
+            mine.append(_rule(f"{r.user}/watch-receive", "egress", ["liveliness_token"], r.watch))
+        if r.ask:
+            mine.append(_rule(f"{r.user}/ask", "ingress", ["query"], r.ask))
+            mine.append(_rule(f"{r.user}/ask-receive", "egress", ["reply"], r.ask))
+        if r.answer:
+            # A reply is a status like a put: only on the keys the user may put.
+            mine.append(_rule(f"{r.user}/answer", "ingress", ["declare_queryable", "reply"], r.answer))
+            mine.append(_rule(f"{r.user}/answer-receive", "egress", ["query"], r.answer))
+        subject: dict = {"id": f"user:{r.user}", "usernames": [r.user]}
+        if bind_certificates:
+            subject["cert_common_names"] = [r.user]
+        rules += mine
+        subjects.append(subject)
+        policies.append({"id": r.user, "rules": [m["id"] for m in mine], "subjects": [subject["id"]]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# -- certificates (openssl: the `cryptography` package is not a dependency) -----------------------
+
+
+def _openssl_path() -> str:
+    found = shutil.which("openssl") or ("/usr/bin/openssl" if Path("/usr/bin/openssl").exists() else None)
+    if found is None:
+        raise ValueError("--tls needs the openssl command (not found on PATH)")
+    return found
+
+
+def _run_openssl(openssl: str, *args: str) -> None:
+    # No secret goes on this command line: keys are written by openssl itself, no passphrases.
+    proc = subprocess.run([openssl, *args], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["failed"])[-1]
+        raise ValueError(f"openssl {args[0]}: {last}")
+
+
+def _new_key(openssl: str, path: Path) -> None:
+    # ECDSA P-256: small, fast, and accepted by rustls (zenoh's TLS). Keys are only ever written
+    # into 0700 directories, so the moment before the chmod exposes nothing.
+    _run_openssl(openssl, "genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(path))
+    path.chmod(0o600)
+
+
+def make_ca(openssl: str, ca_dir: Path, site: str) -> tuple[Path, Path]:
+    """The profile's CA, reused if `ca_dir` already holds one (so regenerating keeps client trust)."""
+    cert, key = ca_dir / "ca.pem", ca_dir / "ca.key"
+    if cert.is_file() and key.is_file():
+        return cert, key
+    ca_dir.mkdir(parents=True, exist_ok=True)
+    ca_dir.chmod(0o700)
+    _new_key(openssl, key)
+    _run_openssl(openssl, "req", "-x509", "-new", "-key", str(key), "-sha256", "-days", str(CA_DAYS),
+                 "-subj", f"/CN=evfleet {site} CA", "-addext", "basicConstraints=critical,CA:TRUE",
+                 "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(cert))
+    return cert, key
+
+
+def issue(openssl: str, ca: tuple[Path, Path], cert: Path, key: Path, common_name: str,
+          server_names: list[str] | None = None) -> None:
+    """A leaf certificate signed by the CA: a server one with these names (SANs), else a client one."""
+    _new_key(openssl, key)
+    ext = ["basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature"]
+    if server_names:
+        # rustls checks the endpoint's host against the SANs only (never the CN).
+        sans = [f"IP:{n}" if _is_ip(n) else f"DNS:{n}" for n in server_names]
+        ext += ["extendedKeyUsage=serverAuth", f"subjectAltName={','.join(sans)}"]
+    else:
+        ext.append("extendedKeyUsage=clientAuth")
+    with tempfile.TemporaryDirectory() as tmp:
+        csr, extfile = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
+        extfile.write_text("\n".join(ext) + "\n")
+        _run_openssl(openssl, "req", "-new", "-key", str(key), "-subj", f"/CN={common_name}", "-out", str(csr))
+        _run_openssl(openssl, "x509", "-req", "-in", str(csr), "-CA", str(ca[0]), "-CAkey", str(ca[1]),
+                     "-set_serial", str(secrets.randbits(63) + 1), "-days", str(LEAF_DAYS), "-sha256",
+                     "-extfile", str(extfile), "-out", str(cert))
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
+# -- the profile ---------------------------------------------------------------------------------
+
+
+@dataclass
+class ProfileOptions:
+    site: str
+    out: Path
+    stations: StationsFile
+    tls: bool = False
+    mtls: bool = False
+    simulator: bool = False
+    listen: list[str] = field(default_factory=list)
+    connect: str | None = None
+    hostnames: list[str] = field(default_factory=lambda: ["localhost", "127.0.0.1", "router"])
+    mount: Path | None = None
+
+
+@dataclass
+class Profile:
+    """What was written (no secrets)."""
+
+    router_config: Path
+    env_files: dict[str, Path]
+    users: dict[str, str]  # user → role kind
+    connect: str
+    listen: list[str]
+
+
+def _write_private(path: Path, text: str) -> None:
+    """A secret file, 0600 from its creation on (never world-readable, even for an instant)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        os.fchmod(f.fileno(), 0o600)  # an existing file keeps its mode through O_CREAT
+        f.write(text)
+
+
+def _endpoint_parts(ep: str) -> tuple[str, str, int]:
+    proto, sep, addr = ep.partition("/")
+    host, colon, port = addr.rpartition(":")
+    if not sep or not colon or not port.isdigit() or not host:
+        raise ValueError(f"not an endpoint of the form proto/host:port: {ep!r}")
+    return proto, host.strip("[]"), int(port)
+
+
+def _check_options(opts: ProfileOptions) -> tuple[list[str], str, Path]:
+    """The listen endpoints, the clients' endpoint and the mount point, or a one-line ValueError."""
+    proto = "tls" if opts.tls else "tcp"
+    listen = opts.listen or [f"{proto}/0.0.0.0:{DEFAULT_PORT}"]
+    for ep in listen:
+        try:
+            got = _endpoint_parts(ep)[0]
+        except ValueError as exc:
+            raise ValueError(f"--listen: {exc}") from None
+        if got != proto:
+            raise ValueError(f"--listen: {ep}: this profile listens on {proto}/ only "
+                             f"({'--tls' if opts.tls else 'no --tls'}); a second protocol would bypass it")
+    for name in opts.hostnames:
+        # Written into openssl's extension file: a name must not smuggle in another extension.
+        if not (_is_ip(name) or re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?", name)):
+            raise ValueError(f"--hostname: {name!r} is neither a DNS name nor an IP address")
+    port = _endpoint_parts(listen[0])[2]
+    connect = opts.connect or (f"tls/localhost:{port}" if opts.tls else f"tcp/127.0.0.1:{port}")
+    try:
+        c_proto, c_host, _ = _endpoint_parts(connect)
+    except ValueError as exc:
+        raise ValueError(f"--connect: {exc}") from None
+    if c_proto != proto:
+        raise ValueError(f"--connect: {connect}: the router listens on {proto}/")
+    if opts.tls and c_host not in opts.hostnames:
+        raise ValueError(f"--connect: {c_host} is not a name of the router's certificate "
+                         f"({', '.join(opts.hostnames)}); add it with --hostname")
+    mount = opts.mount or opts.out.resolve()
+    if not mount.is_absolute():
+        raise ValueError(f"--mount: {mount} is not an absolute path")
+    if any(ch.isspace() or ch in "\"'$#\\`" for ch in str(mount)):
+        # env files are read by docker and by `set -a; . file`: no quoting that both agree on.
+        raise ValueError(f"--mount: {mount}: no spaces, quotes, $, # or backslashes in the path "
+                         "(it defaults to --out)")
+    if opts.mtls and not opts.tls:
+        raise ValueError("--mtls needs TLS")
+    return listen, connect, mount
+
+
+def write_profile(opts: ProfileOptions) -> Profile:
+    """Generate the whole profile into `opts.out` (see the module docstring); ValueError on bad options."""
+    listen, connect, mount = _check_options(opts)
+    openssl = _openssl_path() if opts.tls else ""
+    out = opts.out
+    all_roles = roles(opts.site, opts.stations, opts.simulator)
+    out.mkdir(parents=True, exist_ok=True)
+    for sub in ("router", "env", "clients"):
+        (out / sub).mkdir(exist_ok=True)
+        (out / sub).chmod(0o700)
+
+    passwords = {r.user: secrets.token_urlsafe(24) for r in all_roles}  # 32 chars of [A-Za-z0-9_-]
+    _write_private(out / "router" / "credentials.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+
+    tls_conf: dict = {}
+    ca: tuple[Path, Path] | None = None
+    if opts.tls:
+        ca = make_ca(openssl, out / "ca", opts.site)
+        issue(openssl, ca, out / "router" / "cert.pem", out / "router" / "key.pem", "evfleet-router", opts.hostnames)
+        tls_conf = {"listen_certificate": str(mount / "router" / "cert.pem"),
+                    "listen_private_key": str(mount / "router" / "key.pem")}
+        if opts.mtls:
+            shutil.copyfile(ca[0], out / "router" / "ca.pem")
+            tls_conf |= {"root_ca_certificate": str(mount / "router" / "ca.pem"), "enable_mtls": True}
+
+    router = {
+        "mode": "router",
+        "listen": {"endpoints": listen},
+        # No multicast (explicit endpoints) and no gossip: peers must not learn each other's
+        # locators from the router and talk around its access control.
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "auth": {"usrpwd": {"dictionary_file": str(mount / "router" / "credentials.txt")}},
+            # Only the profile's protocol: a stray `--listen tcp/...` fails instead of opening a
+            # plain-text door next to the TLS one.
+            "link": {"protocols": ["tls" if opts.tls else "tcp"], **({"tls": tls_conf} if tls_conf else {})},
+        },
+        "access_control": access_control(all_roles, bind_certificates=opts.mtls),
+    }
+    header = (f"// evfleet secure profile for site {opts.site!r}, generated by `evfleet secure-profile`.\n"
+              f"// Run: evfleet router --zenoh-config {mount / 'router' / 'router.json5'}\n"
+              "// The access control is read at start-up only: restart the router after editing.\n")
+    router_path = out / "router" / "router.json5"
+    router_path.write_text(header + json.dumps(router, indent=2) + "\n", encoding="utf-8")
+    (out / "router.env").write_text(f"EVFLEET_ZENOH_CONFIG={mount / 'router' / 'router.json5'}\n", encoding="utf-8")
+
+    env_files: dict[str, Path] = {}
+    for r in all_roles:
+        lines = [f"# evfleet secure profile, site {opts.site}: credentials of {r.user} ({r.kind}). Keep private.",
+                 f"EVFLEET_SITE={opts.site}", f"EVFLEET_CONNECT={connect}", f"EVFLEET_USER={r.user}",
+                 f"EVFLEET_PASSWORD={passwords[r.user]}"]
+        if ca is not None:
+            client_dir = out / "clients" / r.user
+            client_dir.mkdir(exist_ok=True)
+            client_dir.chmod(0o700)
+            shutil.copyfile(ca[0], client_dir / "ca.pem")
+            lines.append(f"EVFLEET_TLS_CA={mount / 'clients' / r.user / 'ca.pem'}")
+            if opts.mtls:
+                issue(openssl, ca, client_dir / "cert.pem", client_dir / "key.pem", r.user)
+                lines += [f"EVFLEET_TLS_CERT={mount / 'clients' / r.user / 'cert.pem'}",
+                          f"EVFLEET_TLS_KEY={mount / 'clients' / r.user / 'key.pem'}"]
+        env_files[r.user] = out / "env" / f"{r.user}.env"
+        _write_private(env_files[r.user], "\n".join(lines) + "\n")
+    return Profile(router_path, env_files, {r.user: r.kind for r in all_roles}, connect, listen)
+
+
+def read_env_file(path: Path) -> dict[str, str]:
+    """KEY=VALUE lines of an env file written here (comments and blank lines skipped)."""
+    env: dict[str, str] = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            key, _, value = line.partition("=")
+            env[key.strip()] = value
+    return env
+
+
+# -- the command ---------------------------------------------------------------------------------
+
+
+def register(app: typer.Typer) -> None:
+    """Add `evfleet secure-profile` to `app`."""
+
+    @app.command("secure-profile")
+    def secure_profile(
+        site: Annotated[str, typer.Option(help="Deployment name in every key (the profile is for this site only).")],
+        out_dir: Annotated[Path, typer.Option("--out", help="Directory to write the profile into.")],
+        stations: Annotated[Path | None, typer.Option(
+            help='JSON or TOML: {"stations": [{"id": "wallbox-1", "evs": ["ev-1"], "gateway": false}]}; '
+                 "each id is a user that may speak for its EVs only.")] = None,
+        tls: Annotated[bool, typer.Option("--tls/--no-tls", help="TLS on every link: a CA and a router "
+                                          "certificate (made with openssl).")] = False,
+        mtls: Annotated[bool, typer.Option("--mtls", help="Also a client certificate per user, required by the "
+                                           "router and bound to the user name (implies --tls).")] = False,
+        simulator: Annotated[bool, typer.Option("--simulator", help="Add the `simulator` user for charger-sim in "
+                                                "sim mode (it may speak for every EV and drives the clock).")]
+        = False,
+        listen: Annotated[list[str] | None, typer.Option(help="Router endpoint (repeatable); default "
+                                                         "tcp/0.0.0.0:7447, tls/0.0.0.0:7447 with --tls.")] = None,
+        connect: Annotated[str | None, typer.Option(help="Endpoint the services connect to, written into the env "
+                                                    "files (default tcp/127.0.0.1:PORT or tls/localhost:PORT).")]
+        = None,
+        hostname: Annotated[list[str] | None, typer.Option(help="Name or IP of the router in its certificate "
+                                                           "(repeatable; default localhost, 127.0.0.1, router).")]
+        = None,
+        mount: Annotated[Path | None, typer.Option(help="Absolute path where the services and the router will see "
+                                                   "--out (e.g. /etc/evfleet in containers); default --out.")]
+        = None,
+        force: Annotated[bool, typer.Option("--force", help="Regenerate an existing profile: new passwords and "
+                                            "certificates, the same CA.")] = False,
+    ) -> None:
+        """Write a router config with user/password auth, access control per role and optional TLS/mTLS."""
+        from common.cli import UserError
+
+        if not re.fullmatch(NAME_PATTERN, site):
+            raise UserError(f"--site: {site!r}: letters, digits, '_', '.', '-' only (one key chunk)")
+        if stations is None and not simulator:
+            raise UserError("give --stations FILE (the stations and their EVs), --simulator, or both")
+        try:
+            table = load_stations(stations) if stations is not None else StationsFile()
+        except ValueError as exc:
+            raise UserError(f"--stations: {exc}") from None
+        if (out_dir / "router" / "router.json5").exists() and not force:
+            raise UserError(f"--out: {out_dir} already holds a profile; --force regenerates every password "
+                            "(and certificate; the CA in ca/ is kept)")
+        opts = ProfileOptions(site=site, out=out_dir, stations=table, tls=tls or mtls, mtls=mtls,
+                              simulator=simulator, listen=list(listen or []), connect=connect,
+                              hostnames=list(hostname or ["localhost", "127.0.0.1", "router"]), mount=mount)
+        try:
+            prof = write_profile(opts)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        except OSError as exc:
+            raise UserError(f"--out: {exc.filename or out_dir}: {exc.strerror or exc}") from None
+        typer.echo(f"wrote {prof.router_config} (router; listens on {', '.join(prof.listen)})")
+        for user, path in prof.env_files.items():
+            typer.echo(f"wrote {path} ({prof.users[user]})")
+        typer.echo(f"run: evfleet router --zenoh-config {prof.router_config}; then each service with its env "
+                   f"file loaded (docs/security.md); clients connect to {prof.connect}")
