@@ -271,17 +271,6 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
     session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-class Sequencer:
-    """`seq` per publisher: increasing from 0."""
-
-    def __init__(self) -> None:
-        self._n = -1
-
-    def __call__(self) -> int:
-        self._n += 1
-        return self._n
-
-
 # -- receiving -----------------------------------------------------------------------------
 
 

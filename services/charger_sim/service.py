@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, subscribe, wait_alive
+from common.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, put, subscribe, wait_alive
 from common.config import Config
 from common.fleet import HOME, TO_WORK, Fleet
 from common.guard import Rejections
@@ -34,7 +34,6 @@ from common.messages import (
     ChargeCommandBatch,
     ChargeCommandColumns,
     Tick,
-    encode,
     f64_bytes,
     pack,
     u8_bytes,
@@ -216,7 +215,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                     items = [(keys.status(f["ev_id"]), pack(f)) for f in fields]
                     last.items = items
                     for key, payload in items:
-                        session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                        put(session, key, payload)
                     n_status = len(fields)
                 stats["statuses"] += st.n
                 tick = Tick(seq=seq, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
@@ -226,7 +225,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 # Decided as the tick goes out: an aggregator whose token is up now has subscribed
                 # before it (zenoh keeps a session's declarations in order), so it will see this tick.
                 present = agg.alive("aggregator")
-                session.put(keys.clock, encode(tick), congestion_control=zenoh.CongestionControl.BLOCK)
+                put(session, keys.clock, tick)
                 t_tick = time.perf_counter()
                 if k == total:
                     break
