@@ -102,6 +102,7 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
 
             def on_ack(sample) -> None:
                 m = guard.admit(str(sample.key_expr), sample.payload.to_bytes(), Tick)
+                guard.new_window()  # the flood caps count per step: an ack is one
                 if m is None:
                     return
                 acks.append((m.seq, m.step))

@@ -41,6 +41,7 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
                 except queue.Empty:
                     break
                 n += 1
+                inbox.new_window()  # one telemetry per step: the flood cap counts per message here
                 console.print(format_line(t, zone), highlight=False, markup=False, soft_wrap=True)
         finally:
             sub.undeclare()

@@ -41,6 +41,10 @@ from services.aggregator.service import SERVICE, _publish, take_statuses
 PRESENCE_GRACE_S = 30.0
 NAMES_SHOWN = 10  # a flag or log line names at most this many stations (a site-wide outage stays one line)
 
+# A station may publish as often as it likes (on change, every second): a control step is too long
+# a window for the flood caps, so live mode counts them per second of wall time.
+LIVE_WINDOW_S = 1.0
+
 
 @dataclass
 class LiveOptions:
@@ -80,10 +84,14 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
             first = now()
             wait0 = (math.ceil(first / period) * period - first) if align else period
             t_next = time.monotonic() + wait0
+            t_window = time.monotonic()
             while not stop.is_set() and (opts.max_steps is None or steps < opts.max_steps):
                 while (left := t_next - time.monotonic()) > 0 and not stop.is_set():
+                    if time.monotonic() >= t_window:  # live flood caps count per second, not per control step
+                        inbox.new_window()
+                        t_window = time.monotonic() + LIVE_WINDOW_S
                     try:
-                        tag, key, msg = inbox.get(timeout=min(left, 0.5))
+                        tag, key, msg = inbox.get(timeout=min(left, LIVE_WINDOW_S))
                     except queue.Empty:
                         continue
                     _take(core, opts, tag, key, msg)
@@ -97,7 +105,6 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
                 _publish(session, keys, core.control_live(now(), validity_s), tel_pub)
-                inbox.new_window()  # the guard's flood caps are per control step
                 steps += 1
                 if on_step is not None:
                     on_step(core)

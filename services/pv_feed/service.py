@@ -136,6 +136,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                 except queue.Empty:
                     raise BusTimeoutError(f"pv_feed: no tick in {timeout:g} s") from None
                 timeout = opts.step_timeout_s
+                inbox.new_window()  # the guard's flood caps count per step
                 # The closing tick's sample too: a learning aggregator needs its forecast (the last s').
                 put(session, keys.pv(opts.feed_id), feed.sample(tick.step))
                 sent += 1
