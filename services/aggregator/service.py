@@ -118,23 +118,27 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             seq = 0
             got: dict[float, int] = {}  # status messages counted by the instant they describe
             tick: Tick | None = None
-            first = True  # no tick served yet: a tick short of statuses means we joined mid-step
+            first = True  # no tick served yet (a core that starts mid-run joins at any tick)
             timeout = opts.start_timeout_s
+            started = time.monotonic()
             pv_wait_since: float | None = None
-            join_since: float | None = None
-            recovered = False
+            short_since: float | None = None  # when the pending tick was found short of statuses
+            recovered_at: float | None = None  # the instant whose statuses were asked of the stations
             while True:
                 wait = timeout
                 if pv_wait_since is not None:
                     wait = max(0.0, pv_wait_since + opts.pv_wait_s - time.monotonic())
-                elif join_since is not None and not recovered:
-                    wait = JOIN_QUIET_S
+                elif short_since is not None and recovered_at != tick.time:
+                    wait = max(0.0, short_since + JOIN_QUIET_S - time.monotonic())
                 try:
                     tag, key, msg = inbox.get(timeout=wait)
                 except queue.Empty:
-                    if pv_wait_since is None and (join_since is None or recovered):
-                        raise BusTimeoutError(f"aggregator: no message from the simulator in {timeout:g} s") from None
-                    tag = None  # waited on purpose (a late PV sample, a quiet moment to recover in)
+                    tag = None  # a late PV sample, a quiet moment to recover in, or a paced simulator
+                    if wait == timeout:
+                        if not services.alive("charger_sim"):
+                            raise BusTimeoutError(
+                                f"aggregator: no message from the simulator in {timeout:g} s") from None
+                        continue  # the stations are up: a slow pace (--speed below 1), not a lost peer
                 timeout = opts.step_timeout_s
                 if tag in ("status", "batch"):
                     if take_statuses(core, tag, key, msg):
@@ -145,31 +149,35 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     else:
                         core.reject("unknown_feed")
                 elif tag == "tick":
+                    if tick is None or msg.time != tick.time:
+                        short_since = None
                     tick = msg  # a newer tick replaces one we could not serve (the stations moved on)
                 if tick is None:
                     continue
                 need = tick.statuses or 0
-                if first and got.get(tick.time, 0) < need and not recovered:
-                    # Joining: the step's statuses may still be on their way (subscriptions deliver on
-                    # threads of their own), or were sent before we subscribed: ask the stations for
-                    # them once things are quiet. A tick the stations did not wait for is simply
-                    # replaced by the next one.
-                    if join_since is None:
-                        join_since = time.monotonic()
-                    if time.monotonic() - join_since < JOIN_QUIET_S:
+                if got.get(tick.time, 0) < need and recovered_at != tick.time:
+                    # Short of statuses: they may still be on their way (subscriptions deliver on
+                    # threads of their own), or be lost — sent before we (re)joined, or dropped on
+                    # the way. Once the step has been quiet for a moment, ask the stations for them.
+                    if short_since is None:
+                        short_since = time.monotonic()
+                    if time.monotonic() - short_since < JOIN_QUIET_S:
                         continue
                     got[tick.time] = got.get(tick.time, 0) + recover_statuses(session, keys, inbox, core, tick.time)
-                    recovered = True
+                    recovered_at = tick.time
                 if got.get(tick.time, 0) < need:
                     continue
-                # Wait for the step's PV sample unless the feed is known gone (its token dropped); a
-                # feed never seen may be one whose token has not reached us yet, so it gets pv_wait_s.
-                if core.needs_pv(tick) and "pv_feed" not in services.down_since:
+                # Wait for the step's PV sample while the feed is up; in the first seconds also for a
+                # feed not seen yet (its token may not have reached us), never for one that is gone.
+                feed_up = services.alive("pv_feed") or (
+                    time.monotonic() - started < opts.pv_wait_s and "pv_feed" not in services.down_since)
+                if core.needs_pv(tick) and feed_up:
                     if pv_wait_since is None:
                         pv_wait_since = time.monotonic()
                     if time.monotonic() - pv_wait_since < opts.pv_wait_s:
                         continue
                 pv_wait_since = None
+                short_since = None
                 if first and tick.step > 0:
                     print(f"aggregator: joined the run at step {tick.step}", file=sys.stderr, flush=True)
                 out = core.on_tick(tick)

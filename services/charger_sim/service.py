@@ -196,7 +196,6 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             status_pub = session.declare_publisher(
                 keys.gateway_status(opts.gateway_id), congestion_control=zenoh.CongestionControl.BLOCK
             ) if opts.batch else None
-            received = 0  # commands applied since the last ack
             latencies: list[float] = []  # tick out → ack in, seconds, of every acked step
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
@@ -222,6 +221,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                             deadline_misses=departed.misses, shortfall_kwh=departed.shortfall_kwh,
                             statuses=n_status)
                 seq += 1
+                _drain(inbox, st)  # late commands of a step we did not wait for: applied, not counted
                 # Decided as the tick goes out: an aggregator whose token is up now has subscribed
                 # before it (zenoh keeps a session's declarations in order), so it will see this tick.
                 present = agg.alive("aggregator")
@@ -229,15 +229,11 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 t_tick = time.perf_counter()
                 if k == total:
                     break
-                if present:
-                    acked, received = _await_ack(inbox, st, agg, k, received, opts.ack_timeout_s)
-                else:
-                    acked = None
+                acked = _await_ack(inbox, st, agg, k, opts.ack_timeout_s) if present else None
                 inbox.new_window()
                 if acked is None:  # no aggregator: this step runs on the fail-safe
                     stats["orphan_steps"] += 1
                     stats["ack_lost"] += present  # it went away (or went silent) during the step
-                    received = 0
                     if opts.absent_step_s > 0:
                         time.sleep(opts.absent_step_s)
                 else:
@@ -266,52 +262,55 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     return stats
 
 
-def _await_ack(inbox: Inbox, st: Stations, agg: LivelinessWatch, k: int, received: int,
-               timeout_s: float) -> tuple[int | None, int]:
+def _await_ack(inbox: Inbox, st: Stations, agg: LivelinessWatch, k: int, timeout_s: float) -> int | None:
     """Apply commands until the aggregator's ack of step `k` and all it counts have arrived.
 
-    Returns (commands acked, commands received beyond them); (None, 0) when the aggregator went
-    away or stayed silent for `timeout_s` — the caller runs the step on the fail-safe.
+    Returns the commands acked; None when the aggregator went away or stayed silent for `timeout_s`
+    — the caller runs the step on the fail-safe. Commands of earlier steps still arriving (a step
+    it did not wait for) were applied before the tick (`_drain`), so they are not counted here.
     """
     acked: int | None = None
+    received = 0
     deadline = time.monotonic() + timeout_s
     while acked is None or received < acked:
         left = deadline - time.monotonic()
         if left <= 0 or (acked is None and not agg.alive("aggregator")):
             if acked is None and not agg.alive("aggregator"):
                 _drain(inbox, st)  # what it sent before it died still applies
-            return None, 0
+            return None
         try:
             tag, key, msg = inbox.get(timeout=min(left, 0.2))
         except queue.Empty:
             continue
-        if tag == "cmd":
-            if ev_id_of(key) != msg.ev_id:  # a command for one EV on another's key: forged or broken
-                st.rejected.add("key_mismatch")
-                continue
-            st.apply(msg)
-            received += 1
-        elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
-            received += st.apply_columns(msg)
-        elif tag == "batch":
-            for c in msg.commands:
-                st.apply(c)
-            received += len(msg.commands)
-        elif tag == "ack" and msg.step == k:
-            acked = msg.commands or 0
-    return acked, received - acked
+        if tag == "ack":
+            if msg.step == k:
+                acked = msg.commands or 0
+        else:
+            received += _apply(st, tag, key, msg)
+    return acked
+
+
+def _apply(st: Stations, tag: str, key: str, msg: object) -> int:
+    """Apply a command message (per EV or a gateway batch); how many commands it counts for the ack."""
+    if tag == "cmd":
+        if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined] - a command on another EV's key: forged
+            st.rejected.add("key_mismatch")
+            return 0
+        st.apply(msg)  # type: ignore[arg-type]
+        return 1
+    if isinstance(msg, ChargeCommandColumns):
+        return st.apply_columns(msg)
+    for c in msg.commands:  # type: ignore[attr-defined]
+        st.apply(c)
+    return len(msg.commands)  # type: ignore[attr-defined]
 
 
 def _drain(inbox: Inbox, st: Stations) -> None:
+    """Apply the commands already queued (acks are dropped: their step is over)."""
     while True:
         try:
             tag, key, msg = inbox.q.get_nowait()
         except queue.Empty:
             return
-        if tag == "cmd" and ev_id_of(key) == msg.ev_id:
-            st.apply(msg)
-        elif tag == "batch" and isinstance(msg, ChargeCommandColumns):
-            st.apply_columns(msg)
-        elif tag == "batch":
-            for c in msg.commands:
-                st.apply(c)
+        if tag != "ack":
+            _apply(st, tag, key, msg)

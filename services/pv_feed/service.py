@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, open_session, put, subscribe
+from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session, put, subscribe
 from common.config import Config, ConfigError
 from common.messages import PVSample, Tick
 from services.clock import SimClock
@@ -127,6 +127,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     sent = 0
     with open_session(bus) as session:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")
+        sim = LivelinessWatch(session, keys.alive("charger_sim"))
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
             timeout = opts.start_timeout_s
@@ -134,6 +135,8 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                 try:
                     _, _, tick = inbox.get(timeout=timeout)
                 except queue.Empty:
+                    if sim.alive("charger_sim"):
+                        continue  # a slow pace (--speed below 1), not a lost simulator
                     raise BusTimeoutError(f"pv_feed: no tick in {timeout:g} s") from None
                 timeout = opts.step_timeout_s
                 inbox.new_window()  # the guard's flood caps count per step
@@ -144,5 +147,6 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                     break
         finally:
             token.undeclare()
+            sim.undeclare()
             sub.undeclare()
     return sent
