@@ -284,10 +284,13 @@ class Inbox:
     """
 
     def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
-                 guard: SourceGuard | None = None, log: RateLimitedLog | None = None) -> None:
+                 guard: SourceGuard | None = None, log: RateLimitedLog | None = None,
+                 step_s: float | None = None) -> None:
         self.q: queue.Queue = queue.Queue()
         self.rejected = rejected if rejected is not None else Rejections()
         self.guard = guard or SourceGuard()
+        if step_s is not None:  # sim mode: a message may be stamped a step or two ahead of the last tick
+            self.guard.horizon_s = max(self.guard.horizon_s, 2 * step_s)
         self.log = log or RateLimitedLog(name)
         self.accepted = 0
 
@@ -329,8 +332,12 @@ class Inbox:
         """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
         return self.q.get(timeout=timeout)
 
-    def new_window(self) -> None:
+    def new_window(self, now: float | None = None) -> None:
+        """The loop's step: flood quotas start again; `now` (epoch s, simulated in sim mode) bounds how
+        far ahead a message may be stamped."""
         self.guard.new_window()
+        if now is not None:
+            self.guard.now = now
 
 
 def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message] | tuple[type[Message], ...],

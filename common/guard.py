@@ -8,7 +8,9 @@ source (the key expression it came on, which for every key of DESIGN.md §8 name
 2. **decode** (`common.messages.decode`: schema, types, ranges);
 3. **order**: `seq` must increase per source. A sample whose `seq` is not above the last accepted
    one is a duplicate (equal) or out of order (lower) — unless its `time` is later than the last
-   accepted one, which is a publisher that restarted and counts from 0 again (accepted);
+   accepted one, which is a publisher that restarted and counts from 0 again (accepted). A `time`
+   more than `horizon_s` ahead of the loop's clock (`now`, set by the loop) is rejected as `future`:
+   one forged message with a huge `seq` and `time` must not lock a key for good;
 4. **flood cap, valid**: at most `flood_limit` valid messages per source per window (a gateway stuck
    re-sending): the rest never reach the loop.
 
@@ -33,6 +35,7 @@ from collections.abc import Callable
 FLOOD_LIMIT = 1000  # valid messages per source per window: legit sources send one per step, a few per control step
 RAW_LIMIT = 20 * FLOOD_LIMIT  # samples of any kind per source per window, before decoding
 LOG_INTERVAL_S = 10.0
+FUTURE_S = 3600.0  # how far ahead of the loop's clock a message may be stamped (clock skew, one step ahead)
 
 
 class Rejections(dict):
@@ -80,8 +83,9 @@ class RateLimitedLog:
 class SourceGuard:
     """The flood cap and the order check of every source, for one receiving service."""
 
-    def __init__(self, flood_limit: int = FLOOD_LIMIT, raw_limit: int = RAW_LIMIT) -> None:
-        self.flood_limit, self.raw_limit = flood_limit, raw_limit
+    def __init__(self, flood_limit: int = FLOOD_LIMIT, raw_limit: int = RAW_LIMIT, horizon_s: float = FUTURE_S) -> None:
+        self.flood_limit, self.raw_limit, self.horizon_s = flood_limit, raw_limit, horizon_s
+        self.now: float | None = None  # the loop's clock (epoch s; simulated in sim mode); None: not known yet
         self._lock = threading.Lock()
         self._raw: dict[str, int] = {}
         self._valid: dict[str, int] = {}
@@ -108,6 +112,8 @@ class SourceGuard:
 
     def order(self, source: str, seq: int, t: float) -> str | None:
         """None when (seq, time) is new for `source` (and remember it), else the rejection reason."""
+        if self.now is not None and t > self.now + self.horizon_s:
+            return "future"
         with self._lock:
             last = self._last.get(source)
             if last is not None and seq <= last[0]:

@@ -145,11 +145,11 @@ def _service_policy(policy: str | None, model: Path | None, config, case):
     for another case) is not a crash but the greedy fallback, said in the log and in every telemetry."""
     from common.cli import UserError
 
-    try:
+    if model is None or policy is not None:  # a request to fix, not a file: refused as always
         return _policy(policy, model, config, case), {}
+    try:
+        return _policy(None, model, config, case), {}
     except UserError as exc:
-        if model is None:
-            raise
         from common.policy import make_policy
 
         typer.echo(f"aggregator: {exc}; acting with the greedy fallback", err=True)
@@ -405,6 +405,9 @@ def register(app: typer.Typer) -> None:
                                 "and --policy random or none")
             if regressor not in REGRESSORS:
                 raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
+            if (out_dir / "experience.sqlite").exists():  # `up` starts at day 0: an old store would swallow it
+                raise UserError(f"--out: {out_dir / 'experience.sqlite'} holds an earlier run; remove it or "
+                                "choose another --out")
             policy = "random"
         else:
             _policy(policy, model, cfg, case)  # fail fast, before any process starts

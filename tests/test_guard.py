@@ -30,6 +30,14 @@ def test_order_rejects_duplicates_and_late_messages_but_accepts_a_restarted_publ
     assert g.order(KEY, 1, 160.0) is None
 
 
+def test_a_forged_future_message_cannot_lock_a_key():
+    g = SourceGuard(horizon_s=3600)
+    g.now = 1000.0
+    assert g.order(KEY, 2**63 - 1, 9e10) == "future"  # rejected, and not remembered
+    assert g.order(KEY, 0, 1000.0 + 3600) is None
+    assert g.order(KEY, 1, 1600.0) is None  # the legitimate source goes on
+
+
 def test_floods_are_capped_per_source_and_window():
     g = SourceGuard(flood_limit=3, raw_limit=5)
     assert [g.count_valid(KEY) for _ in range(4)] == [True, True, True, False]

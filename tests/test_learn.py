@@ -43,6 +43,8 @@ def test_store_never_duplicates_and_reloads_bit_exact(tmp_path):
     store.close()
     with pytest.raises(StoreError):  # the same run for another case is refused
         ExperienceStore(path, "site-a", cfg, Case.pv, feature_names(Case.pv))
+    with pytest.raises(StoreError, match="another configuration"):  # ... and for another configuration
+        ExperienceStore(path, "site-a", cfg.with_overrides(seed=cfg.seed + 1), Case.load, FEATURES)
     other = ExperienceStore(path, "site-b", cfg, Case.load, FEATURES)  # another run, same file
     assert other.count() == 0
     other.close()

@@ -28,6 +28,7 @@ def evfleet(*args: str) -> subprocess.CompletedProcess:
     ["up", "--case", "load", "--policy", "greedy", "--learn", "--days", "1"],
     ["aggregator", "--live", "--learn", "--policy", "random", "--out", "x"],
     ["aggregator", "--learn", "--policy", "random"],
+    ["aggregator", "--policy", "typo", "--model", "missing.npz"],  # a request to fix: no greedy fallback
 ])
 def test_bad_arguments_exit_2_with_one_line(args):
     proc = evfleet(*args)
@@ -126,3 +127,9 @@ def test_up_with_batched_messages_and_pv_csv(tmp_path):
                    "--out", str(tmp_path / "o"))
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "o" / "summary.json").exists()
+
+
+def test_up_learn_refuses_an_earlier_run_in_its_out_dir(tmp_path):
+    (tmp_path / "experience.sqlite").write_bytes(b"")
+    proc = evfleet("up", "--case", "load", "--learn", "--days", "1", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "holds an earlier run" in proc.stderr, proc.stderr

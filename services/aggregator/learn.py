@@ -59,13 +59,16 @@ class ExperienceStore:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: a commit survives a crash of the process
         self.db.executescript(SCHEMA)
-        row = self.db.execute("SELECT case_name, features FROM runs WHERE run = ?", (run,)).fetchone()
+        row = self.db.execute("SELECT case_name, features, config_digest FROM runs WHERE run = ?", (run,)).fetchone()
         if row is None:
             with self.db:
                 self.db.execute("INSERT INTO runs VALUES (?, ?, ?, ?)",
                                 (run, Case(case).value, json.dumps(list(features)), config.digest()))
-        elif row != (Case(case).value, json.dumps(list(features))):
+        elif row[:2] != (Case(case).value, json.dumps(list(features))):
             raise StoreError(f"{self.path}: run {run!r} was recorded for case {row[0]} with features {row[1]}")
+        elif row[2] != config.digest():  # a restart carries on the same run; another configuration is another run
+            raise StoreError(f"{self.path}: run {run!r} was recorded with another configuration "
+                             f"(digest {row[2][:12]}…, this one {config.digest()[:12]}…)")
 
     def add(self, t: Transition) -> bool:
         """Record one transition; False when (run, day, step) is already there (a replay)."""

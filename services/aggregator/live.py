@@ -88,7 +88,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
             while not stop.is_set() and (opts.max_steps is None or steps < opts.max_steps):
                 while (left := t_next - time.monotonic()) > 0 and not stop.is_set():
                     if time.monotonic() >= t_window:  # live flood caps count per second, not per control step
-                        inbox.new_window()
+                        inbox.new_window(now())
                         t_window = time.monotonic() + LIVE_WINDOW_S
                     try:
                         tag, key, msg = inbox.get(timeout=min(left, LIVE_WINDOW_S))

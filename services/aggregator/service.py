@@ -103,7 +103,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     if core_hook is not None:
         core_hook(core)
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE, rejected=core.rejected)
+    inbox = Inbox(SERVICE, rejected=core.rejected, step_s=config.time.sim_step_min * 60.0)
     with open_session(bus) as session:
         subs = [
             subscribe(session, keys.all_status, inbox, EVStatus, "status"),
@@ -185,7 +185,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                 n = _publish(session, keys, out, tel_pub)
                 seq += 1
                 put(session, keys.ack, Tick(seq=seq, time=tick.time, step=tick.step, end=tick.end, commands=n))
-                inbox.new_window()
+                inbox.new_window(tick.time)
                 got = {t: n for t, n in got.items() if t > tick.time}
                 if tick.end:
                     break

@@ -174,7 +174,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     spd = config.time.steps_per_day
     total = opts.days * spd
     pacer = Pacer(config.time.sim_step_min * 60.0, opts.speed)
-    inbox = Inbox("charger_sim", rejected=st.rejected)
+    inbox = Inbox("charger_sim", rejected=st.rejected, step_s=config.time.sim_step_min * 60.0)
     last = LastStatuses()
     seq = 0
     stats = {"statuses": 0, "commands": 0, "steps": 0, "orphan_steps": 0, "ack_lost": 0, "departures": 0,
@@ -230,7 +230,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 if k == total:
                     break
                 acked = _await_ack(inbox, st, agg, k, opts.ack_timeout_s) if present else None
-                inbox.new_window()
+                inbox.new_window(st.clock.step_epoch(k))
                 if acked is None:  # no aggregator: this step runs on the fail-safe
                     stats["orphan_steps"] += 1
                     stats["ack_lost"] += present  # it went away (or went silent) during the step

@@ -123,7 +123,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     feed = PVFeed(config, opts)
     feed.warm_up()
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE)
+    inbox = Inbox(SERVICE, step_s=config.time.sim_step_min * 60.0)
     sent = 0
     with open_session(bus) as session:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")
@@ -139,7 +139,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                         continue  # a slow pace (--speed below 1), not a lost simulator
                     raise BusTimeoutError(f"pv_feed: no tick in {timeout:g} s") from None
                 timeout = opts.step_timeout_s
-                inbox.new_window()  # the guard's flood caps count per step
+                inbox.new_window(tick.time)  # the guard's flood caps count per step
                 # The closing tick's sample too: a learning aggregator needs its forecast (the last s').
                 put(session, keys.pv(opts.feed_id), feed.sample(tick.step))
                 sent += 1
