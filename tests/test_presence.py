@@ -356,34 +356,23 @@ def _no_one_gone(capfd) -> None:
 
 
 @pytest.mark.slow
-def test_a_router_restart_is_not_taken_for_every_station_dying(tmp_path, procs, capfd):
+@pytest.mark.parametrize(("grace", "retry", "label"), [
     # zenoh's default reconnection (what the services run with). The grace is longer than the 2 s
     # the router is down, and than the up to 4 s (the backoff's period_max_ms) by which a station may
     # reconnect after the aggregator should the router come up between their retries.
-    grace = 5.0
-    site = Site(tmp_path, procs, grace)
-    try:
-        site.start()
-        timings = _restart_router(site, procs, grace)
-        with capfd.disabled():
-            print(f"\npresence, default retry: {timings}")
-    finally:
-        site.close()
-    _no_one_gone(capfd)
-
-
-@pytest.mark.slow
-def test_a_router_outage_longer_than_the_grace_declares_nobody_gone(tmp_path, procs, capfd):
+    (5.0, None, "default retry"),
     # The hold-off: the grace (1.5 s) is shorter than the outage (2 s down + the router's start-up +
     # reconnection), so a grace alone would declare both stations gone; absence is not counted while
     # the aggregator has no router link. Fast retry, so that every client reconnects within 0.5 s.
-    grace = 1.5
-    site = Site(tmp_path, procs, grace, retry=FAST_RETRY)
+    (1.5, FAST_RETRY, "fast retry"),
+], ids=["grace-longer-than-outage", "outage-longer-than-grace"])
+def test_a_router_restart_is_not_taken_for_every_station_dying(grace, retry, label, tmp_path, procs, capfd):
+    site = Site(tmp_path, procs, grace, retry=retry)
     try:
         site.start()
         timings = _restart_router(site, procs, grace)
         with capfd.disabled():
-            print(f"\npresence, fast retry: {timings}")
+            print(f"\npresence, {label}: {timings}")
     finally:
         site.close()
     _no_one_gone(capfd)
