@@ -9,8 +9,9 @@ source (the key expression it came on, which for every key of DESIGN.md §8 name
 3. **order**: `seq` must increase per source. A sample whose `seq` is not above the last accepted
    one is a duplicate (equal) or out of order (lower) — unless its `time` is later than the last
    accepted one, which is a publisher that restarted and counts from 0 again (accepted). A `time`
-   more than `horizon_s` ahead of the loop's clock (`now`, set by the loop) is rejected as `future`:
-   one forged message with a huge `seq` and `time` must not lock a key for good;
+   more than `horizon_s` ahead of both the loop's clock (`now`, set by the loop) and the source's
+   last stamp is rejected as `future`: one forged message with a huge `seq` and `time` must not
+   lock a key for good;
 4. **flood cap, valid**: at most `flood_limit` valid messages per source per window (a gateway stuck
    re-sending): the rest never reach the loop.
 
@@ -27,6 +28,7 @@ last line: a flood cannot flood the log.
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -112,10 +114,13 @@ class SourceGuard:
 
     def order(self, source: str, seq: int, t: float) -> str | None:
         """None when (seq, time) is new for `source` (and remember it), else the rejection reason."""
-        if self.now is not None and t > self.now + self.horizon_s:
-            return "future"
         with self._lock:
             last = self._last.get(source)
+            # Ahead of what we know of time — the loop's clock or this source's own last stamp, so a
+            # consumer that lags behind its queue (a PV feed outside the lockstep) rejects nothing real.
+            ref = max(self.now if self.now is not None else -math.inf, last[1] if last is not None else -math.inf)
+            if ref > -math.inf and t > ref + self.horizon_s:  # nothing known yet: nothing to compare with
+                return "future"
             if last is not None and seq <= last[0]:
                 if t <= last[1]:
                     return "duplicate" if seq == last[0] else "out_of_order"

@@ -35,7 +35,10 @@ def test_a_forged_future_message_cannot_lock_a_key():
     g.now = 1000.0
     assert g.order(KEY, 2**63 - 1, 9e10) == "future"  # rejected, and not remembered
     assert g.order(KEY, 0, 1000.0 + 3600) is None
-    assert g.order(KEY, 1, 1600.0) is None  # the legitimate source goes on
+    assert g.order(KEY, 1, 5200.0) is None  # the legitimate source goes on
+    for i in range(2, 30):  # a consumer whose clock lags behind its queue: the source's own stamps count
+        assert g.order(KEY, i, 5200.0 + 600 * i) is None
+    assert g.order("fresh/key", 0, 9e10) == "future"  # a new source: judged by the loop's clock
 
 
 def test_floods_are_capped_per_source_and_window():
