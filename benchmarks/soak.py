@@ -99,6 +99,7 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
 
             # The sprayer damages and replays acks too: read them as a service would (quietly).
             guard = Inbox("soak", log=RateLimitedLog("soak", write=lambda line: None))
+            guard.guard.horizon_s = float("inf")  # no clock here to judge stamps by; replays are what matter
 
             def on_ack(sample) -> None:
                 m = guard.admit(str(sample.key_expr), sample.payload.to_bytes(), Tick)

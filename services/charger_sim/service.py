@@ -193,6 +193,10 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                   session.liveliness().declare_token(keys.station_alive(opts.gateway_id))]
         try:
             wait_alive(session, keys, list(opts.wait_for), opts.start_timeout_s)
+            if "aggregator" in opts.wait_for:  # our own watch must have seen it too, or step 0 runs without it
+                deadline = time.monotonic() + opts.start_timeout_s
+                while not agg.alive("aggregator") and time.monotonic() < deadline:
+                    time.sleep(0.01)
             status_pub = session.declare_publisher(
                 keys.gateway_status(opts.gateway_id), congestion_control=zenoh.CongestionControl.BLOCK
             ) if opts.batch else None
