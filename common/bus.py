@@ -379,11 +379,13 @@ class LivelinessWatch:
     declared before we subscribed are seen.
     """
 
-    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] | None = None) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] | None = None,
+                 on_change: Callable[[str, bool, float], None] | None = None) -> None:
         import threading
         import time
 
         self._clock = clock or time.monotonic
+        self._on_change = on_change  # (name, up, when): for a tracker of its own (presence's grace)
         self._lock = threading.Lock()
         self.up: set[str] = set()
         self.down_since: dict[str, float] = {}  # last chunk of the token key → when it dropped
@@ -392,14 +394,18 @@ class LivelinessWatch:
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
+        up = sample.kind == zenoh.SampleKind.PUT
+        at = self._clock()
         with self._lock:
             self.changes += 1
-            if sample.kind == zenoh.SampleKind.PUT:
+            if up:
                 self.up = self.up | {name}
                 self.down_since.pop(name, None)
             else:
                 self.up = self.up - {name}
-                self.down_since[name] = self._clock()
+                self.down_since[name] = at
+        if self._on_change is not None:
+            self._on_change(name, up, at)
 
     def alive(self, name: str) -> bool:
         return name in self.up

@@ -40,7 +40,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from common.bus import Keys
+from common.bus import Keys, LivelinessWatch
 
 
 class PresenceState:
@@ -140,14 +140,10 @@ class Presence(PresenceState):
         # Links first, so that the token history below is read with the link state already known.
         self._links = session.info.declare_transport_events_listener(self._on_transport, history=True)
         try:
-            self._sub = session.liveliness().declare_subscriber(keys.all_station_alive, self._on_token, history=True)
+            self._watch = LivelinessWatch(session, keys.all_station_alive, clock=clock, on_change=self.token)
         except Exception:
             self._links.undeclare()
             raise
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        source = str(sample.key_expr).rsplit("/", 1)[-1]
-        self.token(source, sample.kind == zenoh.SampleKind.PUT, self._clock())
 
     def _on_transport(self, event: zenoh.TransportEvent) -> None:
         transport = event.transport
@@ -155,5 +151,5 @@ class Presence(PresenceState):
             self.router_link(str(transport.zid), event.kind == zenoh.SampleKind.PUT, self._clock())
 
     def close(self) -> None:
-        self._sub.undeclare()
+        self._watch.undeclare()
         self._links.undeclare()
