@@ -15,6 +15,8 @@ import msgpack
 import pytest
 import zenoh
 
+from tests.conftest import plain_session
+
 pytestmark = pytest.mark.slow
 
 SITE = "contract"
@@ -33,14 +35,6 @@ def conforms(msg: dict, schema: dict) -> None:
         kinds = tuple(t for o in options if "type" in o for t in (JSON_TYPES[o["type"]],))
         if kinds:
             assert isinstance(value, kinds), (name, value, kinds)
-
-
-def plain_session(endpoint: str) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 def test_plain_station_and_subscriber(tmp_path):

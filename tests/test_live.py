@@ -6,7 +6,6 @@ The control period is injected (0.3 s instead of 20 min); a command is valid for
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
@@ -15,16 +14,10 @@ import msgpack
 import pytest
 import zenoh
 
+from tests.conftest import plain_session
+
 SITE = "live"
 PERIOD = 0.3
-
-
-def plain_session(endpoint: str) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 @pytest.mark.slow
