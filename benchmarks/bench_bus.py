@@ -21,10 +21,10 @@ import time
 
 import numpy as np
 
-from common.bus import BusConfig, free_port
-from common.config import Case, Config
-from common.policy import make_policy
-from common.simulator import simulate
+from common.control.registry import make_policy
+from common.model.config import Case, Config
+from common.sim.simulator import simulate
+from common.wire.bus import BusConfig, free_port
 from services.charger_sim.service import SimOptions, run_charger_sim
 
 

@@ -18,12 +18,12 @@ import statistics
 
 import numpy as np
 
-import common.simulator as simulator
-from common.config import Case, Config
-from common.control import Controller
-from common.fqi import FittedQIteration
-from common.policy import Decision
-from common.training import evaluate, train
+import common.sim.simulator as simulator
+from common.control.controller import Controller
+from common.control.policy import Decision
+from common.learn.fqi import FittedQIteration
+from common.learn.training import evaluate, train
+from common.model.config import Case, Config
 
 
 class SignalController(Controller):

@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.config import Case, Config
-from common.oracle import OraclePolicy, build_horizon, solve_oracle
-from common.simulator import simulate
+from common.model.config import Case, Config
+from common.sim.simulator import simulate
+from common.yardstick.oracle import OraclePolicy, build_horizon, solve_oracle
 
 TARGET_S = 5.0
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.config import Case, Config
-from common.policy import make_policy
-from common.simulator import simulate
+from common.control.registry import make_policy
+from common.model.config import Case, Config
+from common.sim.simulator import simulate
 
 TARGET_S = {100: 0.050, 10_000: 2.0}
 

@@ -17,9 +17,9 @@ import json
 import statistics
 import time
 
-from common.config import Case, Config
-from common.fqi import FittedQIteration
-from common.training import evaluate, train
+from common.learn.fqi import FittedQIteration
+from common.learn.training import evaluate, train
+from common.model.config import Case, Config
 
 HELD_OUT_OFFSET = 1000
 

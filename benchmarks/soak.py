@@ -34,9 +34,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.bus import BusConfig, Inbox, Keys, free_port, open_session  # noqa: E402
-from common.guard import RateLimitedLog  # noqa: E402
-from common.messages import Tick  # noqa: E402
+from common.wire.bus import BusConfig, Inbox, Keys, free_port, open_session  # noqa: E402
+from common.wire.guard import RateLimitedLog  # noqa: E402
+from common.wire.messages import Tick  # noqa: E402
 from services.chaos import Sprayer  # noqa: E402
 
 SITE = "soak"
@@ -67,7 +67,7 @@ def lived_keys(acks: list[tuple[int, int]], total: int, spd: int, spc: int) -> s
 
 def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: float, out: Path,
          seed: int = 1, per_ev: bool = False) -> dict:
-    from common.config import Config
+    from common.model.config import Config
 
     t = Config().time
     spd, spc = t.steps_per_day, t.steps_per_control

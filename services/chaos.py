@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
-from common.bus import BusConfig
+from common.wire.bus import BusConfig
 
 KINDS = ("bytes", "not_a_map", "version", "out_of_range", "unknown_field", "missing_field", "duplicate",
          "out_of_order", "columns")

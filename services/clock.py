@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from common.config import Config
+from common.model.config import Config
 
 
 class SimClock:

@@ -8,8 +8,8 @@ from zoneinfo import ZoneInfo
 
 from rich.console import Console
 
-from common.bus import BusConfig, Inbox, Keys, open_session, subscribe
-from common.messages import Telemetry
+from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe
+from common.wire.messages import Telemetry
 
 
 def format_line(t: Telemetry, zone: ZoneInfo) -> str:

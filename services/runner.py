@@ -8,7 +8,6 @@ talks to the router on 127.0.0.1 at a free port, so parallel runs never meet.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.config import Case, Config
+from common.model.config import Case
 
 GRACE_S = 5.0
 BUS_ENV = ("EVFLEET_USER", "EVFLEET_PASSWORD", "EVFLEET_PASSWORD_FILE", "EVFLEET_TLS_CA", "EVFLEET_TLS_CERT",
@@ -117,7 +116,7 @@ def _stop(procs: dict[str, subprocess.Popen]) -> None:
 
 def run_services(opts: UpOptions, on_poll=None) -> None:
     """Start everything, wait for the three services to finish, stop the router. Raises ServiceError."""
-    from common.bus import free_port
+    from common.wire.bus import free_port
 
     port = opts.port or free_port()
     opts.out.mkdir(parents=True, exist_ok=True)
@@ -149,24 +148,3 @@ def run_services(opts: UpOptions, on_poll=None) -> None:
         _stop(procs)
         for f in files:
             f.close()
-
-
-def run_up(opts: UpOptions, config: Config) -> None:
-    """`evfleet up`: run, then print the day table like `evfleet simulate`."""
-    from common.cli import _day_table, _progress, out
-    from common.simulator import DaySummary, SimResult
-
-    with _progress() as bar:
-        bar.add_task(f"{opts.case.value} over the bus", total=None)
-        try:
-            run_services(opts)
-        except ServiceError as exc:  # a failure of the run, not of the request: exit 1
-            print(f"evfleet: error: {exc}", file=sys.stderr)
-            raise SystemExit(1) from None
-        except KeyboardInterrupt:
-            print("evfleet: interrupted; services stopped", file=sys.stderr)
-            raise SystemExit(130) from None
-    summary = json.loads((opts.out / "summary.json").read_text(encoding="utf-8"))
-    days = [DaySummary(**d) for d in summary["per_day"]]
-    _day_table(SimResult(opts.case, summary["policy"], days, {}, summary["expected_daily_kwh"]))
-    out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'} (logs in {opts.out / 'logs'})")

@@ -55,8 +55,8 @@ from typing import Annotated
 import typer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.bus import DEFAULT_PORT, ROOT
-from common.messages import Id
+from common.wire.bus import DEFAULT_PORT, ROOT
+from common.wire.messages import Id
 
 # A user name becomes a usrpwd name (no ':'), a key chunk (alive/station/<id>), a certificate CN
 # and a file name: the site's alphabet satisfies all four.
@@ -487,7 +487,7 @@ def register(app: typer.Typer) -> None:
                                             "certificates, the same CA.")] = False,
     ) -> None:
         """Write a router config with user/password auth, access control per role and optional TLS/mTLS."""
-        from common.cli import UserError
+        from services.cli.helpers import UserError
 
         if not re.fullmatch(NAME_PATTERN, site):
             raise UserError(f"--site: {site!r}: letters, digits, '_', '.', '-' only (one key chunk)")

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import Config
-from common.observation import FleetView, Report
+from common.control.observation import FleetView
+from common.model.config import Config
+from common.model.report import Report
 
 
 @pytest.fixture

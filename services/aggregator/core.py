@@ -1,6 +1,6 @@
 """The aggregator's loop without the bus: messages in, commands and telemetry out.
 
-It drives `common.control.Controller` with FleetSim's call order, tick by tick:
+It drives `common.control.controller.Controller` with FleetSim's call order, tick by tick:
 
     tick k:  statuses(k) → close step k−1 (fleet power from the statuses' `power_kw`, reward with
              the reference or the PV sample of k−1, PV sample k−1 observed) → close the day /
@@ -20,15 +20,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.commute import draw_ev_params
-from common.config import Case, Config
-from common.control import Commands, Controller
-from common.guard import Rejections
-from common.messages import EVStatus, EVStatusColumns, PVSample, Telemetry, Tick, f64_bytes, u8_bytes
-from common.observation import FleetView, Report
-from common.policy import Decision, Policy
-from common.rewards import reward
-from common.simulator import TRACE_COLUMNS, DaySummary, DayTrace, SimResult, day_summary
+from common.control.controller import Commands, Controller
+from common.control.observation import FleetView
+from common.control.policy import Decision, Policy
+from common.model.config import Case, Config
+from common.model.report import Report
+from common.model.rewards import reward
+from common.sim.records import DaySummary, RunRecorder, SimResult
+from common.wire.guard import Rejections
+from common.wire.messages import EVStatus, EVStatusColumns, PVSample, Telemetry, Tick, f64_bytes, u8_bytes
 from services.clock import SimClock
 
 LIVE_DEFAULT_CLASS = 2  # PV case without any forecast: the middle weather class (our choice)
@@ -78,12 +78,18 @@ class Transition:
 class AggregatorCore:
     """Fleet view from statuses, state, policy, dispatch and the run's records."""
 
-    def __init__(self, config: Config, case: Case, policy: Policy, n_slots: int | None = None) -> None:
+    def __init__(self, config: Config, case: Case, policy: Policy, expected_daily_kwh: float | None,
+                 n_slots: int | None = None) -> None:
+        """`expected_daily_kwh` is the energy the day's reference carries (docs/design.md §5): handed in by
+        whoever knows it (the simulator side for a simulated fleet), never read from the fleet's model.
+        The tracking cases need it; the PV case only reports it."""
         self.config, self.case, self.policy = config, Case(case), policy
+        if expected_daily_kwh is None and self.case is not Case.pv:
+            raise ValueError(f"the {self.case.value} case needs the reference's daily energy (expected_daily_kwh)")
         policy.reset(config, self.case)
-        self.expected_daily_kwh = draw_ev_params(config).expected_daily_kwh
+        self.expected_daily_kwh = expected_daily_kwh
         n = n_slots if n_slots is not None else config.fleet.n_evs
-        self.control = Controller(config, self.case, n, self.expected_daily_kwh)
+        self.control = Controller(config, self.case, n, expected_daily_kwh or 0.0)
         t = config.time
         self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.dt_h = self.step_min / 60.0
@@ -102,8 +108,7 @@ class AggregatorCore:
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
-        self.days: list[DaySummary] = []
-        self.traces: list[dict[str, np.ndarray]] = []
+        self.records = RunRecorder(self.case, self.spd, self.step_min)
         self.decision: Decision | None = None
         self.commands: Commands | None = None
         self.action = 0
@@ -113,18 +118,12 @@ class AggregatorCore:
         self._live_pv: PVSample | None = None  # live: the latest PV sample
         self._seq = 0
         self._day = -1
-        self._trace: DayTrace | None = None
-        self._misses = self._departures = 0
-        self._shortfall = 0.0
-        self._weather: int | None = None
-        self._forecast: int | None = None
         self._reward_acc = 0.0
         self._prev: tuple[int, int, np.ndarray, int] | None = None  # (day, control index, state, action)
         self._last_k: int | None = None  # the last tick seen (None: none yet, a core that may join mid-run)
         self.pv_hold_min = PV_HOLD_MIN
         self._pv_last: tuple[int, PVSample] | None = None
         self.on_transition: Callable[[Transition], None] | None = None
-        self.on_day_end: Callable[[DaySummary], None] | None = None
 
     @property
     def view(self) -> FleetView:
@@ -299,9 +298,7 @@ class AggregatorCore:
             return out
         if k % self.spd == 0 or k // self.spd != self._day:
             self._begin_day(k // self.spd, k)
-        self._departures += tick.departures or 0
-        self._misses += tick.deadline_misses or 0
-        self._shortfall += tick.shortfall_kwh or 0.0
+        self.records.departed(tick.departures or 0, tick.deadline_misses or 0, tick.shortfall_kwh or 0.0)
         now = k * self.step_min
         if k % self.spc == 0:
             d = self.control.decide(now)
@@ -419,17 +416,14 @@ class AggregatorCore:
 
     def _begin_day(self, day: int, k: int) -> None:
         self._day = day
-        self._trace = DayTrace(self.spd)
-        self._trace.cols["day"][:] = day
-        self._misses = self._departures = 0
-        self._shortfall = 0.0
-        self._weather = self._forecast = None
+        weather = forecast = None
         if self.case is Case.pv:
             sample = self._pv_at(k)
-            self._weather, self._forecast = sample.observed_class, sample.weather_class
-            if self._forecast is None:  # no feed, or one without forecasts: assume partly cloudy
-                self._forecast = LIVE_DEFAULT_CLASS
-        self.control.begin_day(day, self._forecast)
+            weather, forecast = sample.observed_class, sample.weather_class
+            if forecast is None:  # no feed, or one without forecasts: assume partly cloudy
+                forecast = LIVE_DEFAULT_CLASS
+        self.records.begin_day(day, weather, forecast)
+        self.control.begin_day(day, forecast)
 
     def _pv_at(self, k: int) -> PVSample:
         """The PV sample of step k; without one (feed gone) the last one, held for `pv_hold_min`, then 0 kW.
@@ -454,7 +448,7 @@ class AggregatorCore:
 
     def _close_step(self, k: int) -> tuple[Telemetry, DaySummary | None]:
         """Step k has been charged: its fleet power is in the statuses that just arrived."""
-        assert self._trace is not None and self.decision is not None and self.commands is not None
+        assert self.records.trace is not None and self.decision is not None and self.commands is not None
         i = k % self.spd
         fleet_kw = float(self.power.sum())
         charging = self.power > 0
@@ -463,12 +457,9 @@ class AggregatorCore:
         self._reward_acc += r
         d = self.decision
         forced = int(np.count_nonzero(charging & self.commands.forced))
-        c = self._trace.cols
-        c["step"][i], c["minute"][i] = i, i * self.step_min
-        c["fleet_kw"][i], c["signal_kw"][i], c["reward"][i] = fleet_kw, signal, r
-        c["n_min"][i], c["n_max"][i], c["action"][i] = d.n_min, d.n_max, self.action
-        c["forced"][i] = forced
-        c["n_plugged"][i], c["n_charging"][i] = self._row["n_plugged"], np.count_nonzero(charging)
+        self.records.record_step(i, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
+                                 action=self.action, forced=forced, n_plugged=self._row["n_plugged"],
+                                 n_charging=int(np.count_nonzero(charging)))
         if self.case is Case.pv:
             self.control.observe_pv(signal)  # the sample of step k is seen from step k+1 on
         self._seq += 1
@@ -480,7 +471,7 @@ class AggregatorCore:
             n_plugged=self._row["n_plugged"], n_charging=int(np.count_nonzero(charging)),
             policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
         )
-        summary = self._close_day() if i == self.spd - 1 else None
+        summary = self.records.close_day() if i == self.spd - 1 else None
         return tel, summary
 
     def _finish_learning(self, nxt: Decision | None) -> None:
@@ -494,19 +485,6 @@ class AggregatorCore:
         self._prev = None
         self.on_transition(Transition(day, i, s, a, self._reward_acc, nxt.state, nxt.n_min, nxt.n_max))
 
-    def _close_day(self) -> DaySummary:
-        assert self._trace is not None
-        c = self._trace.cols
-        summary = day_summary(self.case, self._day, c, self.dt_h, self._misses, self._departures, self._shortfall,
-                              self._weather, self._forecast)
-        self.days.append(summary)
-        self.traces.append(c)
-        if self.on_day_end is not None:
-            self.on_day_end(summary)
-        return summary
-
     def result(self) -> SimResult:
         """The run's records (the days this core saw, so a partial first day after a restart)."""
-        trace = {c: np.concatenate([t[c] for t in self.traces]) if self.traces else np.zeros(0)
-                 for c in TRACE_COLUMNS}
-        return SimResult(self.case, self.policy.name, list(self.days), trace, self.expected_daily_kwh)
+        return self.records.result(self.policy.name, self.expected_daily_kwh)

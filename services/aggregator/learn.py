@@ -5,7 +5,7 @@
   `INSERT OR IGNORE` and committed at once: a transition is never duplicated, and an aggregator
   restarted on the same file carries on (`load` gives the experience back in order, bit-exact:
   states are stored as float64 bytes).
-- **Protocol** (`common.training.OnlineTrainer`, shared with `train()`): day 0 random, day d
+- **Protocol** (`common.learn.training.OnlineTrainer`, shared with `train()`): day 0 random, day d
   ε_d-greedy on the Q of the last finished refit.
 - **Refit** (`Refitter`): `FittedQIteration.fit` on a snapshot of all experience, in a background
   thread; the new Q is installed by one reference assignment under the trainer's lock and saved
@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Case, Config
-from common.fqi import Experience, FittedQIteration
-from common.policy import Decision, Policy
-from common.training import OnlineTrainer
+from common.control.policy import Decision, Policy
+from common.learn.fqi import Experience, FittedQIteration
+from common.learn.training import OnlineTrainer
+from common.model.config import Case, Config
 from services.aggregator.core import Transition
 
 SCHEMA = """
@@ -207,7 +207,7 @@ class Learning:
 
     def __init__(self, config: Config, case: Case, learner: FittedQIteration, store_path: Path, run: str,
                  model_path: Path | None, sync: bool, log=print) -> None:
-        from common.state import feature_names
+        from common.control.state import feature_names
 
         self.features = feature_names(Case(case))
         self.cpd = config.time.controls_per_day

@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from common.bus import BusConfig, Inbox, Keys, open_session, subscribe
-from common.config import Case, Config
-from common.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
-from common.policy import Policy
+from common.control.policy import Policy
+from common.model.config import Case, Config
+from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe
+from common.wire.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
 from services.aggregator.core import AggregatorCore
 from services.aggregator.presence import Presence, PresenceState
 from services.aggregator.service import SERVICE, _publish, take_statuses
@@ -55,12 +55,14 @@ class LiveOptions:
     stop: threading.Event | None = None
     presence_grace_s: float = PRESENCE_GRACE_S  # a station's token gone this long (wall s): its EVs are unavailable
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
+    # The energy the reference carries (docs/design.md §5), handed in by the caller; the tracking cases need it.
+    expected_daily_kwh: float | None = None
 
 
 def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: LiveOptions,
              now: Callable[[], float] = time.time, on_step: Callable[[AggregatorCore], None] | None = None) -> int:
     """Control on the wall clock until stopped (Ctrl-C, `opts.stop`, `opts.max_steps`); return the steps run."""
-    core = AggregatorCore(config, case, policy)
+    core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
     core.flags.update(opts.flags)
     control_s = config.time.control_step_min * 60.0
     period = opts.period_s or control_s

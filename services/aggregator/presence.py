@@ -40,7 +40,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from common.bus import Keys, LivelinessWatch
+from common.wire.bus import Keys, LivelinessWatch
 
 
 class PresenceState:

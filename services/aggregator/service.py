@@ -12,7 +12,10 @@ from pathlib import Path
 
 import zenoh
 
-from common.bus import (
+from common.control.policy import Policy
+from common.model.config import Case, Config
+from common.sim.records import DaySummary, SimResult
+from common.wire.bus import (
     BusConfig,
     BusTimeoutError,
     Inbox,
@@ -23,8 +26,7 @@ from common.bus import (
     put,
     subscribe,
 )
-from common.config import Case, Config
-from common.messages import (
+from common.wire.messages import (
     EVStatus,
     EVStatusBatch,
     EVStatusColumns,
@@ -35,8 +37,6 @@ from common.messages import (
     encode,
     pack,
 )
-from common.policy import Policy
-from common.simulator import DaySummary, SimResult
 from services.aggregator.core import AggregatorCore, Command, StepOutput
 
 SERVICE = "aggregator"
@@ -50,6 +50,8 @@ class AggregatorOptions:
     step_timeout_s: float = 60.0  # between the messages of a run
     pv_wait_s: float = 5.0  # a live PV feed whose sample is this late: the step goes on without it (held value)
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
+    # The energy the reference carries (docs/design.md §5), handed in by the caller; the tracking cases need it.
+    expected_daily_kwh: float | None = None
 
 
 def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
@@ -97,8 +99,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     Started while a run is going on (a restart), it joins at the next tick: the statuses of that step
     it missed come from the stations' queryable (`recover_statuses`).
     """
-    core = AggregatorCore(config, case, policy)
-    core.on_day_end = on_day_end
+    core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
+    core.records.on_day_end = on_day_end
     core.flags.update(opts.flags)
     if core_hook is not None:
         core_hook(core)
@@ -229,12 +231,12 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
 
 def write_results(result: SimResult, config: Config, out_dir: Path) -> None:
     """The files `evfleet simulate` writes, from the bus run's records."""
-    from common.results import write_summary, write_trace
+    from common.sim.results import write_summary, write_trace
 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_summary(result, config, out_dir / "summary.json")
     write_trace(result, out_dir / "trace.csv")
     if result.days:
-        from common.results import plot_last_day
+        from common.sim.results import plot_last_day
 
         plot_last_day(result, out_dir / "power_last_day.png")

@@ -25,11 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, put, subscribe, wait_alive
-from common.config import Config
-from common.fleet import HOME, TO_WORK, Fleet
-from common.guard import Rejections
-from common.messages import (
+from common.model.config import Config
+from common.model.fleet import HOME, TO_WORK, Fleet
+from common.wire.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, put, subscribe, wait_alive
+from common.wire.guard import Rejections
+from common.wire.messages import (
     ChargeCommand,
     ChargeCommandBatch,
     ChargeCommandColumns,

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session, put, subscribe
-from common.config import Config, ConfigError
-from common.messages import PVSample, Tick
+from common.model.config import Config, ConfigError
+from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session, put, subscribe
+from common.wire.messages import PVSample, Tick
 from services.clock import SimClock
 
 SERVICE = "pv_feed"
@@ -94,7 +94,7 @@ class PVFeed:
     def warm_up(self) -> None:
         """Build the model and day 0 now, before joining the lockstep (the first step stays fast)."""
         if self.csv is None and self._day is None:
-            from common.pv import make_pv_source
+            from common.model.pv import make_pv_source
 
             self._source = make_pv_source(self._config)
             self._day = (0, self._source.day(0))
@@ -108,7 +108,7 @@ class PVFeed:
         d = step // self.spd
         if self._day is None or self._day[0] != d:
             if self._source is None:
-                from common.pv import make_pv_source
+                from common.model.pv import make_pv_source
 
                 self._source = make_pv_source(self._config)
             self._day = (d, self._source.day(d))

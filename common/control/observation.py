@@ -1,0 +1,45 @@
+"""The aggregator's view of the fleet: the latest report of every EV, nothing else.
+
+The in-process simulator and the aggregator service both feed this class, so the state the
+learner sees is built from the same observation either way (DESIGN.md §4): an EV on the road
+reports nothing, so its last reported energies stand.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.model.report import Report
+
+
+class FleetView:
+    """Arrays over the EVs the aggregator knows, in a fixed order (index = EV slot).
+
+    `tie_rank` orders EVs for dispatch ties ("ties by id"): the in-process fleet's slot order is
+    its id order; a service that learns EVs as they appear sets the rank of their ids.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.known = np.zeros(n, dtype=bool)
+        self.plugged = np.zeros(n, dtype=bool)
+        self.departure_min = np.zeros(n)
+        self.energy_needed_kwh = np.zeros(n)
+        self.energy_to_full_kwh = np.zeros(n)
+        self.max_power_kw = np.zeros(n)
+        self.tie_rank = np.arange(n)
+
+    def apply(self, report: Report, idx: np.ndarray | None = None) -> None:
+        """Apply the reports of the EVs at `idx` (all when None); `report` arrays match `idx`.
+
+        Energies and departure of an unplugged EV are kept as last reported.
+        """
+        ids = np.arange(self.n) if idx is None else np.asarray(idx)
+        p = np.asarray(report.plugged, dtype=bool)
+        self.known[ids] = True
+        self.plugged[ids] = p
+        live = ids[p]
+        self.departure_min[live] = report.departure_min[p]
+        self.energy_needed_kwh[live] = report.energy_needed_kwh[p]
+        self.energy_to_full_kwh[live] = report.energy_to_full_kwh[p]
+        self.max_power_kw[live] = report.max_power_kw[p]

@@ -1,0 +1,111 @@
+"""The fleet's sets and the state vector (DESIGN.md §3–4), built from the observation only.
+
+`fleet_sets` gives V (can charge), U (must charge now), the available and required times and the
+laxity of every EV; `build_state` turns them into the features the learner sees. Both read a
+`FleetView` — what stations reported — never the simulator's hidden truth.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.control.observation import FleetView
+from common.model.config import MINUTES_PER_DAY, Case, Config
+
+BASE_FEATURES: tuple[str, ...] = ("t", "n_min", "n_max", "T", "Fr_ave", "Fr_2", "Fr_5", "Fr_10")
+PV_FEATURES: tuple[str, ...] = ("I1", "I2")
+_PERCENTILES = (2.0, 5.0, 10.0)
+# A need just above a whole number of steps is float noise, not one step more.
+_STEP_TOL = 1e-6
+
+
+def feature_names(case: Case) -> tuple[str, ...]:
+    return BASE_FEATURES + PV_FEATURES if case is Case.pv else BASE_FEATURES
+
+
+def whole_steps_min(energy_kwh: np.ndarray, power_kw: np.ndarray, step_min: int) -> np.ndarray:
+    """Minutes to deliver `energy_kwh` at `power_kw`, in whole simulation steps."""
+    per_step = power_kw * (step_min / 60.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        steps = np.where(per_step > 0, np.ceil(energy_kwh / per_step - _STEP_TOL), 0.0)
+    return np.maximum(steps, 0.0) * step_min
+
+
+@dataclass(frozen=True)
+class FleetSets:
+    """V, U and the times behind them at one instant. Arrays over the view's EV slots."""
+
+    now_min: int
+    can_charge: np.ndarray  # V
+    critical: np.ndarray  # U ⊆ V
+    available_min: np.ndarray  # t_a (0 where unplugged)
+    required_min: np.ndarray  # t_r to the stay's target
+    laxity_min: np.ndarray  # t_a − t_r
+
+    @property
+    def n_min(self) -> int:
+        return int(np.count_nonzero(self.critical))
+
+    @property
+    def n_max(self) -> int:
+        return int(np.count_nonzero(self.can_charge))
+
+
+def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
+    step, control = config.time.sim_step_min, config.time.control_step_min
+    plugged = view.plugged & view.known
+    t_a = np.where(plugged, view.departure_min - now_min, 0.0)
+    t_r = np.where(plugged, whole_steps_min(view.energy_needed_kwh, view.max_power_kw, step), 0.0)
+    laxity = t_a - t_r
+    can = plugged & (view.energy_to_full_kwh > 0) & (view.max_power_kw > 0)
+    critical = can & (view.energy_needed_kwh > 0) & (laxity <= control)
+    return FleetSets(now_min, can, critical, t_a, t_r, laxity)
+
+
+class PVHistory:
+    """The PV samples the aggregator has seen, newest last, for `I1` (energy of the past hour)."""
+
+    def __init__(self, config: Config) -> None:
+        self.step_h = config.time.sim_step_min / 60.0
+        self._samples: deque[float] = deque(maxlen=max(1, 60 // config.time.sim_step_min))
+
+    def push(self, kw: float) -> None:
+        self._samples.append(float(kw))
+
+    def latest_kw(self) -> float:
+        return self._samples[-1] if self._samples else 0.0
+
+    def past_hour_kwh(self) -> float:
+        return sum(self._samples) * self.step_h
+
+    def clear(self) -> None:
+        self._samples.clear()
+
+
+def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
+                pv: PVHistory | None = None, forecast_class: int | None = None) -> np.ndarray:
+    """The state s_t = (t, n_min, n_max, T, Fr_ave, Fr_2, Fr_5, Fr_10[, I1, I2])."""
+    known = view.known
+    step = config.time.sim_step_min
+    to_full_min = whole_steps_min(view.energy_to_full_kwh[known], view.max_power_kw[known], step)
+    freedom = np.ones(view.n)
+    v = sets.can_charge
+    # t_a < one step happens only with a late driver still plugged; one step keeps Fr finite.
+    t_a = np.maximum(sets.available_min[v], step)
+    freedom[v] = (t_a - sets.required_min[v]) / t_a
+    freedom = freedom[known]
+    if freedom.size:
+        fr_ave = float(freedom.mean())
+        tails = np.percentile(freedom, _PERCENTILES)
+    else:
+        fr_ave, tails = 1.0, np.ones(len(_PERCENTILES))
+    values = [float(sets.now_min % MINUTES_PER_DAY), sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave,
+              *tails.tolist()]
+    if case is Case.pv:
+        if pv is None or forecast_class is None:
+            raise ValueError("the PV case needs the PV history and the day's forecast class")
+        values += [pv.past_hour_kwh(), float(forecast_class)]
+    return np.asarray(values, dtype=np.float64)

@@ -1,0 +1,188 @@
+"""The training protocol of DESIGN.md §6: act for a day, record, refit on everything, repeat.
+
+Day 0 acts randomly in H_t; day d acts ε_d-greedily on the Q fitted after day d−1. The
+simulator runs on across days, so the fleet a day starts with is the one the previous day left.
+"""
+
+from __future__ import annotations
+
+import csv
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.control.policy import Decision
+from common.learn.forest import FlatForest
+from common.learn.fqi import Experience, FitReport, FittedQIteration, FQIPolicy, epsilon
+from common.learn.qmodel import QModel
+from common.model.config import Case, Config
+from common.sim.records import DaySummary
+from common.sim.simulator import FleetSim, simulate
+
+
+@dataclass
+class DayLog:
+    day: int
+    epsilon: float
+    reward: float
+    pv_utilisation: float | None
+    forced: int
+    deadline_misses: int
+    convergence: float | None  # C_d^K
+    fit_seconds: float
+    n_transitions: int
+
+    @staticmethod
+    def columns() -> list[str]:
+        return ["day", "epsilon", "reward", "pv_utilisation", "forced", "deadline_misses", "convergence",
+                "fit_seconds", "n_transitions"]
+
+
+@dataclass
+class TrainResult:
+    model: QModel
+    log: list[DayLog]
+    snapshots: dict[int, QModel] = field(default_factory=dict)  # Q after day d, for d asked
+    fit_reports: list[FitReport] = field(default_factory=list)
+    experience: Experience | None = None
+
+
+class OnlineTrainer:
+    """The pieces of Algorithm 1 that any loop producing transitions shares: `train()` in process and
+    the aggregator's `--learn` over the bus.
+
+    The acting policy is an `FQIPolicy` on the `policy` stream 1: day 0 random (no Q yet), day d
+    ε_d-greedy on the Q of the last finished refit. `record` adds a transition; `fit` refits the
+    learner on experience (all so far by default) and returns the report and a frozen `QModel`;
+    `install` swaps the acting Q in one reference assignment under a lock, so a refit running in
+    another thread never exposes a half-built Q to `act`.
+    """
+
+    def __init__(self, config: Config, case: Case, features: tuple[str, ...], learner: FittedQIteration) -> None:
+        self.config, self.case, self.features, self.learner = config, Case(case), tuple(features), learner
+        self.policy = FQIPolicy(forest=None, epsilon=1.0)
+        self.policy.reset(config, self.case)
+        self.experience = Experience(len(self.features))
+        self._lock = threading.Lock()
+
+    def begin_day(self, day: int) -> None:
+        self.policy.epsilon = epsilon(day)
+
+    def act(self, decision: Decision) -> int:
+        with self._lock:
+            return self.policy.act(decision)
+
+    def record(self, state: np.ndarray, action: int, reward: float, next_state: np.ndarray, next_n_min: int,
+               next_n_max: int) -> None:
+        self.experience.add(state, action, reward, next_state, next_n_min, next_n_max)
+
+    def fit(self, trained_days: int, experience: Experience | None = None) -> tuple[FitReport, QModel]:
+        """Refit on `experience` (default: all recorded); the acting Q is not touched (see `install`)."""
+        report = self.learner.fit(self.experience if experience is None else experience)
+        model = QModel.from_learner(self.learner, self.config, self.case, self.features, trained_days=trained_days)
+        return report, model
+
+    def install(self, forest: FlatForest) -> None:
+        with self._lock:
+            self.policy.forest = forest
+
+
+def train(config: Config, case: Case, days: int, learner: FittedQIteration,
+          snapshot_days: tuple[int, ...] = (), on_day: Callable[[DayLog], None] | None = None) -> TrainResult:
+    """Train for `days` days; the returned model is Q after the last day's fit."""
+    if days < 1:
+        raise ValueError("days must be at least 1")
+    sim = FleetSim(config, case)
+    trainer = OnlineTrainer(config, sim.case, sim.features, learner)
+    policy, exp = trainer.policy, trainer.experience
+    decision = sim.reset()
+    log: list[DayLog] = []
+    snapshots: dict[int, QModel] = {}
+    reports: list[FitReport] = []
+    model: QModel | None = None
+    for day in range(days):
+        trainer.begin_day(day)
+        summary: DaySummary | None = None
+        while summary is None:
+            action = trainer.act(decision)
+            nxt, reward, info = sim.step(action)
+            trainer.record(decision.state, action, reward, nxt.state, nxt.n_min, nxt.n_max)
+            decision = nxt
+            summary = info.get("day_summary")
+        report, model = trainer.fit(trained_days=day + 1)
+        reports.append(report)
+        trainer.install(learner.forest_)
+        if day in snapshot_days:
+            snapshots[day] = model
+        entry = DayLog(day, policy.epsilon if day else 1.0, summary.reward, summary.pv_utilisation, summary.forced,
+                       summary.deadline_misses, report.convergence[-1] if report.convergence else None,
+                       report.seconds, exp.n)
+        log.append(entry)
+        if on_day is not None:
+            on_day(entry)
+    assert model is not None
+    return TrainResult(model, log, snapshots, reports, exp)
+
+
+def evaluate(config: Config, case: Case, model: QModel | None, days: int, policy_name: str = "fqi") -> list[DaySummary]:
+    """Held-out days under a greedy Q (or a baseline by name when `model` is None); day 0 dropped."""
+    from common.control.registry import make_policy
+
+    policy = FQIPolicy(model.forest, epsilon=0.0) if model is not None else make_policy(policy_name)
+    return simulate(config, policy, days + 1, case).days[1:]
+
+
+def write_training_outputs(result: TrainResult, out: Path) -> list[Path]:
+    """model.npz, snapshots/day_DDD.npz, training_log.csv, convergence.csv (C_d^k of every iteration)
+    and training.png (the paper's Fig. 4)."""
+    out = Path(out)
+    paths = [out / "model.npz", out / "training_log.csv", out / "training.png"]
+    result.model.save(paths[0])
+    for day, snap in sorted(result.snapshots.items()):
+        p = out / "snapshots" / f"day_{day:03d}.npz"
+        snap.save(p)
+        paths.append(p)
+    with paths[1].open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(DayLog.columns())
+        for e in result.log:
+            w.writerow(["" if (v := getattr(e, c)) is None else v for c in DayLog.columns()])
+    conv = out / "convergence.csv"
+    with conv.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["day", "iteration", "mean_best_q", "convergence"])
+        for day, rep in enumerate(result.fit_reports):
+            # C^k compares Q̄^k with Q̄^(k−1); the first Q̄ of a day has nothing before it that day.
+            lag = len(rep.mean_best_q) - len(rep.convergence)
+            for k, q in enumerate(rep.mean_best_q):
+                c = rep.convergence[k - lag] if k >= lag else ""
+                w.writerow([day, k, q, c])
+    paths.append(conv)
+    plot_training(result.log, paths[2], result.model.case)
+    return paths
+
+
+def plot_training(log: list[DayLog], path: Path, case: Case) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    days = [e.day for e in log]
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, dpi=110)
+    ax1.plot(days, [e.reward for e in log], marker="o", ms=3)
+    ax1.set_ylabel("reward per day" + (" (kW²)" if case is not Case.pv else " (kW·steps)"))
+    ax1.set_title(f"FQI training, {case.value} case")
+    ax1.grid(alpha=0.3)
+    conv = [(e.day, e.convergence) for e in log if e.convergence is not None and e.convergence > 0]
+    if conv:
+        ax2.semilogy(*zip(*conv, strict=True), marker="o", ms=3, color="tab:red")
+    ax2.set_ylabel("convergence $C_d^K$")
+    ax2.set_xlabel("day")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

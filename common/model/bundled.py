@@ -1,0 +1,9 @@
+"""The real data bundled with evfleet, in `common/model/data/` (provenance: its README.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DATA_DIR = Path(__file__).parent / "data"
+TMY3_EPW = DATA_DIR / "USA_CA_San.Diego-Brown.Field.Muni.AP.722904_TMY3.epw"  # San Diego typical solar year
+CALTECH_SESSIONS = DATA_DIR / "acn_caltech_2020-02-01_2020-05-31.csv.gz"  # ACN-Data, Caltech garage

@@ -1,0 +1,136 @@
+"""The simulated fleet: the hidden physical truth (SOC, location, stays), vectorised over EVs.
+
+Only the simulator touches this. The aggregator never sees it: it sees what the stations
+report (`Fleet.report()` → `common.control.observation.FleetView`), exactly as over the bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.model.commute import (
+    DaySchedule,
+    EVParams,
+    draw_day,
+    draw_ev_params,
+    initial_soc,
+    work_target_soc,
+)
+from common.model.config import MINUTES_PER_DAY, Config
+from common.model.report import Report
+
+# Below this an energy is zero: float noise from 5%-steps must not create a phantom need.
+ENERGY_EPS_KWH = 1e-6
+
+HOME, TO_WORK, WORK, TO_HOME = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Departures:
+    """EVs that unplugged at one instant and how they left."""
+
+    count: int
+    misses: int  # left below their stay's target
+    shortfall_kwh: float  # energy they lacked, summed
+
+
+class Fleet:
+    """N EVs commuting home → work → home, charged at `charge_power_kw` when told to."""
+
+    def __init__(self, config: Config, params: EVParams | None = None) -> None:
+        self.config = config
+        self.params = params if params is not None else draw_ev_params(config)
+        f = config.fleet
+        self.n = config.fleet.n_evs
+        self.capacity = f.battery_kwh
+        self.power = f.charge_power_kw
+        self.dt_h = config.time.sim_step_min / 60.0
+        self._work_target = work_target_soc(config, self.params)
+        self._max_power = np.full(self.n, self.power)
+        self._schedules: dict[int, DaySchedule] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        self.now = 0
+        self.soc = initial_soc(self.config, self.params)
+        self.location = np.full(self.n, HOME, dtype=np.int8)
+        self.target = np.full(self.n, self.config.commute.home_target_soc)
+        self.departure = self._schedule(0).home_departure.copy()
+        self.power_kw = np.zeros(self.n)
+
+    def _schedule(self, day: int) -> DaySchedule:
+        sched = self._schedules.get(day)
+        if sched is None:
+            # Keep only what can still be asked for: today and tomorrow.
+            for old in [d for d in self._schedules if d < day - 1]:
+                del self._schedules[old]
+            sched = self._schedules[day] = draw_day(self.config, self.params, day)
+        return sched
+
+    @property
+    def plugged(self) -> np.ndarray:
+        return (self.location == HOME) | (self.location == WORK)
+
+    def advance_events(self) -> tuple[Departures, np.ndarray]:
+        """Apply the departures and arrivals due at `self.now`.
+
+        Returns how the departing EVs left and the mask of EVs that plugged in just now.
+        """
+        t = self.now
+        s = self._schedule(t // MINUTES_PER_DAY)
+        leave = ((s.home_departure == t) & (self.location == HOME)) | (
+            (s.work_departure == t) & (self.location == WORK)
+        )
+        short = np.where(leave, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
+        missed = leave & (short > ENERGY_EPS_KWH)
+        self.location[leave & (self.location == HOME)] = TO_WORK
+        self.location[leave & (self.location == WORK)] = TO_HOME
+
+        at_work = (s.work_arrival == t) & (self.location == TO_WORK)
+        at_home = (s.home_arrival == t) & (self.location == TO_HOME)
+        if at_work.any():
+            self.soc[at_work] = np.maximum(0.0, self.soc[at_work] - s.to_work_kwh[at_work] / self.capacity)
+            self.location[at_work] = WORK
+            self.departure[at_work] = s.work_departure[at_work]
+            self.target[at_work] = self._work_target[at_work]
+        if at_home.any():
+            tomorrow = self._schedule(t // MINUTES_PER_DAY + 1)
+            self.soc[at_home] = np.maximum(0.0, self.soc[at_home] - s.to_home_kwh[at_home] / self.capacity)
+            self.location[at_home] = HOME
+            self.departure[at_home] = tomorrow.home_departure[at_home]
+            self.target[at_home] = self.config.commute.home_target_soc
+        departed = Departures(int(leave.sum()), int(missed.sum()), float(short[missed].sum()))
+        return departed, at_work | at_home
+
+    def report(self) -> Report:
+        plugged = self.plugged
+        to_full = np.where(plugged, (1.0 - self.soc) * self.capacity, 0.0)
+        needed = np.where(plugged, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
+        to_full[to_full < ENERGY_EPS_KWH] = 0.0
+        needed[needed < ENERGY_EPS_KWH] = 0.0
+        return Report(
+            plugged=plugged,
+            departure_min=self.departure.astype(np.float64),
+            energy_needed_kwh=needed,
+            energy_to_full_kwh=to_full,
+            max_power_kw=self._max_power,
+            soc=self.soc.copy(),
+        )
+
+    def charge(self, on: np.ndarray) -> float:
+        """Charge the plugged EVs in `on` for one simulation step; return fleet kW (step mean).
+
+        An EV near full takes only what fits: energy into a battery = power × Δt, clipped at 100%.
+        """
+        on = on & self.plugged
+        energy = np.where(on, np.minimum(self.power * self.dt_h, (1.0 - self.soc) * self.capacity), 0.0)
+        energy[energy < ENERGY_EPS_KWH] = 0.0
+        self.soc += energy / self.capacity
+        np.minimum(self.soc, 1.0, out=self.soc)
+        self.power_kw = energy / self.dt_h
+        return float(self.power_kw.sum())
+
+    def tick(self) -> None:
+        self.now += self.config.time.sim_step_min

@@ -1,0 +1,29 @@
+"""What stations report about their EVs: the one interface between the physical fleet and the aggregator.
+
+The simulated fleet (`common.model.fleet.Fleet.report`) and the aggregator's decoding of bus
+messages both produce a `Report`; the aggregator's `FleetView` (`common.control.observation`)
+applies it. Nothing else of the fleet's hidden state crosses this line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Report:
+    """What stations report at one instant, one entry per EV.
+
+    Energies and departure are meaningful only where `plugged`: an EV on the road reports
+    nothing. `soc` is informative only (NaN where a station cannot read it); the state never
+    uses it.
+    """
+
+    plugged: np.ndarray
+    departure_min: np.ndarray  # absolute simulated minutes
+    energy_needed_kwh: np.ndarray  # to the stay's target
+    energy_to_full_kwh: np.ndarray
+    max_power_kw: np.ndarray
+    soc: np.ndarray

@@ -1,0 +1,163 @@
+"""The in-process simulator: the fleet, its stations and the aggregator's loop in one process.
+
+`FleetSim` has the simulator's own step interface, shaped for the training loop rather than for
+Gymnasium: `reset()` returns the first `Decision` (the state with its feasible set and the
+observation behind it) and `step(action)` holds the action for one control step (its simulation
+steps) and returns `(next decision, reward, info)`. `common.sim.env.EVFleetEnv` wraps it in
+Gymnasium's `Env` contract. Time runs on across days; a day's trace and summary are closed when
+its last control step is done.
+
+Within a control step, an EV that plugs in between decisions is held idle until the next one,
+unless it is already critical: then it charges at once and counts as forced. (A station never
+commanded at all charges at full power — the fail-safe of docs/design.md §8 — which only happens
+when the aggregator is lost, never here.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from common.control.controller import Commands, Controller
+from common.control.policy import Decision, Policy
+from common.control.state import feature_names
+from common.model.commute import draw_ev_params
+from common.model.config import Case, Config
+from common.model.fleet import Fleet
+from common.model.rewards import reference_kw, reward
+from common.sim.records import DaySummary, RunRecorder, SimResult
+
+
+def simulated_daily_kwh(config: Config) -> float:
+    """The simulated fleet's expected daily energy `E` (docs/design.md §5): what its references carry.
+
+    It comes from the commute model's hidden trip draws, which only the simulator side may read;
+    the aggregator is handed the number (or, at a real site, the purchased curve itself).
+    """
+    return draw_ev_params(config).expected_daily_kwh
+
+
+class FleetSim:
+    """One fleet, one case, simulated step by step under any policy."""
+
+    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | None = None) -> None:
+        """`fleet` replaces the default `Fleet(config)` (an instrumented one, say)."""
+        self.config = config
+        self.case = Case(case) if case is not None else config.case
+        self.features = feature_names(self.case)
+        t = config.time
+        self.step_min, self.spc, self.steps_per_day = t.sim_step_min, t.steps_per_control, t.steps_per_day
+        self.dt_h = self.step_min / 60.0
+        self.fleet = fleet if fleet is not None else Fleet(config)
+        self.expected_daily_kwh = self.fleet.params.expected_daily_kwh  # == simulated_daily_kwh(config)
+        self.reference = (
+            None if self.case is Case.pv else reference_kw(config, self.case, self.expected_daily_kwh)
+        )
+        self._pv_source = None
+        if self.case is Case.pv:
+            from common.model.pv import make_pv_source
+
+            self._pv_source = make_pv_source(config)
+        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min)
+
+    @property
+    def days(self) -> list[DaySummary]:
+        return self.records.days
+
+    @property
+    def traces(self) -> list[dict[str, np.ndarray]]:
+        return self.records.traces
+
+    @property
+    def on_day_end(self) -> Callable[[DaySummary], None] | None:
+        return self.records.on_day_end
+
+    @on_day_end.setter
+    def on_day_end(self, callback: Callable[[DaySummary], None] | None) -> None:
+        self.records.on_day_end = callback
+
+    # -- the step interface -------------------------------------------------------------------
+
+    def reset(self) -> Decision:
+        self.fleet.reset()
+        self.control = Controller(self.config, self.case, self.fleet.n, self.expected_daily_kwh)
+        self.view = self.control.view
+        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end)
+        self._begin_day(0)
+        self._advance()  # nothing is due at the epoch, but the rule is the same
+        self._decision = self.control.decide(self.fleet.now)
+        return self._decision
+
+    def step(self, action: int) -> tuple[Decision, float, dict]:
+        """Hold `action` for one control step; return (next decision, reward, info).
+
+        `info["day_summary"]` is set when this step closed a day.
+        """
+        d = self._decision
+        commands = self.control.command(d, int(action))
+        total = 0.0
+        info: dict = {}
+        for s in range(self.spc):
+            if s > 0:
+                self._advance()
+                self.control.admit_arrivals(commands, self.fleet.now)
+            total += self._charge_step(commands, d, int(action))
+        if self._k == 0:
+            info["day_summary"] = self.records.close_day()
+            self._begin_day(self.records.day + 1)
+        self._advance()
+        self._decision = self.control.decide(self.fleet.now)
+        return self._decision, total, info
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _advance(self) -> None:
+        """Apply the departures and arrivals due now and refresh the observation."""
+        departed, _ = self.fleet.advance_events()
+        self.records.departed(departed.count, departed.misses, departed.shortfall_kwh)
+        self.view.apply(self.fleet.report())
+
+    def _charge_step(self, commands: Commands, d: Decision, action: int) -> float:
+        k = self._k
+        plugged = self.fleet.plugged
+        fleet_kw = self.fleet.charge(commands.on)
+        charging = self.fleet.power_kw > 0
+        signal = self._pv_today[k] if self.case is Case.pv else self.reference[k]
+        r = float(reward(self.case, fleet_kw, signal))
+        self.records.record_step(k, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
+                                 action=action, forced=int(np.count_nonzero(charging & commands.forced)),
+                                 n_plugged=int(np.count_nonzero(plugged)),
+                                 n_charging=int(np.count_nonzero(charging)))
+        if self.case is Case.pv:
+            self.control.observe_pv(signal)  # the sample of this step is seen from the next on
+        self.fleet.tick()
+        self._k += 1
+        if self._k == self.steps_per_day:
+            self._k = 0
+        return r
+
+    def _begin_day(self, day: int) -> None:
+        self._k = 0
+        weather = forecast = None
+        if self._pv_source is not None:
+            pv_day = self._pv_source.day(day)
+            self._pv_today = pv_day.kw
+            weather, forecast = pv_day.weather_class, pv_day.forecast_class
+        self.records.begin_day(day, weather, forecast)
+        self.control.begin_day(day, forecast)
+
+
+def simulate(config: Config, policy: Policy, days: int, case: Case | None = None,
+             on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
+    """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries."""
+    if days < 1:
+        raise ValueError("days must be at least 1")
+    sim = FleetSim(config, case)
+    policy.reset(config, sim.case)
+    decision = sim.reset()
+    sim.on_day_end = on_day_end
+    for _ in range(days * config.time.controls_per_day):
+        decision, _, _ = sim.step(policy.act(decision))
+    return sim.records.result(policy.name, sim.expected_daily_kwh)
+

@@ -1,0 +1,414 @@
+"""Zenoh plumbing shared by every service: sessions, key expressions, QoS, subscriptions.
+
+Known traps of zenoh-python 1.x this module designs around:
+
+- A process that exits without closing a session that has callback subscribers hangs: every
+  session here is a context manager (`open_session`), closed in `finally`.
+- A child forked after a session exists cannot use zenoh: services are separate processes
+  started with `subprocess`, or threads.
+- Multicast scouting is off by default (it does not cross Docker networks and makes parallel
+  tests find each other): endpoints are explicit, `tcp/127.0.0.1:PORT` locally.
+- Statuses and commands go reliable with `CongestionControl.BLOCK`: DROP loses messages under
+  load. Telemetry is for humans and uses DROP, so a slow monitor never stalls control.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import re
+import socket
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+
+from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
+from common.wire.messages import Message, MessageError, decode, encode
+
+DEFAULT_PORT = 7447
+ROOT = "evfleet"
+
+
+class BusConfig(BaseModel):
+    """How a process joins the bus. Not part of the run's `Config` (its digest must not depend on ports).
+
+    Security (docs/security.md): `username`/`password` authenticate to the router (zenoh usrpwd);
+    `tls_root_ca` verifies the router's certificate on `tls/` endpoints; `tls_cert` + `tls_key` are
+    this process's own certificate (a client's mTLS identity, a router's listening certificate).
+    `zenoh_config_file` is a zenoh JSON5/JSON/YAML file used as the base (the router's ACL, its
+    credentials dictionary, its TLS listener); the fields here are inserted on top of it, and an
+    empty `connect`/`listen` then keeps the file's endpoints.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    site: str = Field(default="demo", pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="Deployment name in every key.")
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: tuple[str, ...] = Field(default=(f"tcp/127.0.0.1:{DEFAULT_PORT}",))
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    connect_timeout_ms: int = Field(
+        default=-1, ge=-1, description="How long to wait for the router at start-up; -1 waits forever."
+    )
+    # ':' separates user and password in the router's dictionary file, so it cannot be in a name.
+    username: str | None = Field(default=None, pattern=r"^[^:\s]{1,128}$", description="usrpwd user name.")
+    password: SecretStr | None = Field(default=None, description="usrpwd password (never printed).")
+    tls_root_ca: Path | None = Field(default=None, description="CA certificate (PEM) that signed the router's.")
+    tls_cert: Path | None = Field(default=None, description="This process's certificate (PEM); with tls_key.")
+    tls_key: Path | None = Field(default=None, description="The private key (PEM) of tls_cert.")
+    zenoh_config_file: Path | None = Field(default=None, description="A zenoh config file to start from.")
+
+    @field_validator("tls_root_ca", "tls_cert", "tls_key", "zenoh_config_file")
+    @classmethod
+    def _file_exists(cls, path: Path | None) -> Path | None:
+        # Checked here, not left to zenoh: a client that cannot read its CA would retry the router
+        # forever (connect_timeout_ms -1) without saying why.
+        if path is not None and not path.is_file():
+            raise ValueError(f"no such file {path}")
+        return path
+
+    @model_validator(mode="after")
+    def _pairs(self) -> BusConfig:
+        if (self.username is None) != (self.password is None):
+            raise ValueError("a user name needs a password and a password needs a user name")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("a TLS certificate needs its private key and a key needs its certificate")
+        return self
+
+    @staticmethod
+    def one_line(exc: BaseException) -> str:
+        """A zenoh error as one line, without its Rust source locations."""
+        text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+        return " ".join(text.split()) or type(exc).__name__
+
+    def zenoh_config(self) -> zenoh.Config:
+        """The zenoh configuration; a base file or value zenoh refuses raises a one-line ValueError."""
+        base = self.zenoh_config_file
+        try:
+            conf = zenoh.Config.from_file(str(base)) if base is not None else zenoh.Config()
+        except zenoh.ZError as exc:
+            raise ValueError(f"{base}: {self.one_line(exc)}") from None
+
+        def put(key: str, value: object) -> None:
+            try:
+                conf.insert_json5(key, json.dumps(value))
+            except zenoh.ZError as exc:
+                raise ValueError(f"{key}: {self.one_line(exc)}") from None
+
+        put("mode", self.mode)
+        if self.connect or base is None:
+            put("connect/endpoints", list(self.connect))
+        if self.listen or base is None:
+            put("listen/endpoints", list(self.listen))
+        put("scouting/multicast/enabled", self.multicast_scouting)
+        if self.mode != "router":
+            put("connect/timeout_ms", self.connect_timeout_ms)
+        if self.username is not None and self.password is not None:
+            put("transport/auth/usrpwd/user", self.username)
+            put("transport/auth/usrpwd/password", self.password.get_secret_value())
+        tls = "transport/link/tls/"
+        if self.tls_root_ca is not None:
+            put(tls + "root_ca_certificate", str(self.tls_root_ca))
+        if self.tls_cert is not None and self.tls_key is not None:
+            if self.mode != "router":
+                # A client presents its certificate only with enable_mtls (verified with zenoh 1.10).
+                put(tls + "connect_certificate", str(self.tls_cert))
+                put(tls + "connect_private_key", str(self.tls_key))
+                put(tls + "enable_mtls", True)
+            if self.mode != "client":
+                put(tls + "listen_certificate", str(self.tls_cert))
+                put(tls + "listen_private_key", str(self.tls_key))
+        return conf
+
+
+def router_config(listen: str, site: str = "demo", zenoh_config_file: Path | None = None) -> BusConfig:
+    return BusConfig(site=site, mode="router", connect=(), listen=(listen,), zenoh_config_file=zenoh_config_file)
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (tests and `evfleet up` pick one so runs never collide)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
+    """A zenoh session that is always closed, however the block ends.
+
+    When zenoh cannot open it — no router within `connect_timeout_ms` (a refused password or
+    client certificate looks the same: zenoh retries, then times out), a TLS file it cannot use,
+    a port in use — raises `BusTimeoutError` with one line, which the services print and exit 1.
+
+    Waiting forever (`connect_timeout_ms` -1) is done in bounded attempts: a signal handler
+    cannot run while zenoh.open blocks in Rust, so one unbounded open ignored SIGTERM (docker
+    stop) and said nothing while a wrong password kept it out. Between attempts SIGTERM is
+    handled and, once, a line says what we wait for.
+    """
+    import sys
+
+    forever = bus.mode != "router" and bus.connect_timeout_ms == -1
+    attempt = bus.model_copy(update={"connect_timeout_ms": 2000}) if forever else bus
+    warned = False
+    while True:
+        try:
+            session = zenoh.open(attempt.zenoh_config())
+            break
+        except zenoh.ZError as exc:
+            reason = BusConfig.one_line(exc)
+            if not (forever and "Timeout" in reason):
+                raise BusTimeoutError(f"cannot open the zenoh session: {reason}") from None
+            if not warned:
+                warned = True
+                print(f"evfleet: waiting for the router at {', '.join(bus.connect)} (a refused user name, "
+                      "password or client certificate also looks like this)", file=sys.stderr, flush=True)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# -- key expressions (DESIGN.md §8) ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of a site, in one place."""
+
+    site: str = "demo"
+
+    @property
+    def base(self) -> str:
+        return f"{ROOT}/{self.site}"
+
+    def status(self, ev_id: str) -> str:
+        return f"{self.base}/ev/{ev_id}/status"
+
+    @property
+    def all_status(self) -> str:
+        return f"{self.base}/ev/*/status"
+
+    def pv(self, feed_id: str) -> str:
+        return f"{self.base}/pv/{feed_id}"
+
+    @property
+    def all_pv(self) -> str:
+        return f"{self.base}/pv/*"
+
+    def cmd(self, ev_id: str) -> str:
+        return f"{self.base}/cmd/{ev_id}"
+
+    @property
+    def all_cmd(self) -> str:
+        return f"{self.base}/cmd/*"
+
+    def gateway_status(self, gateway_id: str) -> str:
+        """Batched statuses of a gateway (`EVStatusBatch`)."""
+        return f"{self.base}/gateway/{gateway_id}/status"
+
+    @property
+    def all_gateway_status(self) -> str:
+        return f"{self.base}/gateway/*/status"
+
+    def gateway_cmd(self, gateway_id: str) -> str:
+        """Batched commands to a gateway (`ChargeCommandBatch`)."""
+        return f"{self.base}/gateway/{gateway_id}/cmd"
+
+    @property
+    def telemetry(self) -> str:
+        return f"{self.base}/telemetry"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.base}/clock"
+
+    @property
+    def ack(self) -> str:
+        """Aggregator → simulator (sim mode): the commands of a tick are out."""
+        return f"{self.base}/clock/ack"
+
+    def alive(self, service: str) -> str:
+        """Liveliness token of a running service (lockstep start waits for them)."""
+        return f"{self.base}/alive/{service}"
+
+    def station_alive(self, source_id: str) -> str:
+        """Liveliness token of a station or gateway: `source_id` is the `station_id` of its per-EV
+        statuses, or the `gateway_id` of its batches. Its EVs count as unavailable once it is gone."""
+        return f"{self.base}/alive/station/{source_id}"
+
+    @property
+    def all_station_alive(self) -> str:
+        return f"{self.base}/alive/station/*"
+
+
+def ev_id_of(key: str) -> str:
+    """The `<ev_id>` chunk of `…/ev/<ev_id>/status` or `…/cmd/<ev_id>`."""
+    parts = key.split("/")
+    return parts[3]
+
+
+# -- publishing ----------------------------------------------------------------------------
+
+RELIABLE = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+BEST_EFFORT = dict(congestion_control=zenoh.CongestionControl.DROP)
+
+
+def publisher(session: zenoh.Session, key: str, reliable: bool = True) -> zenoh.Publisher:
+    qos = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+    return session.declare_publisher(
+        key, congestion_control=qos, reliability=zenoh.Reliability.RELIABLE if reliable else None
+    )
+
+
+def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
+    """Publish one message reliably (BLOCK): the statuses and commands path."""
+    data = encode(payload) if isinstance(payload, Message) else payload
+    session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+# -- receiving -----------------------------------------------------------------------------
+
+
+class Inbox:
+    """Samples of several subscriptions, admitted and decoded, in one unbounded queue (zenoh never blocks on us).
+
+    Every sample passes `common.wire.guard` (flood cap per source, decode, per-source `seq` order)
+    in zenoh's thread; a rejected one is counted by reason in `rejected` and logged at a bounded
+    rate, never raised into zenoh's thread. `rejected` may be shared with the loop's own checks
+    (the aggregator's telemetry carries one count for all).
+    """
+
+    def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
+                 guard: SourceGuard | None = None, log: RateLimitedLog | None = None,
+                 step_s: float | None = None) -> None:
+        self.q: queue.Queue = queue.Queue()
+        self.rejected = rejected if rejected is not None else Rejections()
+        self.guard = guard or SourceGuard()
+        if step_s is not None:  # sim mode: a message may be stamped a step or two ahead of the last tick
+            self.guard.horizon_s = max(self.guard.horizon_s, 2 * step_s)
+        self.log = log or RateLimitedLog(name)
+        self.accepted = 0
+
+    def reject(self, reason: str, source: str, detail: str) -> None:
+        self.rejected.add(reason)
+        self.log(reason, source, detail)
+
+    def admit(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
+        """The decoded message, or None when rejected (counted and logged)."""
+        if not self.guard.count(key):
+            self.rejected.add("flood")  # counted and logged without decoding: a flood must stay cheap
+            self.log("flood", key, f"more than {self.guard.raw_limit} samples in one step")
+            return None
+        try:
+            msg = decode(data, model)
+        except MessageError as exc:
+            self.reject(exc.reason, key, str(exc))
+            return None
+        reason = self.guard.order(key, msg.seq, msg.time)
+        if reason is not None:
+            self.reject(reason, key, f"seq {msg.seq} at time {msg.time:.0f}")
+            return None
+        if not self.guard.count_valid(key):
+            self.reject("flood", key, f"more than {self.guard.flood_limit} messages in one step")
+            return None
+        self.accepted += 1
+        return msg
+
+    def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            msg = self.admit(key, sample.payload.to_bytes(), model)
+            if msg is not None:
+                self.q.put((tag, key, msg))
+
+        return on_sample
+
+    def get(self, timeout: float | None = None) -> tuple[str, str, Message]:
+        """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
+        return self.q.get(timeout=timeout)
+
+    def new_window(self, now: float | None = None) -> None:
+        """The loop's step: flood quotas start again; `now` (epoch s, simulated in sim mode) bounds how
+        far ahead a message may be stamped."""
+        self.guard.new_window()
+        if now is not None:
+            self.guard.now = now
+
+
+def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message] | tuple[type[Message], ...],
+              tag: str) -> zenoh.Subscriber:
+    return session.declare_subscriber(key, inbox.handler(model, tag))
+
+
+class BusTimeoutError(TimeoutError):
+    """A lockstep peer did not answer in time."""
+
+
+def wait_alive(session: zenoh.Session, keys: Keys, services: list[str], timeout_s: float) -> None:
+    """Block until every named service holds its liveliness token (they subscribe before declaring it)."""
+    seen: queue.Queue[str] = queue.Queue()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.put(str(sample.key_expr).rsplit("/", 1)[-1])
+
+    missing = set(services)
+    with session.liveliness().declare_subscriber(f"{keys.base}/alive/*", on_token, history=True):
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while missing:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BusTimeoutError(f"services not on the bus after {timeout_s:g} s: {', '.join(sorted(missing))}")
+            try:
+                missing.discard(seen.get(timeout=left))
+            except queue.Empty:
+                continue
+
+
+class LivelinessWatch:
+    """Which liveliness tokens under a key expression are up now, and since when each went down.
+
+    Callbacks run on zenoh's threads; reads are lock-free snapshots. `history=True` so tokens
+    declared before we subscribed are seen.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] | None = None,
+                 on_change: Callable[[str, bool, float], None] | None = None) -> None:
+        import threading
+        import time
+
+        self._clock = clock or time.monotonic
+        self._on_change = on_change  # (name, up, when): for a tracker of its own (presence's grace)
+        self._lock = threading.Lock()
+        self.up: set[str] = set()
+        self.down_since: dict[str, float] = {}  # last chunk of the token key → when it dropped
+        self.changes = 0
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        up = sample.kind == zenoh.SampleKind.PUT
+        at = self._clock()
+        with self._lock:
+            self.changes += 1
+            if up:
+                self.up = self.up | {name}
+                self.down_since.pop(name, None)
+            else:
+                self.up = self.up - {name}
+                self.down_since[name] = at
+        if self._on_change is not None:
+            self._on_change(name, up, at)
+
+    def alive(self, name: str) -> bool:
+        return name in self.up
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()

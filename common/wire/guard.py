@@ -1,0 +1,133 @@
+"""Admission of received messages: per-source order, a flood cap, rejection counts, bounded logging.
+
+What arrives on the bus is not trusted. Before a message reaches a service's loop it passes, per
+source (the key expression it came on, which for every key of DESIGN.md §8 names one publisher):
+
+1. **flood cap, raw**: at most `raw_limit` samples per source per window, counted *before* decoding,
+   so a babbling publisher costs a dictionary lookup, not a msgpack parse;
+2. **decode** (`common.wire.messages.decode`: schema, types, ranges);
+3. **order**: `seq` must increase per source. A sample whose `seq` is not above the last accepted
+   one is a duplicate (equal) or out of order (lower) — unless its `time` is later than the last
+   accepted one, which is a publisher that restarted and counts from 0 again (accepted). A `time`
+   more than `horizon_s` ahead of both the loop's clock (`now`, set by the loop) and the source's
+   last stamp is rejected as `future`: one forged message with a huge `seq` and `time` must not
+   lock a key for good;
+4. **flood cap, valid**: at most `flood_limit` valid messages per source per window (a gateway stuck
+   re-sending): the rest never reach the loop.
+
+The loop opens a new window at each of its own steps (a lockstep tick, a live control step), so
+the caps scale with the cadence instead of with wall time (a lockstep run at speed 0 is
+legitimately fast). A legitimate source sends one message per step, or a few per control step.
+What a cap cannot tell apart is a hostile publisher on a legitimate key: that is the router's
+access control (docs/security.md).
+
+Every rejection is counted by reason (`Rejections`, shared with the loop's own checks and copied
+into telemetry) and logged at most once per reason per `log_interval_s`, with the count since the
+last line: a flood cannot flood the log.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+FLOOD_LIMIT = 1000  # valid messages per source per window: legit sources send one per step, a few per control step
+RAW_LIMIT = 20 * FLOOD_LIMIT  # samples of any kind per source per window, before decoding
+LOG_INTERVAL_S = 10.0
+FUTURE_S = 3600.0  # how far ahead of the loop's clock a message may be stamped (clock skew, one step ahead)
+
+
+class Rejections(dict):
+    """reason → count; safe to add to from zenoh's threads and the loop alike."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._lock = threading.Lock()
+
+    def add(self, reason: str, n: int = 1) -> None:
+        with self._lock:
+            self[reason] = self.get(reason, 0) + n
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self)
+
+
+class RateLimitedLog:
+    """One line per reason per interval, saying how many were rejected since the previous line."""
+
+    def __init__(self, name: str, interval_s: float = LOG_INTERVAL_S,
+                 write: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.name, self.interval_s, self.clock = name, interval_s, clock
+        self.write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._pending: dict[str, int] = {}
+        self.lines = 0
+
+    def __call__(self, reason: str, source: str, detail: str) -> None:
+        now = self.clock()
+        with self._lock:
+            n = self._pending.get(reason, 0) + 1
+            last = self._last.get(reason)
+            if last is not None and now - last < self.interval_s:
+                self._pending[reason] = n
+                return
+            self._last[reason] = now
+            self._pending[reason] = 0
+            self.lines += 1
+        self.write(f"{self.name}: rejected {n} message(s) ({reason}); latest on {source}: {detail[:200]}")
+
+
+class SourceGuard:
+    """The flood cap and the order check of every source, for one receiving service."""
+
+    def __init__(self, flood_limit: int = FLOOD_LIMIT, raw_limit: int = RAW_LIMIT, horizon_s: float = FUTURE_S) -> None:
+        self.flood_limit, self.raw_limit, self.horizon_s = flood_limit, raw_limit, horizon_s
+        self.now: float | None = None  # the loop's clock (epoch s; simulated in sim mode); None: not known yet
+        self._lock = threading.Lock()
+        self._raw: dict[str, int] = {}
+        self._valid: dict[str, int] = {}
+        self._last: dict[str, tuple[int, float]] = {}
+        self.restarts = 0  # publishers seen counting from 0 again (accepted)
+
+    def new_window(self) -> None:
+        """The loop's step: every source may send its quota again."""
+        self._raw, self._valid = {}, {}
+
+    def count(self, source: str) -> bool:
+        """Count one raw sample of `source`; False once it is over `raw_limit` this window."""
+        w = self._raw
+        n = w.get(source, 0) + 1
+        w[source] = n
+        return n <= self.raw_limit
+
+    def count_valid(self, source: str) -> bool:
+        """Count one valid, in-order message of `source`; False once it is over `flood_limit` this window."""
+        w = self._valid
+        n = w.get(source, 0) + 1
+        w[source] = n
+        return n <= self.flood_limit
+
+    def order(self, source: str, seq: int, t: float) -> str | None:
+        """None when (seq, time) is new for `source` (and remember it), else the rejection reason."""
+        with self._lock:
+            last = self._last.get(source)
+            # Ahead of what we know of time — the loop's clock or this source's own last stamp, so a
+            # consumer that lags behind its queue (a PV feed outside the lockstep) rejects nothing real.
+            ref = max(self.now if self.now is not None else -math.inf, last[1] if last is not None else -math.inf)
+            if ref > -math.inf and t > ref + self.horizon_s:  # nothing known yet: nothing to compare with
+                return "future"
+            if last is not None and seq <= last[0]:
+                if t <= last[1]:
+                    return "duplicate" if seq == last[0] else "out_of_order"
+                self.restarts += 1
+            self._last[source] = (seq, t)
+            return None
+
+    def forget(self, source: str) -> None:
+        with self._lock:
+            self._last.pop(source, None)

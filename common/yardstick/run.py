@@ -1,0 +1,233 @@
+"""Every policy on the same held-out days: the table, the JSON and the paper's figures on our model.
+
+**Days.** An evaluation of `days` days runs `days + 1` days from the epoch with the evaluation
+config (its seed gives the fleet, its trips and the weather): day 0 is a warm-up, as in
+`common.learn.training.evaluate`, and days 1…`days` are reported. Every policy runs in its own
+`FleetSim` over the same horizon, and both oracles are solved over the same `days + 1` days.
+
+**Held out.** The evaluation seed must differ from the training seed, so that the evaluated fleet
+and days were never seen in training. The rule the tools apply: `evfleet evaluate` refuses a model
+whose recorded config digest equals the evaluation config's (same config, same seed), and warns
+when the evaluation seed equals the model learner's `random_state` (which `evfleet train` sets to
+the training seed). `evfleet reproduce` trains with seed s and evaluates with `s + EVAL_SEED_OFFSET`.
+
+**Rows.** `oracle` is the continuous program (the bound on every policy: its figures are the
+solver's schedule, not a simulation); `oracle_on_off_schedule` is the on/off oracle's own per-EV
+schedule executed with the simulator's physics (`OracleSolution.reward_per_day`), and
+`oracle_on_off` replays only its fleet counts in the simulator (`common.yardstick.oracle.OraclePolicy`:
+the simulator then dispatches the least-laxity EVs, not the oracle's own, which can cost a lot);
+then the learned and baseline policies.
+
+**Share of the oracle.** PV case: the policy's PV used as a share of the continuous oracle's
+(Σ min(PV, P) over the reported days; ≤ 100%). Tracking cases: the policy's squared tracking error
+Σ (P_ref − P)² divided by the oracle's (≥ 1×; lower is better) — "× oracle error"; left empty where
+the oracle follows the reference exactly (error below `ORACLE_ERROR_FLOOR_KW2` kW² a day).
+
+**The bound.** The continuous oracle bounds the reward of any policy over the whole horizon it
+was solved on (warm-up included); `bound_violations` lists every policy above it there (a bug in
+one or the other). On the reported days alone a policy could in principle beat it by having spent
+more on day 0; that is reported too (`beats_oracle_on_reported_days`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.control.policy import Policy
+from common.control.registry import make_policy
+from common.model.config import Case, Config
+from common.sim.records import TRACE_COLUMNS
+from common.sim.simulator import FleetSim
+from common.yardstick.oracle import OraclePolicy, OracleSolution, build_horizon, solve_oracle
+
+WARMUP_DAYS = 1
+EVAL_SEED_OFFSET = 1000
+BASELINES: tuple[str, ...] = ("greedy", "uncontrolled", "latest", "random")
+ORACLE_ERROR_FLOOR_KW2 = 1e-3  # per day: below this the oracle's squared error is solver noise (no ratio)
+
+
+@dataclass
+class PolicyRun:
+    """One policy over the evaluation horizon. Per-day arrays cover the reported days only."""
+
+    name: str
+    case: Case
+    reward: np.ndarray
+    pv_utilisation: np.ndarray | None
+    forced: np.ndarray | None  # EV-steps forced per day (None for the continuous oracle)
+    misses: np.ndarray
+    fleet_kw: np.ndarray  # per simulation step, reported days
+    signal_kw: np.ndarray
+    forced_kw: np.ndarray | None  # power of forced charging per step
+    n_max_kw: np.ndarray | None  # P·n_max per step (the most the fleet could draw)
+    horizon_reward: float  # warm-up included
+    soc: np.ndarray | None = None  # (control steps of the reported days, n_evs), at each decision
+    simulated: bool = True
+
+    @property
+    def total_reward(self) -> float:
+        return float(self.reward.sum())
+
+
+def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str | None = None,
+               record_soc: bool = True) -> PolicyRun:
+    """Run `policy` for WARMUP_DAYS + `days` days in a `FleetSim`, reading per-EV SOC every control step."""
+    case = Case(case)
+    sim = FleetSim(config, case)
+    policy.reset(config, case)
+    decision = sim.reset()
+    spd_c = config.time.controls_per_day
+    socs: list[np.ndarray] = []
+    for k in range((WARMUP_DAYS + days) * spd_c):
+        if record_soc and k >= WARMUP_DAYS * spd_c:
+            socs.append(sim.fleet.soc.copy())
+        decision, _, _ = sim.step(policy.act(decision))
+    kept = sim.days[WARMUP_DAYS:]
+    trace = {c: np.concatenate([t[c] for t in sim.traces[WARMUP_DAYS:]]) for c in TRACE_COLUMNS}
+    p = config.fleet.charge_power_kw
+    return PolicyRun(
+        name=name or policy.name, case=case,
+        reward=np.array([d.reward for d in kept]),
+        pv_utilisation=np.array([np.nan if d.pv_utilisation is None else d.pv_utilisation for d in kept])
+        if case is Case.pv else None,
+        forced=np.array([d.forced for d in kept]), misses=np.array([d.deadline_misses for d in kept]),
+        fleet_kw=trace["fleet_kw"], signal_kw=trace["signal_kw"], forced_kw=trace["forced"] * p,
+        n_max_kw=trace["n_max"] * p, horizon_reward=float(sum(d.reward for d in sim.days)),
+        soc=np.array(socs) if record_soc else None,
+    )
+
+
+def _schedule_run(solution: OracleSolution, config: Config) -> PolicyRun:
+    """The on/off oracle's own per-EV schedule executed with the simulator's physics (not replayed)."""
+    run = oracle_run(solution, config)
+    run.name = "oracle_on_off_schedule"
+    return run
+
+
+def oracle_run(solution: OracleSolution, config: Config) -> PolicyRun:
+    """An oracle solution's own figures on the reported days (the continuous one: the bound)."""
+    spd = config.time.steps_per_day
+    skip = WARMUP_DAYS * spd
+    per_day_miss = np.zeros(solution.days, dtype=np.int64)
+    for m in solution.misses:
+        per_day_miss[min(m.departure_step // spd, solution.days - 1)] += 1
+    pv = None
+    if solution.case is Case.pv and solution.pv_utilisation_per_day is not None:
+        pv = np.asarray(solution.pv_utilisation_per_day, dtype=float)[WARMUP_DAYS:]
+    return PolicyRun(
+        name="oracle", case=solution.case, reward=np.asarray(solution.reward_per_day)[WARMUP_DAYS:], pv_utilisation=pv,
+        forced=None, misses=per_day_miss[WARMUP_DAYS:], fleet_kw=solution.fleet_kw[skip:],
+        signal_kw=solution.signal_kw[skip:], forced_kw=None, n_max_kw=None, horizon_reward=solution.reward,
+        simulated=False,
+    )
+
+
+@dataclass
+class PolicyRow:
+    name: str
+    reward_mean: float
+    reward_std: float
+    pv_utilisation_mean: float | None
+    pv_utilisation_std: float | None
+    forced_per_day: float | None
+    deadline_misses: int
+    share_of_oracle: float | None  # PV: used / oracle's used; tracking: error / oracle's error
+    horizon_reward: float
+
+    def as_dict(self) -> dict:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in self.__dict__.items()}
+
+
+def _pv_used(run: PolicyRun) -> float:
+    return float(np.minimum(run.signal_kw, run.fleet_kw).sum())
+
+
+def share_of_oracle(run: PolicyRun, oracle: PolicyRun) -> float | None:
+    """PV: Σ min(PV, P) / the oracle's. Tracking: Σ (P_ref − P)² / the oracle's (see the module doc)."""
+    if run.case is Case.pv:
+        o = _pv_used(oracle)
+        return _pv_used(run) / o if o > 0 else None
+    o = -oracle.total_reward
+    # An oracle that follows the reference exactly (error at solver precision) leaves no finite ratio.
+    return (-run.total_reward) / o if o > ORACLE_ERROR_FLOOR_KW2 * oracle.reward.size else None
+
+
+def summarise(run: PolicyRun, oracle: PolicyRun | None) -> PolicyRow:
+    pv = run.pv_utilisation
+    return PolicyRow(
+        name=run.name, reward_mean=float(run.reward.mean()), reward_std=float(run.reward.std()),
+        pv_utilisation_mean=float(np.nanmean(pv)) if pv is not None else None,
+        pv_utilisation_std=float(np.nanstd(pv)) if pv is not None else None,
+        forced_per_day=float(run.forced.mean()) if run.forced is not None else None,
+        deadline_misses=int(run.misses.sum()),
+        share_of_oracle=share_of_oracle(run, oracle) if oracle is not None else None,
+        horizon_reward=run.horizon_reward,
+    )
+
+
+@dataclass
+class CaseEvaluation:
+    case: Case
+    days: int
+    seed: int
+    n_evs: int
+    config_digest: str
+    runs: dict[str, PolicyRun]
+    rows: list[PolicyRow]
+    oracle_on_off_gap: float | None = None  # continuous − on/off model objective, over the horizon
+    oracle_seconds: float = 0.0
+    bound_violations: list[str] = field(default_factory=list)
+    beats_oracle_on_reported_days: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def row(self, name: str) -> PolicyRow:
+        return next(r for r in self.rows if r.name == name)
+
+    def as_dict(self) -> dict:
+        return {
+            "case": self.case.value, "days": self.days, "warmup_days": WARMUP_DAYS, "seed": self.seed,
+            "n_evs": self.n_evs, "config_digest": self.config_digest,
+            "share_of_oracle": "pv: PV used / oracle's PV used" if self.case is Case.pv
+            else "tracking: squared error / oracle's squared error (lower is better)",
+            "policies": [r.as_dict() for r in self.rows],
+            "per_day_reward": {n: [float(x) for x in r.reward] for n, r in self.runs.items()},
+            "oracle_on_off_gap": self.oracle_on_off_gap, "oracle_seconds": self.oracle_seconds,
+            "bound_violations": self.bound_violations,
+            "beats_oracle_on_reported_days": self.beats_oracle_on_reported_days, "notes": self.notes,
+        }
+
+
+def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str, Policy] | None = None,
+                      baselines: tuple[str, ...] = BASELINES, on_off: bool = True,
+                      record_soc: bool = True) -> CaseEvaluation:
+    """Both oracles, `policies` (name → policy: fqi, dqn, …) and the baselines on the same days."""
+    if days < 1:
+        raise ValueError("days must be at least 1")
+    case = Case(case)
+    horizon_days = WARMUP_DAYS + days
+    h = build_horizon(config, case, horizon_days)
+    cont = solve_oracle(config, case, horizon_days, horizon=h)
+    runs: dict[str, PolicyRun] = {"oracle": oracle_run(cont, config)}
+    gap = None
+    seconds = cont.solve_seconds + cont.build_seconds
+    if on_off:
+        sol = solve_oracle(config, case, horizon_days, on_off=True, horizon=h)
+        seconds += sol.solve_seconds + sol.build_seconds
+        gap = float(cont.objective - sol.objective)
+        runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
+        runs["oracle_on_off"] = run_policy(config, case, OraclePolicy(sol), days, "oracle_on_off", record_soc)
+    for name, pol in (policies or {}).items():
+        runs[name] = run_policy(config, case, pol, days, name, record_soc)
+    for name in baselines:
+        runs[name] = run_policy(config, case, make_policy(name), days, name, record_soc)
+    oracle = runs["oracle"]
+    rows = [summarise(r, oracle) for r in runs.values()]
+    tol = 1e-6 * max(1.0, abs(cont.objective))
+    bound = cont.objective
+    violations = [n for n, r in runs.items() if n != "oracle" and r.horizon_reward > bound + tol]
+    beats = [n for n, r in runs.items() if n != "oracle" and r.total_reward > oracle.total_reward + tol]
+    return CaseEvaluation(case, days, config.seed, config.fleet.n_evs, config.digest(), runs, rows, gap, seconds,
+                          violations, beats)

@@ -1,0 +1,440 @@
+"""The `evfleet` commands that run the services on the bus; registered onto the main app.
+
+`evfleet up` is the embedded default: a router and the three services as separate processes on
+loopback, in lockstep. The per-service commands are what `docker-compose.yml` runs.
+"""
+
+
+import signal
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli.helpers import ConfigOpt, UserError, load_cli_config, out, print_day_table, progress
+
+SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option("--connect", envvar="EVFLEET_CONNECT",
+                 help="Zenoh endpoint to connect to (repeatable); default tcp/127.0.0.1:7447."),
+]
+ModeOpt = Annotated[str, typer.Option("--mode", envvar="EVFLEET_MODE", help="Zenoh mode: client or peer.")]
+SeedOpt = Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")]
+EvsOpt = Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")]
+LearnOpt = Annotated[bool, typer.Option("--learn", help="Record every transition (SQLite) and refit Q at the end of "
+                                        "each day: day 0 random, then ε-greedy on the last refit (Algorithm 1).")]
+TreesOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: trees in the ensemble.")]
+IterOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: K, Q-iterations per refit.")]
+GammaOpt = Annotated[float, typer.Option(min=0, max=0.999999, help="--learn: discount factor.")]
+RegressorOpt = Annotated[str, typer.Option(help="--learn: extra_trees or random_forest.")]
+
+
+def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, regressor, trees, iterations, gamma):
+    """`--learn`: the store, trainer and refitter (services.aggregator.learn), or a one-line UserError."""
+    from common.learn.fqi import REGRESSORS, FittedQIteration
+    from services.aggregator.learn import Learning, StoreError
+
+    if model is not None or policy not in (None, "random", "fqi"):
+        raise UserError("--learn acts with the learner (day 0 random, then FQI): give no --model, "
+                        "and --policy random or none")
+    if regressor not in REGRESSORS:
+        raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
+    if store is None and out_dir is None:
+        raise UserError("--learn needs --out DIR or --store FILE")
+    store = store or out_dir / "experience.sqlite"
+    model_out = model_out or (out_dir or store.parent) / "model.npz"
+    learner = FittedQIteration(regressor=regressor, n_estimators=trees, gamma=gamma, n_iterations=iterations,
+                               random_state=cfg.seed)
+    try:
+        return Learning(cfg, case, learner, store, run, model_out, sync,
+                        log=lambda m: typer.echo(f"aggregator: {m}", err=True))
+    except StoreError as exc:
+        raise UserError(f"--store: {exc}") from None
+
+
+# Where each BusConfig field comes from, for one-line errors: options, or (credentials) the
+# environment — secrets never go on the command line, where `ps` shows them to every user.
+_BUS_SOURCES = {"site": "--site", "mode": "--mode", "connect": "--connect", "listen": "--listen",
+                "username": "EVFLEET_USER", "password": "EVFLEET_PASSWORD", "tls_root_ca": "EVFLEET_TLS_CA",
+                "tls_cert": "EVFLEET_TLS_CERT", "tls_key": "EVFLEET_TLS_KEY", "zenoh_config_file": "--zenoh-config"}
+
+
+def _bus_error(exc) -> str:
+    """The first error of a BusConfig ValidationError as one line, named by where the value came from."""
+    e = exc.errors()[0]
+    msg = str(e["msg"]).removeprefix("Value error, ")
+    loc = e["loc"]
+    return f"{_BUS_SOURCES.get(str(loc[0]), loc[0])}: {msg}" if loc else msg
+
+
+def _bus_credentials() -> dict:
+    """BusConfig's credential fields from the environment (docs/security.md); unset ones are left out."""
+    import os
+
+
+    env = {k: os.environ.get(k, "").strip() for k in (
+        "EVFLEET_USER", "EVFLEET_PASSWORD", "EVFLEET_PASSWORD_FILE", "EVFLEET_TLS_CA", "EVFLEET_TLS_CERT",
+        "EVFLEET_TLS_KEY")}
+    password = os.environ.get("EVFLEET_PASSWORD") or None  # taken verbatim: a password may hold spaces
+    if password is not None and env["EVFLEET_PASSWORD_FILE"]:
+        raise UserError("set one of EVFLEET_PASSWORD or EVFLEET_PASSWORD_FILE, not both")
+    if env["EVFLEET_PASSWORD_FILE"]:
+        path = Path(env["EVFLEET_PASSWORD_FILE"])
+        try:
+            # One line: a trailing newline (echo > file, docker secrets) is not part of the password.
+            password = path.read_text(encoding="utf-8").rstrip("\r\n")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"EVFLEET_PASSWORD_FILE: cannot read {path}: {exc.strerror or exc}") from None
+        if not password:
+            raise UserError(f"EVFLEET_PASSWORD_FILE: {path} is empty")
+    fields = {"username": env["EVFLEET_USER"] or None, "password": password,
+              "tls_root_ca": env["EVFLEET_TLS_CA"] or None, "tls_cert": env["EVFLEET_TLS_CERT"] or None,
+              "tls_key": env["EVFLEET_TLS_KEY"] or None}
+    return {k: v for k, v in fields.items() if v is not None}
+
+
+def _bus(site: str, connect: list[str] | None, mode: str = "client"):
+    """The service's BusConfig from its options and the EVFLEET_USER / _PASSWORD[_FILE] / _TLS_* environment."""
+    from pydantic import ValidationError
+
+    from common.wire.bus import DEFAULT_PORT, BusConfig
+
+    eps: list[str] = []
+    for c in connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]:
+        eps += [e.strip() for e in c.split(",") if e.strip()]  # the env var may hold a list
+    try:
+        bus = BusConfig(site=site, mode=mode, connect=tuple(eps), **_bus_credentials())
+    except ValidationError as exc:
+        raise UserError(_bus_error(exc)) from None
+    try:
+        bus.zenoh_config()  # a value zenoh refuses fails here, before the service starts
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return bus
+
+
+def _policy(policy: str | None, model: Path | None, config, case):
+    """A baseline by name, or a trained model (through the policy registry); one-line errors."""
+    from common.control.registry import resolve_policy
+    from common.model.config import ConfigError
+
+    if (policy is None) == (model is None):
+        raise UserError("give exactly one of --policy NAME or --model PATH")
+    try:
+        return resolve_policy(policy, config, case, model)
+    except ConfigError as exc:  # a model file that cannot be used: its message names the file
+        raise UserError(f"--model: {exc}") from None
+    except ValueError as exc:
+        raise UserError(f"--policy: {exc}") from None
+
+
+def _service_policy(policy: str | None, model: Path | None, config, case):
+    """The aggregator service's policy and its start-up flags: a model it cannot use (missing, corrupt,
+    for another case) is not a crash but the greedy fallback, said in the log and in every telemetry."""
+
+    if model is None or policy is not None:  # a request to fix, not a file: refused as always
+        return _policy(policy, model, config, case), {}
+    try:
+        return _policy(None, model, config, case), {}
+    except UserError as exc:
+        from common.control.registry import make_policy
+
+        typer.echo(f"aggregator: {exc}; acting with the greedy fallback", err=True)
+        return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
+
+
+def _terminate_on_sigterm() -> None:
+    # SIGTERM (docker stop, `evfleet up` stopping us) unwinds like Ctrl-C, so sessions close in
+    # `finally` and the process never hangs on exit.
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _service_errors(fn):
+    """Run a service body; a lost peer is one line and exit 1, Ctrl-C is 130."""
+    from common.wire.bus import BusTimeoutError
+
+    _terminate_on_sigterm()
+    try:
+        return fn()
+    except BusTimeoutError as exc:
+        typer.echo(f"evfleet: error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
+
+
+def register(app: typer.Typer) -> None:
+    """Add the service commands to `app`."""
+    from common.model.config import Case
+
+    @app.command()
+    def schema(out_dir: Annotated[Path, typer.Option("--out", help="Directory for <message>.schema.json.")] = Path(
+        "out/schema")) -> None:
+        """Write the JSON Schema of every bus message (the contract a gateway codes against)."""
+        from common.wire.messages import write_schemas
+
+        for p in write_schemas(out_dir):
+            typer.echo(str(p))
+
+    @app.command()
+    def router(
+        listen: Annotated[list[str] | None, typer.Option(envvar="EVFLEET_LISTEN",
+                                                         help="Endpoint to listen on (repeatable; default "
+                                                         "tcp/0.0.0.0:7447, or the --zenoh-config file's).")] = None,
+        zenoh_config: Annotated[Path | None, typer.Option(
+            "--zenoh-config", envvar="EVFLEET_ZENOH_CONFIG",
+            help="A zenoh JSON5 config to start from, e.g. the router.json5 of `evfleet secure-profile` "
+                 "(user/password, access control, TLS); --listen, if given, replaces its endpoints.")] = None,
+        config: ConfigOpt = None,
+    ) -> None:
+        """Run a Zenoh router in Python (no separate binary) until Ctrl-C or SIGTERM."""
+        import json
+        import threading
+
+        from pydantic import ValidationError
+
+        from common.wire.bus import DEFAULT_PORT, BusConfig, open_session
+
+        load_cli_config(config)
+        # With a config file and no --listen, the file's endpoints stand (a secure profile listens on tls/).
+        eps = tuple(listen or ([] if zenoh_config is not None else [f"tcp/0.0.0.0:{DEFAULT_PORT}"]))
+        try:
+            bus = BusConfig(mode="router", connect=(), listen=eps, zenoh_config_file=zenoh_config)
+        except ValidationError as exc:
+            raise UserError(_bus_error(exc)) from None
+        try:
+            conf = bus.zenoh_config()
+        except ValueError as exc:
+            raise UserError(f"--zenoh-config: {exc}" if zenoh_config is not None else f"--listen: {exc}") from None
+        file_eps = json.loads(conf.get_json("listen/endpoints"))  # a list, or a list per mode
+        shown = ", ".join(eps) or (", ".join(file_eps) if isinstance(file_eps, list) else json.dumps(file_eps))
+        acl = json.loads(conf.get_json("access_control/enabled"))
+        users = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) is not None
+
+        def body() -> None:
+            with open_session(bus):
+                typer.echo(f"evfleet router listening on {shown} (access control {'on' if acl else 'off'}, "
+                           f"user/password {'required' if users else 'off'})", err=True)
+                threading.Event().wait()
+
+        _service_errors(body)
+
+    @app.command("charger-sim")
+    def charger_sim(
+        days: Annotated[int, typer.Option(min=1, help="Days to simulate.")] = 1,
+        speed: Annotated[float, typer.Option(min=0, help="0: lockstep, as fast as possible; X: X× real time.")] = 0.0,
+        batch: Annotated[bool, typer.Option(help="One batched status message per step (large fleets).")] = False,
+        wait_for: Annotated[str, typer.Option(help="Services to wait for before step 0.")] = "aggregator,pv_feed",
+        ack_timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for each step's ack (a lockstep "
+                                                   "refit holds the ack of a day's first step).")] = 60.0,
+        absent_step: Annotated[float, typer.Option(min=0, help="Least wall seconds per step while no aggregator is "
+                                                   "up (the stations run on the fail-safe meanwhile).")] = 0.0,
+        stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the run's counters here (JSON).")] = None,
+        seed: SeedOpt = None,
+        evs: EvsOpt = None,
+        site: SiteOpt = "demo",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """The simulated stations: publish every EV's status each step, apply the commands."""
+        from services.charger_sim.service import SimOptions, run_charger_sim
+
+        cfg = load_cli_config(config, seed, None, evs)
+        bus = _bus(site, connect, mode)
+        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
+                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()))
+        stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
+        typer.echo(f"charger_sim: {stats['steps']} steps ({stats['orphan_steps']} without an aggregator), "
+                   f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
+                   f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures, "
+                   f"rejected {stats['rejected']}", err=True)
+        if stats_out is not None:
+            import json
+
+            stats_out.parent.mkdir(parents=True, exist_ok=True)
+            stats_out.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+    @app.command("pv-feed")
+    def pv_feed(
+        feed_id: Annotated[str, typer.Option(help="The feed's id (key pv/<feed_id>).")] = "site",
+        csv: Annotated[Path | None, typer.Option(help="CSV of timestamp (ISO or epoch s), kW; default: the model.")]
+        = None,
+        seed: SeedOpt = None,
+        evs: EvsOpt = None,
+        site: SiteOpt = "demo",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """Publish PV every simulation step (answering the simulator's ticks)."""
+        from services.pv_feed.service import PVOptions, run_pv_feed
+
+        cfg = load_cli_config(config, seed, None, evs)
+        bus = _bus(site, connect, mode)
+        opts = PVOptions(feed_id=feed_id, csv=csv)
+        from services.pv_feed.service import PVFeed
+
+        PVFeed(cfg, opts)  # a bad CSV fails here, before joining the bus
+        n = _service_errors(lambda: run_pv_feed(cfg, bus, opts))
+        typer.echo(f"pv_feed: {n} samples out", err=True)
+
+    @app.command()
+    def aggregator(
+        case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
+        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
+        out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
+        feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
+        learn: LearnOpt = False,
+        store: Annotated[Path | None, typer.Option(help="--learn: the SQLite experience store "
+                                                   "(default OUT/experience.sqlite).")] = None,
+        model_out: Annotated[Path | None, typer.Option(help="--learn: where each refit's model is saved "
+                                                       "(default OUT/model.npz).")] = None,
+        run: Annotated[str | None, typer.Option(help="--learn: the run's key in the store (default: the site).")]
+        = None,
+        sync_refit: Annotated[bool, typer.Option(help="--learn: the decision after a day's end waits for its refit "
+                                                 "(lockstep, reproducible); off: control never waits.")] = True,
+        regressor: RegressorOpt = "extra_trees",
+        trees: TreesOpt = 50,
+        iterations: IterOpt = 25,
+        gamma: GammaOpt = 0.95,
+        live: Annotated[bool, typer.Option("--live", help="Wall clock, real stations: act every control step of "
+                                           "wall time on the latest status of every EV (no simulator tick).")]
+        = False,
+        period: Annotated[float | None, typer.Option(min=0.01, help="--live: control period in seconds (default: "
+                                                     "the config's control step).")] = None,
+        presence_grace: Annotated[float, typer.Option(min=0, help="--live: seconds a station's liveliness token may "
+                                                      "be gone before its EVs count as unavailable.")] = 30.0,
+        seed: SeedOpt = None,
+        evs: EvsOpt = None,
+        site: SiteOpt = "demo",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """Keep the fleet view from statuses, act with a policy, command every plugged EV."""
+        from common.sim.simulator import simulated_daily_kwh
+        from services.aggregator.service import AggregatorOptions, run_aggregator, write_results
+
+        cfg = load_cli_config(config, seed, case, evs)
+        bus = _bus(site, connect, mode)
+        # The references carry the simulated fleet's expected energy (docs/design.md §5), computed on the
+        # simulator's side and handed to the aggregator, which never reads the fleet's hidden parameters.
+        daily_kwh = simulated_daily_kwh(cfg)
+        if live:
+            if learn:
+                raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
+            from services.aggregator.live import LiveOptions, run_live
+
+            pol, flags = _service_policy(policy, model, cfg, case)
+            opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
+                               expected_daily_kwh=daily_kwh)
+            n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
+            typer.echo(f"aggregator: {n} control steps (live)", err=True)
+            return
+        learning = None
+        if learn:
+            learning = _learning(cfg, case, policy, model, out_dir, store, model_out, run or site, sync_refit,
+                                 regressor, trees, iterations, gamma)
+            pol = learning.policy
+            flags = {}
+        else:
+            pol, flags = _service_policy(policy, model, cfg, case)
+        try:
+            result = _service_errors(lambda: run_aggregator(
+                cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=daily_kwh),
+                core_hook=None if learning is None else lambda c: setattr(c, "on_transition", learning.on_transition)))
+        finally:
+            if learning is not None:
+                learning.close()
+        if learning is not None:
+            typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
+                       f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
+        if out_dir is not None:
+            write_results(result, cfg, out_dir)
+        for d in result.days:
+            typer.echo(f"aggregator: day {d.day} reward {d.reward:.6g} misses {d.deadline_misses}", err=True)
+
+    @app.command()
+    def up(
+        case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
+        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
+        days: Annotated[int, typer.Option(min=1, max=3650, help="Days to simulate.")] = 1,
+        speed: Annotated[float, typer.Option(min=0, help="0: lockstep, as fast as possible; X: X× real time.")] = 0.0,
+        out_dir: Annotated[Path, typer.Option("--out", help="Directory for summary.json, trace.csv, logs.")] = Path(
+            "out/up"),
+        seed: SeedOpt = None,
+        evs: EvsOpt = None,
+        batch: Annotated[bool, typer.Option(help="Batched statuses and commands (large fleets).")] = False,
+        port: Annotated[int | None, typer.Option(help="Router port on 127.0.0.1 (default: a free one).")] = None,
+        learn: LearnOpt = False,
+        regressor: RegressorOpt = "extra_trees",
+        trees: TreesOpt = 50,
+        iterations: IterOpt = 25,
+        gamma: GammaOpt = 0.95,
+        config: ConfigOpt = None,
+    ) -> None:
+        """Start a router and the three services as processes, run in lockstep, stop them all."""
+        from services.runner import ServiceError, UpOptions, run_services
+
+        cfg = load_cli_config(config, seed, case, evs)
+        if learn:
+            from common.learn.fqi import REGRESSORS
+
+            if model is not None or policy not in (None, "random", "fqi"):
+                raise UserError("--learn acts with the learner (day 0 random, then FQI): give no --model, "
+                                "and --policy random or none")
+            if regressor not in REGRESSORS:
+                raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
+            if (out_dir / "experience.sqlite").exists():  # `up` starts at day 0: an old store would swallow it
+                raise UserError(f"--out: {out_dir / 'experience.sqlite'} holds an earlier run; remove it or "
+                                "choose another --out")
+            policy = "random"
+        else:
+            _policy(policy, model, cfg, case)  # fail fast, before any process starts
+        learner = (regressor, trees, iterations, gamma) if learn else None
+        opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
+                         evs=evs, batch=batch, port=port, config=config, learn=learner)
+        with progress() as bar:
+            bar.add_task(f"{opts.case.value} over the bus", total=None)
+            try:
+                run_services(opts)
+            except ServiceError as exc:  # a failure of the run, not of the request: exit 1
+                typer.echo(f"evfleet: error: {exc}", err=True)
+                raise typer.Exit(1) from None
+            except KeyboardInterrupt:
+                typer.echo("evfleet: interrupted; services stopped", err=True)
+                raise typer.Exit(130) from None
+        from common.sim.results import read_summary
+
+        print_day_table(read_summary(opts.out / "summary.json"))
+        out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'} (logs in {opts.out / 'logs'})")
+
+    @app.command()
+    def monitor(
+        count: Annotated[int | None, typer.Option(help="Exit after this many telemetry messages.")] = None,
+        timeout: Annotated[float | None, typer.Option(help="Exit after this many seconds without telemetry.")]
+        = None,
+        site: SiteOpt = "demo",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """Show fleet power against the reference or PV, n_min/n_max, action and reward as they stream."""
+        from zoneinfo import ZoneInfo
+
+        from services.monitor import run_monitor
+
+        cfg = load_cli_config(config)
+        bus = _bus(site, connect, mode)
+        zone = ZoneInfo(cfg.time.timezone)
+        n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout))
+        typer.echo(f"monitor: {n} telemetry messages", err=True)
+
+    __import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile

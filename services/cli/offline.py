@@ -1,0 +1,179 @@
+"""The in-process commands: `config`, `simulate`, `calibrate`, `train`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import BaseModel, ConfigDict, Field
+from rich.table import Table
+
+from common.model.config import Case, ConfigError
+from services.cli.helpers import (
+    ConfigOpt,
+    UserError,
+    load_cli_config,
+    out,
+    print_day_table,
+    progress,
+    validated,
+)
+
+
+class SimulateOptions(BaseModel):
+    """The validated options of `evfleet simulate`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    case: Case
+    policy: str
+    days: int = Field(ge=1, le=3650)
+    seed: int | None = Field(default=None, ge=0)
+    evs: int | None = Field(default=None, gt=0, le=1_000_000)
+    out: Path
+
+
+DEFAULT_TRAIN_DAYS = {Case.load: 75, Case.ramp: 75, Case.pv: 60}
+
+
+class TrainOptions(BaseModel):
+    """The validated options of `evfleet train`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    case: Case
+    days: int | None = Field(default=None, ge=1, le=3650)
+    seed: int | None = Field(default=None, ge=0)
+    evs: int | None = Field(default=None, gt=0, le=1_000_000)
+    regressor: str = Field(pattern="^(extra_trees|random_forest)$")
+    trees: int = Field(ge=1, le=1000)
+    iterations: int = Field(ge=1, le=1000)
+    gamma: float = Field(ge=0, lt=1)
+    out: Path
+
+
+def register(app: typer.Typer) -> None:
+    """Add the in-process commands to `app`."""
+
+    @app.command("config")
+    def config_cmd(config: ConfigOpt = None) -> None:
+        """Print the effective configuration (defaults overridden by --config) as JSON."""
+        out.print_json(json.dumps(load_cli_config(config).model_dump(mode="json")))
+
+
+    @app.command()
+    def simulate(
+        case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
+        policy: Annotated[str, typer.Option(help="uncontrolled, latest, random, greedy; fqi with --model.")] = "greedy",
+        model: Annotated[Path | None, typer.Option(help="A model from `evfleet train` (implies --policy fqi).")] = None,
+        days: Annotated[int, typer.Option(help="Days to simulate.")] = 3,
+        seed: Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")] = None,
+        evs: Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")] = None,
+        out_dir: Annotated[Path, typer.Option("--out", help="Directory for summary.json, trace.csv, the PNG.")] = Path(
+            "out/simulate"
+        ),
+        config: ConfigOpt = None,
+    ) -> None:
+        """Simulate DAYS days of a case under a policy, in process; write the results to --out."""
+        from common.control.registry import resolve_policy
+        from common.sim.results import plot_last_day, write_summary, write_trace
+        from common.sim.simulator import simulate as run
+
+        if model is not None and policy == "greedy":
+            policy = "fqi"
+        opts = validated(SimulateOptions, case=case, policy=policy, days=days, seed=seed, evs=evs, out=out_dir)
+        cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
+        try:
+            pol = resolve_policy(opts.policy, cfg, opts.case, model)
+        except ValueError as exc:  # a ModelError is a ConfigError: one line from main()
+            if isinstance(exc, ConfigError):
+                raise
+            raise UserError(f"--policy: {exc}") from None
+        opts.out.mkdir(parents=True, exist_ok=True)
+        with progress() as bar:
+            task = bar.add_task(f"{opts.case.value}/{opts.policy}", total=opts.days)
+            result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task))
+        write_summary(result, cfg, opts.out / "summary.json")
+        write_trace(result, opts.out / "trace.csv")
+        plot_last_day(result, opts.out / "power_last_day.png")
+        print_day_table(result)
+        out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'}, {opts.out / 'power_last_day.png'}")
+
+
+    @app.command()
+    def calibrate(
+        days: Annotated[int, typer.Option(min=2, help="Days to simulate (day 0 is skipped).")] = 14,
+        out_dir: Annotated[Path, typer.Option("--out", help="Directory for calibration.json and .png.")] = Path(
+            "out/calibration"
+        ),
+        config: ConfigOpt = None,
+    ) -> None:
+        """Measure the commute model (energy, plug-in shares, SOC drop, PV) against real Caltech sessions."""
+        from common.yardstick.calibration import calibrate as measure
+        from common.yardstick.calibration import format_calibration, plot_calibration
+
+        cfg = load_cli_config(config)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with progress() as bar:
+            bar.add_task("calibrating", total=None)
+            report = measure(cfg, days=days)
+        (out_dir / "calibration.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+        plot_calibration(report, out_dir / "calibration.png")
+        out.print(format_calibration(report), soft_wrap=True, markup=False, highlight=False)
+        out.print(f"wrote {out_dir / 'calibration.json'}, {out_dir / 'calibration.png'}")
+
+
+    @app.command()
+    def train(
+        case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
+        days: Annotated[int | None, typer.Option(help="Training days (default 75 / 75 / 60 by case).")] = None,
+        seed: Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")] = None,
+        evs: Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")] = None,
+        regressor: Annotated[str, typer.Option(help="extra_trees or random_forest.")] = "extra_trees",
+        trees: Annotated[int, typer.Option(help="Trees in the ensemble.")] = 50,
+        iterations: Annotated[int, typer.Option(help="K, Q-iterations per day.")] = 25,
+        gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.95,
+        exact_paper: Annotated[bool, typer.Option("--exact-paper", help="Regrow the trees every iteration from Q=0 "
+                                                  "each day, as the paper does (slow).")] = False,
+        out_dir: Annotated[Path, typer.Option(
+            "--out", help="Directory for model.npz, training_log.csv, the PNG.")] = Path("out/train"),
+        config: ConfigOpt = None,
+    ) -> None:
+        """Train a fitted-Q-iteration policy (the paper's Algorithm 1) and save it, its log and Fig. 4."""
+        from common.learn.fqi import FittedQIteration
+        from common.learn.training import train as run_training
+        from common.learn.training import write_training_outputs
+
+        opts = validated(TrainOptions, case=case, days=days, seed=seed, evs=evs, regressor=regressor, trees=trees,
+                          iterations=iterations, gamma=gamma, out=out_dir)
+        cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
+        n_days = opts.days or DEFAULT_TRAIN_DAYS[opts.case]
+        learner = FittedQIteration(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
+                                   n_iterations=opts.iterations, exact=exact_paper, random_state=cfg.seed)
+        opts.out.mkdir(parents=True, exist_ok=True)
+        with progress() as bar:
+            task = bar.add_task(f"training {opts.case.value}", total=n_days)
+
+            def on_day(entry: object) -> None:
+                c = getattr(entry, "convergence", None)
+                conv = "—" if c is None else f"{c:.1e}"
+                bar.update(task, advance=1, description=(
+                    f"training {opts.case.value}: day {entry.day} reward {entry.reward:,.0f} "  # type: ignore[attr-defined]
+                    f"ε {entry.epsilon:.2f} C {conv}"))  # type: ignore[attr-defined]
+
+            result = run_training(cfg, opts.case, n_days, learner, snapshot_days=(0, 36), on_day=on_day)
+        paths = write_training_outputs(result, opts.out)
+        kind = "exact-paper" if exact_paper else "fast"
+        table = Table(title=f"training {opts.case.value}: {n_days} days, {kind} FQI")
+        for c in ("day", "ε", "reward", "PV util", "forced", "misses", "C_d^K", "fit s"):
+            table.add_column(c, justify="right")
+        for e in result.log:
+            util = "—" if e.pv_utilisation is None else f"{e.pv_utilisation:.1%}"
+            conv = "—" if e.convergence is None else f"{e.convergence:.1e}"
+            table.add_row(str(e.day), f"{e.epsilon:.2f}", f"{e.reward:,.1f}", util, str(e.forced),
+                          str(e.deadline_misses), conv, f"{e.fit_seconds:.2f}")
+        out.print(table)
+        total_fit = sum(e.fit_seconds for e in result.log)
+        out.print(f"fit time {total_fit:.1f} s in all; wrote {', '.join(str(p) for p in paths)}")

@@ -1,0 +1,128 @@
+"""`--learn`: the durable experience store, the background refit and the lockstep ≡ `train()` run."""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from common.control.state import feature_names
+from common.learn.fqi import FittedQIteration
+from common.learn.qmodel import QModel
+from common.learn.training import OnlineTrainer, train
+from common.model.config import Case, Config
+from services.aggregator.core import Transition
+from services.aggregator.learn import ExperienceStore, Learning, Refitter, StoreError
+
+FEATURES = feature_names(Case.load)
+
+
+def _transition(day: int, step: int, rng: np.random.Generator) -> Transition:
+    n = len(FEATURES)
+    return Transition(day, step, rng.random(n), int(rng.integers(0, 5)), float(-rng.random()), rng.random(n), 0, 5)
+
+
+def test_store_never_duplicates_and_reloads_bit_exact(tmp_path):
+    path, cfg, rng = tmp_path / "exp.sqlite", Config(), np.random.default_rng(0)
+    ts = [_transition(d, s, rng) for d in range(2) for s in range(3)]
+    store = ExperienceStore(path, "site-a", cfg, Case.load, FEATURES)
+    assert all(store.add(t) for t in ts[:4])
+    store.close()
+    # A restart replays some steps and carries on: nothing is duplicated.
+    store = ExperienceStore(path, "site-a", cfg, Case.load, FEATURES)
+    assert [store.add(t) for t in ts[2:]] == [False, False, True, True]
+    assert store.count() == 6 and store.recorded_keys() == [(d, s) for d in range(2) for s in range(3)]
+    exp = store.load()
+    assert np.array_equal(exp.states, np.array([t.state for t in ts]))
+    assert np.array_equal(exp.next_states, np.array([t.next_state for t in ts]))
+    assert exp.rewards.tolist() == [t.reward for t in ts] and exp.actions.tolist() == [t.action for t in ts]
+    assert store.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    store.close()
+    with pytest.raises(StoreError):  # the same run for another case is refused
+        ExperienceStore(path, "site-a", cfg, Case.pv, feature_names(Case.pv))
+    with pytest.raises(StoreError, match="another configuration"):  # ... and for another configuration
+        ExperienceStore(path, "site-a", cfg.with_overrides(seed=cfg.seed + 1), Case.load, FEATURES)
+    other = ExperienceStore(path, "site-b", cfg, Case.load, FEATURES)  # another run, same file
+    assert other.count() == 0
+    other.close()
+
+
+def test_background_refit_installs_q_without_blocking(tmp_path):
+    cfg, rng = Config(), np.random.default_rng(1)
+    trainer = OnlineTrainer(cfg, Case.load, FEATURES, FittedQIteration(n_estimators=3, n_iterations=3, n_jobs=1))
+    for s in range(30):
+        t = _transition(0, s, rng)
+        trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+    refitter = Refitter(trainer, tmp_path / "m.npz", sync=False, log=lambda m: None)
+    try:
+        refitter.request(1)  # returns at once; the loop may record more meanwhile
+        t = _transition(1, 0, rng)
+        trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+        assert refitter.wait(timeout=60)
+    finally:
+        refitter.close(timeout=60)
+    assert trainer.policy.forest is not None and refitter.model is not None
+    assert QModel.load(tmp_path / "m.npz").trained_days == 1
+
+
+def test_learning_resumes_from_the_store(tmp_path):
+    cfg, rng = Config(), np.random.default_rng(2)
+    path = tmp_path / "exp.sqlite"
+
+    def learning() -> Learning:
+        return Learning(cfg, Case.load, FittedQIteration(n_estimators=3, n_iterations=3, n_jobs=1), path, "demo",
+                        None, sync=True, log=lambda m: None)
+
+    first = learning()
+    ts = [_transition(0, s, rng) for s in range(cfg.time.controls_per_day)]
+    try:
+        for t in ts[:10]:
+            first.on_transition(t)
+    finally:
+        first.close(timeout=60)
+    again = learning()  # restart: the store's 10 rows are the experience; a replay adds nothing
+    try:
+        assert again.trainer.experience.n == 10 and again.trainer.policy.forest is not None
+        for t in ts[5:]:
+            again.on_transition(t)  # the day's last step refits (sync) on all 72
+        assert (again.recorded, again.replayed) == (62, 5)
+        assert again.store.count() == 72 and again.refitter.reports[-1].n_transitions == 72
+    finally:
+        again.close(timeout=60)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("case", "days", "evs"), [(Case.load, 3, 20), (Case.pv, 2, 30)], ids=["load", "pv"])
+def test_up_learn_in_lockstep_is_train(tmp_path, case, days, evs):
+    out, seed = tmp_path / "up", 4
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "up", "--case", case.value, "--policy", "random", "--learn", "--days",
+         str(days), "--evs", str(evs), "--seed", str(seed), "--speed", "0", "--trees", "5", "--iterations", "5",
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    db = sqlite3.connect(out / "experience.sqlite")
+    try:
+        rows = db.execute("SELECT day, step, action, reward, state, next_state, next_n_min, next_n_max "
+                          "FROM transitions ORDER BY day, step").fetchall()
+        assert db.execute("SELECT COUNT(DISTINCT day * 1000 + step) FROM transitions").fetchone()[0] == len(rows)
+    finally:
+        db.close()
+    cpd = Config().time.controls_per_day
+    assert len(rows) == days * cpd and [(r[0], r[1]) for r in rows] == [(d, s) for d in range(days) for s in range(cpd)]
+    cfg = Config().with_overrides(seed=seed, case=case.value).with_fleet_size(evs)
+    ref = train(cfg, case, days, FittedQIteration(n_estimators=5, n_iterations=5, random_state=seed))
+    exp = ref.experience
+    assert [r[2] for r in rows] == exp.actions.tolist()  # same actions, same rewards, bit for bit
+    assert [r[3] for r in rows] == exp.rewards.tolist()
+    assert np.array_equal(np.array([np.frombuffer(r[4]) for r in rows]), exp.states)
+    assert np.array_equal(np.array([np.frombuffer(r[5]) for r in rows]), exp.next_states)
+    assert [[r[6], r[7]] for r in rows] == exp.next_bounds.tolist()
+    model = QModel.load(out / "model.npz")  # the last refit is the in-process model
+    assert model.trained_days == days
+    assert all(np.array_equal(a, b) for a, b in zip(model.forest.arrays().values(),
+                                                    ref.model.forest.arrays().values(), strict=True))

@@ -1,0 +1,77 @@
+"""The services as threads on one loopback router: exact trajectories, batched and per-EV, any policy."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from common.control.registry import make_policy
+from common.model.config import Case, Config
+from common.sim.simulator import simulate, simulated_daily_kwh
+from common.wire.bus import BusConfig, free_port, open_session, router_config
+from services.aggregator.service import AggregatorOptions, run_aggregator
+from services.charger_sim.service import SimOptions, run_charger_sim
+from services.pv_feed.service import PVOptions, run_pv_feed
+
+pytestmark = pytest.mark.slow
+
+
+def run_bus(config: Config, case: Case, policy: str, days: int, batch: bool, speed: float = 0.0,
+            step_timeout_s: float = 30.0):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    bus = BusConfig(connect=(ep,), site="inproc")
+    res: dict = {}
+    errors: list[BaseException] = []
+
+    def guard(name, fn):
+        def body():
+            try:
+                res[name] = fn()
+            except BaseException as exc:  # surfaced in the test thread below
+                errors.append(exc)
+        return threading.Thread(target=body, daemon=True)
+
+    with open_session(router_config(ep)):
+        threads = [
+            guard("agg", lambda: run_aggregator(config, bus, case, make_policy(policy),
+                                                AggregatorOptions(start_timeout_s=60, step_timeout_s=step_timeout_s,
+                                                                  expected_daily_kwh=simulated_daily_kwh(config)))),
+            guard("pv", lambda: run_pv_feed(config, bus, PVOptions(start_timeout_s=60,
+                                                                   step_timeout_s=step_timeout_s))),
+        ]
+        for t in threads:
+            t.start()
+        stats = run_charger_sim(config, bus, SimOptions(days=days, batch=batch, ack_timeout_s=30, speed=speed,
+                                                        start_timeout_s=60, wait_for=("aggregator", "pv_feed")))
+        for t in threads:
+            t.join(60)
+    assert not errors, errors
+    return res["agg"], stats
+
+
+@pytest.mark.parametrize(("case", "policy", "batch"), [
+    (Case.load, "random", True), (Case.pv, "uncontrolled", False), (Case.ramp, "latest", True),
+])
+def test_bus_trajectory_is_in_process_one(case, policy, batch):
+    config = Config(seed=5, case=case).with_fleet_size(60)
+    got, stats = run_bus(config, case, policy, 1, batch)
+    ref = simulate(config, make_policy(policy), 1, case)
+    for col, values in ref.trace.items():
+        np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
+    assert got.days == ref.days
+    assert stats["rejected"] == {}
+    assert stats["statuses"] == 60 * (config.time.steps_per_day + 1)  # every EV, every step, nothing lost
+
+
+def test_a_paced_run_slower_than_the_step_timeouts_finishes():
+    """Steps of 0.5 s wall against timeouts of 0.2 s: while the simulator's token is up, the aggregator
+    and the PV feed keep waiting (a run at --speed 1 has 10-minute steps)."""
+    config = Config.model_validate({"seed": 5, "time": {"sim_step_min": 60, "control_step_min": 60}})
+    config = config.with_fleet_size(15)
+    got, stats = run_bus(config, Case.pv, "greedy", 1, True, speed=3600 / 0.5, step_timeout_s=0.2)
+    ref = simulate(config, make_policy("greedy"), 1, Case.pv)
+    for col, values in ref.trace.items():
+        np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
+    assert stats["orphan_steps"] == 0

@@ -1,0 +1,102 @@
+"""Admission of received messages (common.wire.guard, common.wire.bus.Inbox): order, floods, counts, bounded logs."""
+
+from __future__ import annotations
+
+import threading
+
+import msgpack
+
+from common.wire.bus import Inbox
+from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
+from common.wire.messages import EVStatus, encode
+
+KEY = "evfleet/t/ev/ev-1/status"
+
+
+def _status(seq: int, t: float, **kw) -> EVStatus:
+    fields = dict(seq=seq, time=t, ev_id="ev-1", station_id="s", plugged=True, departure=t + 3600,
+                  energy_needed_kwh=5.0, energy_to_full_kwh=8.0, power_kw=0.0, max_power_kw=7.0)
+    return EVStatus(**(fields | kw))
+
+
+def test_order_rejects_duplicates_and_late_messages_but_accepts_a_restarted_publisher():
+    g = SourceGuard()
+    assert g.order(KEY, 5, 100.0) is None
+    assert g.order(KEY, 5, 100.0) == "duplicate"
+    assert g.order(KEY, 4, 100.0) == "out_of_order"
+    assert g.order(KEY, 3, 40.0) == "out_of_order"
+    assert g.order("other/key", 0, 0.0) is None  # per source
+    assert g.order(KEY, 0, 160.0) is None and g.restarts == 1  # counts from 0 again, later time
+    assert g.order(KEY, 1, 160.0) is None
+
+
+def test_a_forged_future_message_cannot_lock_a_key():
+    g = SourceGuard(horizon_s=3600)
+    g.now = 1000.0
+    assert g.order(KEY, 2**63 - 1, 9e10) == "future"  # rejected, and not remembered
+    assert g.order(KEY, 0, 1000.0 + 3600) is None
+    assert g.order(KEY, 1, 5200.0) is None  # the legitimate source goes on
+    for i in range(2, 30):  # a consumer whose clock lags behind its queue: the source's own stamps count
+        assert g.order(KEY, i, 5200.0 + 600 * i) is None
+    assert g.order("fresh/key", 0, 9e10) == "future"  # a new source: judged by the loop's clock
+
+
+def test_floods_are_capped_per_source_and_window():
+    g = SourceGuard(flood_limit=3, raw_limit=5)
+    assert [g.count_valid(KEY) for _ in range(4)] == [True, True, True, False]
+    assert g.count_valid("other") is True
+    assert [g.count(KEY) for _ in range(6)] == [True] * 5 + [False]
+    g.new_window()
+    assert g.count_valid(KEY) and g.count(KEY)
+
+
+def test_inbox_counts_every_reason_and_passes_only_valid_new_messages():
+    lines: list[str] = []
+    inbox = Inbox("t", log=RateLimitedLog("t", write=lines.append))
+    inbox.guard.flood_limit = 3
+    assert inbox.admit(KEY, b"\xc1garbage", EVStatus) is None
+    assert inbox.admit(KEY, msgpack.packb([1, 2]), EVStatus) is None
+    assert inbox.admit(KEY, msgpack.packb({"v": 2, "seq": 0, "time": 0}), EVStatus) is None
+    bad_soc = msgpack.packb(_status(0, 600.0).model_dump() | {"soc": 1.5})
+    assert inbox.admit(KEY, bad_soc, EVStatus) is None
+    ok = encode(_status(1, 600.0))
+    assert inbox.admit(KEY, ok, EVStatus) == _status(1, 600.0)
+    assert inbox.admit(KEY, ok, EVStatus) is None  # the same bytes again
+    assert inbox.admit(KEY, encode(_status(0, 600.0)), EVStatus) is None
+    for seq in (2, 3, 4):
+        inbox.admit(KEY, encode(_status(seq, 600.0 + seq)), EVStatus)
+    got = inbox.rejected.snapshot()
+    assert got.pop("not_msgpack") == 1 and got.pop("not_a_map") == 1 and got.pop("version") == 1
+    assert got.pop("duplicate") == 1 and got.pop("out_of_order") == 1 and got.pop("flood") == 1
+    assert sum(got.values()) == 1  # the SOC of 1.5, under the codec's reason for it
+    assert inbox.accepted == 3
+    assert len(lines) == sum(inbox.rejected.snapshot().values())  # one per reason: all different so far
+
+
+def test_rejection_log_is_bounded_per_reason_and_counts_what_it_skipped():
+    now = [0.0]
+    lines: list[str] = []
+    log = RateLimitedLog("agg", interval_s=10.0, write=lines.append, clock=lambda: now[0])
+    for i in range(10_000):
+        now[0] = i * 0.001  # 10,000 garbage messages in 10 s
+        log("not_msgpack", KEY, "bad")
+    log("version", KEY, "v 2")
+    assert len(lines) == 2  # the first garbage, the first version error
+    now[0] = 10.5
+    log("not_msgpack", KEY, "bad")
+    assert len(lines) == 3 and "rejected 10000 message(s) (not_msgpack)" in lines[-1]
+
+
+def test_rejections_count_exactly_from_many_threads():
+    r = Rejections()
+
+    def work() -> None:
+        for _ in range(20_000):
+            r.add("flood")
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert r.snapshot() == {"flood": 80_000}

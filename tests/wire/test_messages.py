@@ -1,0 +1,341 @@
+from __future__ import annotations
+
+import json
+
+import msgpack
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from common.wire.messages import (
+    MAX_BATCH,
+    MAX_ENTRIES,
+    MAX_EV_KW,
+    MAX_TEXT,
+    MESSAGE_TYPES,
+    REASONS,
+    ChargeCommand,
+    ChargeCommandBatch,
+    ChargeCommandColumns,
+    EVStatus,
+    EVStatusBatch,
+    EVStatusColumns,
+    MessageError,
+    PVSample,
+    Telemetry,
+    Tick,
+    _reason,  # private: the pydantic type → reason map, for its fallback
+    decode,
+    encode,
+    f64_bytes,
+    json_schemas,
+    pack,
+    u8_bytes,
+    valid_id,
+    write_schemas,
+)
+
+STATUS = dict(seq=3, time=1585724400.0, ev_id="ev-00001", station_id="home-ev-00001", plugged=True,
+              departure=1585751400.0, energy_needed_kwh=2.5, energy_to_full_kwh=4.0, power_kw=5.0,
+              max_power_kw=5.0, soc=0.76)
+
+SAMPLES = [
+    EVStatus(**STATUS),
+    PVSample(seq=1, time=0.0, feed_id="site", power_kw=12.5, interval_s=600, weather_class=3, observed_class=2),
+    ChargeCommand(seq=2, time=0.0, ev_id="ev-1", power_kw=5.0, forced=True, valid_until=1500.0),
+    Tick(seq=4, time=0.0, step=7, departures=2, deadline_misses=0, shortfall_kwh=0.0, statuses=100),
+    Telemetry(seq=5, time=0.0, step=1, day=0, state={"t": 0.0}, action=3, n_min=1, n_max=9, fleet_kw=15.0,
+              reference_kw=20.0, reward=-25.0, forced=1, n_plugged=9, n_charging=3, policy="greedy",
+              rejected={"not_msgpack": 1}),
+    EVStatusBatch(seq=6, time=0.0, gateway_id="sim", statuses=[EVStatus(**STATUS)]),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: m.kind)
+def test_round_trip(msg):
+    assert decode(encode(msg), type(msg)) == msg
+
+
+def test_wire_is_a_plain_msgpack_map_with_version():
+    raw = msgpack.unpackb(encode(SAMPLES[0]))
+    assert raw["v"] == 1 and raw["ev_id"] == "ev-00001" and raw["soc"] == 0.76
+
+
+def test_pack_hot_path_decodes_like_encode():
+    assert decode(pack({"v": 1, **STATUS}), EVStatus) == SAMPLES[0]
+
+
+BAD_STATUSES = [
+    # (what the bytes are, the reason): one example per reason of a per-EV status
+    (b"\xc1", "not_msgpack"),
+    (b"\x81\xa1v", "not_msgpack"),  # truncated: a map of one entry whose value is missing
+    (msgpack.packb({1: 2}), "not_msgpack"),  # a key that is not a string
+    (msgpack.packb([1, 2]), "not_a_map"),
+    (msgpack.packb({"v": 2, **STATUS}), "version"),
+    (msgpack.packb({**STATUS}), "version"),
+    (msgpack.packb({"v": True, **STATUS}), "version"),
+    (msgpack.packb({"v": 1.0, **STATUS}), "version"),
+    (msgpack.packb({"v": 1, **STATUS, "extra": 1}), "unknown_field"),
+    (msgpack.packb({"v": 1, **{k: x for k, x in STATUS.items() if k != "max_power_kw"}}), "missing_field"),
+    (msgpack.packb({"v": 1, **STATUS, "plugged": 1}), "wrong_type"),
+    (msgpack.packb({"v": 1, **STATUS, "seq": "3"}), "wrong_type"),
+    (msgpack.packb({"v": 1, **STATUS, "seq": 3.0}), "wrong_type"),
+    (msgpack.packb({"v": 1, **STATUS, "power_kw": "5"}), "wrong_type"),
+    (msgpack.packb({"v": 1, **STATUS, "ev_id": b"ev-1"}, use_bin_type=True), "wrong_type"),
+    (msgpack.packb({"v": 1, **STATUS, "energy_needed_kwh": -1}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "power_kw": float("nan")}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "power_kw": -0.5}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "max_power_kw": 1e5}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "soc": 1.5}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "soc": -0.1}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "time": -1.0}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "time": float("inf")}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "seq": -1}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "seq": 2**63}), "out_of_range"),  # beyond int64
+    (msgpack.packb({"v": 1, **STATUS, "departure": 1e12}), "out_of_range"),
+    (msgpack.packb({"v": 1, **STATUS, "ev_id": "a/b"}), "invalid_id"),
+    (msgpack.packb({"v": 1, **STATUS, "station_id": "st*"}), "invalid_id"),
+    (msgpack.packb({"v": 1, **STATUS, "ev_id": "x" * 129}), "invalid_id"),
+    (msgpack.packb({"v": 1, **STATUS, "departure": None}), "departure_missing"),
+    (msgpack.packb({"v": 1, **{k: x for k, x in STATUS.items() if k != "departure"}}), "departure_missing"),
+    (msgpack.packb({"v": 1, **STATUS, "departure": STATUS["time"] - 1}), "departure_past"),
+    (msgpack.packb({"v": 1, **STATUS, "energy_needed_kwh": 4.5}), "inconsistent"),
+    (msgpack.packb({"v": 1, **STATUS, "ev_id": b"\xff"}, use_bin_type=False), "not_msgpack"),  # str, not UTF-8
+]
+
+
+@pytest.mark.parametrize(("data", "reason"), BAD_STATUSES)
+def test_bad_bytes_raise_one_error_type_with_a_reason(data, reason):
+    with pytest.raises(MessageError) as info:
+        decode(data, EVStatus)
+    assert info.value.reason == reason
+    assert info.value.reason in REASONS
+    assert str(info.value)
+
+
+@pytest.mark.parametrize(("over", "field"), [
+    ({"energy_needed_kwh": -1}, "energy_needed_kwh"),
+    ({"ev_id": "a/b"}, "ev_id"),
+    ({"extra": 1}, "extra"),
+    ({"departure": None}, "departure"),
+    ({"departure": 0.0}, "departure"),
+    ({"energy_needed_kwh": 4.5}, "energy_needed_kwh"),
+])
+def test_the_message_names_the_field(over, field):
+    with pytest.raises(MessageError, match=field):
+        decode(msgpack.packb({"v": 1, **STATUS, **over}), EVStatus)
+
+
+def test_edge_values_are_accepted():
+    """What is legal at the boundary: a departure at the status's own instant, an unplugged EV without one
+    (or with a stale one), a need equal to the energy to full (plus float noise), integers for numbers."""
+    t = STATUS["time"]
+    ok = [
+        {"departure": t},
+        {"plugged": False, "departure": None, "soc": None},
+        {"plugged": False, "departure": t - 3600},  # the unplugged EV's old departure is ignored, not checked
+        {"plugged": False, "energy_needed_kwh": 5.0, "energy_to_full_kwh": 0.0},  # ignored while unplugged
+        {"energy_needed_kwh": 4.0 + 1e-9},
+        {"time": 1585724400, "departure": 1585751400, "power_kw": 5, "soc": 1},  # msgpack ints for numbers
+        {"seq": 2**63 - 1, "time": 0.0},
+        {"max_power_kw": MAX_EV_KW, "power_kw": 0.0},
+    ]
+    for over in ok:
+        msg = decode(msgpack.packb({"v": 1, **STATUS, **over}), EVStatus)
+        assert isinstance(msg, EVStatus)
+
+
+def test_models_check_what_decode_checks():
+    """The constructors run the same semantic checks (a service building a bad message fails at once)."""
+    with pytest.raises(ValidationError, match="departure_past"):
+        EVStatus(**(STATUS | {"departure": 0.0}))
+    with pytest.raises(ValidationError, match="expired"):
+        ChargeCommand(seq=0, time=100.0, ev_id="ev-1", power_kw=5.0, forced=False, valid_until=99.0)
+
+
+CMD = dict(v=1, seq=2, time=1000.0, ev_id="ev-1", power_kw=5.0, forced=True, valid_until=1500.0)
+
+
+@pytest.mark.parametrize(("over", "reason"), [
+    ({"valid_until": 999.0}, "expired"),
+    ({"valid_until": float("inf")}, "out_of_range"),
+    ({"power_kw": -1.0}, "out_of_range"),
+    ({"forced": "no"}, "wrong_type"),
+])
+def test_bad_commands(over, reason):
+    with pytest.raises(MessageError) as info:
+        decode(msgpack.packb(CMD | over), ChargeCommand)
+    assert info.value.reason == reason
+    assert decode(msgpack.packb(CMD | {"valid_until": CMD["time"]}), ChargeCommand).valid_until == 1000.0
+
+
+def test_batches_reject_duplicates_and_check_their_items():
+    item = {"v": 1, **STATUS}
+    batch = {"v": 1, "seq": 1, "time": 0.0, "gateway_id": "gw"}
+    cases = [
+        (batch | {"statuses": [item, item]}, "duplicate_id"),
+        (batch | {"statuses": [item, item | {"ev_id": "ev-2", "departure": 0.0}]}, "departure_past"),
+        (batch | {"statuses": [item | {"v": 2}]}, "version"),
+        (batch | {"statuses": item}, "wrong_type"),
+    ]
+    for fields, reason in cases:
+        with pytest.raises(MessageError) as info:
+            decode(pack(fields), EVStatusBatch)
+        assert info.value.reason == reason, fields
+    with pytest.raises(MessageError, match=r"statuses\.1: departure: null") as info:
+        decode(pack(batch | {"statuses": [item, item | {"ev_id": "ev-2", "departure": None}]}), EVStatusBatch)
+    assert info.value.reason == "departure_missing"
+    cmd = {"v": 1, "seq": 1, "time": 0.0, "gateway_id": "gw", "commands": [CMD, CMD]}
+    with pytest.raises(MessageError) as info:
+        decode(pack(cmd), ChargeCommandBatch)
+    assert info.value.reason == "duplicate_id"
+
+
+def test_size_caps():
+    ids = ["a"] * (MAX_BATCH + 1)  # rejected for its length before the ids are looked at
+    with pytest.raises(MessageError) as info:
+        decode(pack(_columns(0) | {"ev_id": ids}), EVStatusColumns)
+    assert info.value.reason == "too_large"
+    tel = encode(SAMPLES[4])
+    for over in ({"policy": "p" * (MAX_TEXT + 1)}, {"state": {f"f{i}": 0.0 for i in range(MAX_ENTRIES + 1)}},
+                 {"flags": {"pv": "x" * (MAX_TEXT + 1)}}):
+        with pytest.raises(MessageError) as info:
+            decode(pack(msgpack.unpackb(tel) | over), Telemetry)
+        assert info.value.reason == "too_large", over
+
+
+def test_every_reason_is_documented_and_reached():
+    """`REASONS` is the list telemetry counts by: each has a meaning and an example in this file."""
+    elsewhere = {"column_length", "duplicate_id", "expired", "too_large"}  # the batch and command tests
+    fallback = {"invalid_value"}  # pydantic error types we do not map (none is reachable today)
+    assert {r for _, r in BAD_STATUSES} | elsewhere | fallback == set(REASONS)
+    assert all(REASONS.values())
+    assert _reason("some_future_pydantic_error") == "invalid_value"
+    assert _reason("json_type") == "wrong_type" and _reason("float_parsing") == "wrong_type"
+
+
+def test_valid_id():
+    assert valid_id("ev-00001") and valid_id("a:b@c+d=e_f.g")
+    assert not valid_id("a/b") and not valid_id("") and not valid_id("ev\n") and not valid_id("x" * 129)
+
+
+def test_schema_export(tmp_path):
+    paths = write_schemas(tmp_path)
+    assert len(paths) == len(MESSAGE_TYPES)
+    schema = json.loads((tmp_path / "ev_status.schema.json").read_text())
+    assert schema["additionalProperties"] is False
+    for name in ("v", "seq", "time", "ev_id", "station_id", "plugged", "departure", "energy_needed_kwh",
+                 "energy_to_full_kwh", "power_kw", "max_power_kw", "soc"):
+        assert name in schema["properties"]
+    assert set(json_schemas()) == {m.kind for m in MESSAGE_TYPES}
+
+
+def _columns(n: int = 3, **over) -> dict:
+    ids = [f"ev-{i}" for i in range(n)]
+    nan = float("nan")
+    fields = {"v": 1, "seq": 1, "time": 10.0, "gateway_id": "gw", "ev_id": ids, "station_id": [f"s-{e}" for e in ids],
+              "plugged": u8_bytes(np.arange(n) % 2 == 0), "departure": f64_bytes([100.0, nan, 300.0][:n]),
+              "energy_needed_kwh": f64_bytes(np.ones(n)), "energy_to_full_kwh": f64_bytes(np.full(n, 2.0)),
+              "power_kw": f64_bytes(np.zeros(n)), "max_power_kw": f64_bytes(np.full(n, 5.0)),
+              "soc": f64_bytes([0.5, nan, 1.0][:n])}
+    return fields | over
+
+
+def test_columnar_status_round_trip_and_columns():
+    msg = decode(pack(_columns()), EVStatusColumns)
+    assert msg.column("plugged").tolist() == [True, False, True]
+    assert msg.column("departure")[0] == 100.0 and np.isnan(msg.column("departure")[1])
+    assert msg.column("max_power_kw").tolist() == [5.0] * 3
+    raw = msgpack.unpackb(pack(_columns()))
+    assert isinstance(raw["power_kw"], bytes) and len(raw["power_kw"]) == 3 * 8  # msgpack bin of <f8
+
+
+@pytest.mark.parametrize(("over", "reason"), [
+    ({"power_kw": f64_bytes([1.0, 2.0])}, "column_length"),
+    ({"plugged": bytes([1, 0])}, "column_length"),
+    ({"station_id": ["a", "b"]}, "column_length"),  # ids and columns disagree
+    ({"ev_id": ["a", "b", "a"]}, "duplicate_id"),
+    ({"energy_needed_kwh": f64_bytes([1.0, -1.0, 0.0])}, "out_of_range"),  # negative
+    ({"max_power_kw": f64_bytes([1.0, float("nan"), 0.0])}, "out_of_range"),  # NaN where null is not allowed
+    ({"power_kw": f64_bytes([0.0, 0.0, 2e4])}, "out_of_range"),  # beyond MAX_EV_KW
+    ({"soc": f64_bytes([0.5, 1.5, 0.0])}, "out_of_range"),
+    ({"soc": f64_bytes([0.5, float("-inf"), 0.0])}, "out_of_range"),
+    ({"departure": f64_bytes([100.0, float("inf"), 300.0])}, "out_of_range"),  # even unplugged: NaN is null, inf is not
+    ({"departure": f64_bytes([100.0, -5.0, 300.0])}, "out_of_range"),
+    ({"time": -10.0}, "out_of_range"),
+    ({"plugged": bytes([0, 2, 1])}, "wrong_type"),  # not a boolean
+    ({"plugged": "\x01\x00\x01"}, "wrong_type"),  # a str, not a bin
+    ({"ev_id": ["a", "b/c", "d"]}, "invalid_id"),  # an id that is not a key chunk
+    ({"departure": f64_bytes([100.0, float("nan"), float("nan")])}, "departure_missing"),  # index 2 is plugged
+    ({"departure": f64_bytes([100.0, float("nan"), 9.0])}, "departure_past"),  # before time = 10
+    ({"energy_needed_kwh": f64_bytes([1.0, 1.0, 2.5])}, "inconsistent"),  # index 2 needs more than fits
+    ({"extra": 1}, "unknown_field"),
+])
+def test_columnar_status_is_validated_vectorised(over, reason):
+    with pytest.raises(MessageError) as info:
+        decode(pack(_columns(**over)), EVStatusColumns)
+    assert info.value.reason == reason
+
+
+def test_columnar_status_edge_values_and_named_entry():
+    ok = decode(pack(_columns(departure=f64_bytes([10.0, 5.0, 300.0]))), EVStatusColumns)  # at `time`; unplugged stale
+    assert ok.column("departure")[0] == 10.0
+    with pytest.raises(MessageError, match=r"departure\[2\] \('ev-2'\)"):
+        decode(pack(_columns(departure=f64_bytes([100.0, float("nan"), 9.0]))), EVStatusColumns)
+    assert decode(pack(_columns(0)), EVStatusColumns).ev_id == []  # an empty batch is a batch
+
+
+def test_columnar_commands_and_shared_key_decoding():
+    cmd = {"v": 1, "seq": 2, "time": 0.0, "gateway_id": "gw", "ev_id": ["a", "b"], "power_kw": f64_bytes([5.0, 0.0]),
+           "forced": u8_bytes([True, False]), "valid_until": f64_bytes([1500.0, 1500.0])}
+    both = (ChargeCommandBatch, ChargeCommandColumns)
+    msg = decode(pack(cmd), both)
+    assert isinstance(msg, ChargeCommandColumns) and msg.column("forced").tolist() == [True, False]
+    batch = ChargeCommandBatch(seq=1, time=0.0, gateway_id="gw", commands=[SAMPLES[2]])
+    assert decode(encode(batch), both) == batch  # the list batch on the same key still decodes
+    bad = [({"valid_until": f64_bytes([float("inf"), 0.0])}, "out_of_range"),
+           ({"valid_until": f64_bytes([0.0, 0.0]), "time": 1.0}, "expired"),
+           ({"forced": u8_bytes([1, 0, 1])}, "column_length"),
+           ({"ev_id": ["a", "a"]}, "duplicate_id"),
+           ({"power_kw": f64_bytes([5.0, -1.0])}, "out_of_range")]
+    for over, reason in bad:
+        with pytest.raises(MessageError) as info:
+            decode(pack(cmd | over), both)
+        assert info.value.reason == reason, over
+    status = decode(pack(_columns()), (EVStatusBatch, EVStatusColumns))
+    assert isinstance(status, EVStatusColumns)
+
+
+@pytest.mark.parametrize(("seed", "step_min", "control_min", "home_target"), [
+    (1, 10, 20, 1.0), (2, 5, 20, 1.0), (3, 30, 60, 0.8), (4, 60, 120, 0.9),
+])
+def test_simulator_statuses_always_pass_the_checks(seed, step_min, control_min, home_target):
+    """The simulator never sends what the codec rejects (the bus runs would stop equalling the in-process
+    ones): every status of a few days, per EV and columnar, under random on/off commands, decodes, with
+    step lengths from 5 to 60 min and a home target below full (energy needed < energy to full). A plugged
+    EV's departure is at least one step after `time`: `advance_events` unplugs an EV at its departure
+    minute before the statuses are built, and a stay lasts at least one step (`draw_day`)."""
+    from common.model.config import Config
+    from services.charger_sim.service import Stations
+
+    data = Config(seed=seed).model_dump(mode="json")
+    data["time"] |= {"sim_step_min": step_min, "control_step_min": control_min}
+    data["commute"]["home_target_soc"] = home_target
+    st = Stations(Config.model_validate(data).with_fleet_size(40))
+    rng = np.random.default_rng(seed)
+    seq = 0
+    for _ in range(3 * st.config.time.steps_per_day):
+        st.fleet.advance_events()
+        fields = st.status_fields(seq)
+        seq += len(fields)
+        for f in fields:
+            decode(pack(f), EVStatus)
+        cols = decode(pack(st.status_columns(seq, "sim")), (EVStatusBatch, EVStatusColumns))
+        seq += 1
+        assert isinstance(cols, EVStatusColumns) and len(cols.ev_id) == st.n
+        # Random commands, valid until the next step, so SOCs spread over the whole range.
+        now = st.clock.epoch(st.fleet.now)
+        st.cmd_on[:] = rng.random(st.n) < 0.5
+        st.cmd_until[:] = now + step_min * 60.0 + 1.0
+        st.charge()
+    assert seq > 0

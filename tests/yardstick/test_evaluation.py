@@ -1,0 +1,110 @@
+"""`common.yardstick.run` / `report` and `evfleet evaluate`: same days for every policy, the oracle bound, the files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from common.control.registry import make_policy
+from common.learn.fqi import FittedQIteration, FQIPolicy
+from common.learn.training import train
+from common.model.config import Case, Config
+from common.yardstick.report import format_markdown, write_evaluation
+from common.yardstick.run import WARMUP_DAYS, evaluate_policies, run_policy, share_of_oracle
+from services.cli import main
+
+TINY = Config(seed=21).with_fleet_size(8)
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    learner = FittedQIteration(n_estimators=4, n_iterations=3, random_state=21)
+    return train(TINY, Case.load, 2, learner).model
+
+
+@pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
+def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model) -> None:
+    cfg = TINY.with_overrides(seed=1021)
+    policies = {"fqi": FQIPolicy(tiny_model.forest)} if case is Case.load else {}
+    ev = evaluate_policies(cfg, case, 2, policies)
+    names = [r.name for r in ev.rows]
+    assert names[:3] == ["oracle", "oracle_on_off_schedule", "oracle_on_off"]
+    assert {"greedy", "uncontrolled", "latest", "random"} <= set(names)
+    assert ("fqi" in names) == (case is Case.load)
+    oracle = ev.runs["oracle"]
+    tol = 1e-6 * max(1.0, abs(oracle.horizon_reward))
+    for name, run in ev.runs.items():
+        assert run.reward.shape == (2,), name
+        assert run.horizon_reward <= oracle.horizon_reward + tol, name  # the bound, whole horizon
+        assert run.total_reward <= oracle.total_reward + tol, name  # and on the reported days
+        assert run.fleet_kw.size == 2 * cfg.time.steps_per_day
+        np.testing.assert_allclose(run.signal_kw, oracle.signal_kw)  # the same days for every policy
+    assert not ev.bound_violations and not ev.beats_oracle_on_reported_days
+    assert ev.oracle_on_off_gap is not None and ev.oracle_on_off_gap >= -tol
+    rows = {r.name: r for r in ev.rows}
+    exact = rows["oracle"].share_of_oracle is None  # a tracking oracle with no error at all: no ratio
+    assert exact or rows["oracle"].share_of_oracle == pytest.approx(1.0)
+    assert not (exact and case is Case.pv)
+    if case is Case.pv:
+        assert all(r.share_of_oracle <= 1.0 + 1e-9 for r in ev.rows)
+        assert 0.0 <= rows["greedy"].pv_utilisation_mean <= 1.0
+    else:
+        assert all(exact or r.share_of_oracle >= 1.0 - 1e-9 for r in ev.rows)  # × the oracle's squared error
+        assert exact or rows["latest"].share_of_oracle >= rows["greedy"].share_of_oracle
+        assert rows["latest"].reward_mean <= rows["greedy"].reward_mean
+    assert rows["latest"].forced_per_day > 0 and rows["oracle"].forced_per_day is None
+
+
+def test_run_policy_reports_the_days_after_the_warm_up_and_each_evs_soc() -> None:
+    run = run_policy(TINY, Case.ramp, make_policy("uncontrolled"), 2)
+    spc = TINY.time.controls_per_day
+    assert run.soc.shape == (2 * spc, 8)
+    assert np.all((run.soc >= 0) & (run.soc <= 1))
+    assert run.soc.max() == pytest.approx(1.0)  # uncontrolled fills every EV
+    direct = __import__("common.sim.simulator", fromlist=["simulate"]).simulate(TINY, make_policy("uncontrolled"), 3,
+                                                                             Case.ramp)
+    np.testing.assert_allclose(run.reward, [d.reward for d in direct.days[WARMUP_DAYS:]])
+    assert run.horizon_reward == pytest.approx(sum(d.reward for d in direct.days))
+    assert share_of_oracle(run, run) == pytest.approx(1.0)
+    perfect = dataclasses.replace(run, reward=np.full(2, -1e-12))  # an oracle with no tracking error
+    assert share_of_oracle(run, perfect) is None
+
+
+def test_write_evaluation_writes_results_and_figures(tmp_path) -> None:
+    ev = evaluate_policies(TINY.with_overrides(seed=5), Case.pv, 1, baselines=("greedy", "latest"), on_off=False)
+    paths = write_evaluation(ev, tmp_path)
+    assert {p.name for p in paths} == {"results.json", "results.md", "power_day.png", "soc_ev.png",
+                                       "three_days.png"}
+    assert all(p.stat().st_size > 0 for p in paths)
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["case"] == "pv" and data["days"] == 1 and data["warmup_days"] == 1
+    assert [p["name"] for p in data["policies"]] == ["oracle", "greedy", "latest"]
+    md = (tmp_path / "results.md").read_text()
+    assert "| greedy |" in md and "PV utilisation" in md and "Bound check" in md and "OK" in md
+    assert md == format_markdown(ev)
+
+
+def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_model, capsys) -> None:
+    model = tmp_path / "model.npz"
+    tiny_model.save(model)
+    out = tmp_path / "eval"
+    args = ["evaluate", "--case", "load", "--model", str(model), "--days", "1", "--evs", "8", "--out", str(out)]
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--seed", "7"])
+    assert exc.value.code == 0
+    data = json.loads((out / "results.json").read_text())
+    assert data["seed"] == 7
+    names = [p["name"] for p in data["policies"]]
+    assert names[:4] == ["oracle", "oracle_on_off_schedule", "oracle_on_off", "fqi"]
+    assert (out / "power_day.png").exists() and (out / "soc_ev.png").exists()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # the model's own config and seed: not held out
+        main([*args, "--seed", "21"])
+    assert exc.value.code == 2
+    assert "held-out" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--case", "pv", "--model", str(model), "--out", str(out)])
+    assert exc.value.code == 2

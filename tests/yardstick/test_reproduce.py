@@ -1,0 +1,55 @@
+"""`evfleet reproduce --quick`: end to end, with the tables' rows and columns (and the DQN when installed)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from common.learn import dqn
+from common.yardstick.report import TABLE_ROWS, format_tables, table_ii, table_iii
+from common.yardstick.reproduce import PAPER_TABLE_II
+from services.cli import main
+
+
+@pytest.mark.slow
+def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
+    out = tmp_path / "rep"
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--quick", "--out", str(out)])
+    assert exc.value.code == 0
+    data = json.loads((out / "tables.json").read_text())
+    assert data["settings"]["quick"] is True and data["settings"]["seeds"] == [0, 1, 2]
+    assert set(data["cases"]) == {"load", "ramp", "pv"}
+    for case, c in data["cases"].items():
+        for key, _ in TABLE_ROWS:
+            assert len(c["per_seed"][key]) == 3, (case, key)
+        oracle = c["per_seed"]["oracle"]
+        for key in ("initial", "day36", "final", "greedy"):  # nothing beats the bound
+            assert all(v <= o + 1e-6 * max(1.0, abs(o)) for v, o in zip(c["per_seed"][key], oracle, strict=True))
+    assert all(0.0 <= v <= 1.0 + 1e-9 for c in [data["cases"]["pv"]] for v in c["per_seed"]["final"])
+
+    rows = table_ii(data)
+    assert len(rows) == len(TABLE_ROWS) == 5
+    assert all(len(r) == 7 for r in rows)
+    assert rows[0][2] == "-105" and rows[3][4] == "-136" and rows[3][6] == "90.1%"
+    assert [r[2] for r in rows[:4]] == [f"{PAPER_TABLE_II['load'][k]:,.0f}" for k in ("oracle", "initial", "day36",
+                                                                                       "final")]
+    md = (out / "tables.md").read_text()
+    assert md == format_tables(data)
+    assert "Table II" in md and "Table III" in md and "Quick run" in md
+    for case in ("load", "ramp", "pv"):
+        assert (out / case / "results.md").exists() and (out / case / "power_day.png").exists()
+    assert (out / "training_curves.png").exists()
+
+    t3 = table_iii(data)
+    if dqn.available():
+        assert data["dqn_included"] is True
+        assert t3 is not None and len(t3) == 4 and all(len(r) == 5 for r in t3)
+        assert [r[4] for r in t3] == ["-105", "-6,568", "-6,243", "-5,732"]
+        assert len(data["cases"]["load"]["dqn_per_seed"]["final"]) == 3
+        assert (out / "models" / "load" / "dqn_seed0" / "dqn.json").exists()
+        ev = json.loads((out / "load" / "results.json").read_text())
+        assert {"dqn", "dqn_day0", "fqi", "fqi_day0", "greedy"} <= {p["name"] for p in ev["policies"]}
+    else:
+        assert t3 is None and "DQN not run" in md
