@@ -16,9 +16,15 @@
     (a TMY file can hold anything), so `check_env` warns about this one infinite bound.
   - `I2` ∈ [1, 3]: the weather class forecast.
 
-- **Action**: `Discrete(N + 1)`, the number of EVs to charge. It is clipped into the feasible set
-  H_t = {n_min, …, n_max} of the current state; `info` of `step` carries `n_min`, `n_max` (of the
-  state the action was applied in), `requested` and `action` (the clipped action applied).
+- **Action**: `Discrete(N + 1)`, the number of EVs to charge. Only H_t = {n_min, …, n_max} of the
+  current state is feasible. The feasible set is exposed as an action mask, in both conventions an
+  agent may read: `info["action_mask"]` of `reset` and `step` (int8 of shape (N + 1,), 1 on H of
+  the observation returned: Gymnasium's convention) and the method `action_masks()` (the same
+  array for the current state: what sb3-contrib's `MaskablePPO` calls). An action outside H_t is
+  **clipped** into it, never refused: `n_min` if below, `n_max` if above (the simulator must charge
+  the critical EVs and cannot charge more than can charge). The clip is reported, not silent:
+  `info` of `step` carries `n_min`, `n_max` (of the state the action was applied in), `requested`,
+  `action` (the action applied) and `clipped` (whether they differ).
 - **Reward**: the simulator's, per control step: the sum over its simulation steps of
   −(P_ref − P)² (cases load, ramp; kW²) or min(PV, P) (case pv; kW).
 - **Episode**: `days` simulated days from the epoch, `days × controls_per_day` steps (72 a day
@@ -31,7 +37,7 @@
   `reset(options={"config_seed": s})` pins the config seed without reseeding `np_random`.
 
 `info` of `reset` and `step` also carries `n_min` and `n_max` of the state returned (keys
-`next_n_min`, `next_n_max` in `step`), which an agent needs to mask its next action.
+`next_n_min`, `next_n_max` in `step`), the bounds behind its `action_mask`.
 """
 
 from __future__ import annotations
@@ -64,7 +70,7 @@ def observation_bounds(config: Config, case: Case) -> tuple[np.ndarray, np.ndarr
 
 
 class EVFleetEnv(gym.Env):
-    """The EV-fleet charging problem of DESIGN.md as a Gymnasium environment (see module doc)."""
+    """The EV-fleet charging problem of docs/design.md as a Gymnasium environment (see module doc)."""
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - Gymnasium's class attribute
 
@@ -88,6 +94,14 @@ class EVFleetEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return np.asarray(self._decision.state, dtype=np.float64).copy()
 
+    def action_masks(self) -> np.ndarray:
+        """1 on the feasible actions H_t of the current state, 0 elsewhere (sb3-contrib's convention)."""
+        if self._decision is None:
+            raise RuntimeError("call reset() before action_masks()")
+        mask = np.zeros(self.action_space.n, dtype=np.int8)
+        mask[self._decision.n_min : self._decision.n_max + 1] = 1
+        return mask
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         if options and options.get("config_seed") is not None:
@@ -104,7 +118,8 @@ class EVFleetEnv(gym.Env):
         self.sim = FleetSim(cfg, self.case)
         self._decision = self.sim.reset()
         self._t = 0
-        return self._obs(), {"n_min": self._decision.n_min, "n_max": self._decision.n_max, "seed": run_seed}
+        return self._obs(), {"n_min": self._decision.n_min, "n_max": self._decision.n_max, "seed": run_seed,
+                             "action_mask": self.action_masks()}
 
     def step(self, action):
         if self.sim is None:
@@ -121,6 +136,7 @@ class EVFleetEnv(gym.Env):
             "n_min": d.n_min, "n_max": d.n_max, "requested": requested, "action": applied,
             "clipped": applied != requested,
             "next_n_min": self._decision.n_min, "next_n_max": self._decision.n_max,
+            "action_mask": self.action_masks(),
         }
         if "day_summary" in sim_info:
             info["day_summary"] = sim_info["day_summary"].as_dict()

@@ -100,3 +100,23 @@ def test_two_day_episode() -> None:
     env.reset(seed=0)
     flags = [env.step(0)[3] for _ in range(144)]
     assert flags[-1] and not any(flags[:-1])
+
+
+def test_the_action_mask_is_the_feasible_set_of_the_state_returned() -> None:
+    env = EVFleetEnv(SMALL, Case.load, days=1)
+    _, info = env.reset(seed=5)
+    masks_differ = False
+    for _ in range(72):
+        mask = info["action_mask"]
+        n_min, n_max = info.get("next_n_min", info["n_min"]), info.get("next_n_max", info["n_max"])
+        assert mask.dtype == np.int8 and mask.shape == (env.action_space.n,)
+        np.testing.assert_array_equal(np.flatnonzero(mask), np.arange(n_min, n_max + 1))
+        np.testing.assert_array_equal(env.action_masks(), mask)
+        # an action the mask allows is applied as asked, never clipped
+        want = int(np.flatnonzero(mask)[-1])
+        _, _, _, truncated, info = env.step(want)
+        assert info["action"] == want and not info["clipped"]
+        masks_differ |= not np.array_equal(info["action_mask"], mask)
+        if truncated:
+            break
+    assert masks_differ  # H_t moves through the day: a constant mask would pass the rest by luck
