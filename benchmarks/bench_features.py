@@ -2,7 +2,7 @@
 
     python benchmarks/bench_features.py [--case load] [--seeds 1 2 3] [--days 75] [--eval-days 5]
 
-The paper's state (DESIGN.md §4) has no direct view of the signal the reward compares the fleet
+The paper's state (docs/design.md §4) has no direct view of the signal the reward compares the fleet
 with: the reference is only implied by the minute of day, and the PV by the past hour's energy.
 Myopic greedy acts on the reference ahead and on the latest PV sample. This experiment appends
 that one number (`signal_kw`: the reference of the coming step, or the latest PV sample) to the

@@ -8,7 +8,7 @@ from common.model.config import Config
 
 
 class SimClock:
-    """Simulated minute m is epoch second `epoch + 60 m` (DESIGN.md §2); exact for whole minutes."""
+    """Simulated minute m is epoch second `epoch + 60 m` (docs/design.md §2); exact for whole minutes."""
 
     def __init__(self, config: Config) -> None:
         self.epoch_s = config.time.local_epoch().timestamp()

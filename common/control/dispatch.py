@@ -1,4 +1,4 @@
-"""Who charges: the feasible actions and least-laxity dispatch (DESIGN.md §3).
+"""Who charges: the feasible actions and least-laxity dispatch (docs/design.md §3).
 
 The action is a number of EVs; dispatch turns it into the set of EVs that charge. Critical EVs
 (U) come first, then the rest of V by laxity, ties by id: so U is inside every feasible action

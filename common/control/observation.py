@@ -1,7 +1,7 @@
 """The aggregator's view of the fleet: the latest report of every EV, nothing else.
 
 The in-process simulator and the aggregator service both feed this class, so the state the
-learner sees is built from the same observation either way (DESIGN.md §4): an EV on the road
+learner sees is built from the same observation either way (docs/design.md §4): an EV on the road
 reports nothing, so its last reported energies stand.
 """
 

@@ -1,4 +1,4 @@
-"""The fleet's sets and the state vector (DESIGN.md §3–4), built from the observation only.
+"""The fleet's sets and the state vector (docs/design.md §3–4), built from the observation only.
 
 `fleet_sets` gives V (can charge), U (must charge now), the available and required times and the
 laxity of every EV; `build_state` turns them into the features the learner sees. Both read a

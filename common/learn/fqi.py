@@ -1,4 +1,4 @@
-"""Fitted Q-iteration over tree ensembles (DESIGN.md §6, the paper's Algorithm 1).
+"""Fitted Q-iteration over tree ensembles (docs/design.md §6, the paper's Algorithm 1).
 
 The learner follows scikit-learn's conventions: parameters in `__init__`, `fit(experience)`,
 seeded, no hidden globals. Q takes the state features and the action (a number of EVs) as one
@@ -130,7 +130,7 @@ class _Frozen:
 
 @dataclass
 class FitReport:
-    """What one call of `fit` did; `convergence[k]` is C^k of DESIGN.md §6."""
+    """What one call of `fit` did; `convergence[k]` is C^k of docs/design.md §6."""
 
     iterations: int
     convergence: list[float] = field(default_factory=list)

@@ -1,4 +1,4 @@
-"""The training protocol of DESIGN.md §6: act for a day, record, refit on everything, repeat.
+"""The training protocol of docs/design.md §6: act for a day, record, refit on everything, repeat.
 
 Day 0 acts randomly in H_t; day d acts ε_d-greedily on the Q fitted after day d−1. The
 simulator runs on across days, so the fleet a day starts with is the one the previous day left.

@@ -1,4 +1,4 @@
-"""The commute model (DESIGN.md §3): who leaves when, how far they drive, what they ask for.
+"""The commute model (docs/design.md §3): who leaves when, how far they drive, what they ask for.
 
 Each EV leaves home in the morning, drives to a workplace charger, leaves work in the evening
 and drives home. Per-EV means are drawn once; each day's times and energies are drawn around

@@ -1,6 +1,6 @@
 """The one configuration model of evfleet.
 
-Every parameter of the design (DESIGN.md §2–5) lives here with the paper's value as its
+Every parameter of the design (docs/design.md §2–5) lives here with the paper's value as its
 default. Services, the simulator and the CLI all read the same `Config`; a config file
 (TOML or JSON) overrides any subset of it.
 """
@@ -38,7 +38,7 @@ class Case(StrEnum):
 
 
 class TimeConfig(_Model):
-    """Simulated time: steps and the calendar it maps to (DESIGN.md §2)."""
+    """Simulated time: steps and the calendar it maps to (docs/design.md §2)."""
 
     epoch: datetime = Field(
         default=datetime(2020, 4, 1, 0, 0, tzinfo=ZoneInfo("America/Los_Angeles")),
@@ -88,7 +88,7 @@ class TimeConfig(_Model):
 
 
 class FleetConfig(_Model):
-    """The EVs (DESIGN.md §3): size, battery and charger."""
+    """The EVs (docs/design.md §3): size, battery and charger."""
 
     n_evs: int = Field(default=100, gt=0, le=1_000_000)
     battery_kwh: float = Field(default=16.67, gt=0)
@@ -96,7 +96,7 @@ class FleetConfig(_Model):
 
 
 class CommuteConfig(_Model):
-    """Home → work → home commute of every EV (DESIGN.md §3, our choice)."""
+    """Home → work → home commute of every EV (docs/design.md §3, our choice)."""
 
     home_departure_mean_h: float = Field(default=7.5, ge=0, lt=24)
     home_departure_sd_h: float = Field(default=0.75, ge=0, description="Spread of per-EV means.")
@@ -188,7 +188,7 @@ def _default_transitions() -> tuple[tuple[float, float, float], ...]:
 
 
 class PVConfig(_Model):
-    """The PV plant and where its generation comes from (DESIGN.md §4–5, issue 2 item 4)."""
+    """The PV plant and where its generation comes from (docs/design.md §4–5, issue 2 item 4)."""
 
     source: Literal["model", "tmy"] = Field(
         default="model", description="'model': clear-sky × weather Markov chain; 'tmy': replay the TMY3 year."

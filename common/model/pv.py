@@ -1,4 +1,4 @@
-"""PV generation for the PV-utilisation case (DESIGN.md §4–5): one day of plant output at a time.
+"""PV generation for the PV-utilisation case (docs/design.md §4–5): one day of plant output at a time.
 
 Why this module exists: case 2 rewards the fleet for soaking up PV, and the state carries the PV
 of the past hour (I1) and a day-ahead weather class (I2). Every consumer — the in-process

@@ -1,4 +1,4 @@
-"""Rewards and the reference curves of the three cases (DESIGN.md §5).
+"""Rewards and the reference curves of the three cases (docs/design.md §5).
 
 Tracking cases (load, ramp): r = −(P_ref − P)² per simulation step, kW². PV case:
 r = min(PV, P), kW. Both references spread the fleet's expected daily energy E over the day.

@@ -1,4 +1,4 @@
-"""The all-knowing oracle (DESIGN.md §7, the paper's "benchmark optimizer").
+"""The all-knowing oracle (docs/design.md §7, the paper's "benchmark optimizer").
 
 It knows every trip, deadline, PV sample and reference value of the horizon and solves the whole
 horizon as one program. Its inputs are the simulator's own truth: `build_horizon` runs the same

@@ -1,4 +1,4 @@
-"""State features, sets and dispatch on a small fleet computed by hand (DESIGN.md §3–4)."""
+"""State features, sets and dispatch on a small fleet computed by hand (docs/design.md §3–4)."""
 
 from __future__ import annotations
 

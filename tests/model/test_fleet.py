@@ -1,4 +1,4 @@
-"""The fleet model: commute, energy conservation, deadlines, seeding (DESIGN.md §3)."""
+"""The fleet model: commute, energy conservation, deadlines, seeding (docs/design.md §3)."""
 
 from __future__ import annotations
 

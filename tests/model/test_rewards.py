@@ -1,4 +1,4 @@
-"""The references and rewards of DESIGN.md §5."""
+"""The references and rewards of docs/design.md §5."""
 
 from __future__ import annotations
 
