@@ -16,7 +16,6 @@ be rejected, so a run under spray must equal the clean run.
 
 from __future__ import annotations
 
-import contextlib
 import queue
 import random
 import threading
@@ -34,9 +33,24 @@ KINDS = ("bytes", "not_a_map", "version", "out_of_range", "unknown_field", "miss
 
 @dataclass
 class SprayStats:
+    """What the sprayer did. How much of it happens before a run ends depends on timing (it answers
+    real messages from a thread of its own); the accounting does not: every real message seen is
+    answered (`answered`, at `ratio`) or not, and every answer is sent, still queued when the sprayer
+    stopped (`unsent`) or dropped for a full queue (`dropped`)."""
+
     seen: int = 0  # real messages observed
-    sent: int = 0  # damaged messages published
+    answered: int = 0  # real messages taken to be answered with damage (ratio)
+    sent: int = 0  # damaged messages published (answers and floods)
+    flooded: int = 0  # of `sent`, flood samples
+    unsent: int = 0  # answered, but still queued when stopped (the run had ended)
+    dropped: int = 0  # answered, but the queue was full
     by_kind: dict[str, int] = field(default_factory=dict)
+    by_key: dict[str, int] = field(default_factory=dict)  # damaged messages published per key
+
+    @property
+    def replies(self) -> int:
+        """Answers published (sent without the floods)."""
+        return self.sent - self.flooded
 
 
 def damage(rng: random.Random, payload: bytes, kind: str) -> bytes | None:
@@ -112,6 +126,12 @@ class Sprayer:
         self._stop.set()
         self._q.put(None)
         self._thread.join(30)
+        while True:  # what is left was answered but never sent
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                break
+            self.stats.unsent += item is not None
         return self.stats
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -119,8 +139,17 @@ class Sprayer:
         self._credit += self.ratio
         if self._credit >= 1.0:
             self._credit -= 1.0
-            with contextlib.suppress(queue.Full):
+            self.stats.answered += 1
+            try:
                 self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+            except queue.Full:
+                self.stats.dropped += 1
+
+    def _count(self, key: str, kind: str, n: int) -> None:
+        st = self.stats
+        st.sent += n
+        st.by_kind[kind] = st.by_kind.get(kind, 0) + n
+        st.by_key[key] = st.by_key.get(key, 0) + n
 
     def _run(self) -> None:
         base = f"evfleet/{self.bus.site}/**"
@@ -148,14 +177,13 @@ class Sprayer:
                 if bad is None:
                     kind, bad = "bytes", damage(self.rng, payload, "bytes")
                 session.put(key, bad)
-                self.stats.sent += 1
-                self.stats.by_kind[kind] = self.stats.by_kind.get(kind, 0) + 1
+                self._count(key, kind, 1)
                 n += 1
                 if self.flood and n % self.flood_every == 0:
                     for _ in range(self.flood):
                         session.put(key, b"\xc1")
-                    self.stats.sent += self.flood
-                    self.stats.by_kind["flood"] = self.stats.by_kind.get("flood", 0) + self.flood
+                    self._count(key, "flood", self.flood)
+                    self.stats.flooded += self.flood
             sub.undeclare()
         finally:
             session.close()

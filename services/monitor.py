@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import queue
+from collections.abc import Callable
 from datetime import datetime
 from zoneinfo import ZoneInfo
 
 from rich.console import Console
 
-from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe
+from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, open_session, subscribe
 from common.wire.messages import Telemetry
 
 
@@ -27,13 +29,28 @@ def format_line(t: Telemetry, zone: ZoneInfo) -> str:
 
 
 def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_timeout_s: float | None = None,
-                console: Console | None = None) -> int:
-    """Print one line per telemetry message; stop after `count` or `idle_timeout_s` of silence."""
+                console: Console | None = None, on_ready: Callable[[str], None] | None = None) -> int:
+    """Print one line per telemetry message; stop after `count` or `idle_timeout_s` of silence.
+
+    `on_ready(text)` is told, once subscribed, what the monitor waits for (key and endpoints). No
+    router within `bus.connect_timeout_ms` (when not -1) raises `BusTimeoutError` saying so.
+    """
     console = console or Console()
     inbox = Inbox("monitor")
     n = 0
-    with open_session(bus) as session:
-        sub = subscribe(session, Keys(bus.site).telemetry, inbox, Telemetry, "tel")
+    key = Keys(bus.site).telemetry
+    where = ", ".join(bus.connect) or "the --zenoh-config endpoints"
+    with contextlib.ExitStack() as stack:
+        try:
+            session = stack.enter_context(open_session(bus))
+        except BusTimeoutError as exc:
+            if "Timeout" not in str(exc):
+                raise
+            raise BusTimeoutError(f"monitor: no router answered at {where} within "
+                                  f"{bus.connect_timeout_ms / 1000:g} s") from None
+        sub = subscribe(session, key, inbox, Telemetry, "tel")
+        if on_ready is not None:
+            on_ready(f"waiting for telemetry on {key} via {where}")
         try:
             while count is None or n < count:
                 try:

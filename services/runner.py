@@ -8,10 +8,13 @@ talks to the router on 127.0.0.1 at a free port, so parallel runs never meet.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,9 +62,19 @@ def _common(opts: UpOptions, endpoint: str) -> list[str]:
     return args
 
 
+def local_endpoint(port: int) -> str:
+    """The loopback endpoint of `up`'s router on `port`."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+def monitor_command(site: str, port: int) -> str:
+    """The `evfleet monitor` invocation that watches the run of `up` on `site` and `port`."""
+    return f"evfleet monitor --connect {local_endpoint(port)} --site {site}"
+
+
 def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     """The `evfleet` invocations `up` starts, in start order (the simulator last: it waits for the others)."""
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = local_endpoint(port)
     common = _common(opts, endpoint)
     choice = ["--policy", opts.policy] if opts.policy is not None else ["--model", str(opts.model)]
     sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), *common]
@@ -114,8 +127,60 @@ def _stop(procs: dict[str, subprocess.Popen]) -> None:
             p.wait()
 
 
-def run_services(opts: UpOptions, on_poll=None) -> None:
-    """Start everything, wait for the three services to finish, stop the router. Raises ServiceError."""
+class TickWatch:
+    """How far the simulator is, from its ticks on the run's router: `steps` simulation steps done.
+
+    For `up`'s progress bar, so it is cosmetic: it joins the bus from a thread of its own (a client
+    session, retrying until the router is up) and a failure there only leaves `steps` where it
+    was; it never fails or delays the run. `stop()` closes the session (an open one would hang
+    the process at exit).
+    """
+
+    def __init__(self, site: str, port: int, attempt_ms: int = 1000) -> None:
+        from common.wire.bus import BusConfig
+
+        self.bus = BusConfig(site=site, connect=(local_endpoint(port),), connect_timeout_ms=attempt_ms)
+        self.steps = 0
+        self.connected = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="tick-watch", daemon=True)
+
+    def start(self) -> TickWatch:
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+
+    def _on_tick(self, sample: object) -> None:
+        from common.wire.messages import Tick, decode
+
+        # Tick k goes out when steps 0…k-1 are done; the closing tick has k = days × steps per day.
+        with contextlib.suppress(Exception):  # garbage on the key is not our business here
+            self.steps = max(self.steps, decode(sample.payload.to_bytes(), Tick).step)  # type: ignore[attr-defined]
+
+    def _run(self) -> None:
+        from common.wire.bus import Keys, open_session
+
+        while not self._stop.is_set():
+            try:
+                with open_session(self.bus) as session:
+                    sub = session.declare_subscriber(Keys(self.bus.site).clock, self._on_tick)
+                    self.connected.set()
+                    try:
+                        self._stop.wait()
+                    finally:
+                        sub.undeclare()
+                return
+            except Exception:  # the router is not up yet, or went away: try again
+                self._stop.wait(0.2)
+
+
+def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> None:
+    """Start everything, wait for the three services to finish, stop the router. Raises ServiceError.
+
+    `on_poll()` is called every 50 ms while the services run (`up` updates its progress bar)."""
     from common.wire.bus import free_port
 
     port = opts.port or free_port()

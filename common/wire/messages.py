@@ -521,10 +521,17 @@ def valid_id(text: str) -> bool:
 
 
 def json_schemas() -> dict[str, dict]:
-    """The JSON Schema of every message, by kind."""
+    """The JSON Schema of every message, by kind.
+
+    `v` is required (`const` 1, no default), as `decode` requires it: the Python models default it
+    so that code never passes it, but a message on the wire without it is refused (`version`).
+    Messages nested in a batch (`$defs`) keep it optional, as the decoder accepts them without it.
+    """
     out = {}
     for model in MESSAGE_TYPES:
         schema = model.model_json_schema(mode="validation")
+        schema["properties"]["v"].pop("default", None)
+        schema["required"] = ["v", *(f for f in schema.get("required", []) if f != "v")]
         schema["$id"] = f"https://evfleet.dev/schema/v{SCHEMA_VERSION}/{model.kind}.json"
         schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
         schema["x-encoding"] = "msgpack map of the properties"

@@ -14,6 +14,7 @@ come from the config's named random streams, and the report holds no timings.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -160,12 +161,13 @@ def _caltech_report(path: Path | None) -> dict:
 
 
 def calibrate(config: Config, days: int = 14, policy: str = "uncontrolled",
-              caltech_path: Path | None = None) -> dict:
+              caltech_path: Path | None = None, on_day: Callable[[int], None] | None = None) -> dict:
     """Run the fleet model for `days` days under `policy` and measure it against its claims.
 
     Returns a JSON-ready dict (see `format_calibration` for the figures it holds). Uncontrolled
     charging is the default because it always charges: in steady state the energy charged per
-    day is the energy driven, which is what `EVParams.expected_daily_kwh` claims.
+    day is the energy driven, which is what `EVParams.expected_daily_kwh` claims. `on_day(n)` is
+    called after each simulated day with the number of days done (a progress bar).
     """
     if days < 2:
         raise ValueError("days must be at least 2 (day 0 is not measured)")
@@ -174,8 +176,11 @@ def calibrate(config: Config, days: int = 14, policy: str = "uncontrolled",
     pol = make_policy(policy)
     pol.reset(config, sim.case)
     decision = sim.reset()
-    for _ in range(days * config.time.controls_per_day):
-        decision, _, _ = sim.step(pol.act(decision))
+    for day in range(days):
+        for _ in range(config.time.controls_per_day):
+            decision, _, _ = sim.step(pol.act(decision))
+        if on_day is not None:
+            on_day(day + 1)
 
     dt_h = config.time.sim_step_min / 60.0
     n, battery = config.fleet.n_evs, config.fleet.battery_kwh

@@ -19,6 +19,11 @@ TABLE_ROWS: tuple[tuple[str, str], ...] = (
 )
 
 
+def _plural(n: int, what: str = "day") -> str:
+    """`1 day`, `2 days` (and `1 held-out day`, `7 held-out days`)."""
+    return f"{n} {what}" if n == 1 else f"{n} {what}s"
+
+
 def _fmt(x: float | None, spec: str = ",.1f") -> str:
     return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
@@ -26,8 +31,8 @@ def _fmt(x: float | None, spec: str = ",.1f") -> str:
 def format_markdown(ev: CaseEvaluation) -> str:
     pv = ev.case is Case.pv
     unit = "kW·steps (Σ min(PV, P))" if pv else "kW² (−Σ (P_ref − P)²)"
-    lines = [f"### Case {ev.case.value}: {ev.days} held-out days (after {WARMUP_DAYS} warm-up day), "
-             f"seed {ev.seed}, {ev.n_evs} EVs", "",
+    held_out, warmup = _plural(ev.days, "held-out day"), _plural(WARMUP_DAYS, "warm-up day")
+    lines = [f"### Case {ev.case.value}: {held_out} (after {warmup}), seed {ev.seed}, {ev.n_evs} EVs", "",
              f"Reward per day in {unit}, mean ± std over the days. Share of the oracle: "
              + ("PV used as a share of the continuous oracle's." if pv
                 else "squared tracking error as a multiple of the continuous oracle's (lower is better)."), ""]
@@ -90,7 +95,7 @@ def table_ii(data: dict) -> list[list[str]]:
     rows = []
     mid = data["settings"]["snapshot_days"][1]
     for key, label in TABLE_ROWS:
-        label = label.replace("36", str(mid)) if key == "day36" else label
+        label = f"After {_plural(mid)} (Q after day {mid})" if key == "day36" else label
         row = [label]
         for case in ("load", "ramp", "pv"):
             c = data["cases"].get(case)
@@ -110,7 +115,7 @@ def table_iii(data: dict) -> list[list[str]] | None:
     mid = data["settings"]["snapshot_days"][1]
     final = c["train_days"]
     labels = {"oracle": "Benchmark optimizer", "initial": "Initial phase (after day 0)",
-              "day36": f"After {mid} days", "final": f"After {final} days"}
+              "day36": f"After {_plural(mid)}", "final": f"After {_plural(final)}"}
     rows = []
     for key, label in labels.items():
         dq = c["per_seed"]["oracle"] if key == "oracle" else c["dqn_per_seed"][key]
@@ -129,8 +134,8 @@ def format_tables(data: dict) -> str:
     days = s["train_days"]
     lines = ["# Reproduction of the paper's Tables II and III", "",
              f"{s['n_evs']} EVs; training days {days['load']} / {days['ramp']} / {days['pv']} (cases 0 / 1 / 2); "
-             f"{seeds} seeds ({', '.join(map(str, s['seeds']))}); each Q-function evaluated greedily on "
-             f"{s['eval_days']} held-out days ({data['eval_seed_rule']}; one warm-up day first). "
+             f"{_plural(seeds, 'seed')} ({', '.join(map(str, s['seeds']))}); each Q-function evaluated greedily on "
+             f"{_plural(s['eval_days'], 'held-out day')} ({data['eval_seed_rule']}; one warm-up day first). "
              f"Ours: mean ± std over the seeds of the mean reward per held-out day (cases 0, 1: "
              f"−Σ (P_ref − P)² in kW²) or of PV utilisation (case 2). FQI: extra-trees, {s['trees']} trees, "
              f"K = {s['iterations']}." + (" **Quick run (CI sizes): not comparable with the paper.**"

@@ -32,6 +32,7 @@ more on day 0; that is reported too (`beats_oracle_on_reported_days`).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,27 +203,49 @@ class CaseEvaluation:
 
 def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str, Policy] | None = None,
                       baselines: tuple[str, ...] = BASELINES, on_off: bool = True,
-                      record_soc: bool = True) -> CaseEvaluation:
-    """Both oracles, `policies` (name → policy: fqi, dqn, …) and the baselines on the same days."""
+                      record_soc: bool = True,
+                      on_progress: Callable[[str, int, int], None] | None = None) -> CaseEvaluation:
+    """Both oracles, `policies` (name → policy: fqi, dqn, …) and the baselines on the same days.
+
+    `on_progress(label, done, total)` (a progress bar) is called before each oracle solve and
+    policy run, `label` naming it, and once more when all `total` are done (label "done").
+    """
     if days < 1:
         raise ValueError("days must be at least 1")
     case = Case(case)
+    policies = policies or {}
+    total = 1 + (2 if on_off else 0) + len(policies) + len(baselines)
+    done = 0
+
+    def starting(label: str) -> None:
+        nonlocal done
+        if on_progress is not None:
+            on_progress(label, done, total)
+        done += 1
+
     horizon_days = WARMUP_DAYS + days
     h = build_horizon(config, case, horizon_days)
+    starting("continuous oracle")
     cont = solve_oracle(config, case, horizon_days, horizon=h)
     runs: dict[str, PolicyRun] = {"oracle": oracle_run(cont, config)}
     gap = None
     seconds = cont.solve_seconds + cont.build_seconds
     if on_off:
+        starting("on/off oracle")
         sol = solve_oracle(config, case, horizon_days, on_off=True, horizon=h)
         seconds += sol.solve_seconds + sol.build_seconds
         gap = float(cont.objective - sol.objective)
         runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
+        starting("oracle_on_off")
         runs["oracle_on_off"] = run_policy(config, case, OraclePolicy(sol), days, "oracle_on_off", record_soc)
-    for name, pol in (policies or {}).items():
+    for name, pol in policies.items():
+        starting(name)
         runs[name] = run_policy(config, case, pol, days, name, record_soc)
     for name in baselines:
+        starting(name)
         runs[name] = run_policy(config, case, make_policy(name), days, name, record_soc)
+    if on_progress is not None:
+        on_progress("done", done, total)
     oracle = runs["oracle"]
     rows = [summarise(r, oracle) for r in runs.values()]
     tol = 1e-6 * max(1.0, abs(cont.objective))

@@ -9,6 +9,8 @@ calibrate, config), `evaluate` (evaluate, reproduce) and `bus` (the services, `u
 from __future__ import annotations
 
 import sys
+from importlib import metadata
+from typing import Annotated
 
 import typer
 from typer.exceptions import TyperException
@@ -21,8 +23,33 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},  # inherited by every command
     help="evfleet: an EV-fleet charging aggregator that learns when to charge which car.",
 )
+
+
+def version() -> str:
+    """The installed evfleet's version (the package metadata), or "unknown" when not installed."""
+    try:
+        return metadata.version("evfleet")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        print(f"evfleet {version()}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    show_version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                               help="Print the version and exit.")] = False,
+) -> None:
+    pass
+
+
 offline.register(app)
 evaluate.register(app)
 bus.register(app)

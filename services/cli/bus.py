@@ -4,14 +4,22 @@
 loopback, in lockstep. The per-service commands are what `docker-compose.yml` runs.
 """
 
-
+import contextlib
 import signal
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from services.cli.helpers import ConfigOpt, UserError, load_cli_config, out, print_day_table, progress
+from services.cli.helpers import (
+    ConfigOpt,
+    UserError,
+    check_out_dir,
+    load_cli_config,
+    out,
+    print_day_table,
+    progress,
+)
 
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
 ConnectOpt = Annotated[
@@ -177,6 +185,7 @@ def register(app: typer.Typer) -> None:
         """Write the JSON Schema of every bus message (the contract a gateway codes against)."""
         from common.wire.messages import write_schemas
 
+        check_out_dir(out_dir)
         for p in write_schemas(out_dir):
             typer.echo(str(p))
 
@@ -321,6 +330,8 @@ def register(app: typer.Typer) -> None:
         from common.sim.simulator import simulated_daily_kwh
         from services.aggregator.service import AggregatorOptions, run_aggregator, write_results
 
+        if out_dir is not None:  # it writes there at the end of the run: refused now, not then
+            check_out_dir(out_dir)
         cfg = load_cli_config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
         # The references carry the simulated fleet's expected energy (docs/design.md §5), computed on the
@@ -381,8 +392,10 @@ def register(app: typer.Typer) -> None:
         config: ConfigOpt = None,
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
-        from services.runner import ServiceError, UpOptions, run_services
+        from common.wire.bus import free_port
+        from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
 
+        check_out_dir(out_dir)
         cfg = load_cli_config(config, seed, case, evs)
         if learn:
             from common.learn.fqi import REGRESSORS
@@ -400,17 +413,32 @@ def register(app: typer.Typer) -> None:
             _policy(policy, model, cfg, case)  # fail fast, before any process starts
         learner = (regressor, trees, iterations, gamma) if learn else None
         opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
-                         evs=evs, batch=batch, port=port, config=config, learn=learner)
+                         evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner)
+        # The router's port is random unless --port: say how to watch this very run.
+        typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
+        total = days * cfg.time.steps_per_day
         with progress() as bar:
-            bar.add_task(f"{opts.case.value} over the bus", total=None)
+            task = bar.add_task(f"{opts.case.value} over the bus: simulated steps", total=total)
+            # The bar follows the simulator's ticks on the run's own router; only when it is shown.
+            watch = None if bar.disable else TickWatch(opts.site, opts.port).start()
+
+            def on_poll() -> None:
+                if watch is not None:
+                    with contextlib.suppress(Exception):  # cosmetic: never fails the run
+                        bar.update(task, completed=watch.steps)
+
             try:
-                run_services(opts)
+                run_services(opts, on_poll=on_poll)
             except ServiceError as exc:  # a failure of the run, not of the request: exit 1
                 typer.echo(f"evfleet: error: {exc}", err=True)
                 raise typer.Exit(1) from None
             except KeyboardInterrupt:
                 typer.echo("evfleet: interrupted; services stopped", err=True)
                 raise typer.Exit(130) from None
+            finally:
+                if watch is not None:
+                    watch.stop()
+            bar.update(task, completed=total)
         from common.sim.results import read_summary
 
         print_day_table(read_summary(opts.out / "summary.json"))
@@ -418,9 +446,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def monitor(
-        count: Annotated[int | None, typer.Option(help="Exit after this many telemetry messages.")] = None,
-        timeout: Annotated[float | None, typer.Option(help="Exit after this many seconds without telemetry.")]
-        = None,
+        count: Annotated[int | None, typer.Option(min=1, help="Exit after this many telemetry messages.")] = None,
+        timeout: Annotated[float | None, typer.Option(help="Exit after this many seconds without a router or "
+                                                      "without telemetry (default: wait forever).")] = None,
         site: SiteOpt = "demo",
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
@@ -431,10 +459,15 @@ def register(app: typer.Typer) -> None:
 
         from services.monitor import run_monitor
 
+        if timeout is not None and not timeout > 0:  # also NaN
+            raise UserError(f"--timeout: must be more than 0 seconds, not {timeout:g}")
         cfg = load_cli_config(config)
         bus = _bus(site, connect, mode)
+        if timeout is not None:  # zenoh's own wait for a router is bounded too
+            bus = bus.model_copy(update={"connect_timeout_ms": max(1, round(timeout * 1000))})
         zone = ZoneInfo(cfg.time.timezone)
-        n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout))
+        n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout,
+                                                on_ready=lambda m: typer.echo(f"monitor: {m}", err=True)))
         typer.echo(f"monitor: {n} telemetry messages", err=True)
 
     __import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile

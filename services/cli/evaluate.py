@@ -7,7 +7,16 @@ import typer
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.model.config import Case
-from services.cli.helpers import ConfigOpt, UserError, err, load_cli_config, out, progress, validated
+from services.cli.helpers import (
+    ConfigOpt,
+    UserError,
+    check_out_dir,
+    err,
+    load_cli_config,
+    out,
+    progress,
+    validated,
+)
 
 
 class EvaluateOptions(BaseModel):
@@ -54,6 +63,7 @@ def register(app: typer.Typer) -> None:
         from common.yardstick.run import EVAL_SEED_OFFSET, evaluate_policies
 
         opts = validated(EvaluateOptions, case=case, days=days, seed=seed, evs=evs, dqn_days=dqn_days, out=out_dir)
+        check_out_dir(opts.out)
         base = load_cli_config(config, None, opts.case, opts.evs)
         policies: dict[str, Policy] = {}
         train_seed: int | None = None
@@ -92,8 +102,12 @@ def register(app: typer.Typer) -> None:
             out.print(f"DQN trained {opts.dqn_days} days on seed {tseed} in {res.seconds:.0f} s; saved {path}")
             policies["dqn"] = res.model.policy()
         with progress() as bar:
-            bar.add_task(f"evaluating {opts.case.value}", total=None)
-            ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off)
+            task = bar.add_task(f"evaluating {opts.case.value}", total=None)
+
+            def on_progress(label: str, done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total, description=f"evaluating {opts.case.value}: {label}")
+
+            ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off, on_progress=on_progress)
         if train_seed is not None:
             ev.notes.append(f"fqi model {model} (trained {qmodel.trained_days} days, seed {train_seed})")
         paths = write_evaluation(ev, opts.out)
@@ -116,6 +130,7 @@ def register(app: typer.Typer) -> None:
         from common.yardstick.reproduce import ReproduceSettings
         from common.yardstick.reproduce import reproduce as run_reproduce
 
+        check_out_dir(out_dir)
         settings = ReproduceSettings.quick_settings(dqn=dqn) if quick else ReproduceSettings(dqn=dqn)
         if dqn and not dqn_mod.available():
             err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")

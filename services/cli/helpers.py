@@ -6,6 +6,8 @@ it as one line and exits 2 — never a traceback.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Annotated
 
@@ -37,6 +39,34 @@ def validated(model: type[BaseModel], **values: object) -> BaseModel:
     except ValidationError as exc:
         e = exc.errors()[0]
         raise UserError(f"--{'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+
+
+def check_out_dir(path: Path, option: str = "--out") -> Path:
+    """The output directory `path`, created; a one-line `UserError` naming `option` if it cannot be one.
+
+    Every command that writes files calls this before doing any work, so a run never ends (after
+    minutes) in a traceback because its results have nowhere to go. Refused: an existing path that
+    is not a directory, a path under a regular file, a directory this process cannot write to.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{option}: {path} is a file, not a directory")
+    ancestor = path
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise UserError(f"{option}: cannot create {path}: {ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        what = "cannot write to" if ancestor == path else f"cannot create {path}: no write permission in"
+        raise UserError(f"{option}: {what} {ancestor}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        # A probe: the permission bits are not the whole story (read-only mounts, ACLs, quotas).
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise UserError(f"{option}: cannot write to {path}: {exc.strerror or type(exc).__name__}") from None
+    return path
 
 
 def load_cli_config(path: Path | None, seed: int | None = None, case: Case | None = None,

@@ -14,6 +14,7 @@ from common.model.config import Case, ConfigError
 from services.cli.helpers import (
     ConfigOpt,
     UserError,
+    check_out_dir,
     load_cli_config,
     out,
     print_day_table,
@@ -84,6 +85,7 @@ def register(app: typer.Typer) -> None:
         if model is not None and policy == "greedy":
             policy = "fqi"
         opts = validated(SimulateOptions, case=case, policy=policy, days=days, seed=seed, evs=evs, out=out_dir)
+        check_out_dir(opts.out)
         cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
         try:
             pol = resolve_policy(opts.policy, cfg, opts.case, model)
@@ -91,7 +93,6 @@ def register(app: typer.Typer) -> None:
             if isinstance(exc, ConfigError):
                 raise
             raise UserError(f"--policy: {exc}") from None
-        opts.out.mkdir(parents=True, exist_ok=True)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value}/{opts.policy}", total=opts.days)
             result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task))
@@ -114,11 +115,11 @@ def register(app: typer.Typer) -> None:
         from common.yardstick.calibration import calibrate as measure
         from common.yardstick.calibration import format_calibration, plot_calibration
 
+        check_out_dir(out_dir)
         cfg = load_cli_config(config)
-        out_dir.mkdir(parents=True, exist_ok=True)
         with progress() as bar:
-            bar.add_task("calibrating", total=None)
-            report = measure(cfg, days=days)
+            task = bar.add_task("calibrating: simulated days", total=days)
+            report = measure(cfg, days=days, on_day=lambda n: bar.update(task, completed=n))
         (out_dir / "calibration.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
         plot_calibration(report, out_dir / "calibration.png")
         out.print(format_calibration(report), soft_wrap=True, markup=False, highlight=False)
@@ -148,11 +149,11 @@ def register(app: typer.Typer) -> None:
 
         opts = validated(TrainOptions, case=case, days=days, seed=seed, evs=evs, regressor=regressor, trees=trees,
                           iterations=iterations, gamma=gamma, out=out_dir)
+        check_out_dir(opts.out)
         cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
         n_days = opts.days or DEFAULT_TRAIN_DAYS[opts.case]
         learner = FittedQIteration(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
                                    n_iterations=opts.iterations, exact=exact_paper, random_state=cfg.seed)
-        opts.out.mkdir(parents=True, exist_ok=True)
         with progress() as bar:
             task = bar.add_task(f"training {opts.case.value}", total=n_days)
 

@@ -59,7 +59,17 @@ def test_a_day_under_spray_equals_the_clean_run(case, batch, tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, stderr + stdout
-    assert stats.sent > 1000 and len(stats.by_kind) >= 8, stats  # the damage was real and varied
+    # How much damage lands inside the run depends on scheduling (the sprayer answers real messages
+    # from a thread of its own), so nothing below is an absolute count: each figure is held against
+    # the sprayer's own books or the aggregator's, which must agree whatever the machine's load.
+    steps = days * Config().time.steps_per_day
+    # Every step has at least a tick, an ack and a telemetry message besides the statuses: the sprayer
+    # was on the bus for (at least a large part of) the run, and answered every real message it saw.
+    assert stats.seen >= 3 * steps // 2, stats
+    assert stats.answered == stats.seen, stats  # ratio 1.0
+    assert stats.replies + stats.unsent + stats.dropped == stats.answered, stats  # nothing unaccounted for
+    assert stats.replies >= stats.answered // 2, stats  # most answers went out while the run was on
+    assert len(stats.by_kind) >= 8, stats  # the damage was varied
 
     config = Config().with_overrides(seed=seed, case=case.value).with_fleet_size(evs)
     ref = simulate(config, make_policy("greedy"), days, case)
@@ -68,11 +78,17 @@ def test_a_day_under_spray_equals_the_clean_run(case, batch, tmp_path):
     assert (out / "trace.csv").read_text() == (tmp_path / "trace.csv").read_text()
     assert (out / "summary.json").read_text() == (tmp_path / "summary.json").read_text()
 
-    assert last_tel and bad_tel[0] > 0
+    keys = Keys(site)
+    assert last_tel and 0 < bad_tel[0] <= stats.by_key.get(keys.telemetry, 0)
     rejected = last_tel[-1].rejected  # the aggregator counts by reason, in its telemetry
     for reason in ("not_msgpack", "version", "duplicate", "out_of_order"):
         assert rejected.get(reason, 0) > 0, rejected
-    assert sum(rejected.values()) > 100
+    # What the aggregator listens to: statuses (per EV or per gateway), PV samples and ticks. All the
+    # damage sent there and nothing else is rejected (a real message rejected would be a bug), and
+    # what arrives after its last telemetry (the closing tick's answers) is not in that count yet.
+    to_aggregator = sum(n for key, n in stats.by_key.items()
+                        if key.endswith("/status") or key.startswith(keys.pv("")) or key == keys.clock)
+    assert to_aggregator // 2 <= sum(rejected.values()) <= to_aggregator, (rejected, to_aggregator)
     sim_log = (out / "logs" / "charger_sim.log").read_text()
     assert "duplicate" in sim_log and "not_msgpack" in sim_log  # the stations reject commands' garbage too
 

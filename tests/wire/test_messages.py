@@ -339,3 +339,36 @@ def test_simulator_statuses_always_pass_the_checks(seed, step_min, control_min, 
         st.cmd_until[:] = now + step_min * 60.0 + 1.0
         st.charge()
     assert seq > 0
+
+
+def _full_wire_maps() -> dict[str, dict]:
+    """One valid message of every kind as the map on the wire, with every field (optional ones too)."""
+    unplugged = {**STATUS, "plugged": False, "departure": None, "soc": None}
+    command = dict(seq=2, time=0.0, ev_id="ev-1", power_kw=5.0, forced=True, valid_until=1500.0)
+    messages = [
+        EVStatus(**unplugged), SAMPLES[1], SAMPLES[2], SAMPLES[3], SAMPLES[4],
+        EVStatusBatch(seq=6, time=0.0, gateway_id="gw", statuses=[EVStatus(**STATUS)]),
+        ChargeCommandBatch(seq=7, time=0.0, gateway_id="gw", commands=[ChargeCommand(**command)]),
+    ]
+    maps = {m.kind: msgpack.unpackb(encode(m)) for m in messages}
+    maps[EVStatusColumns.kind] = _columns()
+    maps[ChargeCommandColumns.kind] = {"v": 1, "seq": 1, "time": 10.0, "gateway_id": "gw", "ev_id": ["a", "b"],
+                                       "power_kw": f64_bytes([5.0, 0.0]), "forced": u8_bytes([True, False]),
+                                       "valid_until": f64_bytes([20.0, 30.0])}
+    return maps
+
+
+@pytest.mark.parametrize("model", MESSAGE_TYPES, ids=lambda m: m.kind)
+def test_the_schema_requires_v_as_the_decoder_does(model):
+    """A gateway author reads the schema: what it requires is exactly enough for the decoder, `v` included."""
+    schema = json_schemas()[model.kind]
+    assert "v" in schema["required"]
+    assert schema["properties"]["v"]["const"] == 1 and "default" not in schema["properties"]["v"]
+    full = _full_wire_maps()[model.kind]
+    assert set(schema["required"]) <= set(full)
+    required_only = {k: full[k] for k in schema["required"]}
+    assert decode(pack(required_only), model).v == 1  # the schema's required fields suffice
+    without_v = {k: v for k, v in required_only.items() if k != "v"}
+    with pytest.raises(MessageError) as info:  # and the one it now requires is required
+        decode(pack(without_v), model)
+    assert info.value.reason == "version"
