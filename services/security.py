@@ -14,27 +14,46 @@ What it writes into `--out DIR` (docs/security.md; nothing in DIR is needed by `
 Paths inside the files are under `--mount` (default: DIR itself), where DIR will be seen by the
 processes (e.g. /etc/evfleet in containers).
 
-Roles (B = evfleet/<site>; "subscribe K" is declare_subscriber K into the router and put K out of it;
-"watch" is a liveliness subscriber):
+Roles (B = evfleet/<site>; "receive K" is the router forwarding puts on K to the user; "subscribe S"
+is declaring subscribers on S, which may be wider than what it receives; "watch" is a liveliness
+subscriber):
 
 - aggregator: put B/cmd/**, B/gateway/*/cmd, B/telemetry, B/clock/ack; token B/alive/aggregator;
-  subscribe B/ev/*/status, B/gateway/*/status, B/pv/*, B/clock; watch B/alive/**; query
-  B/ev/*/status, B/gateway/*/status (a restarted aggregator's recovery).
-- pv_feed: put B/pv/*; token B/alive/pv_feed; subscribe B/clock (it answers the simulator's ticks).
-- monitor: subscribe B/telemetry; nothing else.
+  receive and subscribe B/ev/*/status, B/gateway/*/status, B/pv/*, B/clock; watch B/alive/**; query
+  B/ev/*/status, B/gateway/*/status (a restarted aggregator's recovery) and get the replies.
+- pv_feed: put B/pv/*; token B/alive/pv_feed; receive B/clock (it answers the simulator's ticks).
+- monitor: receive B/telemetry; nothing else.
 - simulator (only with --simulator; charger-sim in sim mode): put B/ev/*/status, B/gateway/*/status,
-  B/clock; tokens B/alive/charger_sim, B/alive/station/*; subscribe B/cmd/*, B/gateway/*/cmd,
+  B/clock; tokens B/alive/charger_sim, B/alive/station/*; receive B/cmd/*, B/gateway/*/cmd,
   B/clock/ack; watch B/alive/**; answer queries (queryable, replies) on B/ev/*/status, B/gateway/*/status.
 - station <id>: put B/ev/<each of its EVs>/status (and B/gateway/<id>/status if a gateway); token
-  B/alive/station/<id>; subscribe B/cmd/<each of its EVs> (and B/gateway/<id>/cmd). No queryable:
-  zenoh checks that a query's key expression is *included* in the rule, so the aggregator's
-  `ev/*/status` would never reach a rule for one station's EVs (verified with zenoh 1.10).
+  B/alive/station/<id>; receive B/cmd/<each of its EVs> (and B/gateway/<id>/cmd); answer the
+  aggregator's queries on the keys it may put, and only those.
+- everyone but the aggregator may subscribe anywhere under B (B/** included): what arrives is still
+  only what it receives (the router checks every put it forwards against the receiver's rules, per
+  key). The aggregator subscribes only with the key expressions it receives: its subscriptions are
+  what the stations' publishers must hear of (`learns`), and a wider one would show a station the
+  subscriptions of the whole site.
 
-zenoh's ACL filters by message type and flow at the router: `ingress` is what a client sends to
-the router, `egress` what the router forwards to it. A subscriber needs both its
-`declare_subscriber` in and the `put`s out; a rule carries one list of flows for all its
-messages, so "in" and "out" are separate rules (one rule with both flows would let a subscriber
-publish too). Denied messages are dropped silently at the router.
+zenoh's ACL (1.10.2) filters by message type and flow at the router: `ingress` is what a client sends
+to the router, `egress` what the router forwards to it, and a message passes when a rule's key
+expression *includes* the message's. A rule carries one list of flows for all its messages, so "in"
+and "out" are separate rules (one rule with both flows would let a subscriber publish too). Besides
+the data, two things must be let out to the right users (`learns`, `queried`; docs/security.md):
+
+- a declared publisher (`declare_publisher`) asks the router which subscribers match it and, once
+  answered, sends only while it knows of one; the answer is the subscribers' own declarations
+  (their key expressions, e.g. `B/ev/*/status`, not the publisher's key), filtered as
+  `declare_subscriber` egress. Without that rule it hears of nobody and drops every message silently,
+  and so does a plain `put` on the same key from that session. So each sender may hear of the
+  subscriptions of the users that receive what it sends, in the shapes those users may declare
+  (declarations: key expressions, never a payload);
+- a query reaches a queryable only if the queryable's user may receive the query's key expression
+  (`query` egress): the aggregator asks `B/ev/*/status`, so each station is let the queries on
+  `B/ev/*/status` out — they reach only the queryables it may declare, on its own keys, and only
+  the aggregator may send them (with no payload).
+
+Denied messages are dropped silently at the router.
 """
 
 from __future__ import annotations
@@ -53,6 +72,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.wire.bus import DEFAULT_PORT, ROOT
@@ -139,9 +159,10 @@ class Role:
 
     user: str
     kind: str
-    put: tuple[str, ...] = ()
+    put: tuple[str, ...] = ()  # may send puts here (a declared publisher's too)
     tokens: tuple[str, ...] = ()
-    subscribe: tuple[str, ...] = ()
+    receive: tuple[str, ...] = ()  # the router forwards it the puts on these keys, and no others
+    subscribe: tuple[str, ...] = ()  # may declare subscribers here (wider than `receive` changes nothing it gets)
     watch: tuple[str, ...] = ()
     ask: tuple[str, ...] = ()  # may query these (and get the replies)
     answer: tuple[str, ...] = ()  # may declare a queryable here and reply on these keys
@@ -150,17 +171,24 @@ class Role:
 def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
     """Every user of the profile, least privilege first: a station only for its own EVs."""
     b = f"{ROOT}/{site}"
+    # Anyone who hears only from the aggregator (or the simulator, which speaks for every EV anyway)
+    # may subscribe with any wildcard of its site: the senders that must hear of such a subscription
+    # see the whole site already, and what it receives is still filtered per key on the way out.
+    anywhere = (f"{b}/**",)
+    agg_in = (f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/pv/*", f"{b}/clock")
     out = [
+        # The aggregator's subscriptions are what stations must hear of (`learns`): exactly what it
+        # receives, so a station never hears of the site's other subscriptions.
         Role("aggregator", "aggregator",
              put=(f"{b}/cmd/**", f"{b}/gateway/*/cmd", f"{b}/telemetry", f"{b}/clock/ack"),
-             tokens=(f"{b}/alive/aggregator",),
-             subscribe=(f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/pv/*", f"{b}/clock"),
+             tokens=(f"{b}/alive/aggregator",), receive=agg_in, subscribe=agg_in,
              watch=(f"{b}/alive/**",),
-             # A restarted aggregator asks the simulator's queryable for the statuses it missed.
+             # A restarted aggregator asks the stations' queryables for the statuses it missed.
              ask=(f"{b}/ev/*/status", f"{b}/gateway/*/status")),
-        # pv_feed answers the simulator's ticks (sim mode), so it subscribes to the clock.
-        Role("pv_feed", "pv_feed", put=(f"{b}/pv/*",), tokens=(f"{b}/alive/pv_feed",), subscribe=(f"{b}/clock",)),
-        Role("monitor", "monitor", subscribe=(f"{b}/telemetry",)),
+        # pv_feed answers the simulator's ticks (sim mode), so it receives the clock.
+        Role("pv_feed", "pv_feed", put=(f"{b}/pv/*",), tokens=(f"{b}/alive/pv_feed",), receive=(f"{b}/clock",),
+             subscribe=anywhere),
+        Role("monitor", "monitor", receive=(f"{b}/telemetry",), subscribe=anywhere),
     ]
     if simulator:
         # charger_sim in sim mode is every station at once and drives the clock: it can speak for
@@ -168,17 +196,62 @@ def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
         out.append(Role("simulator", "simulator",
                         put=(f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/clock"),
                         tokens=(f"{b}/alive/charger_sim", f"{b}/alive/station/*"),
-                        subscribe=(f"{b}/cmd/*", f"{b}/gateway/*/cmd", f"{b}/clock/ack"),
+                        receive=(f"{b}/cmd/*", f"{b}/gateway/*/cmd", f"{b}/clock/ack"), subscribe=anywhere,
                         watch=(f"{b}/alive/**",),
                         answer=(f"{b}/ev/*/status", f"{b}/gateway/*/status")))
     for st in stations.stations:
-        gw_put = (f"{b}/gateway/{st.id}/status",) if st.gateway else ()
-        gw_sub = (f"{b}/gateway/{st.id}/cmd",) if st.gateway else ()
-        out.append(Role(st.id, "gateway" if st.gateway else "station",
-                        put=tuple(f"{b}/ev/{ev}/status" for ev in st.evs) + gw_put,
+        own = tuple(f"{b}/ev/{ev}/status" for ev in st.evs) + ((f"{b}/gateway/{st.id}/status",) if st.gateway else ())
+        out.append(Role(st.id, "gateway" if st.gateway else "station", put=own,
                         tokens=(f"{b}/alive/station/{st.id}",),
-                        subscribe=tuple(f"{b}/cmd/{ev}" for ev in st.evs) + gw_sub))
+                        receive=tuple(f"{b}/cmd/{ev}" for ev in st.evs)
+                        + ((f"{b}/gateway/{st.id}/cmd",) if st.gateway else ()),
+                        subscribe=anywhere,
+                        # A reply is a status like a put: a station answers for its own EVs only.
+                        answer=own))
     return out
+
+
+def _meets(a: str, b: str) -> bool:
+    return zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b))
+
+
+def _widest(keys: list[str]) -> tuple[str, ...]:
+    """`keys` without those another one includes (the same rights in fewer words)."""
+    kes = [zenoh.KeyExpr(k) for k in dict.fromkeys(keys)]
+
+    def covered(i: int) -> bool:  # by another one (of two that include each other, the first stays)
+        return any(j != i and kes[j].includes(kes[i]) and (j < i or not kes[i].includes(kes[j]))
+                   for j in range(len(kes)))
+
+    return tuple(str(k) for i, k in enumerate(kes) if not covered(i))
+
+
+def learns(sender: Role, all_roles: list[Role]) -> tuple[str, ...]:
+    """The subscriptions `sender`'s declared publishers must hear of (`declare_subscriber` egress).
+
+    zenoh answers a publisher with the matching subscribers' own key expressions, and the ACL lets
+    one out only if a rule includes it: so these are the subscription scopes of the users that may
+    receive something `sender` may put, where they meet it. Nothing but declarations: no payload.
+    """
+    found: list[str] = []
+    for r in all_roles:
+        if r.user == sender.user:
+            continue  # its own subscribers are served inside its session
+        overlap = [(k, rk) for k in sender.put for rk in r.receive if _meets(k, rk)]
+        found += [s for s in r.subscribe if any(_meets(s, k) and _meets(s, rk) for k, rk in overlap)]
+    return _widest(found)
+
+
+def queried(answerer: Role, all_roles: list[Role]) -> tuple[str, ...]:
+    """The queries `answerer`'s queryables must get (`query` egress): what others may ask, where it meets its keys.
+
+    zenoh forwards a query to a queryable only if a rule of the queryable's user includes the query's
+    key expression (`B/ev/*/status`, wider than any one station's keys); the queryable itself is
+    still only on the user's own keys (`declare_queryable` ingress), and so are its replies.
+    """
+    found = [a for r in all_roles if r.user != answerer.user
+             for a in r.ask if any(_meets(a, k) for k in answerer.answer)]
+    return _widest(found)
 
 
 def _rule(rule_id: str, flow: str, messages: list[str], keys: tuple[str, ...]) -> dict:
@@ -198,11 +271,14 @@ def access_control(all_roles: list[Role], bind_certificates: bool) -> dict:
         mine: list[dict] = []
         if r.put:
             mine.append(_rule(f"{r.user}/put", "ingress", ["put"], r.put))
+            if learn := learns(r, all_roles):
+                mine.append(_rule(f"{r.user}/learn", "egress", ["declare_subscriber"], learn))
         if r.tokens:
             mine.append(_rule(f"{r.user}/token", "ingress", ["liveliness_token"], r.tokens))
         if r.subscribe:
             mine.append(_rule(f"{r.user}/subscribe", "ingress", ["declare_subscriber"], r.subscribe))
-            mine.append(_rule(f"{r.user}/receive", "egress", ["put"], r.subscribe))
+        if r.receive:
+            mine.append(_rule(f"{r.user}/receive", "egress", ["put"], r.receive))
         if r.watch:
             # What a watcher sees is filtered by liveliness_token out (denying liveliness_query did
             # not stop a liveliness get in zenoh 1.10.2); it is allowed in case a version enforces it.
@@ -213,9 +289,9 @@ def access_control(all_roles: list[Role], bind_certificates: bool) -> dict:
             mine.append(_rule(f"{r.user}/ask", "ingress", ["query"], r.ask))
             mine.append(_rule(f"{r.user}/ask-receive", "egress", ["reply"], r.ask))
         if r.answer:
-            # A reply is a status like a put: only on the keys the user may put.
             mine.append(_rule(f"{r.user}/answer", "ingress", ["declare_queryable", "reply"], r.answer))
-            mine.append(_rule(f"{r.user}/answer-receive", "egress", ["query"], r.answer))
+            if asked := queried(r, all_roles):
+                mine.append(_rule(f"{r.user}/answer-receive", "egress", ["query"], asked))
         subject: dict = {"id": f"user:{r.user}", "usernames": [r.user]}
         if bind_certificates:
             subject["cert_common_names"] = [r.user]

@@ -253,20 +253,86 @@ def ev_id_of(key: str) -> str:
 
 
 # -- publishing ----------------------------------------------------------------------------
+#
+# Two styles, both used (docs/security.md): `put` (session.put) hands every message to the router,
+# which knows every subscriber; a declared publisher (`publisher`, zenoh's advice for a key published
+# again and again) first asks the router which subscribers match it and, once answered, sends only
+# while it knows of one. Until the answer it sends everything (measured, zenoh 1.10.2), and it hears
+# of later subscribers through the router, ahead of anything the router forwards it afterwards
+# (declarations travel at a priority no lower than data, in order). So a message that is causally
+# after a subscription — the lockstep's ticks, acks and PV samples all are: every service subscribes
+# before it declares its liveliness token, and nobody talks to it before seeing that token — is
+# never dropped for want of matching, and `evfleet up` stays exact. What a declared publisher does
+# lose is a message sent while a subscriber is still joining, concurrent with it; `wait_matching`
+# is for a caller that must know someone listens (tests).
+#
+# Per-EV statuses and commands stay on `put`: one key per EV (10,000 in the benchmarks) would mean
+# one declared publisher each, and one more subscriber declaration per EV for the router to send.
 
 RELIABLE = dict(congestion_control=zenoh.CongestionControl.BLOCK)
 BEST_EFFORT = dict(congestion_control=zenoh.CongestionControl.DROP)
 
 
-def publisher(session: zenoh.Session, key: str, reliable: bool = True) -> zenoh.Publisher:
-    qos = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
-    return session.declare_publisher(
-        key, congestion_control=qos, reliability=zenoh.Reliability.RELIABLE if reliable else None
-    )
+class Stream:
+    """A declared publisher on one key (`publisher`): telemetry, ticks, acks, PV samples, gateway batches."""
+
+    def __init__(self, session: zenoh.Session, key: str, reliable: bool = True) -> None:
+        # BLOCK: the protocol's messages are never dropped under load. DROP for telemetry: a slow
+        # monitor never stalls control.
+        qos = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        self.key = key
+        self._pub = session.declare_publisher(
+            key, congestion_control=qos, reliability=zenoh.Reliability.RELIABLE if reliable else None)
+
+    def put(self, payload: bytes | Message) -> None:
+        self._pub.put(encode(payload) if isinstance(payload, Message) else payload)
+
+    @property
+    def matching(self) -> bool:
+        """Whether this publisher knows of a matching subscriber now (zenoh's matching status)."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Block until a matching subscriber is known, at most `timeout_s`; whether one is."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while not self.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+def publisher(session: zenoh.Session, key: str, reliable: bool = True) -> Stream:
+    """A declared publisher for a steady stream on `key` (declare it at start-up, before the liveliness token)."""
+    return Stream(session, key, reliable)
+
+
+class Streams:
+    """Declared publishers by key, each declared on its key's first message and kept (one per gateway)."""
+
+    def __init__(self, session: zenoh.Session, reliable: bool = True) -> None:
+        self.session, self.reliable = session, reliable
+        self.by_key: dict[str, Stream] = {}
+
+    def put(self, key: str, payload: bytes | Message) -> None:
+        stream = self.by_key.get(key)
+        if stream is None:
+            stream = self.by_key[key] = publisher(self.session, key, self.reliable)
+        stream.put(payload)
+
+    def undeclare(self) -> None:
+        for stream in self.by_key.values():
+            stream.undeclare()
+        self.by_key.clear()
 
 
 def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
-    """Publish one message reliably (BLOCK): the statuses and commands path."""
+    """Publish one message reliably (BLOCK) through the router: the per-EV statuses and commands."""
     data = encode(payload) if isinstance(payload, Message) else payload
     session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -280,7 +346,8 @@ class Inbox:
     Every sample passes `common.wire.guard` (flood cap per source, decode, per-source `seq` order)
     in zenoh's thread; a rejected one is counted by reason in `rejected` and logged at a bounded
     rate, never raised into zenoh's thread. `rejected` may be shared with the loop's own checks
-    (the aggregator's telemetry carries one count for all).
+    (the aggregator's telemetry carries one count for all): the inbox gives it its log, so what
+    the loop rejects is logged the same way.
     """
 
     def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
@@ -291,18 +358,21 @@ class Inbox:
         self.guard = guard or SourceGuard()
         if step_s is not None:  # sim mode: a message may be stamped a step or two ahead of the last tick
             self.guard.horizon_s = max(self.guard.horizon_s, 2 * step_s)
-        self.log = log or RateLimitedLog(name)
+        # One log for every rejection the counts see: ours here, and the loop's own checks counted
+        # into the same `rejected` (a status under another EV's key is the loop's to find).
+        self.log = log or self.rejected.log or RateLimitedLog(name)
+        self.rejected.log = self.log
         self.accepted = 0
 
     def reject(self, reason: str, source: str, detail: str) -> None:
-        self.rejected.add(reason)
-        self.log(reason, source, detail)
+        """Count and log one rejected sample (a reply of a recovery query too)."""
+        self.rejected.add(reason, 1, source, detail)
 
     def admit(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
         """The decoded message, or None when rejected (counted and logged)."""
         if not self.guard.count(key):
-            self.rejected.add("flood")  # counted and logged without decoding: a flood must stay cheap
-            self.log("flood", key, f"more than {self.guard.raw_limit} samples in one step")
+            # Counted and logged without decoding: a flood must stay cheap.
+            self.reject("flood", key, f"more than {self.guard.raw_limit} samples in one step")
             return None
         try:
             msg = decode(data, model)

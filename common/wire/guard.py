@@ -41,15 +41,24 @@ FUTURE_S = 3600.0  # how far ahead of the loop's clock a message may be stamped 
 
 
 class Rejections(dict):
-    """reason → count; safe to add to from zenoh's threads and the loop alike."""
+    """reason → count; safe to add to from zenoh's threads and the loop alike.
 
-    def __init__(self) -> None:
+    With a `log` every rejection is also logged (at its bounded rate) where it is counted — the
+    inbox's own checks and the loop's (`key_mismatch`, `unknown_feed`, `unknown_ev`) alike, so no
+    reason is counted in telemetry without a line. `Inbox` attaches its log to the counts it is given.
+    """
+
+    def __init__(self, log: RateLimitedLog | None = None) -> None:
         super().__init__()
         self._lock = threading.Lock()
+        self.log = log
 
-    def add(self, reason: str, n: int = 1) -> None:
+    def add(self, reason: str, n: int = 1, source: str = "", detail: str = "") -> None:
+        """Count `n` rejections for `reason`; `source` (the key it came on) and `detail` go to the log."""
         with self._lock:
             self[reason] = self.get(reason, 0) + n
+        if self.log is not None:
+            self.log(reason, source or "?", detail, n)
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
@@ -68,10 +77,10 @@ class RateLimitedLog:
         self._pending: dict[str, int] = {}
         self.lines = 0
 
-    def __call__(self, reason: str, source: str, detail: str) -> None:
+    def __call__(self, reason: str, source: str, detail: str, n: int = 1) -> None:
         now = self.clock()
         with self._lock:
-            n = self._pending.get(reason, 0) + 1
+            n += self._pending.get(reason, 0)
             last = self._last.get(reason)
             if last is not None and now - last < self.interval_s:
                 self._pending[reason] = n

@@ -24,15 +24,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import zenoh
-
 from common.control.policy import Policy
 from common.model.config import Case, Config
 from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe
 from common.wire.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
 from services.aggregator.core import AggregatorCore
 from services.aggregator.presence import Presence, PresenceState
-from services.aggregator.service import SERVICE, _publish, take_statuses
+from services.aggregator.service import SERVICE, Outbound, _publish, take_pv, take_statuses
 
 # 30 s: a dead station's EVs are out at the next control step (20 min) all the same, while a
 # router restart (the clients are back ≤ ~4 s after it listens again: zenoh's retry backoff) or a
@@ -80,7 +78,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
             subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
             subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
         ]
-        tel_pub = session.declare_publisher(keys.telemetry, congestion_control=zenoh.CongestionControl.DROP)
+        pubs = Outbound.declare(session, keys)
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
             first = now()
@@ -106,7 +104,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                         break
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
-                _publish(session, keys, core.control_live(now(), validity_s), tel_pub)
+                _publish(session, keys, core.control_live(now(), validity_s), pubs)
                 steps += 1
                 if on_step is not None:
                     on_step(core)
@@ -118,7 +116,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
             presence.close()
             for s in subs:
                 s.undeclare()
-            tel_pub.undeclare()
+            pubs.undeclare()
     return steps
 
 
@@ -169,7 +167,4 @@ def _take(core: AggregatorCore, opts: LiveOptions, tag: str, key: str, msg) -> N
     if tag in ("status", "batch"):
         take_statuses(core, tag, key, msg)
     elif tag == "pv":
-        if msg.feed_id == opts.feed_id:
-            core.on_pv_live(msg)
-        else:
-            core.reject("unknown_feed")
+        take_pv(core, opts.feed_id, key, msg, live=True)

@@ -21,8 +21,11 @@ from common.wire.bus import (
     Inbox,
     Keys,
     LivelinessWatch,
+    Stream,
+    Streams,
     ev_id_of,
     open_session,
+    publisher,
     put,
     subscribe,
 )
@@ -34,7 +37,6 @@ from common.wire.messages import (
     PVSample,
     Tick,
     decode,
-    encode,
     pack,
 )
 from services.aggregator.core import AggregatorCore, Command, StepOutput
@@ -61,7 +63,9 @@ def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
     """
     if tag == "status":
         if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined]
-            core.reject("key_mismatch")
+            # Counted and logged (the inbox's log): the ACL lets a station use any of its own keys,
+            # so only the message says which EV it speaks for.
+            core.rejected.add("key_mismatch", source=key, detail=f"a status of {msg.ev_id}")  # type: ignore[attr-defined]
             return 0
         core.on_status(msg)  # type: ignore[arg-type]
     elif isinstance(msg, EVStatusColumns):
@@ -72,7 +76,38 @@ def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
     return 1
 
 
-def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, tel_pub: zenoh.Publisher) -> int:
+def take_pv(core: AggregatorCore, feed_id: str, key: str, msg: PVSample, live: bool) -> None:
+    """Apply a PV sample of the feed we follow; another feed's is rejected (counted and logged)."""
+    if msg.feed_id != feed_id:
+        core.rejected.add("unknown_feed", source=key, detail=f"feed {msg.feed_id!r}; following {feed_id!r}")
+    elif live:
+        core.on_pv_live(msg)
+    else:
+        core.on_pv(msg)
+
+
+@dataclass
+class Outbound:
+    """The aggregator's declared publishers for its outputs (steady streams, `common.wire.bus.publisher`).
+
+    Declared at start-up, before the aggregator's liveliness token: whoever reacts to the token is
+    then heard of in time (bus.py). Per-EV commands go by `put` (one key per EV).
+    """
+
+    telemetry: Stream
+    gateways: Streams  # command batches, one publisher per gateway
+
+    @classmethod
+    def declare(cls, session: zenoh.Session, keys: Keys) -> Outbound:
+        # Telemetry is for humans: DROP, so a slow monitor never stalls control.
+        return cls(publisher(session, keys.telemetry, reliable=False), Streams(session))
+
+    def undeclare(self) -> None:
+        self.telemetry.undeclare()
+        self.gateways.undeclare()
+
+
+def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, pubs: Outbound) -> int:
     batches: dict[str, list[Command]] = {}
     for gateway, cmd in out.commands:
         if gateway is None:
@@ -80,14 +115,14 @@ def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, tel_pub: zenoh
         else:
             batches.setdefault(gateway, []).append(cmd)
     for gateway, cmds in batches.items():
-        put(session, keys.gateway_cmd(gateway), pack({
+        pubs.gateways.put(keys.gateway_cmd(gateway), pack({
             "v": 1, "seq": cmds[-1].seq, "time": cmds[0].time, "gateway_id": gateway,
             "commands": [c._asdict() for c in cmds],
         }))
     for cols in out.columns:
-        put(session, keys.gateway_cmd(cols["gateway_id"]), pack(cols))
+        pubs.gateways.put(keys.gateway_cmd(cols["gateway_id"]), pack(cols))
     if out.telemetry is not None:
-        tel_pub.put(encode(out.telemetry))
+        pubs.telemetry.put(out.telemetry)
     return out.n_commands
 
 
@@ -114,7 +149,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             subscribe(session, keys.clock, inbox, Tick, "tick"),
         ]
         services = LivelinessWatch(session, keys.alive("*"))
-        tel_pub = session.declare_publisher(keys.telemetry, congestion_control=zenoh.CongestionControl.DROP)
+        pubs = Outbound.declare(session, keys)
+        ack = publisher(session, keys.ack)
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
             seq = 0
@@ -146,10 +182,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     if take_statuses(core, tag, key, msg):
                         got[msg.time] = got.get(msg.time, 0) + 1
                 elif tag == "pv":
-                    if msg.feed_id == opts.feed_id:
-                        core.on_pv(msg)
-                    else:
-                        core.reject("unknown_feed")
+                    take_pv(core, opts.feed_id, key, msg, live=False)
                 elif tag == "tick":
                     if tick is None or msg.time != tick.time:
                         short_since = None
@@ -184,9 +217,9 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     print(f"aggregator: joined the run at step {tick.step}", file=sys.stderr, flush=True)
                 out = core.on_tick(tick)
                 first = False
-                n = _publish(session, keys, out, tel_pub)
+                n = _publish(session, keys, out, pubs)
                 seq += 1
-                put(session, keys.ack, Tick(seq=seq, time=tick.time, step=tick.step, end=tick.end, commands=n))
+                ack.put(Tick(seq=seq, time=tick.time, step=tick.step, end=tick.end, commands=n))
                 inbox.new_window(tick.time)
                 got = {t: n for t, n in got.items() if t > tick.time}
                 if tick.end:
@@ -197,7 +230,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             services.undeclare()
             for s in subs:
                 s.undeclare()
-            tel_pub.undeclare()
+            pubs.undeclare()
+            ack.undeclare()
             time.sleep(0)  # let zenoh flush the last ack before the session closes
     rejected = json.dumps(core.rejected.snapshot(), sort_keys=True)
     print(f"aggregator: {inbox.accepted} messages accepted, rejected {rejected}", file=sys.stderr, flush=True)

@@ -27,7 +27,18 @@ import zenoh
 
 from common.model.config import Config
 from common.model.fleet import HOME, TO_WORK, Fleet
-from common.wire.bus import BusConfig, Inbox, Keys, LivelinessWatch, ev_id_of, open_session, put, subscribe, wait_alive
+from common.wire.bus import (
+    BusConfig,
+    Inbox,
+    Keys,
+    LivelinessWatch,
+    ev_id_of,
+    open_session,
+    publisher,
+    put,
+    subscribe,
+    wait_alive,
+)
 from common.wire.guard import Rejections
 from common.wire.messages import (
     ChargeCommand,
@@ -79,17 +90,17 @@ class Stations:
         self._work_ids = np.array(["work-" + e for e in self.ids], dtype=object)
         self._station_ids: tuple[np.ndarray, list[str]] | None = None
 
-    def apply(self, cmd: ChargeCommand) -> bool:
+    def apply(self, cmd: ChargeCommand, source: str = "") -> bool:
         i = self.index.get(cmd.ev_id)
         if i is None:
-            self.rejected.add("unknown_ev")
+            self.rejected.add("unknown_ev", source=source, detail=f"a command for {cmd.ev_id}")
             return False
         # On/off chargers: any positive power is "charge" (at the charger's power).
         self.cmd_on[i] = cmd.power_kw > 0
         self.cmd_until[i] = cmd.valid_until
         return True
 
-    def apply_columns(self, msg: ChargeCommandColumns) -> int:
+    def apply_columns(self, msg: ChargeCommandColumns, source: str = "") -> int:
         """A columnar command batch, vectorised; returns how many commands it carried."""
         ids = msg.ev_id
         if self._cmd_ids is None or self._cmd_ids[0] != ids:
@@ -98,7 +109,8 @@ class Stations:
         idx = self._cmd_ids[1]
         known = idx >= 0
         if not known.all():
-            self.rejected.add("unknown_ev", int(np.count_nonzero(~known)))
+            self.rejected.add("unknown_ev", int(np.count_nonzero(~known)), source,
+                              f"commands for EVs we do not have, e.g. {ids[int(np.argmin(known))]}")
         self.cmd_on[idx[known]] = msg.column("power_kw")[known] > 0
         self.cmd_until[idx[known]] = msg.column("valid_until")[known]
         return len(ids)
@@ -188,6 +200,10 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
         ]
         queryable = session.declare_queryable(
             keys.gateway_status(opts.gateway_id) if opts.batch else keys.all_status, last.on_query)
+        # The steady streams as declared publishers, before our tokens (common.wire.bus): the tick,
+        # and in batch mode the one status batch per step. Per-EV statuses go by `put`.
+        clock_pub = publisher(session, keys.clock)
+        status_pub = publisher(session, keys.gateway_status(opts.gateway_id)) if opts.batch else None
         agg = LivelinessWatch(session, keys.alive("aggregator"))
         tokens = [session.liveliness().declare_token(keys.alive(SERVICE)),
                   session.liveliness().declare_token(keys.station_alive(opts.gateway_id))]
@@ -197,16 +213,13 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 deadline = time.monotonic() + opts.start_timeout_s
                 while not agg.alive("aggregator") and time.monotonic() < deadline:
                     time.sleep(0.01)
-            status_pub = session.declare_publisher(
-                keys.gateway_status(opts.gateway_id), congestion_control=zenoh.CongestionControl.BLOCK
-            ) if opts.batch else None
             latencies: list[float] = []  # tick out → ack in, seconds, of every acked step
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
                 stats["departures"] += departed.count
                 stats["deadline_misses"] += departed.misses
                 stats["shortfall_kwh"] += departed.shortfall_kwh
-                if opts.batch:
+                if status_pub is not None:
                     payload = pack(st.status_columns(seq, opts.gateway_id))
                     last.items = [(keys.gateway_status(opts.gateway_id), payload)]
                     status_pub.put(payload)
@@ -227,9 +240,10 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 seq += 1
                 _drain(inbox, st)  # late commands of a step we did not wait for: applied, not counted
                 # Decided as the tick goes out: an aggregator whose token is up now has subscribed
-                # before it (zenoh keeps a session's declarations in order), so it will see this tick.
+                # before it (zenoh keeps a session's declarations in order), and our clock publisher
+                # heard of that subscription before we saw the token (bus.py), so it will see this tick.
                 present = agg.alive("aggregator")
-                put(session, keys.clock, tick)
+                clock_pub.put(tick)
                 t_tick = time.perf_counter()
                 if k == total:
                     break
@@ -254,6 +268,9 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             for t in tokens:
                 t.undeclare()
             agg.undeclare()
+            clock_pub.undeclare()
+            if status_pub is not None:
+                status_pub.undeclare()
             queryable.undeclare()
             for s in subs:
                 s.undeclare()
@@ -298,14 +315,14 @@ def _apply(st: Stations, tag: str, key: str, msg: object) -> int:
     """Apply a command message (per EV or a gateway batch); how many commands it counts for the ack."""
     if tag == "cmd":
         if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined] - a command on another EV's key: forged
-            st.rejected.add("key_mismatch")
+            st.rejected.add("key_mismatch", source=key, detail=f"a command for {msg.ev_id}")  # type: ignore[attr-defined]
             return 0
-        st.apply(msg)  # type: ignore[arg-type]
+        st.apply(msg, key)  # type: ignore[arg-type]
         return 1
     if isinstance(msg, ChargeCommandColumns):
-        return st.apply_columns(msg)
+        return st.apply_columns(msg, key)
     for c in msg.commands:  # type: ignore[attr-defined]
-        st.apply(c)
+        st.apply(c, key)
     return len(msg.commands)  # type: ignore[attr-defined]
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common.model.config import Config, ConfigError
-from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session, put, subscribe
+from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session, publisher, subscribe
 from common.wire.messages import PVSample, Tick
 from services.clock import SimClock
 
@@ -127,6 +127,8 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     sent = 0
     with open_session(bus) as session:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")
+        # A steady stream: a declared publisher, declared before our token (common.wire.bus).
+        pv_pub = publisher(session, keys.pv(opts.feed_id))
         sim = LivelinessWatch(session, keys.alive("charger_sim"))
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
@@ -141,12 +143,13 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
                 timeout = opts.step_timeout_s
                 inbox.new_window(tick.time)  # the guard's flood caps count per step
                 # The closing tick's sample too: a learning aggregator needs its forecast (the last s').
-                put(session, keys.pv(opts.feed_id), feed.sample(tick.step))
+                pv_pub.put(feed.sample(tick.step))
                 sent += 1
                 if tick.end:
                     break
         finally:
             token.undeclare()
             sim.undeclare()
+            pv_pub.undeclare()
             sub.undeclare()
     return sent

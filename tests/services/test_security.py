@@ -274,35 +274,40 @@ def test_mtls_router_command_requires_the_users_own_certificate(tmp_path):
         proc.stderr.close()
 
 
-def test_recovery_queries_only_from_the_aggregator_to_the_simulator(tmp_path):
+def test_recovery_queries_only_from_the_aggregator(tmp_path):
     # A restarted aggregator asks for the statuses it missed (services.aggregator.service.recover_statuses);
-    # a reply is a status, so only the simulator may answer, and only the aggregator may ask.
+    # a reply is a status, so the simulator answers for every EV, a station for its own only, and only
+    # the aggregator may ask (tests/services/test_security_flows.py: stations alone, every variant).
     profile = generate(tmp_path, free_port(), "--simulator")
     with (open_session(profile_router(profile)), open_session(client(profile, "aggregator")) as agg,
           open_session(client(profile, "simulator")) as sim, open_session(client(profile, "wb-1")) as wb1,
           open_session(client(profile, "monitor")) as mon):
-        def answer(who: str):
-            return lambda query: query.reply(f"{B}/ev/ev-1/status", who.encode())
+        def answer(who: str, key: str):
+            return lambda query: query.reply(key, who.encode())
 
-        queryables = [sim.declare_queryable(f"{B}/ev/*/status", answer("simulator")),
-                      wb1.declare_queryable(f"{B}/ev/ev-1/status", answer("wb-1"))]
+        queryables = [sim.declare_queryable(f"{B}/ev/*/status", answer("simulator", f"{B}/ev/ev-1/status")),
+                      wb1.declare_queryable(f"{B}/ev/ev-1/status", answer("wb-1", f"{B}/ev/ev-1/status")),
+                      wb1.declare_queryable(f"{B}/ev/ev-2/status", answer("wb-1 as wb-2", f"{B}/ev/ev-2/status"))]
 
-        def ask(session: zenoh.Session) -> list[bytes]:
-            return sorted(r.ok.payload.to_bytes() for r in session.get(f"{B}/ev/*/status", timeout=2.0) if r.ok)
+        def ask(session: zenoh.Session, timeout: float = 2.0) -> list[bytes]:
+            replies = session.get(f"{B}/ev/*/status", timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
+            return sorted(r.ok.payload.to_bytes() for r in replies if r.ok)
 
         deadline = time.monotonic() + 5
-        while not (got := ask(agg)) and time.monotonic() < deadline:
-            time.sleep(0.05)  # until the simulator's queryable has reached the router
-        assert got == [b"simulator"]
-        assert ask(mon) == []
+        while len(got := ask(agg)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)  # until the queryables have reached the router
+        assert got == [b"simulator", b"wb-1"]
+        assert ask(mon, 0.5) == []
         for q in queryables:
             q.undeclare()
 
 
 @pytest.mark.slow
-def test_sim_mode_runs_under_the_profile(tmp_path):
+@pytest.mark.parametrize("batch", [False, True], ids=["per-ev", "batch"])
+def test_sim_mode_runs_under_the_profile(tmp_path, batch):
     # `--simulator`: charger-sim, pv-feed and the aggregator in lockstep, each with its own user —
-    # the whole protocol (ticks, acks, liveliness) passes the ACL and the trajectory is exact.
+    # the whole protocol (ticks, acks, PV and the batches on declared publishers, per-EV statuses and
+    # commands by put, liveliness) passes the ACL and the trajectory is exact.
     import numpy as np
 
     from common.control.registry import make_policy
@@ -337,7 +342,7 @@ def test_sim_mode_runs_under_the_profile(tmp_path):
         for t in threads:
             t.start()
         stats = run_charger_sim(config, sim_bus,
-                                SimOptions(days=1, ack_timeout_s=30, start_timeout_s=30,
+                                SimOptions(days=1, batch=batch, ack_timeout_s=30, start_timeout_s=30,
                                            wait_for=("aggregator", "pv_feed")))
         for t in threads:
             t.join(30)
@@ -419,12 +424,32 @@ def test_toml_stations_and_least_privilege(tmp_path):
     path.write_text('[[stations]]\nid = "wb-1"\nevs = ["ev-1"]\n\n[[stations]]\nid = "gw"\nevs = ["ev-2"]\n'
                     'gateway = true\n')
     by_user = {r.user: r for r in roles(SITE, load_stations(path), simulator=False)}
-    assert by_user["wb-1"].put == (f"{B}/ev/ev-1/status",) and by_user["wb-1"].subscribe == (f"{B}/cmd/ev-1",)
+    assert by_user["wb-1"].put == (f"{B}/ev/ev-1/status",) and by_user["wb-1"].receive == (f"{B}/cmd/ev-1",)
     assert f"{B}/gateway/gw/status" in by_user["gw"].put and "simulator" not in by_user
     acl = access_control(list(by_user.values()), bind_certificates=True)
     # One flow per rule: "subscribe" (in) and "receive" (out) apart, or a subscriber could publish.
     assert all(len(r["flows"]) == 1 for r in acl["rules"])
     assert {"id": "user:wb-1", "usernames": ["wb-1"], "cert_common_names": ["wb-1"]} in acl["subjects"]
+    rules = {r["id"]: (r["flows"][0], r["messages"], r["key_exprs"]) for r in acl["rules"]}
+    wb1 = {k.removeprefix("wb-1/"): v for k, v in rules.items() if k.startswith("wb-1/")}
+    # Data and replies in and out only on its own keys; the wildcards are declarations and queries:
+    # it may subscribe anywhere in the site, hears of the aggregator's status subscriptions only,
+    # and gets only the aggregator's queries (at its own queryables).
+    assert wb1 == {
+        "put": ("ingress", ["put"], [f"{B}/ev/ev-1/status"]),
+        "learn": ("egress", ["declare_subscriber"], [f"{B}/ev/*/status"]),
+        "token": ("ingress", ["liveliness_token"], [f"{B}/alive/station/wb-1"]),
+        "subscribe": ("ingress", ["declare_subscriber"], [f"{B}/**"]),
+        "receive": ("egress", ["put"], [f"{B}/cmd/ev-1"]),
+        "answer": ("ingress", ["declare_queryable", "reply"], [f"{B}/ev/ev-1/status"]),
+        "answer-receive": ("egress", ["query"], [f"{B}/ev/*/status"]),
+    }
+    assert rules["gw/learn"][2] == [f"{B}/ev/*/status", f"{B}/gateway/*/status"]
+    # The aggregator subscribes only with what it receives (a wider subscription of its own would
+    # be a wider `learn` for every station) and hears of every subscription of the site.
+    assert rules["aggregator/subscribe"][2] == rules["aggregator/receive"][2]
+    assert rules["aggregator/learn"] == ("egress", ["declare_subscriber"], [f"{B}/**"])
+    assert rules["monitor/subscribe"][2] == [f"{B}/**"] and "monitor/learn" not in rules
 
 
 def test_credentials_from_environment_never_in_repr(tmp_path):
