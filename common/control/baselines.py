@@ -9,7 +9,6 @@ import numpy as np
 
 from common.control.policy import Decision, Policy
 from common.model.config import Case, Config
-from common.model.rewards import reward
 from common.model.rng import stream
 
 
@@ -63,6 +62,4 @@ class MyopicGreedy(Policy):
     name = "greedy"
 
     def act(self, decision: Decision) -> int:
-        kw = decision.predicted_fleet_kw[decision.n_min : decision.n_max + 1]
-        value = reward(decision.case, kw, decision.signal_kw[None, :]).sum(axis=1)
-        return decision.n_min + int(np.argmax(value))
+        return decision.greedy_action

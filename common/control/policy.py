@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from common.control.dispatch import predicted_fleet_kw
 from common.control.observation import FleetView
 from common.control.state import FleetSets
 from common.model.config import MINUTES_PER_DAY, Case, Config
+from common.model.rewards import reward
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,10 @@ class Decision:
     view: FleetView
     signal_kw: np.ndarray  # per sim step of the control step: reference ahead, or latest PV held
     step_min: int
+    # The signal expected ahead, per sim step from now: the purchased reference for the next 24 h (tracking),
+    # or the forecast clear sky × the forecast class's mean clear-sky index until midnight (PV: tomorrow's
+    # class is not known yet). What MPC plans against.
+    ahead_kw: np.ndarray | None = None
 
     @property
     def n_min(self) -> int:
@@ -49,6 +54,31 @@ class Decision:
     def predicted_fleet_kw(self) -> np.ndarray:
         """(n_max + 1, steps) fleet power of each action over this control step."""
         return predicted_fleet_kw(self.sets, self.view, self.signal_kw.size, self.step_min)
+
+    @cached_property
+    def predicted_rewards(self) -> np.ndarray:
+        """r̂(s, a) for a = n_min … n_max: each action's reward over this control step, predicted from the
+        observation and the signal ahead (docs/design.md §7.2). Greedy takes its argmax; the learner
+        adds what it learns to it."""
+        kw = self.predicted_fleet_kw[self.n_min : self.n_max + 1]
+        return reward(self.case, kw, self.signal_kw[None, :]).sum(axis=1)
+
+    @cached_property
+    def greedy_action(self) -> int:
+        """argmax over H_t of `predicted_rewards`; ties to the smallest action."""
+        return self.n_min + int(np.argmax(self.predicted_rewards))
+
+    def select(self, names: tuple[str, ...]) -> np.ndarray:
+        """The state's values of the features `names` (a subset of `features`, in that order)."""
+        return self.state[_feature_index(self.features, tuple(names))]
+
+
+@lru_cache(maxsize=64)
+def _feature_index(features: tuple[str, ...], names: tuple[str, ...]) -> np.ndarray:
+    missing = [n for n in names if n not in features]
+    if missing:
+        raise KeyError(f"features {missing} are not in this decision's state {list(features)}")
+    return np.array([features.index(n) for n in names], dtype=np.int64)
 
 
 class Policy(ABC):

@@ -20,6 +20,7 @@ _BY_NAME: dict[str, str] = {
     "latest": "common.control.baselines:Latest",
     "random": "common.control.baselines:RandomPolicy",
     "greedy": "common.control.baselines:MyopicGreedy",
+    "mpc": "common.control.mpc:MPC",
 }
 # Policies loaded from a model file: `loader(path, config, case) -> Policy`.
 _FROM_MODEL: dict[str, str] = {

@@ -239,7 +239,7 @@ class DQNPolicy(Policy):
             raise ValueError(f"the DQN was trained for the {self.model.case.value} case, not {Case(case).value}")
 
     def act(self, decision: Decision) -> int:
-        return self.model.act(decision.state, decision.n_min, decision.n_max)
+        return self.model.act(decision.select(self.model.features), decision.n_min, decision.n_max)
 
 
 @dataclass
@@ -357,13 +357,20 @@ def load_dqn(path: Path | str, config: Config, case: Case | None = None) -> DQNM
     path = Path(path)
     zpath = path / "dqn.zip" if path.is_dir() else path
     jpath = zpath.with_name("dqn.json")
+    if zpath.is_file() and not zipfile.is_zipfile(zpath):  # a text file, an empty one, a truncated zip
+        raise DQNModelError(f"{zpath}: not an evfleet DQN model file (not a zip archive; give the dqn.zip that "
+                            "evfleet saved, or its directory)")
     try:
         meta = json.loads(jpath.read_text(encoding="utf-8"))
         blob = zpath.read_bytes()
-    except FileNotFoundError as exc:
-        raise DQNModelError(f"DQN model {zpath} needs {jpath.name} beside it: {exc.filename} does not exist") from None
+    except FileNotFoundError:
+        if not zpath.exists():
+            raise DQNModelError(f"DQN model file {zpath} does not exist (a DQN is a dqn.zip with its dqn.json "
+                                "beside it)") from None
+        raise DQNModelError(f"{zpath}: not usable without its description {jpath.name} beside it") from None
     except (OSError, ValueError) as exc:
-        raise DQNModelError(f"{jpath}: not a readable DQN model description ({exc})") from None
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise DQNModelError(f"{jpath}: not a readable DQN model description ({reason})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
         raise DQNModelError(f"{jpath}: not an evfleet DQN model (format {FORMAT} v{FORMAT_VERSION})")
     if hashlib.sha256(blob).hexdigest() != meta.get("zip_sha256"):

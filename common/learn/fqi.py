@@ -1,19 +1,31 @@
-"""Fitted Q-iteration over tree ensembles (docs/design.md §6, the paper's Algorithm 1).
+"""Fitted Q-iteration over tree ensembles (docs/design.md §6 and §7.6; the paper's Algorithm 1).
 
 The learner follows scikit-learn's conventions: parameters in `__init__`, `fit(experience)`,
 seeded, no hidden globals. Q takes the state features and the action (a number of EVs) as one
 input row. Targets maximise over the exact feasible set H' stored with each transition:
 infeasible actions are never evaluated, so never used in a target.
 
-Two ways to run the same iteration `y = r + γ max_{a'∈H'} Q^{k−1}(s', a')`:
+**What is learned.** The paper's learner (`residual=False`) fits Q itself:
+`y = r + γ max_{a'∈H'} Q(s', a')`. evfleet's learner (`residual=True`, the default) learns only
+what cannot be computed: `Q(s, a) = r̂(s, a) + C(s, a)`, with `r̂` the reward of `a` over the
+control step predicted from the observation and the signal ahead (`Decision.predicted_rewards`,
+what greedy maximises), and fits C on `y = (r − r̂(s, a)) + γ max_{a'∈H'} [r̂(s', a') + C(s', a')]`.
+With C ≡ 0 the policy is greedy: learning can only add foresight. With `relative_action` the
+regressor also sees `a − a_greedy(s)`, so "one EV more than greedy" is one split, at any hour.
 
-- `exact=True` (`--exact-paper`): every day, from Q⁰ = 0, K times: regrow the ensemble on the
-  new targets. What the paper does; costly.
+**Two ways to run the same iteration.**
+
+- `exact=True` (`--exact-paper`): every day, from Q⁰ = 0 (C⁰ = 0), K times: regrow the ensemble
+  on the new targets. What the paper does; costly.
 - default: warm-start day d from day d−1's Q; grow the trees once per day on the first targets,
   then refresh only their leaf values for the remaining iterations. With the structure frozen,
   a leaf's value is the (in-bag weighted) mean of its targets, so the refresh is exactly what
   regrowing would give for that structure; the max over H' for all transitions is one sparse
   product followed by a segmented max.
+
+**Acting and exploring** (`FQIPolicy`): the exact argmax over H_t; ε of the time it explores,
+either uniformly over H_t (the paper's) or around the incumbent, the action the current Q would
+take plus a small random offset (evfleet's: most data lands near good actions).
 """
 
 from __future__ import annotations
@@ -26,81 +38,33 @@ from scipy import sparse
 from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
 from common.control.policy import Decision, Policy
+from common.control.state import all_feature_names, feature_names
+from common.learn.experience import Experience
 from common.learn.forest import FlatForest
+from common.learn.qfunction import QFunction, state_action_rows, window_bounds
 from common.model.config import Case, Config
 from common.model.rng import stream
 
 REGRESSORS = ("extra_trees", "random_forest")
+EXPLORATIONS = ("incumbent", "uniform")
 
 
-def epsilon(day: int, eps0: float = 0.05, c0: float = 0.025) -> float:
-    """ε_d = max(ε0, 1 − c0·d): day 0 is random, exploration fades by c0 per day."""
-    return max(eps0, 1.0 - c0 * day)
+def epsilon(day: int, eps0: float = 0.05, c0: float = 0.025, start: float = 1.0) -> float:
+    """ε_d = max(ε0, start − c0·d): day 0 explores with `start`, exploration fades by c0 per day."""
+    return max(eps0, start - c0 * day)
 
 
-class Experience:
-    """Transitions (s, a, r, s', H') of every control step, in growable arrays."""
-
-    def __init__(self, n_features: int, capacity: int = 1024) -> None:
-        self.n_features = n_features
-        self.n = 0
-        self._s = np.empty((capacity, n_features))
-        self._s2 = np.empty((capacity, n_features))
-        self._a = np.empty(capacity, dtype=np.int64)
-        self._r = np.empty(capacity)
-        self._h2 = np.empty((capacity, 2), dtype=np.int64)
-
-    def add(self, state: np.ndarray, action: int, reward: float, next_state: np.ndarray,
-            next_n_min: int, next_n_max: int) -> None:
-        if self.n == self._a.size:
-            self._grow()
-        i = self.n
-        self._s[i], self._a[i], self._r[i], self._s2[i] = state, action, reward, next_state
-        self._h2[i] = (next_n_min, next_n_max)
-        self.n += 1
-
-    def _grow(self) -> None:
-        for name in ("_s", "_s2", "_a", "_r", "_h2"):
-            old = getattr(self, name)
-            new = np.empty((old.shape[0] * 2, *old.shape[1:]), dtype=old.dtype)
-            new[: old.shape[0]] = old
-            setattr(self, name, new)
-
-    @property
-    def states(self) -> np.ndarray:
-        return self._s[: self.n]
-
-    @property
-    def actions(self) -> np.ndarray:
-        return self._a[: self.n]
-
-    @property
-    def rewards(self) -> np.ndarray:
-        return self._r[: self.n]
-
-    @property
-    def next_states(self) -> np.ndarray:
-        return self._s2[: self.n]
-
-    @property
-    def next_bounds(self) -> np.ndarray:
-        return self._h2[: self.n]
-
-
-def state_action_rows(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """Regressor input: the state features followed by the action."""
-    return np.column_stack([states, actions.astype(np.float64)])
-
-
-def candidate_rows(next_states: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every (s', a') with a' ∈ H', grouped by transition; and each group's first row."""
+def candidate_rows(next_states: np.ndarray, bounds: np.ndarray,
+                   next_greedy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Every (s', a') with a' in `bounds` (H', or its window), grouped by transition; each group's first row."""
     sizes = bounds[:, 1] - bounds[:, 0] + 1
     if np.any(sizes < 1):
         raise ValueError("a feasible set is empty (n_max' < n_min')")
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     group = np.repeat(np.arange(sizes.size), sizes)
     actions = np.arange(group.size) - starts[group] + bounds[group, 0]
-    return state_action_rows(next_states[group], actions), starts
+    g = None if next_greedy is None else np.asarray(next_greedy)[group]
+    return state_action_rows(next_states[group], actions, g), starts
 
 
 def _predict(model: object, forest: FlatForest, x: np.ndarray) -> np.ndarray:
@@ -152,13 +116,28 @@ class FittedQIteration:
     warm_start: (fast learner) start a fit from the previous fit's Q instead of Q⁰ = 0.
     regrow: (fast learner) how many times a fit grows new trees, spread over its K iterations;
         between growths only the leaf values are refreshed.
+    residual: learn C of Q = r̂ + C (evfleet's learner) instead of Q itself (the paper's).
+    relative_action: give the regressor `a − a_greedy(s)` besides `a`.
+    action_window: Q ranges over greedy's action ± this many EVs (None: all of H). Actions further
+        from greedy miss the reference by more than `window` EVs' power in this step alone; cutting
+        them makes every target and every decision cheaper (the max and the argmax are exact over
+        the window: both use the same one).
+    features: the state features Q reads: "evfleet" (the paper's state and the foresight features),
+        "paper" (the paper's state) or a tuple of names.
+    explore, explore_width: how the acting policy explores while training: "incumbent" (the current
+        Q's action ± up to `explore_width` EVs) or "uniform" over H_t (the paper's).
+    epsilon_start, epsilon_floor, epsilon_decay: ε_d = max(floor, start − decay·d).
     random_state: seeds the ensembles (day d uses random_state + d).
     n_jobs: for growing and applying the trees.
     """
 
     def __init__(self, regressor: str = "extra_trees", n_estimators: int = 50, gamma: float = 0.95,
                  n_iterations: int = 25, min_samples_leaf: int = 1, max_features: float | None = 1.0,
-                 exact: bool = False, warm_start: bool = True, regrow: int = 1, random_state: int = 0,
+                 exact: bool = False, warm_start: bool = True, regrow: int = 1, residual: bool = True,
+                 relative_action: bool = True, action_window: int | None = 8,
+                 features: str | tuple[str, ...] = "evfleet",
+                 explore: str = "incumbent", explore_width: int = 2, epsilon_start: float = 1.0,
+                 epsilon_floor: float = 0.05, epsilon_decay: float = 0.025, random_state: int = 0,
                  n_jobs: int = -1) -> None:
         self.regressor = regressor
         self.n_estimators = n_estimators
@@ -169,6 +148,15 @@ class FittedQIteration:
         self.exact = exact
         self.warm_start = warm_start
         self.regrow = regrow
+        self.residual = residual
+        self.relative_action = relative_action
+        self.action_window = action_window
+        self.features = features
+        self.explore = explore
+        self.explore_width = explore_width
+        self.epsilon_start = epsilon_start
+        self.epsilon_floor = epsilon_floor
+        self.epsilon_decay = epsilon_decay
         self.random_state = random_state
         self.n_jobs = n_jobs
         self.forest_: FlatForest | None = None
@@ -176,10 +164,45 @@ class FittedQIteration:
         self._model: ExtraTreesRegressor | RandomForestRegressor | None = None
         self._best = np.zeros(0)  # max over H' of the current Q, per transition fitted on
 
+    @classmethod
+    def paper(cls, regressor: str = "random_forest", **params: object) -> FittedQIteration:
+        """The paper's algorithm as published (`--exact-paper`): Q itself, regrown K times a day from Q⁰ = 0,
+        on the paper's state, exploring uniformly over H_t; its random forest by default."""
+        settings = dict(exact=True, residual=False, relative_action=False, action_window=None, features="paper",
+                        explore="uniform")
+        return cls(regressor=regressor, **{**settings, **params})  # type: ignore[arg-type]
+
+    _PARAMS = ("regressor", "n_estimators", "gamma", "n_iterations", "min_samples_leaf", "max_features", "exact",
+               "warm_start", "regrow", "residual", "relative_action", "action_window", "features", "explore",
+               "explore_width", "epsilon_start", "epsilon_floor", "epsilon_decay", "random_state")
+
     def get_params(self) -> dict:
-        return {k: getattr(self, k) for k in ("regressor", "n_estimators", "gamma", "n_iterations",
-                                               "min_samples_leaf", "max_features", "exact", "warm_start", "regrow",
-                                               "random_state")}
+        params = {k: getattr(self, k) for k in self._PARAMS}
+        if isinstance(params["features"], tuple):
+            params["features"] = list(params["features"])
+        return params
+
+    @property
+    def mode(self) -> str:
+        """"residual" (evfleet's Q = r̂ + C) or "plain" (the paper's Q)."""
+        return "residual" if self.residual else "plain"
+
+    def feature_names(self, case: Case) -> tuple[str, ...]:
+        """The state features this learner reads in `case`."""
+        if self.features == "evfleet":
+            return all_feature_names(case)
+        if self.features == "paper":
+            return feature_names(case)
+        if isinstance(self.features, str):
+            raise ValueError(f"unknown feature set {self.features!r}; 'evfleet', 'paper' or a tuple of names")
+        names = tuple(self.features)
+        unknown = [n for n in names if n not in all_feature_names(case)]
+        if unknown:
+            raise ValueError(f"unknown features {unknown} for the {Case(case).value} case")
+        return names
+
+    def epsilon(self, day: int) -> float:
+        return epsilon(day, self.epsilon_floor, self.epsilon_decay, self.epsilon_start)
 
     def _ensemble(self, seed: int) -> ExtraTreesRegressor | RandomForestRegressor:
         kw = dict(n_estimators=self.n_estimators, min_samples_leaf=self.min_samples_leaf,
@@ -190,18 +213,37 @@ class FittedQIteration:
             return RandomForestRegressor(**kw)
         raise ValueError(f"unknown regressor {self.regressor!r}; choose one of {', '.join(REGRESSORS)}")
 
+    def _inputs(self, experience: Experience) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(x, base, candidate rows, group starts, candidate base): base = r − r̂(s, a) and the candidates'
+        base r̂(s', a') for the residual learner; r and 0 for the plain one. Candidates are H' cut to
+        the action window."""
+        rel = self.relative_action
+        x = state_action_rows(experience.states, experience.actions, experience.greedy if rel else None)
+        full = experience.next_bounds
+        g2 = experience.next_greedy
+        lo, hi = window_bounds(full[:, 0], full[:, 1], g2, self.action_window)
+        cand, starts = candidate_rows(experience.next_states, np.column_stack([lo, hi]), g2 if rel else None)
+        if not self.residual:
+            return x, experience.rewards.copy(), cand, starts, np.zeros(cand.shape[0])
+        # r̂ of the kept candidates: each group's slice [lo − n_min', hi − n_min'] of its full H' block.
+        full_sizes = full[:, 1] - full[:, 0] + 1
+        full_starts = np.concatenate([[0], np.cumsum(full_sizes)[:-1]])
+        sizes = hi - lo + 1
+        group = np.repeat(np.arange(sizes.size), sizes)
+        within = np.arange(group.size) - starts[group]
+        idx = full_starts[group] + (lo - full[:, 0])[group] + within
+        return x, experience.rewards - experience.predicted, cand, starts, experience.next_predicted[idx]
+
     def fit(self, experience: Experience) -> FitReport:
         """Refit Q on all experience so far (the end-of-day step of Algorithm 1)."""
         t0 = time.perf_counter()
-        x = state_action_rows(experience.states, experience.actions)
-        r = experience.rewards
-        cand, starts = candidate_rows(experience.next_states, experience.next_bounds)
+        x, base, cand, starts, cand_base = self._inputs(experience)
         seed = self.random_state + self.n_fits_
-        report = FitReport(self.n_iterations, n_transitions=r.size, n_candidates=cand.shape[0])
+        report = FitReport(self.n_iterations, n_transitions=base.size, n_candidates=cand.shape[0])
         if self.exact:
-            self._fit_exact(x, r, cand, starts, seed, report)
+            self._fit_exact(x, base, cand, starts, cand_base, seed, report)
         else:
-            self._fit_fast(x, r, cand, starts, seed, report)
+            self._fit_fast(x, base, cand, starts, cand_base, seed, report)
         self.n_fits_ += 1
         report.seconds = time.perf_counter() - t0
         return report
@@ -213,31 +255,32 @@ class FittedQIteration:
             report.convergence.append((q - prev) ** 2 / prev**2 if prev != 0 else float("inf"))
         report.mean_best_q.append(q)
 
-    def _fit_exact(self, x: np.ndarray, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, seed: int,
-                   report: FitReport) -> None:
-        y = r.copy()  # Q⁰ = 0
+    def _fit_exact(self, x: np.ndarray, base: np.ndarray, cand: np.ndarray, starts: np.ndarray,
+                   cand_base: np.ndarray, seed: int, report: FitReport) -> None:
+        y = base.copy()  # Q⁰ = 0 (C⁰ = 0)
         model = None
         for _ in range(self.n_iterations):
             model = self._ensemble(seed).fit(x, y)
-            best = _group_max(_predict(model, FlatForest.from_sklearn(model), cand), starts)
+            best = _group_max(cand_base + _predict(model, FlatForest.from_sklearn(model), cand), starts)
             self._log(report, best)
-            y = r + self.gamma * best
+            y = base + self.gamma * best
         self._model = model
         self.forest_ = FlatForest.from_sklearn(model)
 
-    def _warm_targets(self, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, report: FitReport) -> np.ndarray:
+    def _warm_targets(self, base: np.ndarray, cand: np.ndarray, starts: np.ndarray, cand_base: np.ndarray,
+                      report: FitReport) -> np.ndarray:
         """y¹ from the previous fit's Q: its best values for old transitions, a predict for new ones."""
         if self._model is None or not self.warm_start:
-            return r
+            return base
         known = self._best.size
-        if known > r.size:
+        if known > base.size:
             raise ValueError("experience shrank since the last fit: fit a new learner")
-        first = starts[known] if known < r.size else cand.shape[0]
-        new = _group_max(_predict(self._model, self.forest_, cand[first:]), starts[known:] - first) \
-            if first < cand.shape[0] else np.zeros(0)
+        first = starts[known] if known < base.size else cand.shape[0]
+        new = _group_max(cand_base[first:] + _predict(self._model, self.forest_, cand[first:]),
+                         starts[known:] - first) if first < cand.shape[0] else np.zeros(0)
         prev_best = np.concatenate([self._best, new])
         self._log(report, prev_best)
-        return r + self.gamma * prev_best
+        return base + self.gamma * prev_best
 
     def _grow(self, x: np.ndarray, y: np.ndarray, cand: np.ndarray, seed: int) -> _Frozen:
         """Grow an ensemble on (x, y) and the sparse maps that refresh and evaluate its leaves."""
@@ -262,9 +305,9 @@ class FittedQIteration:
         )
         return _Frozen(model, forest, sparse.diags(scale) @ b, a, has)
 
-    def _fit_fast(self, x: np.ndarray, r: np.ndarray, cand: np.ndarray, starts: np.ndarray, seed: int,
-                  report: FitReport) -> None:
-        y = self._warm_targets(r, cand, starts, report)
+    def _fit_fast(self, x: np.ndarray, base: np.ndarray, cand: np.ndarray, starts: np.ndarray,
+                  cand_base: np.ndarray, seed: int, report: FitReport) -> None:
+        y = self._warm_targets(base, cand, starts, cand_base, report)
         k = self.n_iterations
         grow_at = set(np.unique(np.round(np.linspace(0, k - 1, max(1, min(self.regrow, k)))).astype(int)).tolist())
         frozen: _Frozen | None = None
@@ -276,9 +319,9 @@ class FittedQIteration:
             else:
                 assert frozen is not None
                 value = np.where(frozen.has, frozen.b @ y, value)  # refresh the leaves only
-            best = _group_max(frozen.a @ value, starts)
+            best = _group_max(cand_base + frozen.a @ value, starts)
             self._log(report, best)
-            y = r + self.gamma * best
+            y = base + self.gamma * best
         assert frozen is not None
         self._best = best
         frozen.forest.value = value
@@ -297,35 +340,54 @@ class FittedQIteration:
                 for est in model.estimators_]  # type: ignore[attr-defined]
         return np.column_stack(cols).astype(np.float64)
 
-    def q_values(self, state: np.ndarray, n_min: int, n_max: int) -> np.ndarray:
-        """Q(s, a) for a = n_min … n_max."""
+    def q_function(self, case: Case) -> QFunction:
+        """The fitted Q-function (its forest is the learner's own: copy it to keep a snapshot)."""
         if self.forest_ is None:
             raise RuntimeError("FittedQIteration is not fitted")
-        return q_values(self.forest_, state, n_min, n_max)
+        return QFunction(self.forest_, self.feature_names(case), self.residual, self.relative_action,
+                         self.action_window)
+
+    def q_values(self, state: np.ndarray, n_min: int, n_max: int, rhat: np.ndarray | None = None,
+                 greedy: int | None = None) -> np.ndarray:
+        """Q(s, a) for a = n_min … n_max, all of them (for a residual learner, with r̂ of those actions)."""
+        if self.forest_ is None:
+            raise RuntimeError("FittedQIteration is not fitted")
+        q = QFunction(self.forest_, (), self.residual, self.relative_action)
+        if self.residual and rhat is None:
+            rhat = np.zeros(n_max - n_min + 1)
+        return q.values(state, n_min, n_max, rhat, greedy)
 
 
 def q_values(forest: FlatForest, state: np.ndarray, n_min: int, n_max: int) -> np.ndarray:
-    actions = np.arange(n_min, n_max + 1)
-    return forest.predict(state_action_rows(np.broadcast_to(state, (actions.size, state.size)), actions))
+    """Q(s, a) for a = n_min … n_max of a plain Q-function (state and action as its only inputs)."""
+    return QFunction(forest, ()).values(state, n_min, n_max)
 
 
 def greedy_action(forest: FlatForest, state: np.ndarray, n_min: int, n_max: int) -> int:
-    """argmax over the whole feasible set; ties to the smallest action."""
+    """argmax over the whole feasible set of a plain Q-function; ties to the smallest action."""
     return n_min + int(np.argmax(q_values(forest, state, n_min, n_max)))
 
 
 class FQIPolicy(Policy):
-    """Acts by exact argmax of a Q-function over H_t; explores ε of the time (uniform in H_t).
+    """Acts by exact argmax of a Q-function over H_t; explores ε of the time.
 
-    Its random generator is the run's `policy` stream `stream_key`, set by `reset`; a policy with a
-    Q-function and ε = 0 never draws from it.
+    Exploring is uniform over H_t (`explore="uniform"`, the paper's) or around the incumbent
+    (`"incumbent"`): the action the Q-function would take (greedy's while there is none) plus a
+    random offset of 1 … `explore_width` EVs either way, clipped into H_t. Its random generator is
+    the run's `policy` stream `stream_key`, set by `reset`; a policy with a Q-function and ε = 0
+    never draws from it. Without a Q-function and without exploring it acts like greedy (C ≡ 0).
     """
 
     name = "fqi"
 
-    def __init__(self, forest: FlatForest | None = None, epsilon: float = 0.0, stream_key: int = 1) -> None:
-        self.forest = forest
+    def __init__(self, q: QFunction | None = None, epsilon: float = 0.0, explore: str = "uniform",
+                 explore_width: int = 2, stream_key: int = 1) -> None:
+        if explore not in EXPLORATIONS:
+            raise ValueError(f"unknown exploration {explore!r}; choose one of {', '.join(EXPLORATIONS)}")
+        self.q = q
         self.epsilon = epsilon
+        self.explore = explore
+        self.explore_width = explore_width
         self.stream_key = stream_key
         self._rng: np.random.Generator | None = None
 
@@ -338,18 +400,29 @@ class FQIPolicy(Policy):
             raise RuntimeError(f"{type(self).__name__}.reset() must be called before exploring")
         return self._rng
 
+    def incumbent(self, decision: Decision) -> int:
+        """The action the current Q takes (greedy's without one)."""
+        return decision.greedy_action if self.q is None else self.q.best(decision)
+
     def act(self, decision: Decision) -> int:
-        if self.forest is None or (self.epsilon > 0 and self.generator.random() < self.epsilon):
-            return int(self.generator.integers(decision.n_min, decision.n_max + 1))
-        return greedy_action(self.forest, decision.state, decision.n_min, decision.n_max)
+        lo, hi = decision.n_min, decision.n_max
+        if self.explore == "uniform":
+            if self.q is None or (self.epsilon > 0 and self.generator.random() < self.epsilon):
+                return int(self.generator.integers(lo, hi + 1))
+            return self.q.best(decision)
+        a = self.incumbent(decision)
+        if self.epsilon > 0 and self.generator.random() < self.epsilon and hi > lo:
+            w = max(1, int(self.explore_width))
+            offset = int(self.generator.integers(1, w + 1)) * (1 if self.generator.random() < 0.5 else -1)
+            a = min(max(a + offset, lo), hi)
+        return a
 
 
 def load_policy(path: object, config: Config, case: Case) -> FQIPolicy:
     """A greedy FQI policy from a model file, checked against the case and its features."""
     from pathlib import Path
 
-    from common.control.state import feature_names
     from common.learn.qmodel import QModel
 
-    model = QModel.load(Path(str(path)), case=case, features=feature_names(case))
-    return FQIPolicy(model.forest, epsilon=0.0)
+    model = QModel.load(Path(str(path)), case=case)
+    return FQIPolicy(model.q_function(), epsilon=0.0)

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+from common.control.state import all_feature_names
 from common.learn.forest import ARRAY_NAMES, FlatForest, ForestFormatError
+from common.learn.qfunction import QFunction
 from common.model.config import Case, Config, ConfigError
 
 FORMAT = "evfleet-q-model"
@@ -24,6 +27,36 @@ FORMAT_VERSION = 1
 
 class ModelError(ConfigError):
     """A model file that cannot be used here; the message is one readable line."""
+
+
+NOT_A_MODEL = "not an evfleet model file"
+
+
+def _check_model_file(path: Path) -> None:
+    """Refuse, with one line, what cannot be a model before numpy sees it: numpy's own errors for a
+    text file talk about unpickling, which a model file never needs (and evfleet never does)."""
+    if not path.exists():
+        raise ModelError(f"model file {path} does not exist")
+    if path.is_dir():
+        raise ModelError(f"{path}: {NOT_A_MODEL} (a directory; give the model.npz that `evfleet train` wrote)")
+    try:
+        size = path.stat().st_size
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read it ({exc.strerror or type(exc).__name__})") from None
+    if size == 0:
+        raise ModelError(f"{path}: {NOT_A_MODEL} (the file is empty)")
+    if not is_zip:
+        raise ModelError(f"{path}: {NOT_A_MODEL} (not an .npz archive; give the model.npz that `evfleet train` "
+                         "wrote)")
+
+
+def _why(exc: BaseException) -> str:
+    """The reason numpy or zipfile gave, without numpy's advice to load pickled data."""
+    text = " ".join(str(exc).split())
+    if "pickle" in text.lower():
+        return "it holds Python objects, which a model file never does"
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _versions() -> dict[str, str]:
@@ -57,6 +90,12 @@ class QModel:
         return cls(frozen, case, tuple(features), config.digest(), learner.get_params(),  # type: ignore[attr-defined]
                    trained_days, _versions())
 
+    def q_function(self) -> QFunction:
+        """The Q-function and how to read it (the learner's mode is in its recorded parameters)."""
+        window = self.learner.get("action_window")
+        return QFunction(self.forest, self.features, bool(self.learner.get("residual", False)),
+                         bool(self.learner.get("relative_action", False)), None if window is None else int(window))
+
     def meta(self) -> dict:
         return {
             "format": FORMAT, "format_version": FORMAT_VERSION, "case": self.case.value,
@@ -77,22 +116,23 @@ class QModel:
     def load(cls, path: Path | str, case: Case | None = None, features: tuple[str, ...] | None = None) -> QModel:
         """Read a model; refuse one for another case or feature set, or one that was altered."""
         path = Path(path)
+        _check_model_file(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 keys = set(z.files)
                 expected = {"meta", *ARRAY_NAMES}
                 if keys != expected:
-                    raise ModelError(f"{path}: not an evfleet model (arrays {sorted(keys)})")
+                    raise ModelError(f"{path}: {NOT_A_MODEL} (it holds the arrays {sorted(keys)})")
                 meta = json.loads(str(z["meta"]))
                 arrays = {k: z[k] for k in ARRAY_NAMES}
         except ModelError:
             raise
-        except FileNotFoundError:
-            raise ModelError(f"model file {path} does not exist") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-            raise ModelError(f"{path}: not a readable evfleet model ({type(exc).__name__}: {exc})") from None
+        except OSError as exc:
+            raise ModelError(f"{path}: cannot read it ({exc.strerror or type(exc).__name__})") from None
+        except (ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error) as exc:
+            raise ModelError(f"{path}: not a readable evfleet model file ({_why(exc)})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise ModelError(f"{path}: not an evfleet model")
+            raise ModelError(f"{path}: {NOT_A_MODEL} (no evfleet metadata)")
         if meta.get("format_version") != FORMAT_VERSION:
             raise ModelError(f"{path}: model format version {meta.get('format_version')} is not {FORMAT_VERSION}")
         try:
@@ -103,10 +143,14 @@ class QModel:
             raise ModelError(f"{path}: corrupt model ({exc})") from None
         if forest.digest() != meta.get("arrays_sha256"):
             raise ModelError(f"{path}: the model's arrays do not match their recorded hash (corrupt or tampered)")
-        if forest.n_features != len(model_features) + 1:
+        learner = dict(meta.get("learner", {}))
+        if forest.n_features != len(model_features) + (2 if learner.get("relative_action") else 1):
             raise ModelError(f"{path}: corrupt model (feature count does not match)")
         if case is not None and model_case is not case:
             raise ModelError(f"{path}: the model was trained for the {model_case.value} case, not {case.value}")
+        unknown = [f for f in model_features if f not in all_feature_names(model_case)]
+        if unknown:
+            raise ModelError(f"{path}: the model reads state features {unknown} this evfleet does not compute")
         if features is not None and tuple(features) != model_features:
             raise ModelError(f"{path}: the model's state features {list(model_features)} are not {list(features)}")
         return cls(forest, model_case, model_features, str(meta.get("config_digest", "")),

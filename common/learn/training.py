@@ -1,7 +1,8 @@
 """The training protocol of docs/design.md §6: act for a day, record, refit on everything, repeat.
 
-Day 0 acts randomly in H_t; day d acts ε_d-greedily on the Q fitted after day d−1. The
-simulator runs on across days, so the fleet a day starts with is the one the previous day left.
+Day 0 has no Q yet (the paper's learner acts randomly in H_t; evfleet's explores around greedy);
+day d acts ε_d-greedily on the Q fitted after day d−1. The simulator runs on across days, so the
+fleet a day starts with is the one the previous day left.
 """
 
 from __future__ import annotations
@@ -12,11 +13,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from common.control.policy import Decision
-from common.learn.forest import FlatForest
-from common.learn.fqi import Experience, FitReport, FittedQIteration, FQIPolicy, epsilon
+from common.learn.experience import Experience, Observed
+from common.learn.fqi import FitReport, FittedQIteration, FQIPolicy
+from common.learn.qfunction import QFunction
 from common.learn.qmodel import QModel
 from common.model.config import Case, Config
 from common.sim.records import DaySummary
@@ -54,30 +54,36 @@ class OnlineTrainer:
     """The pieces of Algorithm 1 that any loop producing transitions shares: `train()` in process and
     the aggregator's `--learn` over the bus.
 
-    The acting policy is an `FQIPolicy` on the `policy` stream 1: day 0 random (no Q yet), day d
-    ε_d-greedy on the Q of the last finished refit. `record` adds a transition; `fit` refits the
-    learner on experience (all so far by default) and returns the report and a frozen `QModel`;
-    `install` swaps the acting Q in one reference assignment under a lock, so a refit running in
-    another thread never exposes a half-built Q to `act`.
+    The acting policy is an `FQIPolicy` on the `policy` stream 1 with the learner's exploration: day 0
+    has no Q yet (uniform exploration: random; around the incumbent: greedy ± an offset), day d is
+    ε_d-greedy on the Q of the last finished refit. `observe` keeps what the learner needs of a
+    decision (call it when the decision is made: the view behind it moves on); `record` adds a
+    transition; `fit` refits the learner on experience (all so far by default) and returns the report
+    and a frozen `QModel`; `install` swaps the acting Q in one reference assignment under a lock, so a
+    refit running in another thread never exposes a half-built Q to `act`.
     """
 
-    def __init__(self, config: Config, case: Case, features: tuple[str, ...], learner: FittedQIteration) -> None:
-        self.config, self.case, self.features, self.learner = config, Case(case), tuple(features), learner
-        self.policy = FQIPolicy(forest=None, epsilon=1.0)
+    def __init__(self, config: Config, case: Case, learner: FittedQIteration) -> None:
+        self.config, self.case, self.learner = config, Case(case), learner
+        self.features = learner.feature_names(self.case)
+        self.policy = FQIPolicy(None, epsilon=learner.epsilon(0), explore=learner.explore,
+                                explore_width=learner.explore_width)
         self.policy.reset(config, self.case)
         self.experience = Experience(len(self.features))
         self._lock = threading.Lock()
 
     def begin_day(self, day: int) -> None:
-        self.policy.epsilon = epsilon(day)
+        self.policy.epsilon = self.learner.epsilon(day)
 
     def act(self, decision: Decision) -> int:
         with self._lock:
             return self.policy.act(decision)
 
-    def record(self, state: np.ndarray, action: int, reward: float, next_state: np.ndarray, next_n_min: int,
-               next_n_max: int) -> None:
-        self.experience.add(state, action, reward, next_state, next_n_min, next_n_max)
+    def observe(self, decision: Decision) -> Observed:
+        return Observed.of(decision, self.features)
+
+    def record(self, s: Observed, action: int, reward: float, s2: Observed) -> None:
+        self.experience.add_observed(s, action, reward, s2)
 
     def fit(self, trained_days: int, experience: Experience | None = None) -> tuple[FitReport, QModel]:
         """Refit on `experience` (default: all recorded); the acting Q is not touched (see `install`)."""
@@ -85,9 +91,9 @@ class OnlineTrainer:
         model = QModel.from_learner(self.learner, self.config, self.case, self.features, trained_days=trained_days)
         return report, model
 
-    def install(self, forest: FlatForest) -> None:
+    def install(self, q: QFunction) -> None:
         with self._lock:
-            self.policy.forest = forest
+            self.policy.q = q
 
 
 def train(config: Config, case: Case, days: int, learner: FittedQIteration,
@@ -96,8 +102,8 @@ def train(config: Config, case: Case, days: int, learner: FittedQIteration,
     if days < 1:
         raise ValueError("days must be at least 1")
     sim = FleetSim(config, case)
-    trainer = OnlineTrainer(config, sim.case, sim.features, learner)
-    policy, exp = trainer.policy, trainer.experience
+    trainer = OnlineTrainer(config, sim.case, learner)
+    exp = trainer.experience
     decision = sim.reset()
     log: list[DayLog] = []
     snapshots: dict[int, QModel] = {}
@@ -106,18 +112,20 @@ def train(config: Config, case: Case, days: int, learner: FittedQIteration,
     for day in range(days):
         trainer.begin_day(day)
         summary: DaySummary | None = None
+        s = trainer.observe(decision)
         while summary is None:
             action = trainer.act(decision)
-            nxt, reward, info = sim.step(action)
-            trainer.record(decision.state, action, reward, nxt.state, nxt.n_min, nxt.n_max)
-            decision = nxt
+            decision, reward, info = sim.step(action)
+            s2 = trainer.observe(decision)
+            trainer.record(s, action, reward, s2)
+            s = s2
             summary = info.get("day_summary")
         report, model = trainer.fit(trained_days=day + 1)
         reports.append(report)
-        trainer.install(learner.forest_)
+        trainer.install(model.q_function())
         if day in snapshot_days:
             snapshots[day] = model
-        entry = DayLog(day, policy.epsilon if day else 1.0, summary.reward, summary.pv_utilisation, summary.forced,
+        entry = DayLog(day, learner.epsilon(day), summary.reward, summary.pv_utilisation, summary.forced,
                        summary.deadline_misses, report.convergence[-1] if report.convergence else None,
                        report.seconds, exp.n)
         log.append(entry)
@@ -131,7 +139,7 @@ def evaluate(config: Config, case: Case, model: QModel | None, days: int, policy
     """Held-out days under a greedy Q (or a baseline by name when `model` is None); day 0 dropped."""
     from common.control.registry import make_policy
 
-    policy = FQIPolicy(model.forest, epsilon=0.0) if model is not None else make_policy(policy_name)
+    policy = FQIPolicy(model.q_function(), epsilon=0.0) if model is not None else make_policy(policy_name)
     return simulate(config, policy, days + 1, case).days[1:]
 
 

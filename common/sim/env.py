@@ -92,7 +92,7 @@ class EVFleetEnv(gym.Env):
         self._seeded = False
 
     def _obs(self) -> np.ndarray:
-        return np.asarray(self._decision.state, dtype=np.float64).copy()
+        return np.asarray(self._decision.select(self.features), dtype=np.float64)
 
     def action_masks(self) -> np.ndarray:
         """1 on the feasible actions H_t of the current state, 0 elsewhere (sb3-contrib's convention)."""

@@ -94,8 +94,8 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
             training_curves[f"fqi_seed{seed}"] = [e.reward for e in res.log]
             say(f"{case.value} seed {seed}: FQI trained {days} days in {time.perf_counter() - t0:.0f} s")
             policies: dict[str, Policy] = {
-                "fqi": FQIPolicy(res.model.forest), "fqi_day0": FQIPolicy(res.snapshots[first].forest),
-                f"fqi_day{mid}": FQIPolicy(res.snapshots[mid].forest),
+                "fqi": FQIPolicy(res.model.q_function()), "fqi_day0": FQIPolicy(res.snapshots[first].q_function()),
+                f"fqi_day{mid}": FQIPolicy(res.snapshots[mid].q_function()),
             }
             if use_dqn and case.value == settings.dqn_case:
                 t0 = time.perf_counter()

@@ -23,6 +23,7 @@ import numpy as np
 from common.control.controller import Commands, Controller
 from common.control.observation import FleetView
 from common.control.policy import Decision, Policy
+from common.learn.experience import Observed
 from common.model.config import Case, Config
 from common.model.report import Report
 from common.model.rewards import reward
@@ -63,16 +64,15 @@ class StepOutput:
 
 @dataclass
 class Transition:
-    """One control step of experience (s, a, r, s', H') for `--learn`."""
+    """One control step of experience for `--learn`: what the learner keeps of s and s' (`Observed`:
+    features, H and r̂ over H), the action and the reward summed over the step."""
 
     day: int
     step: int  # control-step index within the day (0 … controls per day − 1): with `day`, the store's key
-    state: np.ndarray
+    state: Observed
     action: int
     reward: float
-    next_state: np.ndarray
-    next_n_min: int
-    next_n_max: int
+    next_state: Observed
 
 
 class AggregatorCore:
@@ -119,11 +119,13 @@ class AggregatorCore:
         self._seq = 0
         self._day = -1
         self._reward_acc = 0.0
-        self._prev: tuple[int, int, np.ndarray, int] | None = None  # (day, control index, state, action)
+        self._prev: tuple[int, int, Observed, int] | None = None  # (day, control index, s, action)
         self._last_k: int | None = None  # the last tick seen (None: none yet, a core that may join mid-run)
         self.pv_hold_min = PV_HOLD_MIN
         self._pv_last: tuple[int, PVSample] | None = None
         self.on_transition: Callable[[Transition], None] | None = None
+        # What the learner keeps of a decision, taken when it is made (the view behind it moves on).
+        self.observe: Callable[[Decision], Observed] | None = None
 
     @property
     def view(self) -> FleetView:
@@ -306,7 +308,8 @@ class AggregatorCore:
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
-            self._prev = (self._day, (k % self.spd) // self.spc, d.state, self.action)
+            if self.on_transition is not None and self.observe is not None:
+                self._prev = (self._day, (k % self.spd) // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
             slots = np.flatnonzero(self.commands.commanded)
         elif self.commands is None:  # joined between two control steps: nothing decided yet
@@ -483,7 +486,8 @@ class AggregatorCore:
             return
         day, i, s, a = self._prev
         self._prev = None
-        self.on_transition(Transition(day, i, s, a, self._reward_acc, nxt.state, nxt.n_min, nxt.n_max))
+        assert self.observe is not None
+        self.on_transition(Transition(day, i, s, a, self._reward_acc, self.observe(nxt)))
 
     def result(self) -> SimResult:
         """The run's records (the days this core saw, so a partial first day after a restart)."""

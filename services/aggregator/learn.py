@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from common.control.policy import Decision, Policy
-from common.learn.fqi import Experience, FittedQIteration
+from common.learn.experience import Experience, Observed
+from common.learn.fqi import FittedQIteration
 from common.learn.training import OnlineTrainer
 from common.model.config import Case, Config
 from services.aggregator.core import Transition
@@ -38,11 +39,24 @@ CREATE TABLE IF NOT EXISTS runs (
 );
 CREATE TABLE IF NOT EXISTS transitions (
     run TEXT NOT NULL, day INTEGER NOT NULL, step INTEGER NOT NULL,
-    state BLOB NOT NULL, action INTEGER NOT NULL, reward REAL NOT NULL, next_state BLOB NOT NULL,
-    next_n_min INTEGER NOT NULL, next_n_max INTEGER NOT NULL, recorded_at REAL NOT NULL,
+    state BLOB NOT NULL, n_min INTEGER NOT NULL, n_max INTEGER NOT NULL, rhat BLOB NOT NULL,
+    action INTEGER NOT NULL, reward REAL NOT NULL,
+    next_state BLOB NOT NULL, next_n_min INTEGER NOT NULL, next_n_max INTEGER NOT NULL, next_rhat BLOB NOT NULL,
+    recorded_at REAL NOT NULL,
     PRIMARY KEY (run, day, step)
 ) WITHOUT ROWID;
 """
+# r̂ over H of s and s' (the residual learner's base, docs/design.md §7.6) came with this layout.
+COLUMNS = ("run", "day", "step", "state", "n_min", "n_max", "rhat", "action", "reward", "next_state", "next_n_min",
+           "next_n_max", "next_rhat", "recorded_at")
+
+
+def _f8(a: np.ndarray) -> bytes:
+    return np.asarray(a, dtype="<f8").tobytes()
+
+
+def _array(b: bytes) -> np.ndarray:
+    return np.frombuffer(b, dtype="<f8")
 
 
 class StoreError(RuntimeError):
@@ -59,6 +73,10 @@ class ExperienceStore:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: a commit survives a crash of the process
         self.db.executescript(SCHEMA)
+        cols = tuple(r[1] for r in self.db.execute("PRAGMA table_info(transitions)"))
+        if cols != COLUMNS:
+            raise StoreError(f"{self.path} was written by an older evfleet (its transitions lack r̂, which the "
+                             "learner needs): start a new store")
         row = self.db.execute("SELECT case_name, features, config_digest FROM runs WHERE run = ?", (run,)).fetchone()
         if row is None:
             with self.db:
@@ -72,11 +90,12 @@ class ExperienceStore:
 
     def add(self, t: Transition) -> bool:
         """Record one transition; False when (run, day, step) is already there (a replay)."""
+        s, s2 = t.state, t.next_state
         with self.db:
             cur = self.db.execute(
-                "INSERT OR IGNORE INTO transitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (self.run, t.day, t.step, np.asarray(t.state, dtype="<f8").tobytes(), int(t.action), float(t.reward),
-                 np.asarray(t.next_state, dtype="<f8").tobytes(), int(t.next_n_min), int(t.next_n_max), time.time()),
+                f"INSERT OR IGNORE INTO transitions VALUES ({', '.join('?' * len(COLUMNS))})",
+                (self.run, t.day, t.step, _f8(s.state), s.n_min, s.n_max, _f8(s.rhat), int(t.action), float(t.reward),
+                 _f8(s2.state), s2.n_min, s2.n_max, _f8(s2.rhat), time.time()),
             )
         return cur.rowcount == 1
 
@@ -90,23 +109,14 @@ class ExperienceStore:
     def load(self) -> Experience:
         """All transitions of the run, in (day, step) order."""
         exp = Experience(self.n_features)
-        for s, a, r, s2, lo, hi in self.db.execute(
-                "SELECT state, action, reward, next_state, next_n_min, next_n_max FROM transitions "
-                "WHERE run = ? ORDER BY day, step", (self.run,)):
-            exp.add(np.frombuffer(s, dtype="<f8"), a, r, np.frombuffer(s2, dtype="<f8"), lo, hi)
+        for s, lo, hi, rh, a, r, s2, lo2, hi2, rh2 in self.db.execute(
+                "SELECT state, n_min, n_max, rhat, action, reward, next_state, next_n_min, next_n_max, next_rhat "
+                "FROM transitions WHERE run = ? ORDER BY day, step", (self.run,)):
+            exp.add_observed(Observed(_array(s), lo, hi, _array(rh)), a, r, Observed(_array(s2), lo2, hi2, _array(rh2)))
         return exp
 
     def close(self) -> None:
         self.db.close()
-
-
-def snapshot(exp: Experience) -> Experience:
-    """A copy of the first `exp.n` transitions (the fit thread's own, while the loop appends)."""
-    out = Experience(exp.n_features, capacity=max(1, exp.n))
-    for name in ("_s", "_s2", "_a", "_r", "_h2"):
-        getattr(out, name)[: exp.n] = getattr(exp, name)[: exp.n]
-    out.n = exp.n
-    return out
 
 
 class Refitter:
@@ -126,7 +136,7 @@ class Refitter:
 
     def request(self, trained_days: int) -> None:
         """Refit on all experience so far; in sync mode return once the new Q is installed."""
-        snap = snapshot(self.trainer.experience)
+        snap = self.trainer.experience.copy()
         with self._cv:
             self._raise()
             self._requested += 1
@@ -155,7 +165,7 @@ class Refitter:
                 self._want = None
             try:
                 report, model = self.trainer.fit(days, exp)
-                self.trainer.install(model.forest)  # one reference assignment under the lock
+                self.trainer.install(model.q_function())  # one reference assignment under the lock
                 if self.model_path is not None:
                     model.save(self.model_path)
                 self.log(f"refit: {exp.n} transitions, {days} day(s), {report.seconds:.2f} s"
@@ -207,11 +217,9 @@ class Learning:
 
     def __init__(self, config: Config, case: Case, learner: FittedQIteration, store_path: Path, run: str,
                  model_path: Path | None, sync: bool, log=print) -> None:
-        from common.control.state import feature_names
-
-        self.features = feature_names(Case(case))
         self.cpd = config.time.controls_per_day
-        self.trainer = OnlineTrainer(config, case, self.features, learner)
+        self.trainer = OnlineTrainer(config, case, learner)
+        self.features = self.trainer.features
         self.policy = LearningPolicy(self.trainer)
         self.store = ExperienceStore(store_path, run, config, case, self.features)
         self.refitter = Refitter(self.trainer, model_path, sync, log)
@@ -221,9 +229,14 @@ class Learning:
             self.trainer.experience = past
             self.refitter.request(len({d for d, _ in self.store.recorded_keys()}))
 
+    def attach(self, core: object) -> None:
+        """Hook this learning onto an `AggregatorCore`: it observes every decision and records every step."""
+        core.observe = self.trainer.observe  # type: ignore[attr-defined]
+        core.on_transition = self.on_transition  # type: ignore[attr-defined]
+
     def on_transition(self, t: Transition) -> None:
         if self.store.add(t):
-            self.trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+            self.trainer.record(t.state, t.action, t.reward, t.next_state)
             self.recorded += 1
         else:
             self.replayed += 1

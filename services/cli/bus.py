@@ -359,7 +359,7 @@ def register(app: typer.Typer) -> None:
         try:
             result = _service_errors(lambda: run_aggregator(
                 cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=daily_kwh),
-                core_hook=None if learning is None else lambda c: setattr(c, "on_transition", learning.on_transition)))
+                core_hook=None if learning is None else learning.attach))
         finally:
             if learning is not None:
                 learning.close()

@@ -55,7 +55,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Every policy (oracles, fqi, dqn, greedy, uncontrolled, latest, random) on the same held-out days."""
         from common.control.policy import Policy
-        from common.control.state import feature_names
         from common.learn import dqn as dqn_mod
         from common.learn.fqi import FQIPolicy
         from common.learn.qmodel import QModel
@@ -69,10 +68,10 @@ def register(app: typer.Typer) -> None:
         train_seed: int | None = None
         qmodel = None
         if model is not None:
-            qmodel = QModel.load(model, case=opts.case, features=feature_names(opts.case))
+            qmodel = QModel.load(model, case=opts.case)
             rs = qmodel.learner.get("random_state")
             train_seed = int(rs) if isinstance(rs, int) else None
-            policies["fqi"] = FQIPolicy(qmodel.forest, epsilon=0.0)
+            policies["fqi"] = FQIPolicy(qmodel.q_function(), epsilon=0.0)
         origin = train_seed if train_seed is not None else base.seed
         eval_seed = opts.seed if opts.seed is not None else origin + EVAL_SEED_OFFSET
         cfg = base.with_overrides(seed=eval_seed)

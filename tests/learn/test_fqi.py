@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
-from common.control.state import feature_names
+from common.control.state import all_feature_names, feature_names
+from common.learn.experience import Experience
 from common.learn.forest import FlatForest
-from common.learn.fqi import Experience, FittedQIteration, candidate_rows, epsilon, greedy_action, q_values
+from common.learn.fqi import FittedQIteration, candidate_rows, epsilon, greedy_action, q_values
 from common.learn.qmodel import ModelError, QModel
 from common.learn.training import evaluate, train
 from common.model.config import Case, Config
 
 GAMMA = 0.5
+PLAIN = dict(residual=False, relative_action=False, action_window=None)  # the paper's Q, read as the paper does
 # A three-state chain, one state feature. From 0 or 1, action 1 moves right at a cost of 1, action 0
 # goes back to 0 for free; state 2 is absorbing, pays 2 per step and allows only action 0.
 # Hand-solved with γ = 0.5: V(2) = 2/(1−γ) = 4; Q(1,1) = −1 + γ·4 = 1; Q(1,0) = γ·V(0);
@@ -40,7 +42,7 @@ def _chain(extra: list[tuple[int, int, float, int]] = ()) -> Experience:
 @pytest.mark.parametrize("regressor", ["extra_trees", "random_forest"])
 def test_converges_to_the_hand_solved_q(exact, regressor) -> None:
     fqi = FittedQIteration(regressor=regressor, n_estimators=10, gamma=GAMMA, n_iterations=60, exact=exact,
-                           random_state=3)
+                           random_state=3, **PLAIN)
     # The fast learner grows its trees once per fit, on targets from the Q it starts with; the
     # first fit's trees only see r, so it needs a few fits (days) to settle on the structure of Q*.
     for _ in range(1 if exact else 4):
@@ -53,7 +55,7 @@ def test_converges_to_the_hand_solved_q(exact, regressor) -> None:
 
 
 def test_warm_start_reaches_the_same_fixed_point_in_fewer_iterations() -> None:
-    fqi = FittedQIteration(n_estimators=5, gamma=GAMMA, n_iterations=60, random_state=1)
+    fqi = FittedQIteration(n_estimators=5, gamma=GAMMA, n_iterations=60, random_state=1, **PLAIN)
     fqi.fit(_chain())
     fqi.n_iterations = 3  # the next day starts from the fixed point: 3 iterations keep it
     fqi.fit(_chain())
@@ -65,7 +67,7 @@ def test_infeasible_action_never_chosen_nor_in_a_target() -> None:
     # Action 1 in state 2 pays 100 and is in the data, but H(2) = {0}: it must not leak.
     exp = _chain(extra=[(2, 1, 100.0, 2)])
     for exact in (False, True):
-        fqi = FittedQIteration(n_estimators=10, gamma=GAMMA, n_iterations=60, exact=exact, random_state=0)
+        fqi = FittedQIteration(n_estimators=10, gamma=GAMMA, n_iterations=60, exact=exact, random_state=0, **PLAIN)
         for _ in range(1 if exact else 4):
             fqi.fit(exp)
         assert fqi.q_values(np.array([2.0]), 1, 1)[0] == pytest.approx(100 + GAMMA * 4.0, abs=1e-6)
@@ -95,7 +97,7 @@ def test_leaf_refresh_is_exact_for_the_structure(cls) -> None:
         exp.add(s, int(rng.integers(0, 5)), float(rng.normal()), s2, lo, lo + int(rng.integers(0, 4)))
     name = "extra_trees" if cls is ExtraTreesRegressor else "random_forest"
     fqi = FittedQIteration(regressor=name, n_estimators=8, gamma=0.9, n_iterations=2, min_samples_leaf=5,
-                           random_state=4)
+                           random_state=4, **PLAIN)
     fqi.fit(exp)
     x = np.column_stack([exp.states, exp.actions])
     cand, starts = candidate_rows(exp.next_states, exp.next_bounds)
@@ -166,14 +168,15 @@ def saved(tmp_path_factory) -> Path:
 
 
 def test_model_round_trip(saved) -> None:
-    m = QModel.load(saved, Case.load, feature_names(Case.load))
-    assert m.case is Case.load and m.features == feature_names(Case.load)
+    m = QModel.load(saved, Case.load, all_feature_names(Case.load))
+    assert m.case is Case.load and m.features == all_feature_names(Case.load)
+    assert m.learner["residual"] and m.q_function().residual and m.q_function().window == 8
     assert m.config_digest == _small().digest() and m.trained_days == 2
     assert {"numpy", "scikit-learn", "evfleet"} <= set(m.versions)
     again = saved.with_name("again.npz")
     m.save(again)
     m2 = QModel.load(again)
-    x = np.random.default_rng(0).random((50, 9)) * [1440, 10, 12, 2000, 1, 1, 1, 1, 12]
+    x = np.random.default_rng(0).random((50, m.forest.n_features)) * 100
     np.testing.assert_array_equal(m.forest.predict(x), m2.forest.predict(x))
 
 

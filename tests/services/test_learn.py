@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from common.control.state import feature_names
+from common.control.state import all_feature_names, feature_names
+from common.learn.experience import Observed
 from common.learn.fqi import FittedQIteration
 from common.learn.qmodel import QModel
 from common.learn.training import OnlineTrainer, train
@@ -17,12 +18,18 @@ from common.model.config import Case, Config
 from services.aggregator.core import Transition
 from services.aggregator.learn import ExperienceStore, Learning, Refitter, StoreError
 
-FEATURES = feature_names(Case.load)
+FEATURES = all_feature_names(Case.load)  # the default learner's
+
+
+def _observed(rng: np.random.Generator) -> Observed:
+    lo = int(rng.integers(0, 3))
+    hi = lo + int(rng.integers(0, 5))
+    return Observed(rng.random(len(FEATURES)), lo, hi, -rng.random(hi - lo + 1))
 
 
 def _transition(day: int, step: int, rng: np.random.Generator) -> Transition:
-    n = len(FEATURES)
-    return Transition(day, step, rng.random(n), int(rng.integers(0, 5)), float(-rng.random()), rng.random(n), 0, 5)
+    s = _observed(rng)
+    return Transition(day, step, s, int(rng.integers(s.n_min, s.n_max + 1)), float(-rng.random()), _observed(rng))
 
 
 def test_store_never_duplicates_and_reloads_bit_exact(tmp_path):
@@ -36,9 +43,14 @@ def test_store_never_duplicates_and_reloads_bit_exact(tmp_path):
     assert [store.add(t) for t in ts[2:]] == [False, False, True, True]
     assert store.count() == 6 and store.recorded_keys() == [(d, s) for d in range(2) for s in range(3)]
     exp = store.load()
-    assert np.array_equal(exp.states, np.array([t.state for t in ts]))
-    assert np.array_equal(exp.next_states, np.array([t.next_state for t in ts]))
+    assert np.array_equal(exp.states, np.array([t.state.state for t in ts]))
+    assert np.array_equal(exp.next_states, np.array([t.next_state.state for t in ts]))
     assert exp.rewards.tolist() == [t.reward for t in ts] and exp.actions.tolist() == [t.action for t in ts]
+    # ... and what the residual learner needs: r̂(s, a), greedy's actions, r̂ over every H'
+    assert exp.predicted.tolist() == [t.state.rhat_of(t.action) for t in ts]
+    assert exp.greedy.tolist() == [t.state.greedy for t in ts]
+    assert exp.next_greedy.tolist() == [t.next_state.greedy for t in ts]
+    assert np.array_equal(exp.next_predicted, np.concatenate([t.next_state.rhat for t in ts]))
     assert store.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     store.close()
     with pytest.raises(StoreError):  # the same run for another case is refused
@@ -52,19 +64,19 @@ def test_store_never_duplicates_and_reloads_bit_exact(tmp_path):
 
 def test_background_refit_installs_q_without_blocking(tmp_path):
     cfg, rng = Config(), np.random.default_rng(1)
-    trainer = OnlineTrainer(cfg, Case.load, FEATURES, FittedQIteration(n_estimators=3, n_iterations=3, n_jobs=1))
+    trainer = OnlineTrainer(cfg, Case.load, FittedQIteration(n_estimators=3, n_iterations=3, n_jobs=1))
     for s in range(30):
         t = _transition(0, s, rng)
-        trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+        trainer.record(t.state, t.action, t.reward, t.next_state)
     refitter = Refitter(trainer, tmp_path / "m.npz", sync=False, log=lambda m: None)
     try:
         refitter.request(1)  # returns at once; the loop may record more meanwhile
         t = _transition(1, 0, rng)
-        trainer.record(t.state, t.action, t.reward, t.next_state, t.next_n_min, t.next_n_max)
+        trainer.record(t.state, t.action, t.reward, t.next_state)
         assert refitter.wait(timeout=60)
     finally:
         refitter.close(timeout=60)
-    assert trainer.policy.forest is not None and refitter.model is not None
+    assert trainer.policy.q is not None and refitter.model is not None
     assert QModel.load(tmp_path / "m.npz").trained_days == 1
 
 
@@ -85,7 +97,7 @@ def test_learning_resumes_from_the_store(tmp_path):
         first.close(timeout=60)
     again = learning()  # restart: the store's 10 rows are the experience; a replay adds nothing
     try:
-        assert again.trainer.experience.n == 10 and again.trainer.policy.forest is not None
+        assert again.trainer.experience.n == 10 and again.trainer.policy.q is not None
         for t in ts[5:]:
             again.on_transition(t)  # the day's last step refits (sync) on all 72
         assert (again.recorded, again.replayed) == (62, 5)
@@ -107,8 +119,8 @@ def test_up_learn_in_lockstep_is_train(tmp_path, case, days, evs):
     assert proc.returncode == 0, proc.stderr + proc.stdout
     db = sqlite3.connect(out / "experience.sqlite")
     try:
-        rows = db.execute("SELECT day, step, action, reward, state, next_state, next_n_min, next_n_max "
-                          "FROM transitions ORDER BY day, step").fetchall()
+        rows = db.execute("SELECT day, step, action, reward, state, next_state, next_n_min, next_n_max, rhat, "
+                          "next_rhat FROM transitions ORDER BY day, step").fetchall()
         assert db.execute("SELECT COUNT(DISTINCT day * 1000 + step) FROM transitions").fetchone()[0] == len(rows)
     finally:
         db.close()
@@ -122,6 +134,7 @@ def test_up_learn_in_lockstep_is_train(tmp_path, case, days, evs):
     assert np.array_equal(np.array([np.frombuffer(r[4]) for r in rows]), exp.states)
     assert np.array_equal(np.array([np.frombuffer(r[5]) for r in rows]), exp.next_states)
     assert [[r[6], r[7]] for r in rows] == exp.next_bounds.tolist()
+    assert np.array_equal(np.concatenate([np.frombuffer(r[9]) for r in rows]), exp.next_predicted)
     model = QModel.load(out / "model.npz")  # the last refit is the in-process model
     assert model.trained_days == days
     assert all(np.array_equal(a, b) for a, b in zip(model.forest.arrays().values(),

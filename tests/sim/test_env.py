@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from common.control.state import feature_names
 from common.model.config import Case, Config
 from common.sim.env import EVFleetEnv
 from common.sim.simulator import FleetSim
@@ -43,7 +44,7 @@ def test_seeded_resets_reproduce_and_seed_is_the_config_seed() -> None:
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     first = FleetSim(SMALL.with_overrides(seed=11), Case.ramp).reset()
-    np.testing.assert_array_equal(run(11)[0][:8], first.state)
+    np.testing.assert_array_equal(run(11)[0][:8], first.select(feature_names(Case.ramp)))
 
 
 def test_unseeded_resets_are_reproducible_after_a_seeded_one() -> None:

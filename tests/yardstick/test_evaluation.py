@@ -28,7 +28,7 @@ def tiny_model():
 @pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
 def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model) -> None:
     cfg = TINY.with_overrides(seed=1021)
-    policies = {"fqi": FQIPolicy(tiny_model.forest)} if case is Case.load else {}
+    policies = {"fqi": FQIPolicy(tiny_model.q_function())} if case is Case.load else {}
     ev = evaluate_policies(cfg, case, 2, policies)
     names = [r.name for r in ev.rows]
     assert names[:3] == ["oracle", "oracle_on_off_schedule", "oracle_on_off"]

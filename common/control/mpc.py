@@ -1,0 +1,205 @@
+"""`mpc`: what a practitioner would deploy instead of learning (ACN-Sim's adacharge style, docs/design.md §7.5).
+
+Every control step it solves one program over the EVs plugged in now — their declared departures
+and energy needs, no knowledge of future arrivals — against the signal known ahead: the purchased
+reference (load, ramp: a QP, Clarabel) or a PV forecast (pv: an LP, HiGHS), over the rest of the
+day by default. It then applies only the first control step, as a count through the usual
+dispatch: the `a ∈ H_t` whose predicted fleet power over the step scores best against the plan's
+(closest to it when tracking; covering its PV use with the fewest EVs in the PV case).
+
+**The program.** Per EV `i` and horizon block `b`, a power `p_ib ∈ [0, P_i · f_ib]` (`f_ib` the part
+of the block before the EV leaves). Energy `Σ_b p_ib · len_b` is at most the EV's room to full and
+at least its need for the stay's target — all of it when the EV leaves inside the horizon, otherwise
+what it could not still get after the horizon at full power. Tracking: minimise
+`Σ_b len_b · (ref_b − Σ_i p_ib)²`. PV: maximise `Σ_b len_b · min(F_b, Σ_i p_ib)` less a tiny cost per kWh,
+so that the plan takes grid energy only where a target needs it; `F` is the latest PV sample over
+the first control step (persistence, as greedy uses) and clear sky × the forecast class's mean
+clear-sky index after it (`Decision.ahead_kw`): no knowledge of the real PV ahead.
+
+**Move blocking** (*our choice*): the first `fine_steps` simulation steps are blocks of their own;
+after that, blocks of `coarse_min` minutes. The far future only has to be roughly right, and this
+keeps the program small: 100 EVs over a whole day is about 2,600 variables instead of 14,400.
+Decision time is what the paper argues against: learning looks the action up instead of solving
+a program every period (benchmarks/bench_mpc.py measures both).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from common.control.policy import Decision, Policy
+from common.model.config import MINUTES_PER_DAY, Case, Config
+from common.model.rewards import reward
+
+GRID_COST = 1e-4  # PV case: per kWh charged; small beside one kWh of PV used (weight 1), so it only breaks ties
+EARLIER_PV = 0.999  # PV case: weight of PV used one step later relative to now (ties go to the sure PV of now)
+
+
+class MPCError(RuntimeError):
+    """The solver failed on a control step's program."""
+
+
+class MPC(Policy):
+    """Receding-horizon optimisation over the plugged EVs; the first step applied as a count.
+
+    Parameters
+    ----------
+    horizon_h: hours ahead the program plans; None: to the end of the day (at least one control step).
+    fine_steps: simulation steps at full resolution at the start of the horizon.
+    coarse_min: block length after them, minutes.
+    """
+
+    name = "mpc"
+
+    def __init__(self, horizon_h: float | None = None, fine_steps: int = 6, coarse_min: int = 60,
+                 margin_steps: int = 2, persistence_h: float = 2.0) -> None:
+        self.horizon_h = horizon_h
+        self.margin_steps = margin_steps
+        self.persistence_h = persistence_h
+        self.fine_steps = fine_steps
+        self.coarse_min = coarse_min
+        self.solve_seconds: list[float] = []  # one entry per decision: the time to build and solve
+
+    def reset(self, config: Config, case: Case) -> None:
+        self.case = Case(case)
+        self.solve_seconds = []
+        self._config = config
+
+
+    # -- the horizon --------------------------------------------------------------------------------
+
+    def _blocks(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+        """(start, length) of every block in simulation steps from now."""
+        if self.horizon_h is None:
+            steps = (MINUTES_PER_DAY - d.minute_of_day) // d.step_min
+        else:
+            steps = round(self.horizon_h * 60 / d.step_min)
+        steps = max(steps, d.signal_kw.size)  # at least the control step being decided
+        fine = min(steps, max(self.fine_steps, d.signal_kw.size))
+        coarse = max(1, self.coarse_min // d.step_min)
+        starts = list(range(fine))
+        lens = [1] * fine
+        k = fine
+        while k < steps:
+            n = min(coarse, steps - k)
+            starts.append(k)
+            lens.append(n)
+            k += n
+        return np.asarray(starts, dtype=np.int64), np.asarray(lens, dtype=np.int64)
+
+    def _signal(self, d: Decision, starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+        """Mean signal of every block: the reference, or the PV forecast (persistence over the control step)."""
+        total = int(starts[-1] + lens[-1])
+        ahead = np.zeros(total)
+        known = np.asarray(d.ahead_kw if d.ahead_kw is not None else d.signal_kw, dtype=np.float64)[:total]
+        ahead[: known.size] = known
+        if d.case is Case.pv:
+            # Smart persistence: today's clear-sky index as the latest sample shows it, fading into the
+            # forecast class's mean index (what `ahead_kw` carries) with time constant `persistence_h`.
+            kappa_class = self._config.pv.class_clear_sky_index[int(d.select(("I2",))[0]) - 1]
+            if kappa_class > 0:
+                clear = ahead / kappa_class
+                kappa_now = d.signal_kw[0] / clear[0] if clear[0] > 1e-6 else kappa_class
+                w = np.exp(-np.arange(total) * d.step_min / 60.0 / self.persistence_h)
+                ahead = clear * (w * kappa_now + (1.0 - w) * kappa_class)
+            ahead[: d.signal_kw.size] = d.signal_kw  # the latest sample held over the step being decided
+        return np.add.reduceat(ahead, starts) / lens
+
+    # -- acting ---------------------------------------------------------------------------------------
+
+    def plan(self, d: Decision) -> np.ndarray:
+        """The program's fleet power (kW) for each simulation step of the control step being decided."""
+        t0 = time.perf_counter()
+        starts, lens = self._blocks(d)
+        view, step_h = d.view, d.step_min / 60.0
+        evs = np.flatnonzero(d.sets.can_charge)
+        if evs.size == 0:
+            self.solve_seconds.append(time.perf_counter() - t0)
+            return np.zeros(d.signal_kw.size)
+        signal = self._signal(d, starts, lens)
+        # Steps each EV is still here, from now (its declared departure; whole steps, as dispatch counts them).
+        here = np.maximum(0.0, (view.departure_min[evs] - d.now_min) / d.step_min - self.margin_steps)
+        frac = np.clip(here[:, None] - starts[None, :], 0.0, lens[None, :]) / lens[None, :]  # (EVs, blocks)
+        ev_i, blk = np.nonzero(frac > 0)
+        cap = view.max_power_kw[evs][ev_i] * frac[ev_i, blk]
+        energy = lens[blk] * step_h  # kWh per kW of p over its block
+        horizon_steps = float(starts[-1] + lens[-1])
+        after = np.maximum(0.0, here - horizon_steps) * step_h * view.max_power_kw[evs]
+        room = view.energy_to_full_kwh[evs]
+        step_kwh = view.max_power_kw[evs] * step_h
+        # Dispatch charges whole steps: a need takes ceil(need / step) of them (the last may fill the EV).
+        whole = np.minimum(room, np.ceil(view.energy_needed_kwh[evs] / step_kwh - 1e-6) * step_kwh)
+        need = np.minimum(np.maximum(0.0, whole - after), room)
+        # An EV whose need is out of reach even at full power takes all it can (dispatch makes it critical).
+        reach = np.bincount(ev_i, weights=cap * energy, minlength=evs.size)
+        need = np.minimum(need, reach)
+        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, evs.size)
+        self.solve_seconds.append(time.perf_counter() - t0)
+        fine = np.flatnonzero(lens == 1)[: d.signal_kw.size]
+        out = np.zeros(d.signal_kw.size)
+        out[: fine.size] = plan[fine]
+        return out
+
+    def act(self, decision: Decision) -> int:
+        """The count whose predicted power scores best against the plan, by the case's own reward (tracking:
+        closest to the planned power; PV: covers the planned PV use with the fewest EVs)."""
+        target = self.plan(decision)
+        kw = decision.predicted_fleet_kw[decision.n_min : decision.n_max + 1]
+        return decision.n_min + int(np.argmax(reward(decision.case, kw, target[None, :]).sum(axis=1)))
+
+    # -- the programs ---------------------------------------------------------------------------------
+
+    @staticmethod
+    def _solve(case: Case, ev_i: np.ndarray, blk: np.ndarray, cap: np.ndarray, energy: np.ndarray,
+               need: np.ndarray, room: np.ndarray, signal: np.ndarray, lens: np.ndarray, n_evs: int) -> np.ndarray:
+        """Fleet kW per block. Variables: p (one per EV-block pair), then one per block (y or u)."""
+        m, nb = ev_i.size, signal.size
+        ar = np.arange
+        # Energy rows: −Σ_b e·p ≤ −need and Σ_b e·p ≤ room, one pair per EV.
+        e_rows = sp.csc_matrix((energy, (ev_i, ar(m))), shape=(n_evs, m + nb))
+        if case is Case.pv:
+            from scipy.optimize import linprog
+
+            # u_b ≤ F_b (bound), u_b − Σ_i p_ib ≤ 0; maximise Σ len·u − GRID_COST·Σ e·p.
+            link = sp.csc_matrix((np.concatenate([-np.ones(m), np.ones(nb)]),
+                                  (np.concatenate([blk, ar(nb)]), np.concatenate([ar(m), m + ar(nb)]))),
+                                 shape=(nb, m + nb))
+            a_ub = sp.vstack([-e_rows, e_rows, link]).tocsc()
+            b_ub = np.concatenate([-need, room, np.zeros(nb)])
+            # PV used sooner is worth a little more than PV used later: the forecast may not come true.
+            sooner = lens * EARLIER_PV ** (np.cumsum(lens) - lens)
+            cost = np.concatenate([GRID_COST * energy, -sooner])
+            bounds = np.column_stack([np.zeros(m + nb), np.concatenate([cap, np.maximum(signal, 0.0)])])
+            res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+            if res.status != 0:
+                raise MPCError(f"HiGHS: {res.message}")
+            return np.bincount(blk, weights=res.x[:m], minlength=nb)
+        import clarabel
+
+        # y_b − Σ_i p_ib = 0; minimise Σ len·(y − ref)² = Σ len·y² − 2·len·ref·y + const.
+        link = sp.csc_matrix((np.concatenate([-np.ones(m), np.ones(nb)]),
+                              (np.concatenate([blk, ar(nb)]), np.concatenate([ar(m), m + ar(nb)]))),
+                             shape=(nb, m + nb))
+        bounds_up = sp.csc_matrix((np.ones(m), (ar(m), ar(m))), shape=(m, m + nb))
+        a = sp.vstack([link, -e_rows, e_rows, bounds_up, -bounds_up]).tocsc()
+        b = np.concatenate([np.zeros(nb), -need, room, cap, np.zeros(m)])
+        w = lens.astype(np.float64)
+        p_mat = sp.csc_matrix((2.0 * w, (m + ar(nb), m + ar(nb))), shape=(m + nb, m + nb))
+        q = np.concatenate([np.zeros(m), -2.0 * w * signal])
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(2 * n_evs + 2 * m)]
+        sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
+        if str(sol.status) not in ("Solved", "AlmostSolved"):
+            raise MPCError(f"Clarabel: {sol.status}")
+        return np.asarray(sol.x)[m:]
+
+
+def decision_seconds(policy: MPC) -> float:
+    """Median build-and-solve time of the decisions so far (NaN before any)."""
+    s = policy.solve_seconds
+    return float(np.median(s)) if s else math.nan
