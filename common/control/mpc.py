@@ -63,10 +63,12 @@ class MPC(Policy):
         self.fine_steps = fine_steps
         self.coarse_min = coarse_min
         self.solve_seconds: list[float] = []  # one entry per decision: the time to build and solve
+        self.failures = 0  # decisions whose program the solver did not solve (acted like greedy)
 
     def reset(self, config: Config, case: Case) -> None:
         self.case = Case(case)
         self.solve_seconds = []
+        self.failures = 0
         self._config = config
 
 
@@ -146,8 +148,14 @@ class MPC(Policy):
 
     def act(self, decision: Decision) -> int:
         """The count whose predicted power scores best against the plan, by the case's own reward (tracking:
-        closest to the planned power; PV: covers the planned PV use with the fewest EVs)."""
-        target = self.plan(decision)
+        closest to the planned power; PV: covers the planned PV use with the fewest EVs). A program the
+        solver gives up on (it happens, rarely, on a degenerate fleet) is counted, and the step acts like
+        greedy: a controller in production has to act every step."""
+        try:
+            target = self.plan(decision)
+        except MPCError:
+            self.failures += 1
+            return decision.greedy_action
         kw = decision.predicted_fleet_kw[decision.n_min : decision.n_max + 1]
         return decision.n_min + int(np.argmax(reward(decision.case, kw, target[None, :]).sum(axis=1)))
 
@@ -192,6 +200,7 @@ class MPC(Policy):
         q = np.concatenate([np.zeros(m), -2.0 * w * signal])
         settings = clarabel.DefaultSettings()
         settings.verbose = False
+        settings.max_iter = 400
         cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(2 * n_evs + 2 * m)]
         sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
         if str(sol.status) not in ("Solved", "AlmostSolved"):

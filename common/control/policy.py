@@ -64,6 +64,12 @@ class Decision:
         return reward(self.case, kw, self.signal_kw[None, :]).sum(axis=1)
 
     @cached_property
+    def predicted_energy(self) -> np.ndarray:
+        """kWh each action a = n_min … n_max would deliver over this control step (from the same prediction)."""
+        kw = self.predicted_fleet_kw[self.n_min : self.n_max + 1]
+        return kw.sum(axis=1) * (self.step_min / 60.0)
+
+    @cached_property
     def greedy_action(self) -> int:
         """argmax over H_t of `predicted_rewards`; ties to the smallest action."""
         return self.n_min + int(np.argmax(self.predicted_rewards))

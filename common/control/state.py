@@ -18,7 +18,7 @@ from common.model.config import MINUTES_PER_DAY, Case, Config
 BASE_FEATURES: tuple[str, ...] = ("t", "n_min", "n_max", "T", "Fr_ave", "Fr_2", "Fr_5", "Fr_10")
 PV_FEATURES: tuple[str, ...] = ("I1", "I2")
 # Foresight (docs/design.md §4.1): what the signal ahead and the plugged fleet hold, beyond the paper's state.
-TRACKING_AHEAD: tuple[str, ...] = ("ref_next_h_kwh", "ref_block_kwh", "ref_day_kwh")
+TRACKING_AHEAD: tuple[str, ...] = ("ref_next_h_kwh", "ref_block_kwh", "ref_day_kwh", "due_block_kwh")
 PV_AHEAD: tuple[str, ...] = ("pv_latest_kw", "clear_sky_rest_kwh")
 FLEET_AHEAD: tuple[str, ...] = ("need_kwh", "room_kwh", "due_1h_kwh", "due_2h_kwh", "due_4h_kwh")
 DUE_HOURS: tuple[float, ...] = (1.0, 2.0, 4.0)
@@ -127,18 +127,25 @@ def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
     return np.asarray(values, dtype=np.float64)
 
 
-def tracking_ahead(reference_ahead_kw: np.ndarray, step_h: float) -> list[float]:
-    """(ref_next_h_kwh, ref_block_kwh, ref_day_kwh) from the reference of today's steps from now on.
+def block_steps(reference_ahead_kw: np.ndarray) -> int:
+    """Steps from now until the reference leaves its current level (or the day ends)."""
+    ref = np.asarray(reference_ahead_kw, dtype=np.float64)
+    changes = np.flatnonzero(ref != ref[0])
+    return int(changes[0]) if changes.size else int(ref.size)
+
+
+def tracking_ahead(reference_ahead_kw: np.ndarray, step_h: float, due_block_kwh: float) -> list[float]:
+    """(ref_next_h_kwh, ref_block_kwh, ref_day_kwh, due_block_kwh) from the reference of today's steps from now on.
 
     `reference_ahead_kw[0]` is the current step and the last entry the day's last step. The block is
-    the run of steps at the current level: the energy still to come before the reference changes
-    (or the day ends).
+    the run of steps at the current level (`block_steps`): the energy still to come before the
+    reference changes, beside the energy the EVs must get before then (`due_kwh` over the block).
     """
     ref = np.asarray(reference_ahead_kw, dtype=np.float64)
     hour = max(1, round(1.0 / step_h))
-    changes = np.flatnonzero(ref != ref[0])
-    block_end = int(changes[0]) if changes.size else ref.size
-    return [float(ref[:hour].sum() * step_h), float(ref[:block_end].sum() * step_h), float(ref.sum() * step_h)]
+    end = block_steps(ref)
+    return [float(ref[:hour].sum() * step_h), float(ref[:end].sum() * step_h), float(ref.sum() * step_h),
+            float(due_block_kwh)]
 
 
 def pv_ahead(latest_kw: float, clear_sky_rest_kw: np.ndarray, step_h: float) -> list[float]:
@@ -146,24 +153,24 @@ def pv_ahead(latest_kw: float, clear_sky_rest_kw: np.ndarray, step_h: float) -> 
     return [float(latest_kw), float(np.sum(clear_sky_rest_kw) * step_h)]
 
 
-def fleet_ahead(view: FleetView, sets: FleetSets, step_min: int) -> list[float]:
-    """(need_kwh, room_kwh, due_1h_kwh, due_2h_kwh, due_4h_kwh) of the plugged EVs.
-
-    `need` is the energy they still need for their targets, `room` their room to full; `due_Xh` is
-    the energy that must be delivered within X hours for every declared departure to be met: the part
-    of each need that charging at full power from X hours on until the departure could not cover (in
-    whole steps, as dispatch charges them). It is what makes a crunch of deadlines visible before it
-    comes.
-    """
-    plugged = view.plugged & view.known
-    need, room = view.energy_needed_kwh, view.energy_to_full_kwh
-    out = [float(need[plugged].sum()), float(room[plugged].sum())]
+def due_kwh(view: FleetView, sets: FleetSets, step_min: int, within_min: float) -> float:
+    """Energy the plugged EVs must get within `within_min` for every declared departure to be met: the part
+    of each need that charging at full power from then on until the departure could not cover (in
+    whole steps, as dispatch charges them). It makes a crunch of deadlines visible before it comes."""
+    need = view.energy_needed_kwh
     v = sets.can_charge & (need > 0)
+    if not v.any():
+        return 0.0
     step_kwh = view.max_power_kw[v] * step_min / 60.0
     steps_needed = np.ceil(need[v] / np.maximum(step_kwh, 1e-12) - _STEP_TOL)
     steps_here = np.floor(np.maximum(sets.available_min[v], 0.0) / step_min + _STEP_TOL)
-    for h in DUE_HOURS:
-        later = np.maximum(0.0, steps_here - h * 60.0 / step_min)  # whole steps left after X hours
-        due = np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need[v])
-        out.append(float(due.sum()))
-    return out
+    later = np.maximum(0.0, steps_here - within_min / step_min)  # whole steps left after the window
+    return float(np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need[v]).sum())
+
+
+def fleet_ahead(view: FleetView, sets: FleetSets, step_min: int) -> list[float]:
+    """(need_kwh, room_kwh, due_1h_kwh, due_2h_kwh, due_4h_kwh) of the plugged EVs: the energy they still
+    need for their targets, their room to full, and what of the need is due within 1, 2 and 4 hours."""
+    plugged = view.plugged & view.known
+    out = [float(view.energy_needed_kwh[plugged].sum()), float(view.energy_to_full_kwh[plugged].sum())]
+    return out + [due_kwh(view, sets, step_min, h * 60.0) for h in DUE_HOURS]

@@ -41,7 +41,7 @@ from common.control.policy import Decision, Policy
 from common.control.state import all_feature_names, feature_names
 from common.learn.experience import Experience
 from common.learn.forest import FlatForest
-from common.learn.qfunction import QFunction, state_action_rows, window_bounds
+from common.learn.qfunction import QFunction, post_columns, state_action_rows, window_bounds
 from common.model.config import Case, Config
 from common.model.rng import stream
 
@@ -54,9 +54,10 @@ def epsilon(day: int, eps0: float = 0.05, c0: float = 0.025, start: float = 1.0)
     return max(eps0, start - c0 * day)
 
 
-def candidate_rows(next_states: np.ndarray, bounds: np.ndarray,
-                   next_greedy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Every (s', a') with a' in `bounds` (H', or its window), grouped by transition; each group's first row."""
+def candidate_rows(next_states: np.ndarray, bounds: np.ndarray, next_greedy: np.ndarray | None = None,
+                   energy: np.ndarray | None = None, post: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Every (s', a') with a' in `bounds` (H', or its window), grouped by transition; each group's first row.
+    `energy` (kWh of every candidate, in that order) and `post` as in `state_action_rows`."""
     sizes = bounds[:, 1] - bounds[:, 0] + 1
     if np.any(sizes < 1):
         raise ValueError("a feasible set is empty (n_max' < n_min')")
@@ -64,7 +65,7 @@ def candidate_rows(next_states: np.ndarray, bounds: np.ndarray,
     group = np.repeat(np.arange(sizes.size), sizes)
     actions = np.arange(group.size) - starts[group] + bounds[group, 0]
     g = None if next_greedy is None else np.asarray(next_greedy)[group]
-    return state_action_rows(next_states[group], actions, g), starts
+    return state_action_rows(next_states[group], actions, g, energy, post), starts
 
 
 def _predict(model: object, forest: FlatForest, x: np.ndarray) -> np.ndarray:
@@ -83,13 +84,40 @@ def _group_max(q: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Frozen:
-    """A grown ensemble with its structure frozen: refresh = b @ y, Q(candidates) = a @ value."""
+    """A grown ensemble with its structure frozen, and where every row and candidate falls in it.
+
+    `maps()` gives the sparse refresh `value = B @ y` (a leaf's value is the in-bag weighted mean of its
+    rows' targets) and the evaluation `Q(candidates) = A @ value` (the mean over trees of the leaves).
+    """
 
     model: ExtraTreesRegressor | RandomForestRegressor
     forest: FlatForest
-    b: sparse.csr_matrix
-    a: sparse.csr_matrix
-    has: np.ndarray
+    train_leaf: np.ndarray  # (n, T) global leaf of every row in every tree
+    cand_leaf: np.ndarray  # (M, T)
+    weights: np.ndarray  # (n, T) in-bag count of every row in every tree
+
+    def maps(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix, np.ndarray]:
+        n, n_trees = self.train_leaf.shape
+        n_nodes = self.forest.value.size
+        rows = np.repeat(np.arange(n), n_trees)
+        b = sparse.csr_matrix((self.weights.ravel(), (self.train_leaf.ravel(), rows)), shape=(n_nodes, n))
+        leaf_weight = np.asarray(b.sum(axis=1)).ravel()
+        has = leaf_weight > 0
+        scale = np.zeros(n_nodes)
+        scale[has] = 1.0 / leaf_weight[has]
+        m = self.cand_leaf.shape[0]
+        a = sparse.csr_matrix((np.full(self.cand_leaf.size, 1.0 / n_trees), self.cand_leaf.ravel(),
+                               np.arange(0, self.cand_leaf.size + 1, n_trees)), shape=(m, n_nodes))
+        return sparse.diags(scale) @ b, a, has
+
+    def extend(self, x_new: np.ndarray, cand_new: np.ndarray) -> None:
+        """Place new rows (in-bag in every tree) and new candidates in the frozen structure."""
+        offsets = self.forest.roots[None, :]
+        if x_new.shape[0]:
+            self.train_leaf = np.vstack([self.train_leaf, self.model.apply(x_new) + offsets])
+            self.weights = np.vstack([self.weights, np.ones((x_new.shape[0], self.forest.n_trees))])
+        if cand_new.shape[0]:
+            self.cand_leaf = np.vstack([self.cand_leaf, self.model.apply(cand_new) + offsets])
 
 
 @dataclass
@@ -116,12 +144,19 @@ class FittedQIteration:
     warm_start: (fast learner) start a fit from the previous fit's Q instead of Q⁰ = 0.
     regrow: (fast learner) how many times a fit grows new trees, spread over its K iterations;
         between growths only the leaf values are refreshed.
+    regrow_days: (fast learner) grow new trees every this many days; on the days between, the day's
+        new rows and candidates are placed in the trees as they stand (in-bag in every tree) and
+        only the leaf values are refreshed, on all the experience: exact for that structure.
     residual: learn C of Q = r̂ + C (evfleet's learner) instead of Q itself (the paper's).
     relative_action: give the regressor `a − a_greedy(s)` besides `a`.
     action_window: Q ranges over greedy's action ± this many EVs (None: all of H). Actions further
         from greedy miss the reference by more than `window` EVs' power in this step alone; cutting
         them makes every target and every decision cheaper (the max and the argmax are exact over
         the window: both use the same one).
+    post_decision: give the regressor the energy the action delivers this step and what it leaves of the
+        fleet's need, room and due energies (the post-decision state: what an action changes is in it).
+    deviation_margin: acting, keep greedy's action unless the best action's Q beats it by more than this
+        (reward units: kW² in the tracking cases, kW·steps in PV). 0: the plain argmax.
     features: the state features Q reads: "evfleet" (the paper's state and the foresight features),
         "paper" (the paper's state) or a tuple of names.
     explore, explore_width: how the acting policy explores while training: "incumbent" (the current
@@ -133,8 +168,10 @@ class FittedQIteration:
 
     def __init__(self, regressor: str = "extra_trees", n_estimators: int = 50, gamma: float = 0.95,
                  n_iterations: int = 25, min_samples_leaf: int = 1, max_features: float | None = 1.0,
-                 exact: bool = False, warm_start: bool = True, regrow: int = 1, residual: bool = True,
-                 relative_action: bool = True, action_window: int | None = 8,
+                 exact: bool = False, warm_start: bool = True, regrow: int = 1, regrow_days: int = 1,
+                 residual: bool = True,
+                 relative_action: bool = True, action_window: int | None = 8, deviation_margin: float = 0.0,
+                 post_decision: bool = False,
                  features: str | tuple[str, ...] = "evfleet",
                  explore: str = "incumbent", explore_width: int = 2, epsilon_start: float = 1.0,
                  epsilon_floor: float = 0.05, epsilon_decay: float = 0.025, random_state: int = 0,
@@ -148,9 +185,12 @@ class FittedQIteration:
         self.exact = exact
         self.warm_start = warm_start
         self.regrow = regrow
+        self.regrow_days = regrow_days
         self.residual = residual
         self.relative_action = relative_action
         self.action_window = action_window
+        self.deviation_margin = deviation_margin
+        self.post_decision = post_decision
         self.features = features
         self.explore = explore
         self.explore_width = explore_width
@@ -162,19 +202,21 @@ class FittedQIteration:
         self.forest_: FlatForest | None = None
         self.n_fits_ = 0
         self._model: ExtraTreesRegressor | RandomForestRegressor | None = None
+        self._frozen: _Frozen | None = None
         self._best = np.zeros(0)  # max over H' of the current Q, per transition fitted on
 
     @classmethod
     def paper(cls, regressor: str = "random_forest", **params: object) -> FittedQIteration:
         """The paper's algorithm as published (`--exact-paper`): Q itself, regrown K times a day from Q⁰ = 0,
         on the paper's state, exploring uniformly over H_t; its random forest by default."""
-        settings = dict(exact=True, residual=False, relative_action=False, action_window=None, features="paper",
-                        explore="uniform")
+        settings = dict(exact=True, residual=False, relative_action=False, action_window=None, deviation_margin=0.0,
+                        post_decision=False, features="paper", explore="uniform")
         return cls(regressor=regressor, **{**settings, **params})  # type: ignore[arg-type]
 
     _PARAMS = ("regressor", "n_estimators", "gamma", "n_iterations", "min_samples_leaf", "max_features", "exact",
-               "warm_start", "regrow", "residual", "relative_action", "action_window", "features", "explore",
-               "explore_width", "epsilon_start", "epsilon_floor", "epsilon_decay", "random_state")
+               "warm_start", "regrow", "regrow_days", "residual", "relative_action", "action_window",
+               "deviation_margin", "post_decision", "features", "explore", "explore_width", "epsilon_start",
+               "epsilon_floor", "epsilon_decay", "random_state")
 
     def get_params(self) -> dict:
         params = {k: getattr(self, k) for k in self._PARAMS}
@@ -218,20 +260,23 @@ class FittedQIteration:
         base r̂(s', a') for the residual learner; r and 0 for the plain one. Candidates are H' cut to
         the action window."""
         rel = self.relative_action
-        x = state_action_rows(experience.states, experience.actions, experience.greedy if rel else None)
+        post = post_columns(experience.features) if self.post_decision else None
         full = experience.next_bounds
         g2 = experience.next_greedy
         lo, hi = window_bounds(full[:, 0], full[:, 1], g2, self.action_window)
-        cand, starts = candidate_rows(experience.next_states, np.column_stack([lo, hi]), g2 if rel else None)
-        if not self.residual:
-            return x, experience.rewards.copy(), cand, starts, np.zeros(cand.shape[0])
-        # r̂ of the kept candidates: each group's slice [lo − n_min', hi − n_min'] of its full H' block.
+        # The kept candidates: each group's slice [lo − n_min', hi − n_min'] of its full H' block.
         full_sizes = full[:, 1] - full[:, 0] + 1
         full_starts = np.concatenate([[0], np.cumsum(full_sizes)[:-1]])
         sizes = hi - lo + 1
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         group = np.repeat(np.arange(sizes.size), sizes)
-        within = np.arange(group.size) - starts[group]
-        idx = full_starts[group] + (lo - full[:, 0])[group] + within
+        idx = full_starts[group] + (lo - full[:, 0])[group] + (np.arange(group.size) - starts[group])
+        x = state_action_rows(experience.states, experience.actions, experience.greedy if rel else None,
+                              experience.energies if post is not None else None, post)
+        cand, starts = candidate_rows(experience.next_states, np.column_stack([lo, hi]), g2 if rel else None,
+                                      experience.next_energies[idx] if post is not None else None, post)
+        if not self.residual:
+            return x, experience.rewards.copy(), cand, starts, np.zeros(cand.shape[0])
         return x, experience.rewards - experience.predicted, cand, starts, experience.next_predicted[idx]
 
     def fit(self, experience: Experience) -> FitReport:
@@ -283,48 +328,44 @@ class FittedQIteration:
         return base + self.gamma * prev_best
 
     def _grow(self, x: np.ndarray, y: np.ndarray, cand: np.ndarray, seed: int) -> _Frozen:
-        """Grow an ensemble on (x, y) and the sparse maps that refresh and evaluate its leaves."""
+        """Grow an ensemble on (x, y) and place every row and candidate in it."""
         model = self._ensemble(seed).fit(x, y)
         forest = FlatForest.from_sklearn(model)
         offsets = forest.roots[None, :]
-        train_leaf = model.apply(x) + offsets  # (n, T) global leaf ids
-        cand_leaf = model.apply(cand) + offsets  # (M, T)
-        n_nodes, n_trees = forest.value.size, forest.n_trees
-        weights = self._inbag_weights(model, x.shape[0])  # (n, T)
-        # leaf value = Σ w·y / Σ w over the leaf's in-bag rows: refresh = B @ y
-        rows = np.repeat(np.arange(x.shape[0]), n_trees)
-        b = sparse.csr_matrix((weights.ravel(), (train_leaf.ravel(), rows)), shape=(n_nodes, x.shape[0]))
-        leaf_weight = np.asarray(b.sum(axis=1)).ravel()
-        has = leaf_weight > 0
-        scale = np.zeros(n_nodes)
-        scale[has] = 1.0 / leaf_weight[has]
-        # Q(cand) = mean over trees of the leaf values: A @ value
-        a = sparse.csr_matrix(
-            (np.full(cand_leaf.size, 1.0 / n_trees), cand_leaf.ravel(), np.arange(0, cand_leaf.size + 1, n_trees)),
-            shape=(cand.shape[0], n_nodes),
-        )
-        return _Frozen(model, forest, sparse.diags(scale) @ b, a, has)
+        return _Frozen(model, forest, model.apply(x) + offsets, model.apply(cand) + offsets,
+                       self._inbag_weights(model, x.shape[0]))
 
     def _fit_fast(self, x: np.ndarray, base: np.ndarray, cand: np.ndarray, starts: np.ndarray,
                   cand_base: np.ndarray, seed: int, report: FitReport) -> None:
         y = self._warm_targets(base, cand, starts, cand_base, report)
         k = self.n_iterations
-        grow_at = set(np.unique(np.round(np.linspace(0, k - 1, max(1, min(self.regrow, k)))).astype(int)).tolist())
-        frozen: _Frozen | None = None
-        value = np.zeros(0)
+        keep = (self._frozen is not None and self.warm_start and self.regrow_days > 1
+                and self.n_fits_ % self.regrow_days != 0 and self._frozen.cand_leaf.shape[0] <= cand.shape[0])
+        grow_at = set() if keep else set(
+            np.unique(np.round(np.linspace(0, k - 1, max(1, min(self.regrow, k)))).astype(int)).tolist())
+        frozen = self._frozen if keep else None
+        if frozen is not None:  # yesterday's trees, with today's rows and candidates placed in them
+            frozen.extend(x[frozen.train_leaf.shape[0]:], cand[frozen.cand_leaf.shape[0]:])
+            b, a, has = frozen.maps()
+            value = frozen.forest.value
+        else:
+            b = a = has = None
+            value = np.zeros(0)
         for i in range(k):
             if i in grow_at:
                 frozen = self._grow(x, y, cand, seed + 7919 * i)
+                b, a, has = frozen.maps()
                 value = frozen.forest.value  # the grown leaves already hold B @ y
             else:
-                assert frozen is not None
-                value = np.where(frozen.has, frozen.b @ y, value)  # refresh the leaves only
-            best = _group_max(cand_base + frozen.a @ value, starts)
+                assert frozen is not None and b is not None
+                value = np.where(has, b @ y, value)  # refresh the leaves only
+            best = _group_max(cand_base + a @ value, starts)
             self._log(report, best)
             y = base + self.gamma * best
         assert frozen is not None
         self._best = best
-        frozen.forest.value = value
+        frozen.forest = FlatForest(**{**frozen.forest.arrays(), "value": value}, n_features=frozen.forest.n_features)
+        self._frozen = frozen
         self._model = frozen.model
         self.forest_ = frozen.forest
 
@@ -345,7 +386,7 @@ class FittedQIteration:
         if self.forest_ is None:
             raise RuntimeError("FittedQIteration is not fitted")
         return QFunction(self.forest_, self.feature_names(case), self.residual, self.relative_action,
-                         self.action_window)
+                         self.action_window, self.deviation_margin, self.post_decision)
 
     def q_values(self, state: np.ndarray, n_min: int, n_max: int, rhat: np.ndarray | None = None,
                  greedy: int | None = None) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 
 from common.control.state import all_feature_names
 from common.learn.forest import ARRAY_NAMES, FlatForest, ForestFormatError
-from common.learn.qfunction import QFunction
+from common.learn.qfunction import QFunction, post_columns
 from common.model.config import Case, Config, ConfigError
 
 FORMAT = "evfleet-q-model"
@@ -94,7 +94,8 @@ class QModel:
         """The Q-function and how to read it (the learner's mode is in its recorded parameters)."""
         window = self.learner.get("action_window")
         return QFunction(self.forest, self.features, bool(self.learner.get("residual", False)),
-                         bool(self.learner.get("relative_action", False)), None if window is None else int(window))
+                         bool(self.learner.get("relative_action", False)), None if window is None else int(window),
+                         float(self.learner.get("deviation_margin", 0.0)), bool(self.learner.get("post_decision")))
 
     def meta(self) -> dict:
         return {
@@ -144,7 +145,8 @@ class QModel:
         if forest.digest() != meta.get("arrays_sha256"):
             raise ModelError(f"{path}: the model's arrays do not match their recorded hash (corrupt or tampered)")
         learner = dict(meta.get("learner", {}))
-        if forest.n_features != len(model_features) + (2 if learner.get("relative_action") else 1):
+        post = len(post_columns(model_features)) + 1 if learner.get("post_decision") else 0
+        if forest.n_features != len(model_features) + (2 if learner.get("relative_action") else 1) + post:
             raise ModelError(f"{path}: corrupt model (feature count does not match)")
         if case is not None and model_case is not case:
             raise ModelError(f"{path}: the model was trained for the {model_case.value} case, not {case.value}")

@@ -69,7 +69,7 @@ class OnlineTrainer:
         self.policy = FQIPolicy(None, epsilon=learner.epsilon(0), explore=learner.explore,
                                 explore_width=learner.explore_width)
         self.policy.reset(config, self.case)
-        self.experience = Experience(len(self.features))
+        self.experience = Experience(len(self.features), features=self.features)
         self._lock = threading.Lock()
 
     def begin_day(self, day: int) -> None:

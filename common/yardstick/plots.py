@@ -70,7 +70,7 @@ def plot_power_day(ev: CaseEvaluation, path: Path, day: int = 0) -> None:
 
 
 def plot_soc(ev: CaseEvaluation, path: Path, ev_id: int | None = None, days: int = 3,
-             names: tuple[str, ...] = ("oracle_on_off", "fqi", "dqn", "greedy", "uncontrolled", "latest")) -> None:
+             names: tuple[str, ...] = ("oracle_on_off_schedule", "fqi", "mpc", "greedy", "fqi_paper", "dqn")) -> None:
     """SOC of one EV over (up to) three reported days under the policies `names` that ran (the paper's
     Figs. 7 and 10)."""
     plt = _plt()
@@ -95,7 +95,7 @@ def plot_soc(ev: CaseEvaluation, path: Path, ev_id: int | None = None, days: int
 
 
 def plot_three_days(ev: CaseEvaluation, path: Path, days: int = 3,
-                    names: tuple[str, ...] = ("oracle", "fqi", "dqn", "greedy")) -> None:
+                    names: tuple[str, ...] = ("oracle", "fqi", "mpc", "greedy")) -> None:
     """Fleet power against PV (or the reference) over three reported days (the paper's Fig. 8)."""
     plt = _plt()
     shown = [n for n in names if n in ev.runs] or list(ev.runs)[:1]
@@ -126,7 +126,7 @@ def plot_three_days(ev: CaseEvaluation, path: Path, days: int = 3,
 
 
 def plot_training_curves(data: dict, path: Path) -> None:
-    """Reward per training day, FQI (and DQN, case 0) per seed: the paper's Figs. 4 and 11."""
+    """Reward per training day of every learner per seed (evfleet's FQI, the paper's, the DQN): Figs. 4 and 11."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), dpi=100)
     for ax, case in zip(axes, ("load", "ramp", "pv"), strict=True):
@@ -134,8 +134,8 @@ def plot_training_curves(data: dict, path: Path) -> None:
         if c is None:
             continue
         for name, curve in c["training_curves"].items():
-            ax.plot(curve, lw=1, color="tab:red" if name.startswith("dqn") else "tab:blue", alpha=0.8,
-                    label=name)
+            color = "tab:red" if name.startswith("dqn") else "tab:green" if name.startswith("fqi_paper") else "tab:blue"
+            ax.plot(curve, lw=1, color=color, alpha=0.8, label=name)
         ax.set_title(f"case {case}: reward per training day")
         ax.set_xlabel("day")
         ax.grid(alpha=0.3)

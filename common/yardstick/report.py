@@ -12,11 +12,24 @@ from common.model.config import Case
 from common.yardstick.plots import plot_evaluation, plot_training_curves
 from common.yardstick.run import WARMUP_DAYS, CaseEvaluation
 
+# Table II's rows; `table_policy` names the policy each is measured on (the paper's learner and its snapshots).
 TABLE_ROWS: tuple[tuple[str, str], ...] = (
     ("oracle", "Benchmark optimizer (continuous oracle)"), ("initial", "Initial phase (Q after day 0)"),
     ("day36", "After 36 days (Q after day 36)"), ("final", "Final performance (Q after the last day)"),
-    ("greedy", "Myopic greedy (ours only)"),
+    ("greedy", "Myopic greedy (ours only)"), ("fqi", "evfleet's learner, final (ours only)"),
 )
+# The table of every controller, in this order (those a run has).
+CONTROLLERS: tuple[tuple[str, str], ...] = (
+    ("oracle", "continuous oracle (bound)"), ("oracle_on_off_schedule", "on/off oracle schedule (realistic bound)"),
+    ("mpc", "MPC (plugged EVs, reference / PV forecast ahead)"), ("greedy", "myopic greedy"),
+    ("fqi", "FQI, evfleet's learner"), ("fqi_paper", "FQI, the paper's (random forest, --exact-paper)"),
+    ("dqn", "DQN"), ("uncontrolled", "uncontrolled"), ("latest", "latest"), ("random", "random"),
+)
+
+
+def table_policy(key: str, mid: int) -> str:
+    """The policy behind a row of Table II."""
+    return {"initial": "fqi_paper_day0", "day36": f"fqi_paper_day{mid}", "final": "fqi_paper"}.get(key, key)
 
 
 def _plural(n: int, what: str = "day") -> str:
@@ -33,24 +46,28 @@ def format_markdown(ev: CaseEvaluation) -> str:
     unit = "kW·steps (Σ min(PV, P))" if pv else "kW² (−Σ (P_ref − P)²)"
     held_out, warmup = _plural(ev.days, "held-out day"), _plural(WARMUP_DAYS, "warm-up day")
     lines = [f"### Case {ev.case.value}: {held_out} (after {warmup}), seed {ev.seed}, {ev.n_evs} EVs", "",
-             f"Reward per day in {unit}, mean ± std over the days. Share of the oracle: "
-             + ("PV used as a share of the continuous oracle's." if pv
-                else "squared tracking error as a multiple of the continuous oracle's (lower is better)."), ""]
-    head = ["policy", "reward / day", "PV utilisation" if pv else None, "forced EV-steps / day", "deadline misses",
-            "share of oracle" if pv else "× oracle error"]
+             f"Reward per day in {unit}, mean ± std over the days. "
+             + ("Share of the oracle: PV used as a share of the continuous oracle's. " if pv else
+                "× on/off error: squared tracking error as a multiple of the on/off oracle schedule's (the "
+                "realistic bound; the continuous oracle's error is ≈ 0, so no ratio to it is given; lower is "
+                "better). ")
+             + "Δ greedy: the per-day difference to greedy on the same days, mean ± std over the days "
+               f"({'PV utilisation, points' if pv else 'kW² per day'}; > 0 is better).", ""]
+    head = ["policy", "reward / day", "PV utilisation" if pv else None, "share of oracle" if pv else "× on/off error",
+            "Δ greedy", "forced EV-steps / day", "deadline misses", "decision ms"]
     head = [h for h in head if h is not None]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in ev.rows:
         cells = [r.name, f"{_fmt(r.reward_mean)} ± {_fmt(r.reward_std)}"]
         if pv:
             cells.append(f"{_fmt(r.pv_utilisation_mean, '.1%')} ± {_fmt(r.pv_utilisation_std, '.1%')}")
-        cells += [_fmt(r.forced_per_day), str(r.deadline_misses)]
-        if pv:
             cells.append(_fmt(r.share_of_oracle, ".1%"))
-        elif r.share_of_oracle is not None:
-            cells.append(_fmt(r.share_of_oracle, ",.1f") + "×")
+            delta = "—" if r.vs_greedy_mean is None else f"{100 * r.vs_greedy_mean:+.2f} ± {100 * r.vs_greedy_std:.2f}"
         else:
-            cells.append("— (oracle error ≈ 0)" if r.name != "oracle" else "1×")
+            cells.append("—" if r.on_off_multiple is None else f"{r.on_off_multiple:.2f}×")
+            delta = "—" if r.vs_greedy_mean is None else f"{r.vs_greedy_mean:+,.0f} ± {r.vs_greedy_std:,.0f}"
+        cells += ["0" if r.name == "greedy" else delta, _fmt(r.forced_per_day), str(r.deadline_misses),
+                  _fmt(r.decision_ms, ".1f")]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     if ev.oracle_on_off_gap is not None:
@@ -76,6 +93,13 @@ def write_evaluation(ev: CaseEvaluation, out: Path, plots: bool = True) -> list[
     return paths
 
 
+# -- the reproduction's tables -----------------------------------------------------------------------
+#
+# `data["cases"][case]["rows"][policy][what]` is a list over the seeds, `what` one of "measure" (mean
+# reward per held-out day, or PV utilisation), "on_off_multiple", "share_of_oracle", "vs_greedy" (the
+# mean per-day difference to greedy), "forced_per_day", "misses" (see `common.yardstick.reproduce`).
+
+
 def _spread(values: list[float], pct: bool) -> str:
     if not values:
         return "—"
@@ -90,6 +114,12 @@ def _num(x: float) -> str:
     return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.3g}"
 
 
+def _seed_values(data: dict, case: str, policy: str, what: str = "measure") -> list[float]:
+    c = data["cases"].get(case)
+    row = c["rows"].get(policy) if c else None
+    return [] if row is None else [v for v in row[what] if v is not None]
+
+
 def table_ii(data: dict) -> list[list[str]]:
     """Rows of Table II: measure, then per case ours (mean ± std over seeds) and the paper's."""
     rows = []
@@ -98,9 +128,8 @@ def table_ii(data: dict) -> list[list[str]]:
         label = f"After {_plural(mid)} (Q after day {mid})" if key == "day36" else label
         row = [label]
         for case in ("load", "ramp", "pv"):
-            c = data["cases"].get(case)
             pct = case == "pv"
-            row.append(_spread(c["per_seed"][key], pct) if c else "—")
+            row.append(_spread(_seed_values(data, case, table_policy(key, mid)), pct))
             paper = data["paper_table_ii"][case].get(key)
             row.append("—" if paper is None else (f"{paper:.1%}" if pct else f"{paper:,.0f}"))
         rows.append(row)
@@ -108,20 +137,65 @@ def table_ii(data: dict) -> list[list[str]]:
 
 
 def table_iii(data: dict) -> list[list[str]] | None:
-    """Rows of Table III (case 0): FQI ours / paper, DQN ours / paper."""
-    c = data["cases"].get("load")
-    if c is None or not c.get("dqn_per_seed"):
+    """Rows of Table III (case 0): the paper's FQI ours / paper, DQN ours / paper."""
+    if not _seed_values(data, "load", "dqn"):
         return None
     mid = data["settings"]["snapshot_days"][1]
-    final = c["train_days"]
+    final = data["cases"]["load"]["train_days"]
     labels = {"oracle": "Benchmark optimizer", "initial": "Initial phase (after day 0)",
               "day36": f"After {_plural(mid)}", "final": f"After {_plural(final)}"}
+    dqn = {"oracle": "oracle", "initial": "dqn_day0", "day36": f"dqn_day{mid}", "final": "dqn"}
     rows = []
     for key, label in labels.items():
-        dq = c["per_seed"]["oracle"] if key == "oracle" else c["dqn_per_seed"][key]
-        rows.append([label, _spread(c["per_seed"][key], False), f"{data['paper_table_iii']['fqi'][key]:,.0f}",
-                     _spread(dq, False), f"{data['paper_table_iii']['dqn'][key]:,.0f}"])
+        paper = data["paper_table_iii"]
+        rows.append([label, _spread(_seed_values(data, "load", table_policy(key, mid)), False),
+                     f"{paper['fqi'][key]:,.0f}", _spread(_seed_values(data, "load", dqn[key]), False),
+                     f"{paper['dqn'][key]:,.0f}"])
     return rows
+
+
+def table_controllers(data: dict, case: str) -> list[list[str]]:
+    """Every controller on the same held-out days: measure, × on/off error (tracking) or share of the oracle
+    (PV), paired Δ greedy, forced EV-steps per day and deadline misses; mean (± std) over seeds."""
+    pct = case == "pv"
+    rows = []
+    for name, label in CONTROLLERS:
+        if not _seed_values(data, case, name):
+            continue
+        ratio = _seed_values(data, case, name, "share_of_oracle" if pct else "on_off_multiple")
+        ratio_s = "—" if not ratio else (f"{np.mean(ratio):.1%}" if pct else f"{np.mean(ratio):.2f}×")
+        delta = _seed_values(data, case, name, "vs_greedy")
+        delta_s = "—" if not delta or name == "greedy" else (
+            f"{100 * np.mean(delta):+.2f}" if pct else f"{np.mean(delta):+,.0f}")
+        forced = _seed_values(data, case, name, "forced_per_day")
+        misses = _seed_values(data, case, name, "misses")
+        rows.append([label, _spread(_seed_values(data, case, name), pct), ratio_s, delta_s,
+                     "—" if not forced else f"{np.mean(forced):,.0f}", "—" if not misses else f"{int(sum(misses))}"])
+    return rows
+
+
+def table_paired(data: dict, case: str) -> list[list[str]]:
+    """Per seed: FQI − greedy, MPC − greedy, FQI − MPC and the paper's FQI − greedy (mean per held-out day)."""
+    c = data["cases"].get(case)
+    if c is None:
+        return []
+    pct = case == "pv"
+    seeds = c["seeds"]
+
+    def cell(v: float | None) -> str:
+        return "—" if v is None else (f"{100 * v:+.2f}" if pct else f"{v:+,.0f}")
+
+    def per(name: str) -> list[float | None]:
+        row = c["rows"].get(name)
+        return row["measure"] if row else [None] * len(seeds)
+
+    greedy, fqi, mpc, paper = per("greedy"), per("fqi"), per("mpc"), per("fqi_paper")
+
+    def diff(a: list[float | None], b: list[float | None], i: int) -> float | None:
+        return None if a[i] is None or b[i] is None else a[i] - b[i]  # type: ignore[operator]
+
+    return [[str(s), cell(diff(fqi, greedy, i)), cell(diff(mpc, greedy, i)), cell(diff(fqi, mpc, i)),
+             cell(diff(paper, greedy, i))] for i, s in enumerate(seeds)]
 
 
 def _md_table(head: list[str], rows: list[list[str]]) -> list[str]:
@@ -132,19 +206,36 @@ def format_tables(data: dict) -> str:
     s = data["settings"]
     seeds = len(s["seeds"])
     days = s["train_days"]
-    lines = ["# Reproduction of the paper's Tables II and III", "",
+    lines = ["# Every controller on the same held-out days, and the paper's Tables II and III", "",
              f"{s['n_evs']} EVs; training days {days['load']} / {days['ramp']} / {days['pv']} (cases 0 / 1 / 2); "
-             f"{_plural(seeds, 'seed')} ({', '.join(map(str, s['seeds']))}); each Q-function evaluated greedily on "
-             f"{_plural(s['eval_days'], 'held-out day')} ({data['eval_seed_rule']}; one warm-up day first). "
-             f"Ours: mean ± std over the seeds of the mean reward per held-out day (cases 0, 1: "
-             f"−Σ (P_ref − P)² in kW²) or of PV utilisation (case 2). FQI: extra-trees, {s['trees']} trees, "
-             f"K = {s['iterations']}." + (" **Quick run (CI sizes): not comparable with the paper.**"
-                                           if s.get("quick") else ""), "",
-             "## Table II: performance of the learned behaviour", ""]
+             f"{_plural(seeds, 'seed')} ({', '.join(map(str, s['seeds']))}); every policy evaluated on the same "
+             f"{_plural(s['eval_days'], 'held-out day')} ({data['eval_seed_rule']}; one warm-up day first) of each "
+             "seed. "
+             f"Cells: mean ± std over the seeds of the mean per held-out day of the reward (cases 0, 1: "
+             f"−Σ (P_ref − P)² in kW²) or of PV utilisation (case 2). evfleet's learner: "
+             f"{s['trees']} extra-trees, K = {s['iterations']}, Q = r̂ + C; the paper's: "
+             f"{s['trees']} random-forest trees, K = {s['iterations']}, regrown from Q = 0 every day "
+             "(`--exact-paper`)." + (" **Quick run (CI sizes): not comparable with the paper.**"
+                                      if s.get("quick") else ""), ""]
+    head = ["controller", "reward / day", "× on/off error", "Δ greedy / day", "forced EV-steps / day", "misses"]
+    head_pv = ["controller", "PV utilisation", "share of oracle", "Δ greedy (points)", "forced EV-steps / day",
+               "misses"]
+    for letter, case, title in (("A", "load", "case 0, load following"), ("B", "ramp", "case 1, ramp service"),
+                                ("C", "pv", "case 2, PV")):
+        if case not in data["cases"]:
+            continue
+        lines += [f"## Table {letter}: every controller, {title}", ""]
+        lines += _md_table(head_pv if case == "pv" else head, table_controllers(data, case))
+        unit = "PV utilisation, points" if case == "pv" else "kW² per day"
+        lines += ["", f"Paired per training seed ({unit}; > 0: the first is better):", ""]
+        lines += _md_table(["seed", "FQI − greedy", "MPC − greedy", "FQI − MPC", "FQI (paper) − greedy"],
+                           table_paired(data, case))
+        lines.append("")
+    lines += ["## Table II: performance of the learned behaviour (the paper's learner)", ""]
     head = ["", "Case 0 reward (ours)", "Case 0 (paper)", "Case 1 reward (ours)", "Case 1 (paper)",
             "Case 2 PV util. (ours)", "Case 2 (paper)"]
     lines += _md_table(head, table_ii(data))
-    lines += ["", "## Table III: fitted Q-iteration against DQN (case 0)", ""]
+    lines += ["", "## Table III: fitted Q-iteration against DQN (case 0, the paper's learner)", ""]
     t3 = table_iii(data)
     if t3 is None:
         lines.append("DQN not run (the `drl` extra is not installed, or it was switched off).")

@@ -1,19 +1,27 @@
-"""`evfleet reproduce`: the paper's Tables II and III on our model, from one run.
+"""`evfleet reproduce`: every controller on the same held-out days, and the paper's Tables II and III, from one run.
 
-Every case is trained with the paper's protocol on each seed; the Q-functions of day 0, day 36
-and the last day (and the DQN's, case 0) are evaluated on held-out days (seed + 1000), and the
-tables, figures and JSON are written by `common.yardstick.report`.
+For every case and training seed it trains evfleet's learner (`fqi`: Q = r̂ + C), the paper's
+algorithm as published (`fqi_paper`: `FittedQIteration.paper()`, random forest, regrown from Q = 0
+every day, uniform exploration; its Q after day 0 and day 36 as Table II's rows) and the DQN (with
+the `drl` extra), then evaluates all of them with the oracles, the MPC and the baselines on the
+same held-out days (seed + 1000). The tables, figures and JSON are written by
+`common.yardstick.report`; seed 0's full evaluations and figures go to `out/<case>/`.
 """
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from common.control.policy import Policy
 from common.model.config import Case, Config
-from common.yardstick.report import TABLE_ROWS, write_evaluation, write_tables
-from common.yardstick.run import BASELINES, EVAL_SEED_OFFSET, PolicyRow, evaluate_policies
+from common.yardstick.report import write_evaluation, write_tables
+from common.yardstick.run import BASELINES, EVAL_SEED_OFFSET, CaseEvaluation, evaluate_policies, measure
 
 # The paper's values (bayani-2020, Tables II and III): reward per day (cases 0, 1), PV utilisation (case 2).
 PAPER_TABLE_II: dict[str, dict[str, float]] = {
@@ -32,7 +40,7 @@ PAPER_DAYS: dict[Case, int] = {Case.load: 75, Case.ramp: 75, Case.pv: 60}
 
 @dataclass(frozen=True)
 class ReproduceSettings:
-    """What `evfleet reproduce` runs. `quick()` is the CI-sized variant."""
+    """What `evfleet reproduce` runs. `quick_settings()` is the CI-sized variant."""
 
     train_days: tuple[tuple[str, int], ...] = tuple((c.value, d) for c, d in PAPER_DAYS.items())
     seeds: tuple[int, ...] = (0, 1, 2)
@@ -41,38 +49,59 @@ class ReproduceSettings:
     snapshot_days: tuple[int, int] = (0, 36)
     trees: int = 50
     iterations: int = 25
+    paper: bool = True  # also train the paper's algorithm (`--exact-paper`: slow, ~20 min a case and seed)
+    paper_regressor: str = "random_forest"
     dqn: bool = True
-    dqn_case: str = "load"
     dqn_gradient_steps_per_day: int = 300
     figures: bool = True
     quick: bool = False
 
     @classmethod
-    def quick_settings(cls, dqn: bool = True) -> ReproduceSettings:
+    def quick_settings(cls, dqn: bool = True, paper: bool = True) -> ReproduceSettings:
         return cls(train_days=(("load", 3), ("ramp", 3), ("pv", 3)), n_evs=12, eval_days=1, snapshot_days=(0, 1),
-                   trees=5, iterations=5, dqn=dqn, dqn_gradient_steps_per_day=20, quick=True)
+                   trees=5, iterations=5, paper=paper, dqn=dqn, dqn_gradient_steps_per_day=20, quick=True)
 
     def days(self, case: Case) -> int:
         return dict(self.train_days)[case.value]
 
 
-def _measure(row: PolicyRow, case: Case) -> float:
-    return float(row.pv_utilisation_mean) if case is Case.pv else row.reward_mean
+class _Clock:
+    """Times a step of the run into `timings[prefix/label]` and says how long it took."""
+
+    def __init__(self, timings: dict[str, float], prefix: str, say: Callable[[str], None]) -> None:
+        self.timings, self.prefix, self.say = timings, prefix, say
+
+    @contextmanager
+    def __call__(self, label: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.timings[f"{self.prefix}/{label}"] = seconds = time.perf_counter() - t0
+        self.say(f"{self.prefix.replace('/', ' ')}: {label.replace('_', ' ')} in {seconds:.0f} s")
+
+
+_ROW_FIELDS = ("measure", "on_off_multiple", "share_of_oracle", "vs_greedy", "forced_per_day", "misses")
+
+
+def _row_figures(ev: CaseEvaluation) -> dict[str, dict[str, float | None]]:
+    """Per policy of one evaluation: the figures the tables keep per seed."""
+    out = {}
+    for r in ev.rows:
+        run = ev.runs[r.name]
+        out[r.name] = {"measure": float(np.nanmean(measure(run))), "on_off_multiple": r.on_off_multiple,
+                       "share_of_oracle": r.share_of_oracle, "vs_greedy": r.vs_greedy_mean,
+                       "forced_per_day": r.forced_per_day, "misses": float(r.deadline_misses)}
+    return out
 
 
 def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path | None = None,
-              log: object | None = None) -> dict:
-    """Train every case on every seed, evaluate the day-0 / day-36 / final Q (and the DQN's) on held-out
-    days, and return the tables' data (see `format_tables`). Figures of seed 0 go to `out/<case>/`."""
-    import time
-
+              log: Callable[[str], None] | None = None) -> dict:
+    """Train and evaluate every case on every seed; return the tables' data (see `common.yardstick.report`)."""
+    from common.learn import dqn as dqn_mod
     from common.learn.fqi import FittedQIteration, FQIPolicy
     from common.learn.training import train
 
     base = base or Config()
-    say = log if callable(log) else (lambda msg: None)
-    from common.learn import dqn as dqn_mod
-
+    say = log or (lambda msg: None)
     use_dqn = settings.dqn and dqn_mod.available()
     first, mid = settings.snapshot_days
     t_all = time.perf_counter()
@@ -80,61 +109,60 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
     timings: dict[str, float] = {}
     for case in (Case.load, Case.ramp, Case.pv):
         days = settings.days(case)
-        per_seed: dict[str, list[float]] = {k: [] for k, _ in TABLE_ROWS}
-        dqn_seed: dict[str, list[float]] = {k: [] for k in ("initial", "day36", "final")}
+        rows: dict[str, dict[str, list]] = {}
         training_curves: dict[str, list[float]] = {}
-        for seed in settings.seeds:
+        for i, seed in enumerate(settings.seeds):
             cfg = base.with_overrides(seed=seed, case=case.value).with_fleet_size(settings.n_evs)
             eval_cfg = cfg.with_overrides(seed=seed + EVAL_SEED_OFFSET)
-            t0 = time.perf_counter()
-            learner = FittedQIteration(n_estimators=settings.trees, n_iterations=settings.iterations,
-                                       random_state=seed)
-            res = train(cfg, case, days, learner, snapshot_days=(first, mid))
-            timings[f"{case.value}/seed{seed}/fqi_train"] = time.perf_counter() - t0
-            training_curves[f"fqi_seed{seed}"] = [e.reward for e in res.log]
-            say(f"{case.value} seed {seed}: FQI trained {days} days in {time.perf_counter() - t0:.0f} s")
-            policies: dict[str, Policy] = {
-                "fqi": FQIPolicy(res.model.q_function()), "fqi_day0": FQIPolicy(res.snapshots[first].q_function()),
-                f"fqi_day{mid}": FQIPolicy(res.snapshots[mid].q_function()),
-            }
-            if use_dqn and case.value == settings.dqn_case:
-                t0 = time.perf_counter()
-                dres = dqn_mod.train_dqn(cfg, case, days, dqn_mod.DQNSettings(
-                    gradient_steps_per_day=settings.dqn_gradient_steps_per_day), snapshot_days=(first, mid))
-                timings[f"{case.value}/seed{seed}/dqn_train"] = time.perf_counter() - t0
+            figures = settings.figures and out is not None and i == 0
+            mdir = Path(out) / "models" / case.value if out is not None else None
+            policies: dict[str, Policy] = {}
+
+            clock = _Clock(timings, f"{case.value}/seed{seed}", say)
+            with clock("fqi_train"):
+                ours = train(cfg, case, days, FittedQIteration(n_estimators=settings.trees,
+                                                               n_iterations=settings.iterations, random_state=seed))
+            training_curves[f"fqi_seed{seed}"] = [e.reward for e in ours.log]
+            policies["fqi"] = FQIPolicy(ours.model.q_function())
+            if figures and mdir is not None:
+                ours.model.save(mdir / f"fqi_seed{seed}.npz")
+            if settings.paper:
+                learner = FittedQIteration.paper(regressor=settings.paper_regressor, n_estimators=settings.trees,
+                                                 n_iterations=settings.iterations, random_state=seed)
+                with clock("fqi_paper_train"):
+                    paper = train(cfg, case, days, learner, snapshot_days=(first, mid))
+                training_curves[f"fqi_paper_seed{seed}"] = [e.reward for e in paper.log]
+                policies |= {"fqi_paper": FQIPolicy(paper.model.q_function()),
+                             "fqi_paper_day0": FQIPolicy(paper.snapshots[first].q_function()),
+                             f"fqi_paper_day{mid}": FQIPolicy(paper.snapshots[mid].q_function())}
+                if figures and mdir is not None:
+                    paper.model.save(mdir / f"fqi_paper_seed{seed}.npz")
+            if use_dqn:
+                with clock("dqn_train"):
+                    dres = dqn_mod.train_dqn(cfg, case, days, dqn_mod.DQNSettings(
+                        gradient_steps_per_day=settings.dqn_gradient_steps_per_day), snapshot_days=(first, mid))
                 training_curves[f"dqn_seed{seed}"] = [e.reward for e in dres.log]
-                say(f"{case.value} seed {seed}: DQN trained {days} days in {time.perf_counter() - t0:.0f} s")
                 policies |= {"dqn": dres.model.policy(), "dqn_day0": dres.snapshots[first].policy(),
                              f"dqn_day{mid}": dres.snapshots[mid].policy()}
-                if out is not None and seed == settings.seeds[0]:
-                    dres.model.save(Path(out) / "models" / case.value / f"dqn_seed{seed}")
-            if out is not None and seed == settings.seeds[0]:
-                mdir = Path(out) / "models" / case.value
-                res.model.save(mdir / f"fqi_seed{seed}.npz")
-                for d, snap in res.snapshots.items():
-                    snap.save(mdir / f"fqi_seed{seed}_day{d:03d}.npz")
-            full = settings.figures and out is not None and seed == settings.seeds[0]
-            t0 = time.perf_counter()
-            ev = evaluate_policies(eval_cfg, case, settings.eval_days, policies,
-                                   baselines=BASELINES if full else ("greedy",), on_off=full, record_soc=full)
-            timings[f"{case.value}/seed{seed}/evaluate"] = time.perf_counter() - t0
+                if figures and mdir is not None:
+                    dres.model.save(mdir / f"dqn_seed{seed}")
+            with clock("evaluate"):
+                ev = evaluate_policies(eval_cfg, case, settings.eval_days, policies, baselines=BASELINES,
+                                       on_off=True, record_soc=figures)
             if ev.bound_violations:
                 raise AssertionError(f"{case.value} seed {seed}: {ev.bound_violations} beat the continuous oracle")
-            if full:
-                ev.notes.append(f"training seed {seed}, {days} training days; fqi = Q after the last day, fqi_day0 / "
-                                f"fqi_day{mid} the snapshots" + ("; dqn likewise" if "dqn" in policies else ""))
+            if figures and out is not None:
+                ev.notes.append(f"training seed {seed}, {days} training days; fqi = evfleet's learner, fqi_paper = the "
+                                f"paper's (its Q after day 0 and day {mid}: fqi_paper_day0, fqi_paper_day{mid})"
+                                + ("; dqn likewise" if use_dqn else ""))
                 write_evaluation(ev, Path(out) / case.value)
-            m = {r.name: _measure(r, case) for r in ev.rows}
-            for key, name in (("oracle", "oracle"), ("initial", "fqi_day0"), ("day36", f"fqi_day{mid}"),
-                              ("final", "fqi"), ("greedy", "greedy")):
-                per_seed[key].append(m[name])
-            if "dqn" in m:
-                for key, name in (("initial", "dqn_day0"), ("day36", f"dqn_day{mid}"), ("final", "dqn")):
-                    dqn_seed[key].append(m[name])
-            say(f"{case.value} seed {seed}: evaluated in {time.perf_counter() - t0:.0f} s: "
-                + ", ".join(f"{k} {v:,.4g}" for k, v in m.items()))
-        cases[case.value] = {"train_days": days, "per_seed": per_seed,
-                             "dqn_per_seed": dqn_seed if any(dqn_seed.values()) else None,
+            figs = _row_figures(ev)
+            for name, f in figs.items():
+                row = rows.setdefault(name, {k: [None] * len(settings.seeds) for k in _ROW_FIELDS})
+                for k in _ROW_FIELDS:
+                    row[k][i] = f[k]
+            say(f"{case.value} seed {seed}: " + ", ".join(f"{n} {f['measure']:,.4g}" for n, f in figs.items()))
+        cases[case.value] = {"train_days": days, "seeds": list(settings.seeds), "rows": rows,
                              "training_curves": training_curves}
     timings["total"] = time.perf_counter() - t_all
     data = {"settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.__dict__.items()},

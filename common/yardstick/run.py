@@ -13,15 +13,19 @@ the training seed). `evfleet reproduce` trains with seed s and evaluates with `s
 
 **Rows.** `oracle` is the continuous program (the bound on every policy: its figures are the
 solver's schedule, not a simulation); `oracle_on_off_schedule` is the on/off oracle's own per-EV
-schedule executed with the simulator's physics (`OracleSolution.reward_per_day`), and
-`oracle_on_off` replays only its fleet counts in the simulator (`common.yardstick.oracle.OraclePolicy`:
-the simulator then dispatches the least-laxity EVs, not the oracle's own, which can cost a lot);
-then the learned and baseline policies.
+schedule executed with the simulator's physics (`OracleSolution.reward_per_day`): the realistic
+bound of an on/off fleet (a count policy cannot replay it: the least-laxity dispatch picks other
+EVs than the oracle's). Then the learned policies and the baselines, `mpc` among them.
 
-**Share of the oracle.** PV case: the policy's PV used as a share of the continuous oracle's
-(Σ min(PV, P) over the reported days; ≤ 100%). Tracking cases: the policy's squared tracking error
-Σ (P_ref − P)² divided by the oracle's (≥ 1×; lower is better) — "× oracle error"; left empty where
-the oracle follows the reference exactly (error below `ORACLE_ERROR_FLOOR_KW2` kW² a day).
+**Against the bounds.** PV case: the policy's PV used as a share of the continuous oracle's
+(Σ min(PV, P) over the reported days; ≤ 100%). Tracking cases: the continuous oracle follows the
+references almost exactly (its error is ≈ 0), so a ratio to it says nothing; the policy's squared
+tracking error Σ (P_ref − P)² is given as a multiple of the on/off schedule's ("× on/off error",
+lower is better, 1× is the realistic bound).
+
+**Paired against greedy.** Every policy runs on the same days as greedy: `vs_greedy` is the mean
+and std over the reported days of the per-day difference policy − greedy (reward per day in the
+tracking cases, PV utilisation in the PV case); > 0 is better than greedy.
 
 **The bound.** The continuous oracle bounds the reward of any policy over the whole horizon it
 was solved on (warm-up included); `bound_violations` lists every policy above it there (a bug in
@@ -42,11 +46,11 @@ from common.control.registry import make_policy
 from common.model.config import Case, Config
 from common.sim.records import TRACE_COLUMNS
 from common.sim.simulator import FleetSim
-from common.yardstick.oracle import OraclePolicy, OracleSolution, build_horizon, solve_oracle
+from common.yardstick.oracle import OracleSolution, build_horizon, solve_oracle
 
 WARMUP_DAYS = 1
 EVAL_SEED_OFFSET = 1000
-BASELINES: tuple[str, ...] = ("greedy", "uncontrolled", "latest", "random")
+BASELINES: tuple[str, ...] = ("mpc", "greedy", "uncontrolled", "latest", "random")
 ORACLE_ERROR_FLOOR_KW2 = 1e-3  # per day: below this the oracle's squared error is solver noise (no ratio)
 
 
@@ -135,7 +139,11 @@ class PolicyRow:
     pv_utilisation_std: float | None
     forced_per_day: float | None
     deadline_misses: int
-    share_of_oracle: float | None  # PV: used / oracle's used; tracking: error / oracle's error
+    share_of_oracle: float | None  # PV: used / the continuous oracle's used (tracking: None, see the module doc)
+    on_off_multiple: float | None  # tracking: squared error / the on/off schedule's (PV: None)
+    vs_greedy_mean: float | None  # paired per-day difference to greedy (reward, or PV utilisation)
+    vs_greedy_std: float | None
+    decision_ms: float | None  # median time of a decision (policies that measure it: mpc)
     horizon_reward: float
 
     def as_dict(self) -> dict:
@@ -146,18 +154,31 @@ def _pv_used(run: PolicyRun) -> float:
     return float(np.minimum(run.signal_kw, run.fleet_kw).sum())
 
 
+def measure(run: PolicyRun) -> np.ndarray:
+    """The per-day figure a case is judged by: PV utilisation (pv) or the reward (tracking)."""
+    return run.pv_utilisation if run.case is Case.pv else run.reward  # type: ignore[return-value]
+
+
 def share_of_oracle(run: PolicyRun, oracle: PolicyRun) -> float | None:
-    """PV: Σ min(PV, P) / the oracle's. Tracking: Σ (P_ref − P)² / the oracle's (see the module doc)."""
-    if run.case is Case.pv:
-        o = _pv_used(oracle)
-        return _pv_used(run) / o if o > 0 else None
-    o = -oracle.total_reward
-    # An oracle that follows the reference exactly (error at solver precision) leaves no finite ratio.
-    return (-run.total_reward) / o if o > ORACLE_ERROR_FLOOR_KW2 * oracle.reward.size else None
+    """PV: Σ min(PV, P) / the continuous oracle's; tracking: None (the oracle's error is ≈ 0)."""
+    if run.case is not Case.pv:
+        return None
+    o = _pv_used(oracle)
+    return _pv_used(run) / o if o > 0 else None
 
 
-def summarise(run: PolicyRun, oracle: PolicyRun | None) -> PolicyRow:
+def on_off_multiple(run: PolicyRun, schedule: PolicyRun | None) -> float | None:
+    """Tracking: Σ (P_ref − P)² / the on/off schedule's (the realistic bound); PV: None."""
+    if run.case is Case.pv or schedule is None:
+        return None
+    o = -schedule.total_reward
+    return (-run.total_reward) / o if o > ORACLE_ERROR_FLOOR_KW2 * schedule.reward.size else None
+
+
+def summarise(run: PolicyRun, oracle: PolicyRun | None, schedule: PolicyRun | None = None,
+              greedy: PolicyRun | None = None, decision_ms: float | None = None) -> PolicyRow:
     pv = run.pv_utilisation
+    diff = measure(run) - measure(greedy) if greedy is not None else None
     return PolicyRow(
         name=run.name, reward_mean=float(run.reward.mean()), reward_std=float(run.reward.std()),
         pv_utilisation_mean=float(np.nanmean(pv)) if pv is not None else None,
@@ -165,7 +186,10 @@ def summarise(run: PolicyRun, oracle: PolicyRun | None) -> PolicyRow:
         forced_per_day=float(run.forced.mean()) if run.forced is not None else None,
         deadline_misses=int(run.misses.sum()),
         share_of_oracle=share_of_oracle(run, oracle) if oracle is not None else None,
-        horizon_reward=run.horizon_reward,
+        on_off_multiple=on_off_multiple(run, schedule),
+        vs_greedy_mean=float(np.nanmean(diff)) if diff is not None else None,
+        vs_greedy_std=float(np.nanstd(diff)) if diff is not None else None,
+        decision_ms=decision_ms, horizon_reward=run.horizon_reward,
     )
 
 
@@ -191,8 +215,9 @@ class CaseEvaluation:
         return {
             "case": self.case.value, "days": self.days, "warmup_days": WARMUP_DAYS, "seed": self.seed,
             "n_evs": self.n_evs, "config_digest": self.config_digest,
-            "share_of_oracle": "pv: PV used / oracle's PV used" if self.case is Case.pv
-            else "tracking: squared error / oracle's squared error (lower is better)",
+            "share_of_oracle": "pv: PV used / the continuous oracle's PV used",
+            "on_off_multiple": "tracking: squared error / the on/off oracle schedule's (lower is better)",
+            "vs_greedy": "per-day difference to greedy on the same days (reward, or PV utilisation), mean and std",
             "policies": [r.as_dict() for r in self.rows],
             "per_day_reward": {n: [float(x) for x in r.reward] for n, r in self.runs.items()},
             "oracle_on_off_gap": self.oracle_on_off_gap, "oracle_seconds": self.oracle_seconds,
@@ -214,7 +239,7 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         raise ValueError("days must be at least 1")
     case = Case(case)
     policies = policies or {}
-    total = 1 + (2 if on_off else 0) + len(policies) + len(baselines)
+    total = 1 + (1 if on_off else 0) + len(policies) + len(baselines)
     done = 0
 
     def starting(label: str) -> None:
@@ -236,18 +261,18 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         seconds += sol.solve_seconds + sol.build_seconds
         gap = float(cont.objective - sol.objective)
         runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
-        starting("oracle_on_off")
-        runs["oracle_on_off"] = run_policy(config, case, OraclePolicy(sol), days, "oracle_on_off", record_soc)
-    for name, pol in policies.items():
+    timing: dict[str, float] = {}
+    for name, pol in [*policies.items(), *((b, make_policy(b)) for b in baselines)]:
         starting(name)
         runs[name] = run_policy(config, case, pol, days, name, record_soc)
-    for name in baselines:
-        starting(name)
-        runs[name] = run_policy(config, case, make_policy(name), days, name, record_soc)
+        solve = getattr(pol, "solve_seconds", None)
+        if solve:
+            timing[name] = 1000.0 * float(np.median(solve))
     if on_progress is not None:
         on_progress("done", done, total)
     oracle = runs["oracle"]
-    rows = [summarise(r, oracle) for r in runs.values()]
+    schedule, greedy = runs.get("oracle_on_off_schedule"), runs.get("greedy")
+    rows = [summarise(r, oracle, schedule, greedy, timing.get(n)) for n, r in runs.items()]
     tol = 1e-6 * max(1.0, abs(cont.objective))
     bound = cont.objective
     violations = [n for n, r in runs.items() if n != "oracle" and r.horizon_reward > bound + tol]

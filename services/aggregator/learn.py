@@ -39,16 +39,17 @@ CREATE TABLE IF NOT EXISTS runs (
 );
 CREATE TABLE IF NOT EXISTS transitions (
     run TEXT NOT NULL, day INTEGER NOT NULL, step INTEGER NOT NULL,
-    state BLOB NOT NULL, n_min INTEGER NOT NULL, n_max INTEGER NOT NULL, rhat BLOB NOT NULL,
+    state BLOB NOT NULL, n_min INTEGER NOT NULL, n_max INTEGER NOT NULL, rhat BLOB NOT NULL, energy BLOB NOT NULL,
     action INTEGER NOT NULL, reward REAL NOT NULL,
     next_state BLOB NOT NULL, next_n_min INTEGER NOT NULL, next_n_max INTEGER NOT NULL, next_rhat BLOB NOT NULL,
+    next_energy BLOB NOT NULL,
     recorded_at REAL NOT NULL,
     PRIMARY KEY (run, day, step)
 ) WITHOUT ROWID;
 """
-# r̂ over H of s and s' (the residual learner's base, docs/design.md §7.6) came with this layout.
-COLUMNS = ("run", "day", "step", "state", "n_min", "n_max", "rhat", "action", "reward", "next_state", "next_n_min",
-           "next_n_max", "next_rhat", "recorded_at")
+# r̂ and the energy over H of s and s' (the residual learner's inputs, docs/design.md §7.6) came with this layout.
+COLUMNS = ("run", "day", "step", "state", "n_min", "n_max", "rhat", "energy", "action", "reward", "next_state",
+           "next_n_min", "next_n_max", "next_rhat", "next_energy", "recorded_at")
 
 
 def _f8(a: np.ndarray) -> bytes:
@@ -67,7 +68,7 @@ class ExperienceStore:
     """Durable transitions of one run (site) in SQLite; safe to reopen and append to."""
 
     def __init__(self, path: Path, run: str, config: Config, case: Case, features: tuple[str, ...]) -> None:
-        self.path, self.run, self.n_features = Path(path), run, len(features)
+        self.path, self.run, self.n_features, self.features = Path(path), run, len(features), tuple(features)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.db = sqlite3.connect(self.path, timeout=30.0)
         self.db.execute("PRAGMA journal_mode=WAL")
@@ -94,8 +95,8 @@ class ExperienceStore:
         with self.db:
             cur = self.db.execute(
                 f"INSERT OR IGNORE INTO transitions VALUES ({', '.join('?' * len(COLUMNS))})",
-                (self.run, t.day, t.step, _f8(s.state), s.n_min, s.n_max, _f8(s.rhat), int(t.action), float(t.reward),
-                 _f8(s2.state), s2.n_min, s2.n_max, _f8(s2.rhat), time.time()),
+                (self.run, t.day, t.step, _f8(s.state), s.n_min, s.n_max, _f8(s.rhat), _f8(s.energy), int(t.action),
+                 float(t.reward), _f8(s2.state), s2.n_min, s2.n_max, _f8(s2.rhat), _f8(s2.energy), time.time()),
             )
         return cur.rowcount == 1
 
@@ -108,11 +109,12 @@ class ExperienceStore:
 
     def load(self) -> Experience:
         """All transitions of the run, in (day, step) order."""
-        exp = Experience(self.n_features)
-        for s, lo, hi, rh, a, r, s2, lo2, hi2, rh2 in self.db.execute(
-                "SELECT state, n_min, n_max, rhat, action, reward, next_state, next_n_min, next_n_max, next_rhat "
-                "FROM transitions WHERE run = ? ORDER BY day, step", (self.run,)):
-            exp.add_observed(Observed(_array(s), lo, hi, _array(rh)), a, r, Observed(_array(s2), lo2, hi2, _array(rh2)))
+        exp = Experience(self.n_features, features=self.features)
+        for s, lo, hi, rh, e, a, r, s2, lo2, hi2, rh2, e2 in self.db.execute(
+                "SELECT state, n_min, n_max, rhat, energy, action, reward, next_state, next_n_min, next_n_max, "
+                "next_rhat, next_energy FROM transitions WHERE run = ? ORDER BY day, step", (self.run,)):
+            exp.add_observed(Observed(_array(s), lo, hi, _array(rh), _array(e)), a, r,
+                             Observed(_array(s2), lo2, hi2, _array(rh2), _array(e2)))
         return exp
 
     def close(self) -> None:

@@ -119,18 +119,21 @@ def register(app: typer.Typer) -> None:
             Path("out/reproduce")
         ),
         quick: Annotated[bool, typer.Option("--quick", help="CI sizes: 3 days, 12 EVs, small ensembles.")] = False,
-        dqn: Annotated[bool, typer.Option("--dqn/--no-dqn", help="Train the DQN of Table III (needs the drl "
-                                          "extra; skipped when absent).")] = True,
+        dqn: Annotated[bool, typer.Option("--dqn/--no-dqn", help="Train the DQN (needs the drl extra; skipped "
+                                          "when absent).")] = True,
+        paper: Annotated[bool, typer.Option("--paper/--no-paper", help="Train the paper's algorithm as published "
+                                            "(--exact-paper: about 20 minutes a case and seed).")] = True,
         config: ConfigOpt = None,
     ) -> None:
-        """Train the three cases with the paper's protocol on 3 seeds; write Tables II and III beside the paper's."""
+        """Every controller on the same held-out days (3 seeds, 3 cases), and the paper's Tables II and III."""
         from common.learn import dqn as dqn_mod
         from common.yardstick.report import format_tables
         from common.yardstick.reproduce import ReproduceSettings
         from common.yardstick.reproduce import reproduce as run_reproduce
 
         check_out_dir(out_dir)
-        settings = ReproduceSettings.quick_settings(dqn=dqn) if quick else ReproduceSettings(dqn=dqn)
+        settings = ReproduceSettings.quick_settings(dqn=dqn, paper=paper) if quick else ReproduceSettings(
+            dqn=dqn, paper=paper)
         if dqn and not dqn_mod.available():
             err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")
         data = run_reproduce(settings, load_cli_config(config), out_dir, log=lambda m: err.print(m, markup=False))

@@ -132,12 +132,14 @@ def register(app: typer.Typer) -> None:
         days: Annotated[int | None, typer.Option(help="Training days (default 75 / 75 / 60 by case).")] = None,
         seed: Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")] = None,
         evs: Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")] = None,
-        regressor: Annotated[str, typer.Option(help="extra_trees or random_forest.")] = "extra_trees",
+        regressor: Annotated[str | None, typer.Option(help="extra_trees or random_forest (default: extra_trees; "
+                                                      "random_forest with --exact-paper, as the paper).")] = None,
         trees: Annotated[int, typer.Option(help="Trees in the ensemble.")] = 50,
         iterations: Annotated[int, typer.Option(help="K, Q-iterations per day.")] = 25,
         gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.95,
-        exact_paper: Annotated[bool, typer.Option("--exact-paper", help="Regrow the trees every iteration from Q=0 "
-                                                  "each day, as the paper does (slow).")] = False,
+        exact_paper: Annotated[bool, typer.Option("--exact-paper", help="The paper's algorithm as published: Q "
+                                                  "itself on the paper's state, regrown K times a day from Q=0, "
+                                                  "exploring uniformly (slow).")] = False,
         out_dir: Annotated[Path, typer.Option(
             "--out", help="Directory for model.npz, training_log.csv, the PNG.")] = Path("out/train"),
         config: ConfigOpt = None,
@@ -147,13 +149,15 @@ def register(app: typer.Typer) -> None:
         from common.learn.training import train as run_training
         from common.learn.training import write_training_outputs
 
+        regressor = regressor or ("random_forest" if exact_paper else "extra_trees")
         opts = validated(TrainOptions, case=case, days=days, seed=seed, evs=evs, regressor=regressor, trees=trees,
                           iterations=iterations, gamma=gamma, out=out_dir)
         check_out_dir(opts.out)
         cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
         n_days = opts.days or DEFAULT_TRAIN_DAYS[opts.case]
-        learner = FittedQIteration(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
-                                   n_iterations=opts.iterations, exact=exact_paper, random_state=cfg.seed)
+        params = dict(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
+                      n_iterations=opts.iterations, random_state=cfg.seed)
+        learner = FittedQIteration.paper(**params) if exact_paper else FittedQIteration(**params)
         with progress() as bar:
             task = bar.add_task(f"training {opts.case.value}", total=n_days)
 
@@ -166,8 +170,8 @@ def register(app: typer.Typer) -> None:
 
             result = run_training(cfg, opts.case, n_days, learner, snapshot_days=(0, 36), on_day=on_day)
         paths = write_training_outputs(result, opts.out)
-        kind = "exact-paper" if exact_paper else "fast"
-        table = Table(title=f"training {opts.case.value}: {n_days} days, {kind} FQI")
+        kind = f"the paper's FQI ({opts.regressor})" if exact_paper else f"evfleet's FQI ({opts.regressor})"
+        table = Table(title=f"training {opts.case.value}: {n_days} days, {kind}")
         for c in ("day", "ε", "reward", "PV util", "forced", "misses", "C_d^K", "fit s"):
             table.add_column(c, justify="right")
         for e in result.log:

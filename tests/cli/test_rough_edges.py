@@ -196,8 +196,8 @@ def test_evaluate_policies_reports_each_solve_and_run() -> None:
     cfg = Config(seed=21).with_fleet_size(8)
     evaluate_policies(cfg, Case.load, 1, {}, baselines=("greedy", "latest"), record_soc=False,
                       on_progress=lambda *a: calls.append(a))
-    assert calls == [("continuous oracle", 0, 5), ("on/off oracle", 1, 5), ("oracle_on_off", 2, 5),
-                     ("greedy", 3, 5), ("latest", 4, 5), ("done", 5, 5)]
+    assert calls == [("continuous oracle", 0, 4), ("on/off oracle", 1, 4), ("greedy", 2, 4), ("latest", 3, 4),
+                     ("done", 4, 4)]
 
 
 def test_calibrate_reports_each_day() -> None:
@@ -252,7 +252,7 @@ def test_the_evaluate_and_calibrate_bars_count_real_work(tmp_path, monkeypatch, 
     r = cli("evaluate", "--days", "1", "--evs", "8", "--no-on-off", "--out", tmp_path / "ev")
     assert r.code == 0, r.err
     task = bars[-1].tasks[0]
-    assert task["total"] == 5 and task["completed"] == [0, 0, 1, 2, 3, 4, 5]  # oracle + 4 baselines
+    assert task["total"] == 6 and task["completed"] == [0, 0, 1, 2, 3, 4, 5, 6]  # oracle + 5 baselines
     config = tmp_path / "small.toml"
     config.write_text("[fleet]\nn_evs = 8\n")
     r = cli("calibrate", "--days", "2", "--config", config, "--out", tmp_path / "cal")
@@ -312,9 +312,10 @@ def _tables_data(n: int) -> dict:
     """Tables II and III for a reproduction of `n` training days, `n` seeds, `n` held-out days, snapshot `n`."""
     s = ReproduceSettings(train_days=(("load", n), ("ramp", n), ("pv", n)), seeds=tuple(range(n)), eval_days=n,
                           snapshot_days=(0, n))
-    keys = ("oracle", "initial", "day36", "final", "greedy")
-    case = {"train_days": n, "per_seed": {k: [1.0] * n for k in keys},
-            "dqn_per_seed": {k: [1.0] * n for k in ("initial", "day36", "final")}}
+    names = ("oracle", "greedy", "fqi", "fqi_paper", "fqi_paper_day0", f"fqi_paper_day{n}", "dqn", "dqn_day0",
+             f"dqn_day{n}")
+    fields = ("measure", "on_off_multiple", "share_of_oracle", "vs_greedy", "forced_per_day", "misses")
+    case = {"train_days": n, "seeds": list(range(n)), "rows": {k: {f: [1.0] * n for f in fields} for k in names}}
     data = {"settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.__dict__.items()},
             "eval_seed_rule": "evaluation seed = training seed + 1000", "dqn_included": True,
             "cases": {"load": case, "ramp": case, "pv": case}, "paper_table_ii": PAPER_TABLE_II,

@@ -13,7 +13,7 @@ from common.learn.fqi import FittedQIteration, FQIPolicy
 from common.learn.training import train
 from common.model.config import Case, Config
 from common.yardstick.report import format_markdown, write_evaluation
-from common.yardstick.run import WARMUP_DAYS, evaluate_policies, run_policy, share_of_oracle
+from common.yardstick.run import WARMUP_DAYS, evaluate_policies, on_off_multiple, run_policy, share_of_oracle
 from services.cli import main
 
 TINY = Config(seed=21).with_fleet_size(8)
@@ -31,8 +31,8 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
     policies = {"fqi": FQIPolicy(tiny_model.q_function())} if case is Case.load else {}
     ev = evaluate_policies(cfg, case, 2, policies)
     names = [r.name for r in ev.rows]
-    assert names[:3] == ["oracle", "oracle_on_off_schedule", "oracle_on_off"]
-    assert {"greedy", "uncontrolled", "latest", "random"} <= set(names)
+    assert names[:2] == ["oracle", "oracle_on_off_schedule"]
+    assert {"mpc", "greedy", "uncontrolled", "latest", "random"} <= set(names)
     assert ("fqi" in names) == (case is Case.load)
     oracle = ev.runs["oracle"]
     tol = 1e-6 * max(1.0, abs(oracle.horizon_reward))
@@ -45,16 +45,24 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
     assert not ev.bound_violations and not ev.beats_oracle_on_reported_days
     assert ev.oracle_on_off_gap is not None and ev.oracle_on_off_gap >= -tol
     rows = {r.name: r for r in ev.rows}
-    exact = rows["oracle"].share_of_oracle is None  # a tracking oracle with no error at all: no ratio
-    assert exact or rows["oracle"].share_of_oracle == pytest.approx(1.0)
-    assert not (exact and case is Case.pv)
     if case is Case.pv:
+        assert rows["oracle"].share_of_oracle == pytest.approx(1.0)
         assert all(r.share_of_oracle <= 1.0 + 1e-9 for r in ev.rows)
         assert 0.0 <= rows["greedy"].pv_utilisation_mean <= 1.0
+        assert all(r.on_off_multiple is None for r in ev.rows)
     else:
-        assert all(exact or r.share_of_oracle >= 1.0 - 1e-9 for r in ev.rows)  # × the oracle's squared error
-        assert exact or rows["latest"].share_of_oracle >= rows["greedy"].share_of_oracle
+        # the continuous oracle's error is ≈ 0: the multiple is of the on/off schedule's error
+        assert all(r.share_of_oracle is None for r in ev.rows)
+        assert rows["oracle_on_off_schedule"].on_off_multiple == pytest.approx(1.0)
+        assert rows["latest"].on_off_multiple >= rows["greedy"].on_off_multiple
         assert rows["latest"].reward_mean <= rows["greedy"].reward_mean
+    # paired against greedy on the same days
+    greedy = ev.runs["greedy"]
+    for name, r in rows.items():
+        diff = (ev.runs[name].pv_utilisation - greedy.pv_utilisation) if case is Case.pv else (
+            ev.runs[name].reward - greedy.reward)
+        assert r.vs_greedy_mean == pytest.approx(float(np.mean(diff))), name
+    assert rows["greedy"].vs_greedy_mean == 0.0 and rows["mpc"].decision_ms > 0
     assert rows["latest"].forced_per_day > 0 and rows["oracle"].forced_per_day is None
 
 
@@ -68,9 +76,10 @@ def test_run_policy_reports_the_days_after_the_warm_up_and_each_evs_soc() -> Non
                                                                              Case.ramp)
     np.testing.assert_allclose(run.reward, [d.reward for d in direct.days[WARMUP_DAYS:]])
     assert run.horizon_reward == pytest.approx(sum(d.reward for d in direct.days))
-    assert share_of_oracle(run, run) == pytest.approx(1.0)
-    perfect = dataclasses.replace(run, reward=np.full(2, -1e-12))  # an oracle with no tracking error
-    assert share_of_oracle(run, perfect) is None
+    assert share_of_oracle(run, run) is None  # tracking: no ratio to the continuous oracle
+    assert on_off_multiple(run, run) == pytest.approx(1.0)
+    perfect = dataclasses.replace(run, reward=np.full(2, -1e-12))  # a schedule with no tracking error
+    assert on_off_multiple(run, perfect) is None
 
 
 def test_write_evaluation_writes_results_and_figures(tmp_path) -> None:
@@ -98,7 +107,7 @@ def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_mo
     data = json.loads((out / "results.json").read_text())
     assert data["seed"] == 7
     names = [p["name"] for p in data["policies"]]
-    assert names[:4] == ["oracle", "oracle_on_off_schedule", "oracle_on_off", "fqi"]
+    assert names[:3] == ["oracle", "oracle_on_off_schedule", "fqi"] and "mpc" in names
     assert (out / "power_day.png").exists() and (out / "soc_ev.png").exists()
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:  # the model's own config and seed: not held out

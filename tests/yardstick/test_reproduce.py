@@ -7,9 +7,12 @@ import json
 import pytest
 
 from common.learn import dqn
-from common.yardstick.report import TABLE_ROWS, format_tables, table_ii, table_iii
+from common.yardstick.report import TABLE_ROWS, format_tables, table_controllers, table_ii, table_iii, table_paired
 from common.yardstick.reproduce import PAPER_TABLE_II
 from services.cli import main
+
+CONTROLLERS = ("oracle", "oracle_on_off_schedule", "mpc", "greedy", "fqi", "fqi_paper", "fqi_paper_day0",
+               "fqi_paper_day1", "uncontrolled", "latest", "random")
 
 
 @pytest.mark.slow
@@ -22,34 +25,47 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
     assert data["settings"]["quick"] is True and data["settings"]["seeds"] == [0, 1, 2]
     assert set(data["cases"]) == {"load", "ramp", "pv"}
     for case, c in data["cases"].items():
-        for key, _ in TABLE_ROWS:
-            assert len(c["per_seed"][key]) == 3, (case, key)
-        oracle = c["per_seed"]["oracle"]
-        for key in ("initial", "day36", "final", "greedy"):  # nothing beats the bound
-            assert all(v <= o + 1e-6 * max(1.0, abs(o)) for v, o in zip(c["per_seed"][key], oracle, strict=True))
-    assert all(0.0 <= v <= 1.0 + 1e-9 for c in [data["cases"]["pv"]] for v in c["per_seed"]["final"])
+        rows = c["rows"]
+        assert set(CONTROLLERS) <= set(rows), case
+        oracle = rows["oracle"]["measure"]
+        for name, row in rows.items():
+            assert all(len(v) == 3 for v in row.values()), (case, name)
+            # nothing beats the bound (a policy could only on the reported days by spending on the warm-up)
+            if name != "oracle" and case != "pv":
+                assert all(v <= o + 1e-6 * max(1.0, abs(o)) for v, o in zip(row["measure"], oracle, strict=True))
+        assert rows["greedy"]["vs_greedy"] == [0.0, 0.0, 0.0]
+        if case != "pv":
+            assert rows["oracle_on_off_schedule"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
+        assert len(table_paired(data, case)) == 3
+        labels = [r[0] for r in table_controllers(data, case)]
+        assert labels[:4] == ["continuous oracle (bound)", "on/off oracle schedule (realistic bound)",
+                              "MPC (plugged EVs, reference / PV forecast ahead)", "myopic greedy"]
+    assert all(0.0 <= v <= 1.0 + 1e-9 for v in data["cases"]["pv"]["rows"]["fqi"]["measure"])
 
     rows = table_ii(data)
-    assert len(rows) == len(TABLE_ROWS) == 5
+    assert len(rows) == len(TABLE_ROWS) == 6
     assert all(len(r) == 7 for r in rows)
     assert rows[0][2] == "-105" and rows[3][4] == "-136" and rows[3][6] == "90.1%"
     assert [r[2] for r in rows[:4]] == [f"{PAPER_TABLE_II['load'][k]:,.0f}" for k in ("oracle", "initial", "day36",
                                                                                        "final")]
     md = (out / "tables.md").read_text()
     assert md == format_tables(data)
-    assert "Table II" in md and "Table III" in md and "Quick run" in md
+    assert "Table A" in md and "Table II" in md and "Table III" in md and "Quick run" in md
     for case in ("load", "ramp", "pv"):
         assert (out / case / "results.md").exists() and (out / case / "power_day.png").exists()
     assert (out / "training_curves.png").exists()
+    assert (out / "models" / "load" / "fqi_seed0.npz").exists() and (out / "models" / "load" /
+                                                                     "fqi_paper_seed0.npz").exists()
 
     t3 = table_iii(data)
     if dqn.available():
         assert data["dqn_included"] is True
         assert t3 is not None and len(t3) == 4 and all(len(r) == 5 for r in t3)
         assert [r[4] for r in t3] == ["-105", "-6,568", "-6,243", "-5,732"]
-        assert len(data["cases"]["load"]["dqn_per_seed"]["final"]) == 3
+        assert len(data["cases"]["load"]["rows"]["dqn"]["measure"]) == 3
         assert (out / "models" / "load" / "dqn_seed0" / "dqn.json").exists()
         ev = json.loads((out / "load" / "results.json").read_text())
-        assert {"dqn", "dqn_day0", "fqi", "fqi_day0", "greedy"} <= {p["name"] for p in ev["policies"]}
+        assert {"dqn", "dqn_day0", "fqi", "fqi_paper", "fqi_paper_day0", "mpc", "greedy"} <= {
+            p["name"] for p in ev["policies"]}
     else:
         assert t3 is None and "DQN not run" in md

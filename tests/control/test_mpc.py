@@ -1,0 +1,80 @@
+"""The MPC baseline: its programs on hand-made fleets, and whole runs that stay feasible."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.control.mpc import MPC
+from common.control.policy import Decision
+from common.control.state import all_feature_names, fleet_sets
+from common.model.config import Case, Config
+from common.sim.simulator import simulate
+from tests.conftest import make_view
+
+CFG = Config()
+NOW = 600  # 10:00 of day 0
+
+
+def _decision(rows: list[dict], case: Case, ahead: np.ndarray, signal: np.ndarray | None = None,
+              i2: float = 3.0) -> Decision:
+    view = make_view(rows)
+    sets = fleet_sets(view, NOW, CFG)
+    names = all_feature_names(case)
+    state = np.zeros(len(names))
+    if case is Case.pv:
+        state[names.index("I2")] = i2
+    signal = ahead[:2] if signal is None else signal
+    return Decision(case, 0, NOW, state, names, sets, view, np.asarray(signal, float), 10, np.asarray(ahead, float))
+
+
+def test_the_qp_follows_a_reference_the_fleet_can_follow() -> None:
+    rows = [{"departure": NOW + 600, "needed": 0.0, "to_full": 30.0} for _ in range(10)]  # room for 10 h at 20 kW
+    mpc = MPC(margin_steps=0)
+    mpc.reset(CFG, Case.load)
+    plan = mpc.plan(_decision(rows, Case.load, np.full(84, 20.0)))
+    np.testing.assert_allclose(plan, [20.0, 20.0], atol=1e-3)
+
+
+def test_the_qp_charges_ahead_of_the_reference_what_deadlines_need() -> None:
+    # Reference 0 for the next hour, then 30 kW; four EVs need 2.5 kWh each within 40 min: the plan
+    # delivers it now, against the zero reference, spread evenly (15 kW over 40 min).
+    rows = [{"departure": NOW + 40, "needed": 2.5, "to_full": 2.5} for _ in range(4)]
+    ahead = np.concatenate([np.zeros(6), np.full(78, 30.0)])
+    mpc = MPC(margin_steps=0)
+    mpc.reset(CFG, Case.load)
+    plan = mpc.plan(_decision(rows, Case.load, ahead))
+    np.testing.assert_allclose(plan, [15.0, 15.0], atol=1e-3)
+
+
+def test_the_lp_uses_pv_and_takes_grid_energy_only_for_a_target() -> None:
+    pv = np.concatenate([np.full(12, 12.0), np.zeros(72)])
+    rows = [{"departure": NOW + 600, "needed": 0.0, "to_full": 20.0} for _ in range(5)]
+    mpc = MPC(margin_steps=0)
+    mpc.reset(CFG, Case.pv)
+    plan = mpc.plan(_decision(rows, Case.pv, pv / 0.97, signal=np.full(2, 12.0)))  # ahead = clear sky × 0.97
+    np.testing.assert_allclose(plan, [12.0, 12.0], atol=1e-3)  # as much as the PV, no more
+    needy = [{"departure": NOW + 20, "needed": 1.5, "to_full": 1.5}]
+    plan = mpc.plan(_decision(needy, Case.pv, np.zeros(84), signal=np.zeros(2)))
+    np.testing.assert_allclose(plan.sum() * 10 / 60, 1.5, atol=1e-3)  # the target, from the grid, no more
+
+
+def test_it_knows_only_the_evs_plugged_now() -> None:
+    here = {"departure": NOW + 600, "needed": 0.0, "to_full": 3.0}
+    mpc = MPC(margin_steps=0)
+    mpc.reset(CFG, Case.load)
+    alone = mpc.plan(_decision([here], Case.load, np.full(84, 40.0)))
+    with_away = mpc.plan(_decision([here, {"plugged": False, "to_full": 50.0}], Case.load, np.full(84, 40.0)))
+    np.testing.assert_allclose(with_away, alone, atol=1e-6)  # the EV on the road brings no room
+    np.testing.assert_allclose(alone, [0.3, 0.3], atol=1e-3)  # 3 kWh over the 10 h it stays
+    assert len(mpc.solve_seconds) == 2
+
+
+@pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
+def test_whole_runs_stay_feasible_and_meet_every_target(case) -> None:
+    cfg = Config(seed=3).with_fleet_size(25)
+    mpc = MPC()
+    r = simulate(cfg, mpc, 2, case)
+    assert all(d.deadline_misses == 0 for d in r.days)
+    assert np.all((r.trace["action"] >= r.trace["n_min"]) & (r.trace["action"] <= r.trace["n_max"]))
+    assert len(mpc.solve_seconds) == 2 * cfg.time.controls_per_day
