@@ -4,8 +4,8 @@
 answers real traffic with damage, at `ratio` damaged messages per real one, on the same keys:
 
 - bytes that are not msgpack, msgpack that is not a map, a map of another schema version;
-- a real message with a field out of range (SOC 1.5, negative power or energy, a departure in
-  the past), an unknown field added, a required field removed, a column of the wrong length;
+- a real message with a field out of range (SOC 1.5, negative power or energy, a negative
+  departure), an unknown field added, a required field removed, a column of the wrong length;
 - a real message replayed as it was (a duplicate) or with an older `seq` (out of order);
 - now and then a flood: `flood` samples of garbage on one key at once.
 
@@ -76,10 +76,12 @@ def damage(rng: random.Random, payload: bytes, kind: str) -> bytes | None:
         k = rng.choice(choices)
         if k == "soc":
             raw[k] = rng.choice([1.5, -0.2])
-        elif k in ("departure", "valid_until"):
-            if raw.get("plugged") is False or raw[k] is None:
+        elif k == "valid_until":
+            raw[k] = raw["time"] - 3600.0  # expired when sent
+        elif k == "departure":
+            if raw[k] is None:
                 return None
-            raw[k] = raw["time"] - 3600.0  # in the past
+            raw[k] = -1.0  # a departure in the past is a driver staying on (valid); before the epoch is not
         else:
             raw[k] = -1
     elif kind == "unknown_field":

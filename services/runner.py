@@ -77,7 +77,7 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     endpoint = local_endpoint(port)
     common = _common(opts, endpoint)
     choice = ["--policy", opts.policy] if opts.policy is not None else ["--model", str(opts.model)]
-    sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), *common]
+    sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), "--case", opts.case.value, *common]
     if opts.batch:
         sim.append("--batch")
     agg = ["aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common]

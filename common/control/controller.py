@@ -1,9 +1,11 @@
 """The aggregator's side of the control loop, shared by the simulator and the aggregator service.
 
 It holds only what the aggregator can know — the stations' latest reports (`FleetView`), the PV
-samples seen so far, the day's forecast class and the reference curve — and turns a policy's
-action into per-EV commands. `FleetSim` drives it from the simulated fleet; the aggregator
-service drives it from bus messages: the same calls, so the same trajectory.
+samples seen so far, the day's forecast class and the purchased curve it was given
+(`ReferenceCurve`) — and turns a policy's action into per-EV commands with their kW limits.
+`FleetSim` drives it from the simulated fleet; the aggregator service drives it from bus messages:
+the same calls, so the same trajectory. Time of day and day boundaries are the site's local ones
+(`common.model.config.Calendar`, docs/design.md §2).
 """
 
 from __future__ import annotations
@@ -12,42 +14,52 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.control.dispatch import dispatch
+from common.control.dispatch import commanded_kw, dispatch
 from common.control.observation import FleetView
 from common.control.policy import Decision
+from common.control.reference import ReferenceCurve
 from common.control.state import (
     PVHistory,
     all_feature_names,
+    block_steps,
     build_state,
+    due_kwh,
     fleet_ahead,
     fleet_sets,
     pv_ahead,
     tracking_ahead,
 )
-from common.model.config import MINUTES_PER_DAY, Case, Config
-from common.model.rewards import reference_kw
+from common.model.config import Case, Config
 
 
 @dataclass
 class Commands:
-    """What the EVs are told for one control step, masks over view slots."""
+    """What the EVs are told for one control step, over view slots."""
 
-    on: np.ndarray  # charge at full power
+    on: np.ndarray  # charges (at `power_kw`)
     forced: np.ndarray  # charging because critical (U, or critical on arrival)
     commanded: np.ndarray  # has a command this control step (charge or idle)
+    power_kw: np.ndarray  # the kW limit commanded: max power, a modulating marginal EV's share, or 0
 
 
 class Controller:
     """State building, dispatch and the mid-step arrival rule, from observations only."""
 
-    def __init__(self, config: Config, case: Case, n_slots: int, expected_daily_kwh: float) -> None:
+    def __init__(self, config: Config, case: Case, n_slots: int, reference: ReferenceCurve | None = None) -> None:
+        """`reference` is the purchased curve as received (tracking cases; it fills in as schedules come,
+        and a step it does not know is followed at 0 kW)."""
         self.config, self.case = config, case
         self.features = all_feature_names(case)
         self.step_min = config.time.sim_step_min
         self.spc = config.time.steps_per_control
+        self.spd = config.time.steps_per_day
+        self.calendar = config.time.calendar()
         self.view = FleetView(n_slots)
         self.pv = PVHistory(config)
-        self.reference = None if case is Case.pv else reference_kw(config, case, expected_daily_kwh)
+        self.reference = None
+        if case is not Case.pv:
+            self.reference = reference or ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
+        self.plant_kwp: float | None = None  # the PV plant the features assume; None: the configuration's
         self.day = 0
         self.forecast_class: int | None = None
         self.step_h = self.step_min / 60.0
@@ -61,51 +73,83 @@ class Controller:
         if self._clear_sky is None or self._clear_sky[0] != self.day:
             from common.model.pv import clear_sky_kw
 
-            self._clear_sky = (self.day, clear_sky_kw(self.config, self.day))
+            kw = clear_sky_kw(self.config, self.day)
+            if self.plant_kwp is not None:  # a live site's plant, not one sized to the simulated fleet
+                configured = self.config.pv.plant_size_kwp(self.config.fleet.n_evs)
+                kw = kw * (self.plant_kwp / configured) if configured > 0 else kw * 0.0
+            self._clear_sky = (self.day, self.calendar.fit_day(kw, self.day))
         return self._clear_sky[1]
 
     def observe_pv(self, kw: float) -> None:
         """A PV sample (the mean of the step that just ended)."""
         self.pv.push(kw)
 
-    def reference_at(self, now_min: int) -> float:
+    def reference_steps(self, k: int, n: int) -> np.ndarray:
+        """The purchased kW of absolute steps k … k+n−1; 0 where no schedule covers a step (flagged by the caller)."""
         assert self.reference is not None
-        return float(self.reference[(now_min % MINUTES_PER_DAY) // self.step_min])
+        return np.nan_to_num(self.reference.steps(k, n), nan=0.0)
+
+    def reference_at(self, now_min: int) -> float:
+        return float(self.reference_steps(now_min // self.step_min, 1)[0])
+
+    def _sets(self, now_min: int):
+        """V, U and the times at `now_min`. A driver still plugged past the declared departure is served as
+        due now: the departure is taken as the end of this control step, so the EV is critical while it
+        needs energy and is expected to draw until the next decision (docs/design.md §9.2)."""
+        v = self.view
+        late = v.plugged & v.known & (v.departure_min <= now_min)
+        if late.any():
+            v.departure_min[late] = now_min + self.config.time.control_step_min
+        return fleet_sets(v, now_min, self.config)
 
     def decide(self, now_min: int) -> Decision:
         """The decision context at a control step: state, feasible bounds, signal ahead."""
-        sets = fleet_sets(self.view, now_min, self.config)
-        k = (now_min % MINUTES_PER_DAY) // self.step_min
+        sets = self._sets(now_min)
+        k = now_min // self.step_min
+        day, i = self.calendar.day_step(k)
         if self.case is Case.pv:
             paper = build_state(self.view, sets, self.config, self.case, self.pv, self.forecast_class)
             signal = np.full(self.spc, self.pv.latest_kw())
-            clear = self.clear_sky_kw()[k:]
+            clear = self.clear_sky_kw()[i:]
             ahead = clear * self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1]
             extra = pv_ahead(self.pv.latest_kw(), clear, self.step_h)
         else:
             paper = build_state(self.view, sets, self.config, self.case)
-            signal = self.reference[k : k + self.spc]
-            # The purchased curve is the same every day: 24 h of it from now (today's part feeds the features).
-            ahead = np.concatenate([self.reference[k:], self.reference[:k]])
-            extra = tracking_ahead(self.reference[k:], self.step_h)
+            signal = self.reference_steps(k, self.spc)
+            ahead = self.reference_steps(k, self.spd)  # 24 h of the purchased curve from now
+            today = self.reference_steps(k, self.calendar.steps_in_day(day) - i)  # until local midnight
+            extra = tracking_ahead(today, self.step_h, due_kwh(self.view, sets, self.step_min,
+                                                               block_steps(today) * self.step_min))
+        paper[0] = self.calendar.minute_of_day(now_min)  # t: the site's wall clock (§2), not a fixed offset
         state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min)])
+        # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).
+        self.view.target_kw = float(np.mean(signal))
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,
                         ahead)
 
     def command(self, decision: Decision, action: int) -> Commands:
-        """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command."""
+        """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command with its kW limit."""
         on = dispatch(decision.sets, self.view, int(action))
-        return Commands(on=on, forced=decision.sets.critical.copy(), commanded=self.view.plugged.copy())
+        power = commanded_kw(decision.sets, self.view, int(action), self.view.target_kw)
+        return Commands(on=on, forced=decision.sets.critical.copy(), commanded=self.view.plugged.copy(),
+                        power_kw=power)
+
+    def no_commands(self) -> Commands:
+        """Commands before any decision: nobody commanded yet (arrivals are admitted into them)."""
+        n = self.view.n
+        return Commands(on=np.zeros(n, dtype=bool), forced=np.zeros(n, dtype=bool),
+                        commanded=np.zeros(n, dtype=bool), power_kw=np.zeros(n))
 
     def admit_arrivals(self, commands: Commands, now_min: int) -> np.ndarray:
-        """EVs plugged in since the decision: idle until the next one, unless critical already.
+        """EVs plugged in since the decision: idle until the next one, unless critical already (then at max power).
 
         Updates `commands` in place; returns the mask of newly commanded EVs.
         """
         new = self.view.plugged & ~commands.commanded
         if new.any():
-            late = new & fleet_sets(self.view, now_min, self.config).critical
+            late = new & self._sets(now_min).critical
             commands.on |= late
             commands.forced |= late
             commands.commanded |= new
+            commands.power_kw[late] = self.view.max_power_kw[late]
         return new

@@ -17,7 +17,13 @@ class FleetView:
 
     `tie_rank` orders EVs for dispatch ties ("ties by id"): the in-process fleet's slot order is
     its id order; a service that learns EVs as they appear sets the rank of their ids.
+    `min_power_kw` and `modulating` describe each EV's station (docs/design.md §9.3). `target_kw`
+    is not a report: it is the fleet power the decision in force aims at (its signal over the
+    control step), set by the controller, which a modulating marginal EV fills up to (dispatch).
     """
+
+    ARRAYS = ("known", "plugged", "departure_min", "energy_needed_kwh", "energy_to_full_kwh", "max_power_kw",
+              "min_power_kw", "modulating")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -27,7 +33,10 @@ class FleetView:
         self.energy_needed_kwh = np.zeros(n)
         self.energy_to_full_kwh = np.zeros(n)
         self.max_power_kw = np.zeros(n)
+        self.min_power_kw = np.zeros(n)
+        self.modulating = np.zeros(n, dtype=bool)
         self.tie_rank = np.arange(n)
+        self.target_kw: float | None = None
 
     def apply(self, report: Report, idx: np.ndarray | None = None) -> None:
         """Apply the reports of the EVs at `idx` (all when None); `report` arrays match `idx`.
@@ -43,3 +52,15 @@ class FleetView:
         self.energy_needed_kwh[live] = report.energy_needed_kwh[p]
         self.energy_to_full_kwh[live] = report.energy_to_full_kwh[p]
         self.max_power_kw[live] = report.max_power_kw[p]
+        if report.min_power_kw is not None:
+            self.min_power_kw[live] = report.min_power_kw[p]
+        if report.modulating is not None:
+            self.modulating[live] = report.modulating[p]
+
+    def grown(self, n: int) -> FleetView:
+        """A view of `n` slots holding this one's EVs in its first slots (a service that meets new EVs)."""
+        new = FleetView(n)
+        for name in self.ARRAYS:
+            getattr(new, name)[: self.n] = getattr(self, name)
+        new.target_kw = self.target_kw
+        return new

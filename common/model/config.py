@@ -10,12 +10,14 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
-from datetime import datetime
+from datetime import datetime, timedelta
 from enum import Enum, StrEnum
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 from zoneinfo import ZoneInfo
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 MINUTES_PER_DAY = 1440
@@ -37,16 +39,33 @@ class Case(StrEnum):
     pv = "pv"
 
 
+DEFAULT_TIMEZONE = "America/Los_Angeles"
+
+
 class TimeConfig(_Model):
     """Simulated time: steps and the calendar it maps to (docs/design.md §2)."""
 
     epoch: datetime = Field(
-        default=datetime(2020, 4, 1, 0, 0, tzinfo=ZoneInfo("America/Los_Angeles")),
-        description="Local midnight at which simulated day 0 starts (timezone-aware).",
+        default=datetime(2020, 4, 1, 0, 0, tzinfo=ZoneInfo(DEFAULT_TIMEZONE)),
+        description="Local midnight at which simulated day 0 starts (an epoch without an offset is read in "
+                    "`timezone`; left out, it is 2020-04-01 00:00 there).",
     )
-    timezone: str = Field(default="America/Los_Angeles", description="IANA zone of the site.")
+    timezone: str = Field(default=DEFAULT_TIMEZONE, description="IANA zone of the site (zoneinfo, with DST).")
     sim_step_min: int = Field(default=10, gt=0, description="Simulation step δs in minutes.")
     control_step_min: int = Field(default=20, gt=0, description="Control step δc in minutes.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _epoch_in_the_site_zone(cls, data: object) -> object:
+        # A site elsewhere that names only its zone starts at 2020-04-01 00:00 *there*, not at
+        # Los Angeles' midnight read in its zone (which would start every day at 09:00 in Berlin).
+        if isinstance(data, dict) and "epoch" not in data and data.get("timezone") not in (None, DEFAULT_TIMEZONE):
+            try:
+                zone = ZoneInfo(str(data["timezone"]))
+            except Exception:  # the field validator says why
+                return data
+            data = {**data, "epoch": datetime(2020, 4, 1, 0, 0, tzinfo=zone)}
+        return data
 
     @field_validator("timezone")
     @classmethod
@@ -86,6 +105,146 @@ class TimeConfig(_Model):
             return self.epoch.replace(tzinfo=zone)
         return self.epoch.astimezone(zone)
 
+    def calendar(self) -> Calendar:
+        """The site's calendar of this time configuration (one per configuration, cached)."""
+        return _calendar(self)
+
+
+class Calendar:
+    """Simulated minutes ↔ the site's local days and wall-clock time, with daylight saving (docs/design.md §2).
+
+    Simulated minute `m` is the instant `epoch + 60 m` seconds: steps are real intervals of time.
+    Local day `d` starts at the epoch's wall-clock time (midnight) on the epoch's date + `d` days in
+    `time.timezone` (zoneinfo), so a day across a switch is 23 or 25 hours long (138 or 150 steps of
+    10 minutes in Los Angeles), and the minute of the day is the local wall-clock time. Within a run
+    that crosses no switch, day `d` is minutes [1440 d, 1440 (d + 1)) and its minute of the day is
+    `m − 1440 d`: exactly the fixed offset of the epoch.
+    """
+
+    def __init__(self, time: TimeConfig) -> None:
+        local = time.local_epoch()
+        self.zone = ZoneInfo(time.timezone)
+        self.epoch_s = local.timestamp()
+        self.step_min = time.sim_step_min
+        self.steps_per_control = time.steps_per_control
+        self.steps_per_day = time.steps_per_day
+        self._date = local.date()
+        self._start = local.time().replace(tzinfo=None)  # the wall-clock time every day starts at
+        self._start_wall = self._start.hour * 60 + self._start.minute + self._start.second / 60.0
+        self._starts: dict[int, int] = {}
+        self._local_steps: dict[int, np.ndarray] = {}
+
+    def day_start_min(self, d: int) -> int:
+        """Simulated minute at which local day `d` starts."""
+        start = self._starts.get(d)
+        if start is None:
+            local = datetime.combine(self._date + timedelta(days=int(d)), self._start, tzinfo=self.zone)
+            start = self._starts[d] = round((local.timestamp() - self.epoch_s) / 60.0)
+        return start
+
+    def day_minutes(self, d: int) -> int:
+        """Length of local day `d` in minutes (1440, or 1380 / 1500 across a one-hour switch)."""
+        return self.day_start_min(d + 1) - self.day_start_min(d)
+
+    def steps_in_day(self, d: int) -> int:
+        """Simulation steps of local day `d` (steps_per_day except across a switch)."""
+        minutes = self.day_minutes(d)
+        steps, rest = divmod(minutes, self.step_min)
+        if rest or steps % self.steps_per_control:
+            raise ConfigError(f"local day {d} ({self._date + timedelta(days=int(d))}, {self.zone.key}) lasts "
+                              f"{minutes} min: not a whole number of control steps of "
+                              f"{self.step_min * self.steps_per_control} min")
+        return steps
+
+    def day_start_step(self, d: int) -> int:
+        """Absolute simulation step at which local day `d` starts (the run of `d` days has this many steps)."""
+        if d > 0:
+            self.steps_in_day(d - 1)  # a day that is not whole steps long is refused, not rounded
+        return self.day_start_min(d) // self.step_min
+
+    def day_of_min(self, m: float) -> int:
+        """The local day containing simulated minute `m`."""
+        d = int(m // 1440)
+        while m < self.day_start_min(d):
+            d -= 1
+        while m >= self.day_start_min(d + 1):
+            d += 1
+        return d
+
+    def day_step(self, k: int) -> tuple[int, int]:
+        """(local day, step within that day) of absolute simulation step `k`."""
+        m = k * self.step_min
+        d = self.day_of_min(m)
+        return d, (m - self.day_start_min(d)) // self.step_min
+
+    def minute_of_day(self, m: float) -> float:
+        """Local wall-clock minutes since the day's start at simulated minute `m` (the state's `t`)."""
+        d = self.day_of_min(m)
+        if self.day_minutes(d) == 1440:  # no switch inside the day: the fixed offset, exactly
+            return float(m - self.day_start_min(d))
+        local = datetime.fromtimestamp(self.epoch_s + 60.0 * m, self.zone)
+        wall = local.hour * 60 + local.minute + (local.second + local.microsecond / 1e6) / 60.0
+        return float((wall - self._start_wall) % 1440)
+
+    def local_steps(self, d: int) -> np.ndarray:
+        """For each step of day `d`, its wall-clock step of a 24-hour day: what a curve defined on local time
+        (the purchased blocks) reads. The identity except across a switch (an hour skipped or read twice)."""
+        out = self._local_steps.get(d)
+        if out is None:
+            n = self.steps_in_day(d)
+            if n == self.steps_per_day:
+                out = np.arange(n)
+            else:
+                start = self.day_start_min(d)
+                out = np.array([int(self.minute_of_day(start + i * self.step_min) // self.step_min)
+                                for i in range(n)])
+            out.flags.writeable = False
+            self._local_steps[d] = out
+        return out
+
+    def fit_day(self, values: np.ndarray, d: int) -> np.ndarray:
+        """A day of per-step values in absolute time from the day's start (24 hours, as the PV model gives
+        them) fitted to day `d`'s steps: cut after 23 hours, padded with zeros to 25 (the extra hour is
+        local 23:00–24:00, night for the sun)."""
+        n = self.steps_in_day(d)
+        v = np.asarray(values, dtype=np.float64)
+        if n <= v.size:
+            return v[:n]
+        return np.concatenate([v, np.zeros(n - v.size)])
+
+    def local_to_min(self, d: int, wall_min: np.ndarray) -> np.ndarray:
+        """Simulated minutes of wall-clock times (minutes after the day's start) on day `d`. A wall time the
+        switch skips is read with the offset before it (02:30 on the spring switch is 03:30)."""
+        start = self.day_start_min(d)
+        wall = np.asarray(wall_min)
+        if self.day_minutes(d) == 1440:  # no switch inside the day: a fixed offset from its start
+            return start + wall
+        base = datetime.combine(self._date + timedelta(days=int(d)), self._start)
+        out = [round(((base + timedelta(minutes=int(w))).replace(tzinfo=self.zone).timestamp() - self.epoch_s) / 60.0)
+               for w in wall.tolist()]
+        return np.asarray(out, dtype=wall.dtype)
+
+
+@lru_cache(maxsize=32)
+def _calendar(time: TimeConfig) -> Calendar:
+    return Calendar(time)
+
+
+class ChargerType(_Model):
+    """One kind of station of a mixed simulated fleet (docs/design.md §9.3)."""
+
+    share: float = Field(gt=0, le=1, description="Share of the fleet's EVs on this kind of station.")
+    max_power_kw: float = Field(gt=0)
+    min_power_kw: float = Field(default=0.0, ge=0, description="The least a modulating station delivers "
+                                "when it charges (IEC 61851: 6 A, 1.4 kW on one phase, 4.1 kW on three).")
+    modulating: bool = Field(default=False, description="Follows a kW limit; on/off stations charge at max or not.")
+
+    @model_validator(mode="after")
+    def _min_below_max(self) -> ChargerType:
+        if self.min_power_kw > self.max_power_kw:
+            raise ValueError("min_power_kw must not exceed max_power_kw")
+        return self
+
 
 class FleetConfig(_Model):
     """The EVs (docs/design.md §3): size, battery and charger."""
@@ -93,6 +252,34 @@ class FleetConfig(_Model):
     n_evs: int = Field(default=100, gt=0, le=1_000_000)
     battery_kwh: float = Field(default=16.67, gt=0)
     charge_power_kw: float = Field(default=5.0, gt=0, description="On/off charging power.")
+    chargers: tuple[ChargerType, ...] = Field(
+        default=(), description="A mixed fleet: station kinds and their shares (summing to 1), one drawn per EV; "
+                                "empty: every EV on an on/off station of `charge_power_kw` (the paper's fleet).")
+
+    @model_validator(mode="after")
+    def _shares(self) -> FleetConfig:
+        total = sum(c.share for c in self.chargers)
+        if self.chargers and abs(total - 1.0) > 1e-6:
+            raise ValueError(f"charger shares must sum to 1, not {total:g}")
+        return self
+
+
+class SiteConfig(_Model):
+    """What the aggregator assumes where a real station cannot tell (docs/design.md §9)."""
+
+    default_stay_h: float = Field(default=8.0, gt=0, le=168, description="A plugged EV that declares no "
+                                  "departure is taken to leave this long after it was first seen plugged.")
+    energy_to_full: Literal["battery", "need"] = Field(
+        default="battery", description="An EV whose station does not know its energy to full: 'battery' assumes "
+                                       "an empty battery of `battery_kwh` (at least its declared need), 'need' "
+                                       "exactly its declared need.")
+    battery_kwh: float | None = Field(default=None, gt=0, description="The battery the 'battery' fallback "
+                                      "assumes; None: fleet.battery_kwh.")
+    clock_skew_s: float | None = Field(default=None, gt=0, description="How far ahead of the aggregator's clock a "
+                                       "message may be stamped before it is `future`; None: two control steps.")
+
+    def fallback_battery_kwh(self, fleet: FleetConfig) -> float:
+        return self.battery_kwh if self.battery_kwh is not None else fleet.battery_kwh
 
 
 class CommuteConfig(_Model):
@@ -252,6 +439,12 @@ class Config(_Model):
     load: LoadCaseConfig = Field(default_factory=LoadCaseConfig)
     ramp: RampCaseConfig = Field(default_factory=RampCaseConfig)
     pv: PVConfig = Field(default_factory=PVConfig)
+    site: SiteConfig = Field(default_factory=SiteConfig)
+
+    def clock_skew_s(self) -> float:
+        """The tolerated clock skew of a message's stamp (`site.clock_skew_s`, default two control steps)."""
+        skew = self.site.clock_skew_s
+        return skew if skew is not None else 2.0 * self.time.control_step_min * 60.0
 
     def with_overrides(self, **values: object) -> Config:
         """A copy with top-level fields replaced, validated like a file would be."""
@@ -265,8 +458,17 @@ class Config(_Model):
         return parse_config(data)
 
     def digest(self) -> str:
-        """A short stable hash of the effective configuration (for models and results)."""
-        text = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        """A short stable hash of the effective configuration (for models and results).
+
+        Sections added later leave it unchanged while at their defaults, so configurations (and the
+        models trained on them) keep the digest they had.
+        """
+        data = self.model_dump(mode="json")
+        if self.site == SiteConfig():
+            del data["site"]
+        if not self.fleet.chargers:
+            del data["fleet"]["chargers"]
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -19,10 +19,8 @@ from common.model.commute import (
     work_target_soc,
 )
 from common.model.config import MINUTES_PER_DAY, Config
-from common.model.report import Report
-
-# Below this an energy is zero: float noise from 5%-steps must not create a phantom need.
-ENERGY_EPS_KWH = 1e-6
+from common.model.report import ENERGY_EPS_KWH, Report
+from common.model.rng import stream
 
 HOME, TO_WORK, WORK, TO_HOME = 0, 1, 2, 3
 
@@ -36,8 +34,24 @@ class Departures:
     shortfall_kwh: float  # energy they lacked, summed
 
 
+def draw_chargers(config: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(max kW, min kW, modulating) of every EV's stations: `fleet.charge_power_kw` on/off for all, or one
+    kind of `fleet.chargers` per EV, drawn by share (stream ev_params, key 4: one call of size N, so a
+    fleet of 100 is the first 100 EVs of a bigger one)."""
+    f, n = config.fleet, config.fleet.n_evs
+    if not f.chargers:
+        return np.full(n, f.charge_power_kw), np.zeros(n), np.zeros(n, dtype=bool)
+    shares = np.array([c.share for c in f.chargers])
+    kind = np.searchsorted(np.cumsum(shares) / shares.sum(), stream(config.seed, "ev_params", 4).random(n),
+                           side="right")
+    kind = np.minimum(kind, len(f.chargers) - 1)
+    pick = lambda name: np.array([getattr(c, name) for c in f.chargers])[kind]  # noqa: E731
+    return pick("max_power_kw").astype(float), pick("min_power_kw").astype(float), pick("modulating").astype(bool)
+
+
 class Fleet:
-    """N EVs commuting home → work → home, charged at `charge_power_kw` when told to."""
+    """N EVs commuting home → work → home, charged at their station's power (or a modulating station's
+    limit) when told to."""
 
     def __init__(self, config: Config, params: EVParams | None = None) -> None:
         self.config = config
@@ -47,10 +61,23 @@ class Fleet:
         self.capacity = f.battery_kwh
         self.power = f.charge_power_kw
         self.dt_h = config.time.sim_step_min / 60.0
+        self.calendar = config.time.calendar()
         self._work_target = work_target_soc(config, self.params)
-        self._max_power = np.full(self.n, self.power)
+        self._max_power, self._min_power, self._modulating = draw_chargers(config)
         self._schedules: dict[int, DaySchedule] = {}
         self.reset()
+
+    @property
+    def max_power_kw(self) -> np.ndarray:
+        return self._max_power
+
+    @property
+    def min_power_kw(self) -> np.ndarray:
+        return self._min_power
+
+    @property
+    def modulating(self) -> np.ndarray:
+        return self._modulating
 
     def reset(self) -> None:
         self.now = 0
@@ -59,6 +86,7 @@ class Fleet:
         self.target = np.full(self.n, self.config.commute.home_target_soc)
         self.departure = self._schedule(0).home_departure.copy()
         self.power_kw = np.zeros(self.n)
+        self.left_need_kwh = np.zeros(self.n)  # what each EV's last stay lacked when it left
 
     def _schedule(self, day: int) -> DaySchedule:
         sched = self._schedules.get(day)
@@ -66,8 +94,18 @@ class Fleet:
             # Keep only what can still be asked for: today and tomorrow.
             for old in [d for d in self._schedules if d < day - 1]:
                 del self._schedules[old]
-            sched = self._schedules[day] = draw_day(self.config, self.params, day)
+            sched = self._schedules[day] = self._local(draw_day(self.config, self.params, day))
         return sched
+
+    def _local(self, s: DaySchedule) -> DaySchedule:
+        """The commute's wall-clock times on the site's calendar: the identity on a day of 24 hours from its
+        fixed-offset start, an hour earlier or later after a daylight-saving switch (docs/design.md §2)."""
+        d, cal = s.day, self.calendar
+        if cal.day_minutes(d) == MINUTES_PER_DAY and cal.day_start_min(d) == d * MINUTES_PER_DAY:
+            return s
+        wall = lambda a: cal.local_to_min(d, a - d * MINUTES_PER_DAY)  # noqa: E731
+        return DaySchedule(d, wall(s.home_departure), wall(s.work_arrival), wall(s.work_departure),
+                           wall(s.home_arrival), s.to_work_kwh, s.to_home_kwh)
 
     @property
     def plugged(self) -> np.ndarray:
@@ -79,12 +117,14 @@ class Fleet:
         Returns how the departing EVs left and the mask of EVs that plugged in just now.
         """
         t = self.now
-        s = self._schedule(t // MINUTES_PER_DAY)
+        day = self.calendar.day_of_min(t)
+        s = self._schedule(day)
         leave = ((s.home_departure == t) & (self.location == HOME)) | (
             (s.work_departure == t) & (self.location == WORK)
         )
         short = np.where(leave, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
         missed = leave & (short > ENERGY_EPS_KWH)
+        self.left_need_kwh[leave] = np.where(short[leave] > ENERGY_EPS_KWH, short[leave], 0.0)
         self.location[leave & (self.location == HOME)] = TO_WORK
         self.location[leave & (self.location == WORK)] = TO_HOME
 
@@ -96,7 +136,7 @@ class Fleet:
             self.departure[at_work] = s.work_departure[at_work]
             self.target[at_work] = self._work_target[at_work]
         if at_home.any():
-            tomorrow = self._schedule(t // MINUTES_PER_DAY + 1)
+            tomorrow = self._schedule(day + 1)
             self.soc[at_home] = np.maximum(0.0, self.soc[at_home] - s.to_home_kwh[at_home] / self.capacity)
             self.location[at_home] = HOME
             self.departure[at_home] = tomorrow.home_departure[at_home]
@@ -107,7 +147,7 @@ class Fleet:
     def report(self) -> Report:
         plugged = self.plugged
         to_full = np.where(plugged, (1.0 - self.soc) * self.capacity, 0.0)
-        needed = np.where(plugged, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
+        needed = np.where(plugged, np.maximum(self.target - self.soc, 0.0) * self.capacity, self.left_need_kwh)
         to_full[to_full < ENERGY_EPS_KWH] = 0.0
         needed[needed < ENERGY_EPS_KWH] = 0.0
         return Report(
@@ -117,15 +157,21 @@ class Fleet:
             energy_to_full_kwh=to_full,
             max_power_kw=self._max_power,
             soc=self.soc.copy(),
+            min_power_kw=self._min_power,
+            modulating=self._modulating,
         )
 
-    def charge(self, on: np.ndarray) -> float:
+    def charge(self, on: np.ndarray, limit_kw: np.ndarray | None = None) -> float:
         """Charge the plugged EVs in `on` for one simulation step; return fleet kW (step mean).
 
-        An EV near full takes only what fits: energy into a battery = power × Δt, clipped at 100%.
+        An on/off station charges at its max power; a modulating one at `limit_kw` (its commanded kW limit)
+        within [min, max]. An EV near full takes only what fits: energy = power × Δt, clipped at 100%.
         """
         on = on & self.plugged
-        energy = np.where(on, np.minimum(self.power * self.dt_h, (1.0 - self.soc) * self.capacity), 0.0)
+        power = self._max_power
+        if limit_kw is not None and self._modulating.any():
+            power = np.where(self._modulating, np.clip(limit_kw, self._min_power, self._max_power), power)
+        energy = np.where(on, np.minimum(power * self.dt_h, (1.0 - self.soc) * self.capacity), 0.0)
         energy[energy < ENERGY_EPS_KWH] = 0.0
         self.soc += energy / self.capacity
         np.minimum(self.soc, 1.0, out=self.soc)

@@ -11,14 +11,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Below this an energy is zero: float noise from 5%-steps must not create a phantom need (or miss).
+ENERGY_EPS_KWH = 1e-6
+
 
 @dataclass(frozen=True)
 class Report:
     """What stations report at one instant, one entry per EV.
 
     Energies and departure are meaningful only where `plugged`: an EV on the road reports
-    nothing. `soc` is informative only (NaN where a station cannot read it); the state never
-    uses it.
+    nothing — except `energy_needed_kwh`, which for an unplugged EV is what its last stay still
+    lacked when it left (0 when it reached its target), so that a departure's shortfall is
+    measured from the report that shows it gone. `soc` is informative only (NaN where a station
+    cannot read it); the state never uses it. `min_power_kw` and `modulating` describe the
+    station (None: 0 kW and on/off, the paper's chargers).
     """
 
     plugged: np.ndarray
@@ -27,3 +33,5 @@ class Report:
     energy_to_full_kwh: np.ndarray
     max_power_kw: np.ndarray
     soc: np.ndarray
+    min_power_kw: np.ndarray | None = None
+    modulating: np.ndarray | None = None

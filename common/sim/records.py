@@ -104,9 +104,11 @@ class RunRecorder:
         self.weather: int | None = None
         self.forecast: int | None = None
 
-    def begin_day(self, day: int, weather: int | None = None, forecast: int | None = None) -> None:
+    def begin_day(self, day: int, weather: int | None = None, forecast: int | None = None,
+                  n_steps: int | None = None) -> None:
+        """Start day `day`; `n_steps` is its length in steps (23- and 25-hour days, docs/design.md §2)."""
         self.day, self.weather, self.forecast = day, weather, forecast
-        self.trace = DayTrace(self.steps_per_day)
+        self.trace = DayTrace(n_steps if n_steps is not None else self.steps_per_day)
         self.trace.cols["day"][:] = day
         self.misses = self.departures = 0
         self.shortfall_kwh = 0.0

@@ -21,6 +21,7 @@ import numpy as np
 
 from common.control.controller import Commands, Controller
 from common.control.policy import Decision, Policy
+from common.control.reference import ReferenceCurve, daily_schedule
 from common.control.state import feature_names
 from common.model.commute import draw_ev_params
 from common.model.config import Case, Config
@@ -38,6 +39,22 @@ def simulated_daily_kwh(config: Config) -> float:
     return draw_ev_params(config).expected_daily_kwh
 
 
+# Days of the purchased curve the simulator side hands out ahead of the day being simulated: the
+# controller looks 24 h ahead, so today and tomorrow must be known, whichever step it is.
+REFERENCE_DAYS_AHEAD = 2
+
+
+def simulated_reference(config: Config, case: Case, first_day: int, days: int,
+                        expected_daily_kwh: float | None = None) -> tuple[float, float, np.ndarray]:
+    """The simulated site's purchased curve over local days `first_day` … `first_day + days − 1`, as one
+    schedule (start epoch s, step s, kW per step): the case's reference (docs/design.md §5.2) carrying the
+    simulated fleet's `E`, on the site's wall clock. What the simulator side publishes on the bus
+    (`evfleet/<site>/reference`) and hands the in-process controller, through the same `ReferenceCurve`."""
+    e = simulated_daily_kwh(config) if expected_daily_kwh is None else expected_daily_kwh
+    return daily_schedule(config.time.calendar(), reference_kw(config, Case(case), e), config.time.sim_step_min,
+                          first_day, days)
+
+
 class FleetSim:
     """One fleet, one case, simulated step by step under any policy."""
 
@@ -50,10 +67,13 @@ class FleetSim:
         self.step_min, self.spc, self.steps_per_day = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.dt_h = self.step_min / 60.0
         self.fleet = fleet if fleet is not None else Fleet(config)
+        self.calendar = config.time.calendar()
         self.expected_daily_kwh = self.fleet.params.expected_daily_kwh  # == simulated_daily_kwh(config)
+        # The day's purchased curve on the wall clock (the truth the rewards use), and what the controller is given.
         self.reference = (
             None if self.case is Case.pv else reference_kw(config, self.case, self.expected_daily_kwh)
         )
+        self.curve: ReferenceCurve | None = None
         self._pv_source = None
         if self.case is Case.pv:
             from common.model.pv import make_pv_source
@@ -81,7 +101,9 @@ class FleetSim:
 
     def reset(self) -> Decision:
         self.fleet.reset()
-        self.control = Controller(self.config, self.case, self.fleet.n, self.expected_daily_kwh)
+        if self.reference is not None:
+            self.curve = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
+        self.control = Controller(self.config, self.case, self.fleet.n, self.curve)
         self.view = self.control.view
         self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end)
         self._begin_day(0)
@@ -103,7 +125,7 @@ class FleetSim:
                 self._advance()
                 self.control.admit_arrivals(commands, self.fleet.now)
             total += self._charge_step(commands, d, int(action))
-        if self._k == 0:
+        if self._ended_day:
             info["day_summary"] = self.records.close_day()
             self._begin_day(self.records.day + 1)
         self._advance()
@@ -121,9 +143,11 @@ class FleetSim:
     def _charge_step(self, commands: Commands, d: Decision, action: int) -> float:
         k = self._k
         plugged = self.fleet.plugged
-        fleet_kw = self.fleet.charge(commands.on)
+        # On/off stations charge at their max whatever the limit; only modulating ones read it.
+        modulating = self.fleet.modulating.any()
+        fleet_kw = self.fleet.charge(commands.on, commands.power_kw) if modulating else self.fleet.charge(commands.on)
         charging = self.fleet.power_kw > 0
-        signal = self._pv_today[k] if self.case is Case.pv else self.reference[k]
+        signal = self._pv_today[k] if self.case is Case.pv else self._ref_today[k]
         r = float(reward(self.case, fleet_kw, signal))
         self.records.record_step(k, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
                                  action=action, forced=int(np.count_nonzero(charging & commands.forced)),
@@ -133,18 +157,28 @@ class FleetSim:
             self.control.observe_pv(signal)  # the sample of this step is seen from the next on
         self.fleet.tick()
         self._k += 1
-        if self._k == self.steps_per_day:
+        self._ended_day = self._k == self._steps_today
+        if self._ended_day:
             self._k = 0
         return r
 
     def _begin_day(self, day: int) -> None:
         self._k = 0
+        self._ended_day = False
+        self._steps_today = self.calendar.steps_in_day(day)  # 24 h, or 23 / 25 across a DST switch
         weather = forecast = None
         if self._pv_source is not None:
             pv_day = self._pv_source.day(day)
-            self._pv_today = pv_day.kw
+            self._pv_today = self.calendar.fit_day(pv_day.kw, day)
             weather, forecast = pv_day.weather_class, pv_day.forecast_class
-        self.records.begin_day(day, weather, forecast)
+        if self.curve is not None:
+            # The simulator side hands out the purchased curve a day or two ahead, as a feed would.
+            self.curve.put(*simulated_reference(self.config, self.case, day, REFERENCE_DAYS_AHEAD + 1,
+                                                self.expected_daily_kwh))
+            self.curve.forget_before(self.calendar.day_start_step(max(0, day - 1)))
+            start = self.calendar.day_start_step(day)
+            self._ref_today = self.curve.steps(start, self._steps_today)
+        self.records.begin_day(day, weather, forecast, self._steps_today)
         self.control.begin_day(day, forecast)
 
 
@@ -157,7 +191,7 @@ def simulate(config: Config, policy: Policy, days: int, case: Case | None = None
     policy.reset(config, sim.case)
     decision = sim.reset()
     sim.on_day_end = on_day_end
-    for _ in range(days * config.time.controls_per_day):
+    for _ in range(config.time.calendar().day_start_step(days) // config.time.steps_per_control):
         decision, _, _ = sim.step(policy.act(decision))
     return sim.records.result(policy.name, sim.expected_daily_kwh)
 

@@ -224,6 +224,11 @@ class Keys:
         return f"{self.base}/telemetry"
 
     @property
+    def reference(self) -> str:
+        """The purchased curve (`ReferenceSchedule`), from the operator or a reference feed; also its queryable."""
+        return f"{self.base}/reference"
+
+    @property
     def clock(self) -> str:
         return f"{self.base}/clock"
 
@@ -352,12 +357,17 @@ class Inbox:
 
     def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
                  guard: SourceGuard | None = None, log: RateLimitedLog | None = None,
-                 step_s: float | None = None) -> None:
+                 step_s: float | None = None, skew_s: float | None = None) -> None:
+        """`skew_s`: the tolerated clock skew (`Config.clock_skew_s`); `step_s` (sim mode): messages are
+        stamped a step ahead of the last tick served."""
         self.q: queue.Queue = queue.Queue()
         self.rejected = rejected if rejected is not None else Rejections()
         self.guard = guard or SourceGuard()
+        if skew_s is not None:
+            self.guard.horizon_s = skew_s
         if step_s is not None:  # sim mode: a message may be stamped a step or two ahead of the last tick
             self.guard.horizon_s = max(self.guard.horizon_s, 2 * step_s)
+            self.guard.lead_s = step_s
         # One log for every rejection the counts see: ours here, and the loop's own checks counted
         # into the same `rejected` (a status under another EV's key is the loop's to find).
         self.log = log or self.rejected.log or RateLimitedLog(name)

@@ -9,9 +9,11 @@ source (the key expression it came on, which for every key of DESIGN.md §8 name
 3. **order**: `seq` must increase per source. A sample whose `seq` is not above the last accepted
    one is a duplicate (equal) or out of order (lower) — unless its `time` is later than the last
    accepted one, which is a publisher that restarted and counts from 0 again (accepted). A `time`
-   more than `horizon_s` ahead of both the loop's clock (`now`, set by the loop) and the source's
-   last stamp is rejected as `future`: one forged message with a huge `seq` and `time` must not
-   lock a key for good;
+   more than `horizon_s` (the tolerated clock skew) ahead of both the loop's clock (`now`, set by
+   the loop) and the source's last stamp is rejected as `future`. And a stamp ahead of the loop's
+   clock (by more than `lead_s`, how far ahead a message is stamped in normal operation) is
+   remembered, for the restart rule, as the clock's time when it came: one forged message with
+   `seq` 2⁶³−1 and a `time` minutes ahead cannot make the good messages after it `out_of_order`;
 4. **flood cap, valid**: at most `flood_limit` valid messages per source per window (a gateway stuck
    re-sending): the rest never reach the loop.
 
@@ -37,7 +39,7 @@ from collections.abc import Callable
 FLOOD_LIMIT = 1000  # valid messages per source per window: legit sources send one per step, a few per control step
 RAW_LIMIT = 20 * FLOOD_LIMIT  # samples of any kind per source per window, before decoding
 LOG_INTERVAL_S = 10.0
-FUTURE_S = 3600.0  # how far ahead of the loop's clock a message may be stamped (clock skew, one step ahead)
+FUTURE_S = 2400.0  # tolerated clock skew by default: two control steps of 20 min (`site.clock_skew_s`)
 
 
 class Rejections(dict):
@@ -94,13 +96,15 @@ class RateLimitedLog:
 class SourceGuard:
     """The flood cap and the order check of every source, for one receiving service."""
 
-    def __init__(self, flood_limit: int = FLOOD_LIMIT, raw_limit: int = RAW_LIMIT, horizon_s: float = FUTURE_S) -> None:
+    def __init__(self, flood_limit: int = FLOOD_LIMIT, raw_limit: int = RAW_LIMIT, horizon_s: float = FUTURE_S,
+                 lead_s: float = 0.0) -> None:
         self.flood_limit, self.raw_limit, self.horizon_s = flood_limit, raw_limit, horizon_s
+        self.lead_s = lead_s  # lockstep: a step's messages are stamped one step ahead of the last tick served
         self.now: float | None = None  # the loop's clock (epoch s; simulated in sim mode); None: not known yet
         self._lock = threading.Lock()
         self._raw: dict[str, int] = {}
         self._valid: dict[str, int] = {}
-        self._last: dict[str, tuple[int, float]] = {}
+        self._last: dict[str, tuple[int, float, float]] = {}  # source → (seq, time, time as trusted)
         self.restarts = 0  # publishers seen counting from 0 again (accepted)
 
     def new_window(self) -> None:
@@ -125,16 +129,21 @@ class SourceGuard:
         """None when (seq, time) is new for `source` (and remember it), else the rejection reason."""
         with self._lock:
             last = self._last.get(source)
+            now = self.now
             # Ahead of what we know of time — the loop's clock or this source's own last stamp, so a
             # consumer that lags behind its queue (a PV feed outside the lockstep) rejects nothing real.
-            ref = max(self.now if self.now is not None else -math.inf, last[1] if last is not None else -math.inf)
+            ref = max(now if now is not None else -math.inf, last[1] if last is not None else -math.inf)
             if ref > -math.inf and t > ref + self.horizon_s:  # nothing known yet: nothing to compare with
                 return "future"
             if last is not None and seq <= last[0]:
-                if t <= last[1]:
+                if seq == last[0] and t == last[1]:
+                    return "duplicate"
+                if t <= last[2]:
                     return "duplicate" if seq == last[0] else "out_of_order"
                 self.restarts += 1
-            self._last[source] = (seq, t)
+            # A stamp ahead of our clock is not trusted as the bar later messages must clear.
+            trusted = t if now is None else min(t, now + self.lead_s)
+            self._last[source] = (seq, t, trusted)
             return None
 
     def forget(self, source: str) -> None:

@@ -15,10 +15,14 @@ Time stamps (*our choice*, the same for every interval quantity):
   carries; a consumer uses it once the interval has ended.
 
 Beyond types and ranges the models check what a broken or hostile sender could otherwise slip into
-the aggregator's state (*our choice*): a plugged EV declares a departure, not before the status's
-`time`; it needs no more energy than fits; a command is not expired when sent; ids are unique
-within a batch; numbers stay within bounds that keep every sum over a fleet finite and every
-integer within msgpack's int64; lists and maps have a size cap.
+the aggregator's state (*our choice*): a plugged EV needs no more energy than fits; a station's
+minimum power is not above its maximum; a command is not expired when sent; ids are unique within
+a batch; numbers stay within bounds that keep every sum over a fleet finite and every integer
+within msgpack's int64; lists and maps have a size cap.
+
+What a real station may not know is `null`, never a guess on the wire (docs/design.md §9): the
+declared departure (the site's default stay applies), `energy_to_full_kwh` (the site's fallback),
+`soc`. A departure already past is a driver who stays on: accepted, and served as due now.
 """
 
 from __future__ import annotations
@@ -65,9 +69,8 @@ REASONS: dict[str, str] = {
     "too_large": "a list, map or string beyond its size cap",
     "column_length": "columnar batch: a column or id list whose length disagrees with `ev_id`",
     "duplicate_id": "a batch names the same EV twice",
-    "departure_missing": "a plugged EV without a departure (null, or NaN in a column)",
-    "departure_past": "a plugged EV whose departure is before the status's `time`",
-    "inconsistent": "a plugged EV that needs more energy (`energy_needed_kwh`) than fits (`energy_to_full_kwh`)",
+    "inconsistent": "a plugged EV that needs more energy (`energy_needed_kwh`) than fits (`energy_to_full_kwh`), "
+                    "or a station whose `min_power_kw` is above its `max_power_kw`",
     "expired": "a command whose `valid_until` is before its `time`",
     "invalid_value": "any other invalid value",
 }
@@ -155,26 +158,28 @@ def _check_unique(ids: list[str], name: str) -> None:
         seen.add(e)
 
 
-def _check_stay(time: float, departure: float | None, needed: float, to_full: float, at: str = "") -> None:
-    """What a plugged EV must declare: a departure, not in the past, and a need that fits the battery.
+def _check_stay(needed: float, to_full: float | None, at: str = "") -> None:
+    """What a plugged EV must not claim: a need that does not fit the battery (where the battery is known).
 
-    Why reject rather than repair: the aggregator reads a null departure as the epoch (an EV long
-    overdue: forced at once, and its freedom drags the state's Fr features), and a departure in
-    the past the same way; both are a station's error that would steer the whole fleet's decision.
+    Why reject rather than repair: which of the two numbers is wrong cannot be told, and either
+    steers the fleet's decision (`t_r` from the need, `T` from the room). A null departure or
+    energy to full is not an error but an unknown: the aggregator applies the site's fallbacks.
     """
-    if departure is None:
-        raise _error("departure_missing", f"departure{at}: null for a plugged EV")
-    if departure < time:
-        raise _error("departure_past", f"departure{at}: {departure!r} is before time {time!r}")
-    if needed > to_full + ENERGY_TOL_KWH:
+    if to_full is not None and needed > to_full + ENERGY_TOL_KWH:
         raise _error("inconsistent", f"energy_needed_kwh{at}: {needed!r} > energy_to_full_kwh {to_full!r}")
 
 
-class EVStatus(Message):
-    """Station → aggregator, every step: what a station knows about the EV plugged into it.
+def _check_powers(low: float, high: float, at: str = "") -> None:
+    if low > high:
+        raise _error("inconsistent", f"min_power_kw{at}: {low!r} > max_power_kw {high!r}")
 
-    Plugged, it must give a `departure` not before `time` and `energy_needed_kwh` ≤ `energy_to_full_kwh`;
-    unplugged, its departure and energies are ignored (the aggregator keeps the last plugged ones).
+
+class EVStatus(Message):
+    """Station → aggregator: what a station knows about the EV plugged into it (docs/gateways.md).
+
+    Plugged: `energy_needed_kwh` ≤ `energy_to_full_kwh` where the latter is known. Unplugged: the
+    departure and energy to full are ignored (the aggregator keeps the last plugged ones), and
+    `energy_needed_kwh` is what the stay that just ended still lacked when the EV left.
     """
 
     kind: ClassVar[str] = "ev_status"
@@ -183,20 +188,28 @@ class EVStatus(Message):
     station_id: Id
     plugged: bool
     departure: Epoch | None = Field(
-        default=None, description="Declared departure, epoch s; required, and not before `time`, when plugged."
+        default=None, description="Declared departure, epoch s; null: not declared (the site's default stay "
+                                  "applies). Already past while plugged: the driver stays on (served as due now)."
     )
     energy_needed_kwh: EVEnergy = Field(
-        description="Energy still needed to reach this stay's target (at most `energy_to_full_kwh`)."
+        description="Plugged: energy still needed to reach this stay's target (at most `energy_to_full_kwh`). "
+                    "Unplugged: what the stay still lacked when the EV left (0 when it reached its target)."
     )
-    energy_to_full_kwh: EVEnergy = Field(description="Energy to a full battery.")
+    energy_to_full_kwh: EVEnergy | None = Field(
+        description="Energy to a full battery; null where the station cannot tell (the site's fallback applies).")
     power_kw: EVPower = Field(description="Mean power drawn over the metering interval that ended at `time`.")
     max_power_kw: EVPower = Field(description="The most the station can deliver to this EV.")
+    min_power_kw: EVPower = Field(default=0.0, description="The least a modulating station delivers while it "
+                                  "charges (IEC 61851: 6 A); at most `max_power_kw`.")
+    modulating: bool = Field(default=False, description="The station follows a kW limit between `min_power_kw` "
+                             "and `max_power_kw`; false: it charges at `max_power_kw` or not at all.")
     soc: float | None = Field(default=None, ge=0, le=1, description="0–1, or null where the station cannot read it.")
 
     @model_validator(mode="after")
     def _check_plugged(self) -> EVStatus:
+        _check_powers(self.min_power_kw, self.max_power_kw)
         if self.plugged:
-            _check_stay(self.time, self.departure, self.energy_needed_kwh, self.energy_to_full_kwh)
+            _check_stay(self.energy_needed_kwh, self.energy_to_full_kwh)
         return self
 
 
@@ -222,7 +235,8 @@ class ChargeCommand(Message):
     kind: ClassVar[str] = "charge_command"
 
     ev_id: Id
-    power_kw: EVPower
+    power_kw: EVPower = Field(description="The kW limit: the EV's max power, a modulating station's share, or 0 "
+                                          "(idle). An on/off station charges at its max for any limit above 0.")
     forced: bool = Field(description="Charging because the EV is critical (it must charge now).")
     valid_until: Epoch = Field(
         description="Epoch s, not before `time`; after it the station charges at full power (fail-safe)."
@@ -247,7 +261,8 @@ class Tick(Message):
 
     step: Count
     end: bool = False
-    departures: Count | None = Field(default=None, description="EVs that unplugged at this instant.")
+    departures: Count | None = Field(default=None, description="EVs that unplugged at this instant (the simulator's "
+                                     "truth, for comparison: the aggregator measures its own from the statuses).")
     deadline_misses: Count | None = Field(default=None, description="… of which below their stay's target.")
     shortfall_kwh: float | None = Field(default=None, ge=0, description="Energy the missed departures lacked.")
     statuses: Count | None = Field(default=None, description="Status messages published for this step.")
@@ -281,8 +296,43 @@ class Telemetry(Message):
     flags: dict[Text, Text] = Field(
         default_factory=dict,
         max_length=MAX_ENTRIES,
-        description="Degraded conditions in force: what (pv, policy, stations) → one line on why and since when.",
+        description="Degraded conditions in force: what (pv, policy, stations, reference) → one line on why.",
     )
+    # Departures as measured from the statuses, since the aggregator started (docs/design.md §9.2).
+    departures: Count = Field(default=0, description="Stays that ended (an EV reported unplugged).")
+    deadline_misses: Count = Field(default=0, description="Stays that ended at or after the declared departure "
+                                   "below their target.")
+    shortfall_kwh: NonNeg = Field(default=0.0, description="Energy the deadline misses lacked.")
+    left_early: Count = Field(default=0, description="Stays that ended before the declared departure below "
+                              "their target (the driver's choice, not a controller miss).")
+    left_early_kwh: NonNeg = Field(default=0.0, description="Energy the early leavers lacked.")
+    overstays: Count = Field(default=0, description="Stays still plugged past their declared departure.")
+    fallbacks: dict[Text, Count] = Field(
+        default_factory=dict, max_length=MAX_ENTRIES,
+        description="Plugged EVs on a fallback now: departure (default stay), energy_to_full (site's assumption).")
+
+
+class ReferenceSchedule(Message):
+    """Operator or reference feed → aggregator: the purchased curve (a day-ahead schedule).
+
+    `values_kw[i]` is the kW bought over `[start + i·step_s, start + (i+1)·step_s)`. A later schedule
+    (higher `seq`, or a restarted feed's later `time`) replaces the curve where it overlaps it and
+    leaves the rest: intraday updates send just the hours that change.
+    """
+
+    kind: ClassVar[str] = "reference_schedule"
+
+    start: Epoch = Field(description="Epoch s at which the first value begins.")
+    step_s: float = Field(gt=0, le=86_400, description="Length of each value's interval, seconds.")
+    values_kw: list[Annotated[float, Field(ge=0, le=MAX_SITE_KW, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=MAX_BATCH, description="kW bought over each interval.")
+
+    @model_validator(mode="after")
+    def _check_end(self) -> ReferenceSchedule:
+        end = self.start + len(self.values_kw) * self.step_s
+        if end > MAX_TIME_S:
+            raise _error("out_of_range", f"the schedule ends at {end:g}, beyond {MAX_TIME_S:g}")
+        return self
 
 
 class EVStatusBatch(Message):
@@ -353,10 +403,12 @@ def _bool_column(data: bytes, n: int, name: str) -> np.ndarray:
     return col.astype(bool)
 
 
-def _bounded_column(data: bytes, n: int, name: str, high: float) -> np.ndarray:
-    """A float64 column of finite numbers in [0, high] (no null)."""
+def _bounded_column(data: bytes, n: int, name: str, high: float, nullable: bool = False) -> np.ndarray:
+    """A float64 column of finite numbers in [0, high] (NaN too, for null, when `nullable`)."""
     col = _column(data, F64, n, name)
-    bad = ~((col >= 0) & (col <= high))  # NaN compares false: rejected too
+    bad = ~((col >= 0) & (col <= high))  # NaN compares false: rejected too, unless it means null
+    if nullable:
+        bad &= ~np.isnan(col)
     if bad.any():
         i = _first(bad)
         raise _error("out_of_range", f"{name}[{i}]: {float(col[i])!r} is not a number in [0, {high:g}]")
@@ -376,9 +428,10 @@ _KWH_DOC = f", kWh in [0, {MAX_EV_KWH:g}]"
 class EVStatusColumns(Message):
     """Gateway → aggregator: the statuses of n EVs at one instant, column by column (`EVStatus` per index).
 
-    Numbers are msgpack `bin` of n little-endian float64 (`plugged`: n uint8, 0 or 1); NaN stands for
-    null (`departure` of an unplugged EV, `soc` a station cannot read). Each EV at most once; the
-    checks of `EVStatus` hold per index. A gateway that sends these receives `ChargeCommandColumns`.
+    Numbers are msgpack `bin` of n little-endian float64 (`plugged`, `modulating`: n uint8, 0 or 1); NaN
+    stands for null (a departure not declared, an energy to full or SOC a station cannot read). Each EV
+    at most once; the checks of `EVStatus` hold per index. `min_power_kw` and `modulating` may be left
+    out (0 kW, on/off). A gateway that sends these receives `ChargeCommandColumns`.
     """
 
     kind: ClassVar[str] = "ev_status_columns"
@@ -387,14 +440,15 @@ class EVStatusColumns(Message):
     ev_id: list[Id] = Field(max_length=MAX_BATCH, description="The EVs, one per index of every column.")
     station_id: list[Id] = Field(max_length=MAX_BATCH)
     plugged: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
-    departure: bytes = Field(
-        description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], NaN when unplugged, not before `time` when plugged."
-    )
+    departure: bytes = Field(description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], or NaN (not declared).")
     energy_needed_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ", at most `energy_to_full_kwh` when plugged.")
-    energy_to_full_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ".")
+    energy_to_full_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ", or NaN (not known).")
     power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
     max_power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
     soc: bytes = Field(description=_F64_DOC + ", 0–1 or NaN.")
+    min_power_kw: bytes | None = Field(default=None, description=_F64_DOC + _KW_DOC + ", at most `max_power_kw`; "
+                                       "absent: 0.")
+    modulating: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin; absent: all on/off.")
 
     @model_validator(mode="after")
     def _check_columns(self) -> EVStatusColumns:
@@ -404,9 +458,17 @@ class EVStatusColumns(Message):
         _check_unique(ids, "ev_id")
         plugged = _bool_column(self.plugged, n, "plugged")
         needed = _bounded_column(self.energy_needed_kwh, n, "energy_needed_kwh", MAX_EV_KWH)
-        to_full = _bounded_column(self.energy_to_full_kwh, n, "energy_to_full_kwh", MAX_EV_KWH)
+        to_full = _bounded_column(self.energy_to_full_kwh, n, "energy_to_full_kwh", MAX_EV_KWH, nullable=True)
         _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
-        _bounded_column(self.max_power_kw, n, "max_power_kw", MAX_EV_KW)
+        high = _bounded_column(self.max_power_kw, n, "max_power_kw", MAX_EV_KW)
+        if self.modulating is not None:
+            _bool_column(self.modulating, n, "modulating")
+        if self.min_power_kw is not None:
+            low = _bounded_column(self.min_power_kw, n, "min_power_kw", MAX_EV_KW)
+            bad = low > high
+            if bad.any():
+                i = _first(bad)
+                _check_powers(float(low[i]), float(high[i]), f"[{i}] ({ids[i]!r})")
         soc = _column(self.soc, F64, n, "soc")
         bad = (soc < 0) | (soc > 1)  # NaN (null) compares false; ±inf is caught
         if bad.any():
@@ -418,21 +480,22 @@ class EVStatusColumns(Message):
         if bad.any():
             i = _first(bad)
             raise _error("out_of_range", f"departure[{i}] ({ids[i]!r}): {float(dep[i])!r} is not an epoch in range")
-        # The per-EV checks of a plugged EV, vectorised; the first offender is named, in the per-EV order.
-        missing, past = plugged & null, plugged & (dep < self.time)
+        # The per-EV check of a plugged EV, vectorised; the first offender is named (NaN: unknown, no check).
         over = plugged & (needed > to_full + ENERGY_TOL_KWH)
-        if missing.any() or past.any() or over.any():
-            i = _first(missing | past | over)
-            value = None if null[i] else float(dep[i])
-            _check_stay(self.time, value, float(needed[i]), float(to_full[i]), f"[{i}] ({ids[i]!r})")
+        if over.any():
+            i = _first(over)
+            _check_stay(float(needed[i]), float(to_full[i]), f"[{i}] ({ids[i]!r})")
         return self
 
     def column(self, name: str) -> np.ndarray:
-        """A numeric column as a read-only numpy array (bool for `plugged`)."""
+        """A numeric column as a read-only numpy array (bool for `plugged` and `modulating`); an optional
+        column left out reads as its default (0 kW, on/off)."""
         n = len(self.ev_id)
-        if name == "plugged":
-            return _column(self.plugged, np.uint8, n, name).astype(bool)
-        return _column(getattr(self, name), F64, n, name)
+        if name in ("plugged", "modulating"):
+            data = getattr(self, name)
+            return np.zeros(n, dtype=bool) if data is None else _column(data, np.uint8, n, name).astype(bool)
+        data = getattr(self, name)
+        return np.zeros(n) if data is None else _column(data, F64, n, name)
 
 
 class ChargeCommandColumns(Message):
@@ -469,7 +532,7 @@ class ChargeCommandColumns(Message):
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch, EVStatusColumns,
-    ChargeCommandColumns,
+    ChargeCommandColumns, ReferenceSchedule,
 )
 M = TypeVar("M", bound=Message)
 

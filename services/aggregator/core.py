@@ -9,7 +9,9 @@ It drives `common.control.controller.Controller` with FleetSim's call order, tic
 
 So `evfleet up --speed 0` and `evfleet simulate` produce the same trajectory. The EVs are learned
 from their statuses: a slot per EV id, in order of first appearance (the simulator's id order);
-the view grows when an EV never seen appears.
+the view grows when an EV never seen appears. The purchased curve is what the aggregator was given
+(`ReferenceSchedule` messages, a file): it never reads the fleet's model. Departures, deadline
+misses, early leaves and overstays are measured from the statuses (`services.aggregator.stays`).
 """
 
 from __future__ import annotations
@@ -23,13 +25,24 @@ import numpy as np
 from common.control.controller import Commands, Controller
 from common.control.observation import FleetView
 from common.control.policy import Decision, Policy
+from common.control.reference import ReferenceCurve
 from common.learn.experience import Observed
 from common.model.config import Case, Config
 from common.model.report import Report
 from common.model.rewards import reward
 from common.sim.records import DaySummary, RunRecorder, SimResult
 from common.wire.guard import Rejections
-from common.wire.messages import EVStatus, EVStatusColumns, PVSample, Telemetry, Tick, f64_bytes, u8_bytes
+from common.wire.messages import (
+    EVStatus,
+    EVStatusColumns,
+    PVSample,
+    ReferenceSchedule,
+    Telemetry,
+    Tick,
+    f64_bytes,
+    u8_bytes,
+)
+from services.aggregator.stays import Stays
 from services.clock import SimClock
 
 LIVE_DEFAULT_CLASS = 2  # PV case without any forecast: the middle weather class (our choice)
@@ -78,20 +91,20 @@ class Transition:
 class AggregatorCore:
     """Fleet view from statuses, state, policy, dispatch and the run's records."""
 
-    def __init__(self, config: Config, case: Case, policy: Policy, expected_daily_kwh: float | None,
+    def __init__(self, config: Config, case: Case, policy: Policy, expected_daily_kwh: float | None = None,
                  n_slots: int | None = None) -> None:
-        """`expected_daily_kwh` is the energy the day's reference carries (docs/design.md §5): handed in by
-        whoever knows it (the simulator side for a simulated fleet), never read from the fleet's model.
-        The tracking cases need it; the PV case only reports it."""
+        """`expected_daily_kwh` only labels the run's summary (sim mode: the simulated fleet's `E`, handed in by
+        the simulator's side); control follows the purchased curve received (`on_reference`)."""
         self.config, self.case, self.policy = config, Case(case), policy
-        if expected_daily_kwh is None and self.case is not Case.pv:
-            raise ValueError(f"the {self.case.value} case needs the reference's daily energy (expected_daily_kwh)")
         policy.reset(config, self.case)
         self.expected_daily_kwh = expected_daily_kwh
-        n = n_slots if n_slots is not None else config.fleet.n_evs
-        self.control = Controller(config, self.case, n, expected_daily_kwh or 0.0)
+        n = n_slots if n_slots is not None else min(config.fleet.n_evs, 1024)  # grows as EVs appear
         t = config.time
+        self.calendar = t.calendar()
         self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
+        self.reference = None if self.case is Case.pv else ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
+        self.control = Controller(config, self.case, n, self.reference)
+        self.stays = Stays(config, n)
         self.dt_h = self.step_min / 60.0
         self.validity_min = t.control_step_min + self.step_min / 2  # a little more than a control step
         self.clock = SimClock(config)
@@ -123,6 +136,8 @@ class AggregatorCore:
         self._last_k: int | None = None  # the last tick seen (None: none yet, a core that may join mid-run)
         self.pv_hold_min = PV_HOLD_MIN
         self._pv_last: tuple[int, PVSample] | None = None
+        self._ended = [0, 0, 0.0]  # stays ended in the statuses applied, not yet in the day's records
+        self._live_until: float | None = None  # live: when the commands of the last decision expire
         self.on_transition: Callable[[Transition], None] | None = None
         # What the learner keeps of a decision, taken when it is made (the view behind it moves on).
         self.observe: Callable[[Decision], Observed] | None = None
@@ -188,6 +203,26 @@ class AggregatorCore:
     def on_pv(self, msg: PVSample) -> None:
         self.pv[self.clock.step_of(msg.time)] = msg
 
+    def on_reference(self, msg: ReferenceSchedule) -> None:
+        """A purchased schedule (tracking cases): it replaces the curve where it covers it."""
+        if self.reference is not None:
+            self.reference.put(msg.start, msg.step_s, msg.values_kw)
+
+    def reference_missing(self, k: int, n: int) -> bool:
+        """Whether the curve lacks any of steps k … k+n−1 (always False in the PV case)."""
+        return self.reference is not None and not self.reference.covers(k, n)
+
+    def _flag_reference(self, k: int) -> None:
+        """Telemetry says when the control step runs without a purchased curve (it then follows 0 kW)."""
+        if self.reference is None:
+            return
+        if self.reference.covers(k, self.spc):
+            self.flags.pop("reference", None)
+        else:
+            until = self.reference.known_until(k)
+            self.flags["reference"] = ("no purchased curve for this control step: following 0 kW" if until == k else
+                                       "the purchased curve ends within this control step: 0 kW after it")
+
     def _new_slot(self, ev_id: str) -> int:
         self._new_slots([ev_id])
         return self.slot_of[ev_id]
@@ -218,17 +253,15 @@ class AggregatorCore:
         self.view.tie_rank[known:] = np.arange(known, self.view.n)
 
     def _grow(self, n: int) -> None:
-        old, new = self.view, FleetView(n)
-        m = old.n
-        for name in ("known", "plugged", "departure_min", "energy_needed_kwh", "energy_to_full_kwh", "max_power_kw"):
-            getattr(new, name)[:m] = getattr(old, name)
-        self.control.view = new
+        m = self.view.n
+        self.control.view = self.view.grown(n)
+        self.stays.grow(n)
         self.power = np.concatenate([self.power, np.zeros(n - m)])
         self.col_gw = np.concatenate([self.col_gw, np.full(n - m, -1, dtype=np.int64)])
         if self.commands is not None:
-            pad = np.zeros(n - m, dtype=bool)
-            for name in ("on", "forced", "commanded"):
-                setattr(self.commands, name, np.concatenate([getattr(self.commands, name), pad]))
+            for name in ("on", "forced", "commanded", "power_kw"):
+                old = getattr(self.commands, name)
+                setattr(self.commands, name, np.concatenate([old, np.zeros(n - m, dtype=old.dtype)]))
 
     def _apply_pending(self, keep_power: bool = False) -> None:
         if not keep_power:  # lockstep: an EV that does not report this step draws nothing
@@ -236,19 +269,12 @@ class AggregatorCore:
         self._apply_pending_statuses()
         if self._ranks_stale:
             self._rank_ids()
-        epoch = self.clock.epoch_s
         for idx, msg in self._pending_cols:
-            dep = msg.column("departure")
-            report = Report(
-                plugged=msg.column("plugged"),
-                departure_min=(np.where(np.isnan(dep), epoch, dep) - epoch) / 60.0,  # null ↔ NaN, as per-EV
-                energy_needed_kwh=msg.column("energy_needed_kwh"),
-                energy_to_full_kwh=msg.column("energy_to_full_kwh"),
-                max_power_kw=msg.column("max_power_kw"),
-                soc=msg.column("soc"),
-            )
-            self.view.apply(report, idx)
-            self.power[idx] = msg.column("power_kw")
+            n = len(msg.ev_id)
+            self._take(idx, np.full(n, msg.time), msg.column("plugged"), msg.column("departure"),
+                       msg.column("energy_needed_kwh"), msg.column("energy_to_full_kwh"), msg.column("power_kw"),
+                       msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
+                       msg.column("soc"))
         self._pending_cols = []
 
     def _apply_pending_statuses(self) -> None:
@@ -257,18 +283,38 @@ class AggregatorCore:
         idx = np.fromiter(self._pending.keys(), dtype=np.int64, count=len(self._pending))
         msgs = list(self._pending.values())
         self._pending = {}
-        epoch = self.clock.epoch_s
-        dep = np.array([m.departure if m.departure is not None else epoch for m in msgs], dtype=np.float64)
-        report = Report(
-            plugged=np.array([m.plugged for m in msgs], dtype=bool),
-            departure_min=(dep - epoch) / 60.0,
-            energy_needed_kwh=np.array([m.energy_needed_kwh for m in msgs], dtype=np.float64),
-            energy_to_full_kwh=np.array([m.energy_to_full_kwh for m in msgs], dtype=np.float64),
-            max_power_kw=np.array([m.max_power_kw for m in msgs], dtype=np.float64),
-            soc=np.array([np.nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
+        nan = np.nan
+        self._take(
+            idx, np.array([m.time for m in msgs], dtype=np.float64), np.array([m.plugged for m in msgs], dtype=bool),
+            np.array([nan if m.departure is None else m.departure for m in msgs], dtype=np.float64),
+            np.array([m.energy_needed_kwh for m in msgs], dtype=np.float64),
+            np.array([nan if m.energy_to_full_kwh is None else m.energy_to_full_kwh for m in msgs], dtype=np.float64),
+            np.array([m.power_kw for m in msgs], dtype=np.float64),
+            np.array([m.max_power_kw for m in msgs], dtype=np.float64),
+            np.array([m.min_power_kw for m in msgs], dtype=np.float64),
+            np.array([m.modulating for m in msgs], dtype=bool),
+            np.array([nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
         )
-        self.view.apply(report, idx)
-        self.power[idx] = np.array([m.power_kw for m in msgs], dtype=np.float64)
+
+    def _take(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
+              needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
+              modulating: np.ndarray, soc: np.ndarray) -> None:
+        """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied."""
+        if self._ranks_stale:
+            self._rank_ids()
+        epoch = self.clock.epoch_s
+        view = self.view
+        was = view.plugged[idx] & view.known[idx]
+        departure, to_full, ended = self.stays.observe(
+            idx, view.tie_rank[idx], was, (time_s - epoch) / 60.0, plugged, (departure_s - epoch) / 60.0, needed,
+            to_full)
+        self._ended[0] += ended.departures
+        self._ended[1] += ended.deadline_misses
+        self._ended[2] += ended.shortfall_kwh
+        view.apply(Report(plugged=plugged, departure_min=departure, energy_needed_kwh=needed,
+                          energy_to_full_kwh=to_full, max_power_kw=max_kw, soc=soc, min_power_kw=min_kw,
+                          modulating=modulating), idx)
+        self.power[idx] = power
 
     # -- the tick -------------------------------------------------------------------------------
 
@@ -288,28 +334,31 @@ class AggregatorCore:
         self._apply_pending()
         joined = self._last_k is not None and self._last_k == k - 1
         self._last_k = k
+        day, i = self.calendar.day_step(k)
         if k > 0 and joined and self.decision is not None:
             out.telemetry, out.day_summary = self._close_step(k - 1)
         if tick.end:
             if self.on_transition is not None and self._prev is not None and k % self.spc == 0:
                 # The closing statuses are the state the last control step led to: its s'.
-                if k % self.spd == 0:
-                    self._begin_day(k // self.spd, k)
+                if i == 0:
+                    self._begin_day(day, k)
                 self._finish_learning(self.control.decide(k * self.step_min))
             self._finish_learning(None)
             return out
-        if k % self.spd == 0 or k // self.spd != self._day:
-            self._begin_day(k // self.spd, k)
-        self.records.departed(tick.departures or 0, tick.deadline_misses or 0, tick.shortfall_kwh or 0.0)
+        if i == 0 or day != self._day:
+            self._begin_day(day, k)
+        # Departures as the statuses show them (the tick's own figures are the simulator's, for comparison).
+        self.records.departed(*self._take_ended())
         now = k * self.step_min
         if k % self.spc == 0:
+            self._flag_reference(k)
             d = self.control.decide(now)
             self._finish_learning(d)
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
             if self.on_transition is not None and self.observe is not None:
-                self._prev = (self._day, (k % self.spd) // self.spc, self.observe(d), self.action)
+                self._prev = (self._day, i // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
             slots = np.flatnonzero(self.commands.commanded)
         elif self.commands is None:  # joined between two control steps: nothing decided yet
@@ -322,14 +371,23 @@ class AggregatorCore:
         out.columns = self._columns
         for p in [s for s in self.pv if s < k - 1]:
             del self.pv[p]
+        if self.reference is not None:
+            self.reference.forget_before(k - self.spd)
         return out
+
+    def _take_ended(self) -> tuple[int, int, float]:
+        count, misses, shortfall = self._ended
+        self._ended = [0, 0, 0.0]
+        return int(count), int(misses), float(shortfall)
 
     def _commands_for(self, slots: np.ndarray, now_s: float | None = None,
                       until: float | None = None) -> list[tuple[str | None, Command]]:
-        assert self.commands is not None and self.decision is not None
+        assert self.commands is not None
+        if until is None or now_s is None:
+            assert self.decision is not None
         if until is None:
             until = self.clock.epoch(self.decision.now_min + self.validity_min)
-        on, forced, pmax = self.commands.on, self.commands.forced, self.view.max_power_kw
+        on, forced, kw = self.commands.on, self.commands.forced, self.commands.power_kw
         out = []
         codes = self.col_gw[slots]
         columnar = codes >= 0
@@ -341,14 +399,14 @@ class AggregatorCore:
                 self._columns.append({
                     "v": 1, "seq": self._seq, "time": now, "gateway_id": self.col_names[code],
                     "ev_id": [self.ids[s] for s in sel.tolist()],
-                    "power_kw": f64_bytes(np.where(on[sel], pmax[sel], 0.0)), "forced": u8_bytes(forced[sel]),
+                    "power_kw": f64_bytes(np.where(on[sel], kw[sel], 0.0)), "forced": u8_bytes(forced[sel]),
                     "valid_until": f64_bytes(np.full(sel.size, until)),
                 })
             slots = slots[~columnar]
         ids, gateway = self.ids, self.gateway
         seq = self._seq
         for s, is_on, is_forced, p in zip(slots.tolist(), on[slots].tolist(), forced[slots].tolist(),
-                                         pmax[slots].tolist(), strict=True):
+                                         kw[slots].tolist(), strict=True):
             seq += 1
             out.append((gateway[s], Command(1, seq, now, ids[s], p if is_on else 0.0, is_forced, until)))
         self._seq = seq
@@ -361,6 +419,25 @@ class AggregatorCore:
         self.control.observe_pv(msg.power_kw)
         self._live_pv = msg
 
+    def _live_day(self, now_min: int) -> None:
+        """Live: the local day and its forecast class, and the plant the PV features assume."""
+        day = self.calendar.day_of_min(now_min)
+        pv = self._live_pv
+        forecast = pv.weather_class if pv is not None else None
+        if self.case is Case.pv and forecast is None:
+            forecast = LIVE_DEFAULT_CLASS  # no forecast yet (no feed, or one without it): assume partly cloudy
+        if self.case is Case.pv:
+            # The site's plant: the configured size, else per EV of those the stations report, never the
+            # simulated fleet's size.
+            pv_cfg = self.config.pv
+            kwp = pv_cfg.plant_kwp if pv_cfg.plant_kwp is not None else pv_cfg.kwp_per_ev * len(self.ids)
+            if kwp != self.control.plant_kwp:
+                self.control.plant_kwp = kwp
+                self.control._clear_sky = None
+        if day != self._day or forecast != self.control.forecast_class:
+            self._day = day
+            self.control.begin_day(day, forecast)
+
     def control_live(self, now_s: float, validity_s: float) -> StepOutput:
         """Live: one control step at wall time `now_s` on the latest status of every EV.
 
@@ -370,36 +447,64 @@ class AggregatorCore:
         """
         self._apply_pending(keep_power=True)
         now_min = int(self.clock.minutes(now_s) // 1)
-        day = now_min // (self.spd * self.step_min)
-        pv = self._live_pv
-        forecast = pv.weather_class if pv is not None else None
-        if self.case is Case.pv and forecast is None:
-            forecast = LIVE_DEFAULT_CLASS  # no forecast yet (no feed, or one without it): assume partly cloudy
-        if day != self._day or forecast != self.control.forecast_class:
-            self._day = day
-            self.control.begin_day(day, forecast)
+        self._live_day(now_min)
+        k = now_min // self.step_min
+        self._flag_reference(k)
         d = self.control.decide(now_min)
         self.decision = d
         self.action = int(self.policy.act(d))
         self.commands = self.control.command(d, self.action)
+        self._live_until = now_s + validity_s
         out = StepOutput()
         self._columns = []
-        out.commands = self._commands_for(np.flatnonzero(self.commands.commanded), now_s, now_s + validity_s)
+        out.commands = self._commands_for(np.flatnonzero(self.commands.commanded), now_s, self._live_until)
         out.columns = self._columns
         fleet_kw = float(self.power.sum())
         charging = self.power > 0
         signal = self._live_pv_kw(now_s) if self.case is Case.pv else self.control.reference_at(now_min)
+        out.telemetry = self._telemetry(now_s, max(0, k), fleet_kw, signal,
+                                        float(reward(self.case, fleet_kw, signal)),
+                                        int(np.count_nonzero(charging & self.commands.forced)),
+                                        int(np.count_nonzero(self.view.plugged)), int(np.count_nonzero(charging)))
+        if self.reference is not None:
+            self.reference.forget_before(k - self.spd)
+        return out
+
+    def admit_live(self, now_s: float, validity_s: float) -> StepOutput:
+        """Live, between decisions: an EV that has just plugged in gets its command at once — idle until the
+        next decision, or at full power when it is already critical — never the stations' fail-safe."""
+        self._apply_pending(keep_power=True)
+        out = StepOutput()
+        if self.commands is None:
+            self.commands = self.control.no_commands()
+        new = self.view.plugged & ~self.commands.commanded
+        if not new.any():
+            return out
+        now_min = int(self.clock.minutes(now_s) // 1)
+        self._live_day(now_min)
+        slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now_min))
+        until = self._live_until if self._live_until is not None and self._live_until > now_s else now_s + validity_s
+        self._columns = []
+        out.commands = self._commands_for(slots, now_s, until)
+        out.columns = self._columns
+        return out
+
+    def _telemetry(self, time_s: float, step: int, fleet_kw: float, signal: float, r: float, forced: int,
+                   n_plugged: int, n_charging: int) -> Telemetry:
+        d = self.decision
+        assert d is not None
+        t = self.stays.total
         self._seq += 1
-        out.telemetry = Telemetry(
-            seq=self._seq, time=now_s, step=max(0, now_min // self.step_min), day=max(0, day),
+        return Telemetry(
+            seq=self._seq, time=time_s, step=step, day=max(0, self._day),
             state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
             n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
-            pv_kw=signal if self.case is Case.pv else None, reward=float(reward(self.case, fleet_kw, signal)),
-            forced=int(np.count_nonzero(charging & self.commands.forced)),
-            n_plugged=int(np.count_nonzero(self.view.plugged)), n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
+            pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced, n_plugged=n_plugged,
+            n_charging=n_charging, policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
+            departures=t.departures, deadline_misses=t.deadline_misses, shortfall_kwh=t.shortfall_kwh,
+            left_early=t.left_early, left_early_kwh=t.left_early_kwh, overstays=t.overstays,
+            fallbacks=self.stays.fallbacks(self.view.plugged),
         )
-        return out
 
     def _live_pv_kw(self, now_s: float) -> float:
         """Live: the latest PV sample's power; a feed silent past its interval is held for `pv_hold_min`,
@@ -425,7 +530,7 @@ class AggregatorCore:
             weather, forecast = sample.observed_class, sample.weather_class
             if forecast is None:  # no feed, or one without forecasts: assume partly cloudy
                 forecast = LIVE_DEFAULT_CLASS
-        self.records.begin_day(day, weather, forecast)
+        self.records.begin_day(day, weather, forecast, self.calendar.steps_in_day(day))
         self.control.begin_day(day, forecast)
 
     def _pv_at(self, k: int) -> PVSample:
@@ -452,7 +557,7 @@ class AggregatorCore:
     def _close_step(self, k: int) -> tuple[Telemetry, DaySummary | None]:
         """Step k has been charged: its fleet power is in the statuses that just arrived."""
         assert self.records.trace is not None and self.decision is not None and self.commands is not None
-        i = k % self.spd
+        day, i = self.calendar.day_step(k)
         fleet_kw = float(self.power.sum())
         charging = self.power > 0
         signal = self._pv_at(k).power_kw if self.case is Case.pv else self.control.reference_at(k * self.step_min)
@@ -465,16 +570,9 @@ class AggregatorCore:
                                  n_charging=int(np.count_nonzero(charging)))
         if self.case is Case.pv:
             self.control.observe_pv(signal)  # the sample of step k is seen from step k+1 on
-        self._seq += 1
-        tel = Telemetry(
-            seq=self._seq, time=self.clock.step_epoch(k), step=k, day=self._day,
-            state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
-            n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
-            pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced,
-            n_plugged=self._row["n_plugged"], n_charging=int(np.count_nonzero(charging)),
-            policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
-        )
-        summary = self.records.close_day() if i == self.spd - 1 else None
+        tel = self._telemetry(self.clock.step_epoch(k), k, fleet_kw, signal, r, forced, self._row["n_plugged"],
+                              int(np.count_nonzero(charging)))
+        summary = self.records.close_day() if i == self.calendar.steps_in_day(day) - 1 else None
         return tel, summary
 
     def _finish_learning(self, nxt: Decision | None) -> None:

@@ -12,6 +12,13 @@ Presence (`services.aggregator.presence`): before every control step the EVs of 
 gateway whose liveliness token has been gone for longer than `presence_grace_s` are taken as
 unavailable (`AggregatorCore.drop_sources`) and named in `flags["stations"]`; a router restart
 (every token drops at once, our own link too) declares nobody gone.
+
+Between decisions an EV that plugs in gets its command at once (idle, or full power when already
+critical), never the stations' fail-safe. At start, and whenever the router link comes back, the
+aggregator asks the stations' queryables for their latest statuses and the reference feed's for
+the purchased curve (docs/gateways.md); with EVs known at start it decides at once, then on the
+wall-clock grid. The curve comes from the bus (`evfleet/<site>/reference`) or a file
+(`reference`); without one the control steps follow 0 kW, flagged in telemetry.
 """
 
 from __future__ import annotations
@@ -26,11 +33,21 @@ from dataclasses import dataclass, field
 
 from common.control.policy import Policy
 from common.model.config import Case, Config
-from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe
-from common.wire.messages import EVStatus, EVStatusBatch, EVStatusColumns, PVSample
+from common.wire.bus import BusConfig, Inbox, Keys, open_session
 from services.aggregator.core import AggregatorCore
 from services.aggregator.presence import Presence, PresenceState
-from services.aggregator.service import SERVICE, Outbound, _publish, take_pv, take_statuses
+from services.aggregator.service import (
+    SERVICE,
+    Outbound,
+    _publish,
+    query_references,
+    recover_statuses,
+    subscriptions,
+    take_pv,
+    take_reference,
+    take_statuses,
+)
+from services.reference_feed.curve import Curve, CurveFeeder
 
 # 30 s: a dead station's EVs are out at the next control step (20 min) all the same, while a
 # router restart (the clients are back ≤ ~4 s after it listens again: zenoh's retry backoff) or a
@@ -53,14 +70,14 @@ class LiveOptions:
     stop: threading.Event | None = None
     presence_grace_s: float = PRESENCE_GRACE_S  # a station's token gone this long (wall s): its EVs are unavailable
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
-    # The energy the reference carries (docs/design.md §5), handed in by the caller; the tracking cases need it.
-    expected_daily_kwh: float | None = None
+    reference: Curve | None = None  # the purchased curve from a file (beside, or instead of, the bus's)
+    query_timeout_s: float = 2.0  # how long the start-up and rejoin queries wait for replies
 
 
 def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: LiveOptions,
              now: Callable[[], float] = time.time, on_step: Callable[[AggregatorCore], None] | None = None) -> int:
     """Control on the wall clock until stopped (Ctrl-C, `opts.stop`, `opts.max_steps`); return the steps run."""
-    core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
+    core = AggregatorCore(config, case, policy)
     core.flags.update(opts.flags)
     control_s = config.time.control_step_min * 60.0
     period = opts.period_s or control_s
@@ -68,42 +85,63 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
     align = opts.align if opts.align is not None else opts.period_s is None
     stop = opts.stop or threading.Event()
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE, rejected=core.rejected)  # one rejection count in telemetry
+    inbox = Inbox(SERVICE, rejected=core.rejected, skew_s=config.clock_skew_s())  # one rejection count in telemetry
+    feeder = CurveFeeder(opts.reference, config.time.calendar()) if opts.reference is not None else None
     steps = 0
+
+    def feed_file() -> None:
+        if feeder is not None and core.reference is not None:
+            for schedule in feeder.due(now()):
+                core.reference.put(*schedule)
+
     with open_session(bus) as session:
         presence = Presence(session, keys, opts.presence_grace_s)
         watch = _PresenceLog(opts.presence_grace_s)
-        subs = [
-            subscribe(session, keys.all_status, inbox, EVStatus, "status"),
-            subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
-            subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
-        ]
+        subs = subscriptions(session, keys, inbox, case)
         pubs = Outbound.declare(session, keys)
         token = session.liveliness().declare_token(keys.alive(SERVICE))
+
+        def recover() -> int:
+            """The stations' latest statuses and the feed's curve, from their queryables (start, rejoin)."""
+            inbox.new_window(now())
+            n = recover_statuses(session, keys, inbox, core, None, opts.query_timeout_s)
+            if case is not Case.pv:
+                query_references(session, keys, inbox, core, opts.query_timeout_s)
+            return n
+
         try:
+            feed_file()
             first = now()
             wait0 = (math.ceil(first / period) * period - first) if align else period
             t_next = time.monotonic() + wait0
+            if recover():  # a (re)started aggregator with EVs to serve decides now, not at the next step
+                _drain(core, opts, inbox)
+                watch.apply(core, presence, time.monotonic())
+                _publish(session, keys, core.control_live(now(), validity_s), pubs)
+            outages = presence.link_status()[1]
             t_window = time.monotonic()
             while not stop.is_set() and (opts.max_steps is None or steps < opts.max_steps):
                 while (left := t_next - time.monotonic()) > 0 and not stop.is_set():
                     if time.monotonic() >= t_window:  # live flood caps count per second, not per control step
                         inbox.new_window(now())
                         t_window = time.monotonic() + LIVE_WINDOW_S
+                        link_up, n_out, _ = presence.link_status()
+                        if link_up and n_out != outages:  # back on the router: what we missed meanwhile
+                            outages = n_out
+                            recover()
                     try:
                         tag, key, msg = inbox.get(timeout=min(left, LIVE_WINDOW_S))
                     except queue.Empty:
                         continue
                     _take(core, opts, tag, key, msg)
+                    if _drain(core, opts, inbox) or tag in ("status", "batch"):
+                        _publish(session, keys, core.admit_live(now(), validity_s), pubs)  # plugged in just now
                 if stop.is_set():
                     break
-                while True:  # whatever has arrived by now is "the latest status"
-                    try:
-                        _take(core, opts, *inbox.q.get_nowait())
-                    except queue.Empty:
-                        break
+                _drain(core, opts, inbox)  # whatever has arrived by now is "the latest status"
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
+                feed_file()
                 _publish(session, keys, core.control_live(now(), validity_s), pubs)
                 steps += 1
                 if on_step is not None:
@@ -168,3 +206,17 @@ def _take(core: AggregatorCore, opts: LiveOptions, tag: str, key: str, msg) -> N
         take_statuses(core, tag, key, msg)
     elif tag == "pv":
         take_pv(core, opts.feed_id, key, msg, live=True)
+    elif tag == "reference":
+        take_reference(core, msg)
+
+
+def _drain(core: AggregatorCore, opts: LiveOptions, inbox: Inbox) -> bool:
+    """Take everything queued; whether a station message was among it."""
+    statuses = False
+    while True:
+        try:
+            tag, key, msg = inbox.q.get_nowait()
+        except queue.Empty:
+            return statuses
+        _take(core, opts, tag, key, msg)
+        statuses |= tag in ("status", "batch")

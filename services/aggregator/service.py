@@ -35,6 +35,7 @@ from common.wire.messages import (
     EVStatusColumns,
     MessageError,
     PVSample,
+    ReferenceSchedule,
     Tick,
     decode,
     pack,
@@ -52,8 +53,9 @@ class AggregatorOptions:
     step_timeout_s: float = 60.0  # between the messages of a run
     pv_wait_s: float = 5.0  # a live PV feed whose sample is this late: the step goes on without it (held value)
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
-    # The energy the reference carries (docs/design.md §5), handed in by the caller; the tracking cases need it.
+    # The simulated fleet's `E` for the summary (sim mode; handed in by the simulator's side, never controlled on).
     expected_daily_kwh: float | None = None
+    reference: list[tuple[float, float, list[float]]] = field(default_factory=list)  # schedules from a file
 
 
 def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
@@ -74,6 +76,41 @@ def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
         for s in msg.statuses:  # type: ignore[attr-defined]
             core.on_status(s, msg.gateway_id)  # type: ignore[attr-defined]
     return 1
+
+
+def take_reference(core: AggregatorCore, msg: ReferenceSchedule) -> None:
+    core.on_reference(msg)
+
+
+def query_references(session: zenoh.Session, keys: Keys, inbox: Inbox, core: AggregatorCore,
+                     timeout_s: float = 5.0) -> int:
+    """Ask the reference feed's queryable for the schedules in force (a late or restarted aggregator) and
+    apply them, oldest first: the curve the feed holds. Returns how many it applied.
+
+    The replies bypass the order check (a schedule applied twice leaves the curve as it was), so the
+    subscription's copy of one, if it comes after, is not taken for a replay.
+    """
+    got = []
+    for sample in [r.ok for r in session.get(keys.reference, timeout=timeout_s) if r.ok is not None]:
+        try:
+            got.append(decode(sample.payload.to_bytes(), ReferenceSchedule))
+        except MessageError as exc:
+            inbox.reject(exc.reason, str(sample.key_expr), str(exc))
+    for msg in sorted(got, key=lambda m: (m.time, m.seq)):
+        core.on_reference(msg)
+    return len(got)
+
+
+def subscriptions(session: zenoh.Session, keys: Keys, inbox: Inbox, case: Case) -> list[zenoh.Subscriber]:
+    """What an aggregator listens to, lockstep and live: statuses, PV, the purchased curve (tracking cases)."""
+    subs = [
+        subscribe(session, keys.all_status, inbox, EVStatus, "status"),
+        subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
+        subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
+    ]
+    if case is not Case.pv:
+        subs.append(subscribe(session, keys.reference, inbox, ReferenceSchedule, "reference"))
+    return subs
 
 
 def take_pv(core: AggregatorCore, feed_id: str, key: str, msg: PVSample, live: bool) -> None:
@@ -137,17 +174,15 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
     core.records.on_day_end = on_day_end
     core.flags.update(opts.flags)
+    for schedule in opts.reference:
+        core.reference.put(*schedule)
     if core_hook is not None:
         core_hook(core)
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE, rejected=core.rejected, step_s=config.time.sim_step_min * 60.0)
+    inbox = Inbox(SERVICE, rejected=core.rejected, step_s=config.time.sim_step_min * 60.0,
+                  skew_s=config.clock_skew_s())
     with open_session(bus) as session:
-        subs = [
-            subscribe(session, keys.all_status, inbox, EVStatus, "status"),
-            subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
-            subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
-            subscribe(session, keys.clock, inbox, Tick, "tick"),
-        ]
+        subs = [*subscriptions(session, keys, inbox, case), subscribe(session, keys.clock, inbox, Tick, "tick")]
         services = LivelinessWatch(session, keys.alive("*"))
         pubs = Outbound.declare(session, keys)
         ack = publisher(session, keys.ack)
@@ -162,6 +197,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             pv_wait_since: float | None = None
             short_since: float | None = None  # when the pending tick was found short of statuses
             recovered_at: float | None = None  # the instant whose statuses were asked of the stations
+            asked_reference: float | None = None  # the instant for which the reference feed was asked
             while True:
                 wait = timeout
                 if pv_wait_since is not None:
@@ -183,6 +219,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                         got[msg.time] = got.get(msg.time, 0) + 1
                 elif tag == "pv":
                     take_pv(core, opts.feed_id, key, msg, live=False)
+                elif tag == "reference":
+                    take_reference(core, msg)
                 elif tag == "tick":
                     if tick is None or msg.time != tick.time:
                         short_since = None
@@ -202,6 +240,12 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     recovered_at = tick.time
                 if got.get(tick.time, 0) < need:
                     continue
+                # The purchased curve 24 h ahead (what the decision reads): published by the simulator's side
+                # as the run starts; a schedule not yet received (or missed before we joined) is asked for.
+                if not tick.end and core.reference_missing(tick.step, config.time.steps_per_day) \
+                        and asked_reference != tick.time:
+                    asked_reference = tick.time
+                    query_references(session, keys, inbox, core)
                 # Wait for the step's PV sample while the feed is up; in the first seconds also for a
                 # feed not seen yet (its token may not have reached us), never for one that is gone.
                 feed_up = services.alive("pv_feed") or (
@@ -238,9 +282,10 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     return core.result()
 
 
-def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: AggregatorCore, at: float,
+def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: AggregatorCore, at: float | None,
                      timeout_s: float = 5.0) -> int:
-    """Ask the stations' queryables for the statuses of the instant `at`; apply those not yet seen.
+    """Ask the stations' queryables (docs/gateways.md) for their statuses last published — of the instant
+    `at` (lockstep), or whatever they hold (None: live, at start and on rejoin) — and apply those not yet seen.
 
     Returns how many status messages that added (the lockstep count). Replies pass the same
     checks as published samples; one already received is skipped without counting it as rejected.
@@ -257,7 +302,7 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
             except MessageError as exc:
                 inbox.reject(exc.reason, key, str(exc))
                 continue
-            if msg.time != at or inbox.guard.order(key, msg.seq, msg.time) is not None:
+            if (at is not None and msg.time != at) or inbox.guard.order(key, msg.seq, msg.time) is not None:
                 continue  # another instant, or already received on the subscription
             added += take_statuses(core, tag, key, msg)
     return added

@@ -12,7 +12,10 @@ aggregator that (re)joins mid-run recovers its fleet view at once. The gateway d
 presence token (`Keys.station_alive`).
 
 The order of calls on `Fleet` is FleetSim's (events → report → decide → charge → tick), so the
-trajectory is the in-process one.
+trajectory is the in-process one. The simulated site's purchased curve (the case's reference, from
+the fleet's hidden `E`) is published on `evfleet/<site>/reference` through the reference feed's
+`ReferencePublisher` once the aggregator is up: the aggregator controls on what it receives, as at
+a real site, and never reads the fleet's model.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common.model.config import Config
+from common.model.config import Case, Config
 from common.model.fleet import HOME, TO_WORK, Fleet
 from common.wire.bus import (
     BusConfig,
@@ -50,6 +53,7 @@ from common.wire.messages import (
     u8_bytes,
 )
 from services.clock import Pacer, SimClock
+from services.reference_feed.service import ReferencePublisher
 
 SERVICE = "charger_sim"
 
@@ -70,6 +74,9 @@ class SimOptions:
     start_timeout_s: float = 60.0
     wait_for: tuple[str, ...] = ("aggregator",)
     absent_step_s: float = 0.0  # least wall time of a step without an aggregator (speed 0 would race ahead)
+    # The case whose purchased curve the simulated site publishes (load, ramp); None: the config's case, and
+    # none for pv.
+    reference_case: Case | None = None
 
 
 class Stations:
@@ -83,6 +90,7 @@ class Stations:
         self.index = {e: i for i, e in enumerate(self.ids)}
         self.clock = SimClock(config)
         self.cmd_on = np.zeros(self.n, dtype=bool)
+        self.cmd_kw = np.zeros(self.n)  # the kW limit of the command in force (modulating stations follow it)
         self.cmd_until = np.full(self.n, -np.inf)
         self.rejected = Rejections()
         self._cmd_ids: tuple[list[str], np.ndarray] | None = None
@@ -95,8 +103,9 @@ class Stations:
         if i is None:
             self.rejected.add("unknown_ev", source=source, detail=f"a command for {cmd.ev_id}")
             return False
-        # On/off chargers: any positive power is "charge" (at the charger's power).
+        # On/off chargers: any positive power is "charge" (at the charger's power); modulating ones follow it.
         self.cmd_on[i] = cmd.power_kw > 0
+        self.cmd_kw[i] = cmd.power_kw
         self.cmd_until[i] = cmd.valid_until
         return True
 
@@ -111,7 +120,9 @@ class Stations:
         if not known.all():
             self.rejected.add("unknown_ev", int(np.count_nonzero(~known)), source,
                               f"commands for EVs we do not have, e.g. {ids[int(np.argmin(known))]}")
-        self.cmd_on[idx[known]] = msg.column("power_kw")[known] > 0
+        kw = msg.column("power_kw")[known]
+        self.cmd_on[idx[known]] = kw > 0
+        self.cmd_kw[idx[known]] = kw
         self.cmd_until[idx[known]] = msg.column("valid_until")[known]
         return len(ids)
 
@@ -130,6 +141,7 @@ class Stations:
             "energy_needed_kwh": f64_bytes(rep.energy_needed_kwh),
             "energy_to_full_kwh": f64_bytes(rep.energy_to_full_kwh),
             "power_kw": f64_bytes(f.power_kw), "max_power_kw": f64_bytes(rep.max_power_kw),
+            "min_power_kw": f64_bytes(rep.min_power_kw), "modulating": u8_bytes(rep.modulating),
             "soc": f64_bytes(np.where(plugged, rep.soc, np.nan)),
         }
 
@@ -143,21 +155,27 @@ class Stations:
         station = np.where((f.location == HOME) | (f.location == TO_WORK), "home-", "work-").tolist()
         needed, full = rep.energy_needed_kwh.tolist(), rep.energy_to_full_kwh.tolist()
         power, pmax, soc = f.power_kw.tolist(), rep.max_power_kw.tolist(), rep.soc.tolist()
+        pmin, modulating = rep.min_power_kw.tolist(), rep.modulating.tolist()
         out = []
         for i, ev in enumerate(self.ids):
             p = plugged[i]
             out.append({
                 "v": 1, "seq": seq0 + i, "time": now, "ev_id": ev, "station_id": station[i] + ev, "plugged": p,
                 "departure": dep[i] if p else None, "energy_needed_kwh": needed[i], "energy_to_full_kwh": full[i],
-                "power_kw": power[i], "max_power_kw": pmax[i], "soc": soc[i] if p else None,
+                "power_kw": power[i], "max_power_kw": pmax[i], "min_power_kw": pmin[i], "modulating": modulating[i],
+                "soc": soc[i] if p else None,
             })
         return out
 
     def charge(self) -> float:
         """One step under the commands in force; no valid command → full power (fail-safe)."""
         now = self.clock.epoch(self.fleet.now)
-        on = np.where(self.cmd_until > now, self.cmd_on, True)
-        kw = self.fleet.charge(on)
+        valid = self.cmd_until > now
+        on = np.where(valid, self.cmd_on, True)
+        if self.fleet.modulating.any():
+            kw = self.fleet.charge(on, np.where(valid, self.cmd_kw, self.fleet.max_power_kw))
+        else:
+            kw = self.fleet.charge(on)
         self.fleet.tick()
         return kw
 
@@ -183,11 +201,12 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
     `probe(k, tick_sent, ack_received)` gets the lockstep round trip of every step (benchmarks)."""
     st = Stations(config)
     keys = Keys(bus.site)
-    spd = config.time.steps_per_day
-    total = opts.days * spd
+    total = config.time.calendar().day_start_step(opts.days)  # steps of `days` local days (DST: 23 or 25 h)
     pacer = Pacer(config.time.sim_step_min * 60.0, opts.speed)
-    inbox = Inbox("charger_sim", rejected=st.rejected, step_s=config.time.sim_step_min * 60.0)
+    inbox = Inbox("charger_sim", rejected=st.rejected, step_s=config.time.sim_step_min * 60.0,
+                  skew_s=config.clock_skew_s())
     last = LastStatuses()
+    case = opts.reference_case if opts.reference_case is not None else config.case
     seq = 0
     stats = {"statuses": 0, "commands": 0, "steps": 0, "orphan_steps": 0, "ack_lost": 0, "departures": 0,
              "deadline_misses": 0, "shortfall_kwh": 0.0}
@@ -205,6 +224,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
         clock_pub = publisher(session, keys.clock)
         status_pub = publisher(session, keys.gateway_status(opts.gateway_id)) if opts.batch else None
         agg = LivelinessWatch(session, keys.alive("aggregator"))
+        reference = ReferencePublisher(session, keys) if case is not Case.pv else None
         tokens = [session.liveliness().declare_token(keys.alive(SERVICE)),
                   session.liveliness().declare_token(keys.station_alive(opts.gateway_id))]
         try:
@@ -213,6 +233,11 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 deadline = time.monotonic() + opts.start_timeout_s
                 while not agg.alive("aggregator") and time.monotonic() < deadline:
                     time.sleep(0.01)
+            if reference is not None:  # the purchased curve of the run's days and the two after (the look-ahead)
+                from common.sim.simulator import REFERENCE_DAYS_AHEAD, simulated_reference
+
+                reference.publish(*simulated_reference(config, case, 0, opts.days + REFERENCE_DAYS_AHEAD),
+                                  now_s=st.clock.step_epoch(0))
             latencies: list[float] = []  # tick out → ack in, seconds, of every acked step
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
@@ -269,6 +294,8 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 t.undeclare()
             agg.undeclare()
             clock_pub.undeclare()
+            if reference is not None:
+                reference.undeclare()
             if status_pub is not None:
                 status_pub.undeclare()
             queryable.undeclare()

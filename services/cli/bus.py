@@ -243,6 +243,9 @@ def register(app: typer.Typer) -> None:
         absent_step: Annotated[float, typer.Option(min=0, help="Least wall seconds per step while no aggregator is "
                                                    "up (the stations run on the fail-safe meanwhile).")] = 0.0,
         stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the run's counters here (JSON).")] = None,
+        case: Annotated[Case | None, typer.Option(help="The case whose purchased curve the simulated site publishes "
+                                                  "on the reference key (load, ramp; pv: none). Default: the "
+                                                  "config's.")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -253,10 +256,10 @@ def register(app: typer.Typer) -> None:
         """The simulated stations: publish every EV's status each step, apply the commands."""
         from services.charger_sim.service import SimOptions, run_charger_sim
 
-        cfg = load_cli_config(config, seed, None, evs)
+        cfg = load_cli_config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
-                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()))
+                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case)
         stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
         typer.echo(f"charger_sim: {stats['steps']} steps ({stats['orphan_steps']} without an aggregator), "
                    f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
@@ -292,6 +295,27 @@ def register(app: typer.Typer) -> None:
         n = _service_errors(lambda: run_pv_feed(cfg, bus, opts))
         typer.echo(f"pv_feed: {n} samples out", err=True)
 
+    @app.command("reference-feed")
+    def reference_feed(
+        file: Annotated[Path, typer.Option("--file", help="The purchased curve: CSV (time,kW; time epoch s, ISO 8601 "
+                                           "or HH:MM for a daily profile) or JSON (docs/gateways.md).")],
+        check: Annotated[float, typer.Option(min=0.1, help="Seconds between checks of the file for changes (then "
+                                             "it is published again) and of the days ahead.")] = 60.0,
+        site: SiteOpt = "demo",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """Publish a site's purchased curve on evfleet/<site>/reference and answer its queryable."""
+        from services.reference_feed.curve import load_curve
+        from services.reference_feed.service import FeedOptions, run_reference_feed
+
+        cfg = load_cli_config(config)
+        load_curve(file, cfg.time.calendar().zone)  # a bad file fails here, before joining the bus
+        bus = _bus(site, connect, mode)
+        n = _service_errors(lambda: run_reference_feed(cfg, bus, FeedOptions(file=file, check_s=check)))
+        typer.echo(f"reference_feed: {n} schedules published", err=True)
+
     @app.command()
     def aggregator(
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
@@ -319,6 +343,9 @@ def register(app: typer.Typer) -> None:
                                                      "the config's control step).")] = None,
         presence_grace: Annotated[float, typer.Option(min=0, help="--live: seconds a station's liveliness token may "
                                                       "be gone before its EVs count as unavailable.")] = 30.0,
+        reference: Annotated[Path | None, typer.Option("--reference", help="The purchased curve from a file (CSV or "
+                                                       "JSON, as `reference-feed --file`), besides any on the bus.")]
+        = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -327,24 +354,25 @@ def register(app: typer.Typer) -> None:
         config: ConfigOpt = None,
     ) -> None:
         """Keep the fleet view from statuses, act with a policy, command every plugged EV."""
-        from common.sim.simulator import simulated_daily_kwh
         from services.aggregator.service import AggregatorOptions, run_aggregator, write_results
+        from services.reference_feed.curve import load_curve
 
         if out_dir is not None:  # it writes there at the end of the run: refused now, not then
             check_out_dir(out_dir)
         cfg = load_cli_config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
-        # The references carry the simulated fleet's expected energy (docs/design.md §5), computed on the
-        # simulator's side and handed to the aggregator, which never reads the fleet's hidden parameters.
-        daily_kwh = simulated_daily_kwh(cfg)
+        curve = load_curve(reference, cfg.time.calendar().zone) if reference is not None else None
+        if curve is not None and case is Case.pv:
+            raise UserError("--reference: the pv case follows PV, not a purchased curve")
         if live:
             if learn:
                 raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
             from services.aggregator.live import LiveOptions, run_live
 
+            # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
             pol, flags = _service_policy(policy, model, cfg, case)
             opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
-                               expected_daily_kwh=daily_kwh)
+                               reference=curve)
             n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
             typer.echo(f"aggregator: {n} control steps (live)", err=True)
             return
@@ -356,10 +384,17 @@ def register(app: typer.Typer) -> None:
             flags = {}
         else:
             pol, flags = _service_policy(policy, model, cfg, case)
+        from common.sim.simulator import simulated_daily_kwh
+        from services.reference_feed.curve import CurveFeeder
+
+        # Sim mode: the summary names the simulated fleet's expected energy, a figure of the simulator's side; the
+        # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
+        file_schedules = CurveFeeder(curve, cfg.time.calendar()).due(cfg.time.calendar().epoch_s) if curve else []
+        agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
+                                     reference=file_schedules)
         try:
             result = _service_errors(lambda: run_aggregator(
-                cfg, bus, case, pol, AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=daily_kwh),
-                core_hook=None if learning is None else learning.attach))
+                cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
         finally:
             if learning is not None:
                 learning.close()

@@ -82,7 +82,7 @@ class PVFeed:
 
     def __init__(self, config: Config, opts: PVOptions) -> None:
         self.clock = SimClock(config)
-        self.spd = config.time.steps_per_day
+        self.calendar = config.time.calendar()
         self.step_s = config.time.sim_step_min * 60.0
         self.feed_id = opts.feed_id
         self.csv = CsvPV(opts.csv) if opts.csv is not None else None
@@ -105,7 +105,7 @@ class PVFeed:
         if self.csv is not None:
             return PVSample(seq=self._seq, time=start, feed_id=self.feed_id, interval_s=self.step_s,
                             power_kw=self.csv.mean_kw(start, self.step_s))
-        d = step // self.spd
+        d, i = self.calendar.day_step(step)  # the site's local day (23 or 25 h across a DST switch)
         if self._day is None or self._day[0] != d:
             if self._source is None:
                 from common.model.pv import make_pv_source
@@ -114,7 +114,7 @@ class PVFeed:
             self._day = (d, self._source.day(d))
         day = self._day[1]
         return PVSample(seq=self._seq, time=start, feed_id=self.feed_id, interval_s=self.step_s,
-                        power_kw=float(day.kw[step % self.spd]), weather_class=int(day.forecast_class),
+                        power_kw=float(self.calendar.fit_day(day.kw, d)[i]), weather_class=int(day.forecast_class),
                         observed_class=int(day.weather_class))
 
 
@@ -123,7 +123,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
     feed = PVFeed(config, opts)
     feed.warm_up()
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE, step_s=config.time.sim_step_min * 60.0)
+    inbox = Inbox(SERVICE, step_s=config.time.sim_step_min * 60.0, skew_s=config.clock_skew_s())
     sent = 0
     with open_session(bus) as session:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")

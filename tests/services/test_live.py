@@ -24,7 +24,6 @@ PERIOD = 0.3
 def test_live_loop_commands_a_plain_station_and_commands_expire():
     from common.control.registry import make_policy
     from common.model.config import Case, Config
-    from common.sim.simulator import simulated_daily_kwh
     from common.wire.bus import BusConfig, free_port, open_session, router_config
     from services.aggregator.live import LiveOptions, run_live
 
@@ -32,7 +31,7 @@ def test_live_loop_commands_a_plain_station_and_commands_expire():
     stop = threading.Event()
     result: dict = {}
     with open_session(router_config(ep)):
-        opts = LiveOptions(period_s=PERIOD, stop=stop, expected_daily_kwh=simulated_daily_kwh(Config()))
+        opts = LiveOptions(period_s=PERIOD, stop=stop)
         agg = threading.Thread(target=lambda: result.setdefault("steps", run_live(
             Config(), BusConfig(connect=(ep,), site=SITE), Case.load, make_policy("latest"), opts)), daemon=True)
         got: dict[str, queue.Queue] = {k: queue.Queue() for k in ("cmd", "tel", "alive")}
@@ -65,7 +64,7 @@ def test_live_loop_commands_a_plain_station_and_commands_expire():
                 pub = threading.Thread(target=station, daemon=True)
                 pub.start()
                 try:
-                    cmd = got["cmd"].get(timeout=30)  # the first control step after the EV reported
+                    cmd = got["cmd"].get(timeout=30)  # at once: an arrival between two decisions
                     assert cmd["ev_id"] == "wb-ev-1"
                     assert cmd["power_kw"] == 0.0 and cmd["forced"] is False  # `latest`, 8 h of slack: idle
                     assert cmd["valid_until"] - cmd["time"] == pytest.approx(1.25 * PERIOD)
@@ -74,7 +73,9 @@ def test_live_loop_commands_a_plain_station_and_commands_expire():
                         tel = got["tel"].get(timeout=30)
                     assert tel["n_min"] == 0 and tel["n_max"] == 1 and tel["action"] == 0
                     assert tel["reference_kw"] is not None and tel["policy"] == "latest"
+                    assert tel["flags"]["reference"].startswith("no purchased curve")  # none was given
                     got["cmd"].get(timeout=30)  # commands keep coming every period
+                    got["tel"].get(timeout=30)
                 finally:
                     stop.set()
                     agg.join(30)

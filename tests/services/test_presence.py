@@ -19,7 +19,6 @@ import msgpack
 import pytest
 import zenoh
 
-from common.sim.simulator import simulated_daily_kwh
 from services.aggregator.presence import PresenceState
 
 HERE = Path(__file__).resolve().parent
@@ -81,7 +80,7 @@ def test_the_live_loop_drops_flags_and_logs_each_change_once():
     from services.aggregator.core import AggregatorCore
     from services.aggregator.live import _PresenceLog
 
-    core = AggregatorCore(Config(), Case.load, make_policy("greedy"), simulated_daily_kwh(Config()))
+    core = AggregatorCore(Config(), Case.load, make_policy("greedy"))
     now = time.time()
     for i, station in enumerate(["s1", "s1", "s2"]):
         core.on_status(EVStatus(seq=i, time=now, ev_id=f"ev-{i}", station_id=station, plugged=True,
@@ -206,8 +205,7 @@ class Site:
             with self.lock:
                 self.steps.append((time.monotonic(), int(core.view.plugged.sum()), dict(core.flags)))
 
-        opts = LiveOptions(period_s=PERIOD, stop=self.stop, presence_grace_s=self.grace_s,
-                           expected_daily_kwh=simulated_daily_kwh(Config()))
+        opts = LiveOptions(period_s=PERIOD, stop=self.stop, presence_grace_s=self.grace_s)
         self.agg = threading.Thread(target=lambda: self.result.setdefault("steps", run_live(
             Config(), _bus(self.endpoint, self.retry), Case.load, make_policy("greedy"), opts,
             on_step=on_step)), daemon=True)

@@ -19,7 +19,6 @@ from rich.console import Console
 
 from common.control.registry import make_policy
 from common.model.config import Case, Config
-from common.sim.simulator import simulated_daily_kwh
 from common.wire.bus import free_port, open_session, publisher
 from common.wire.messages import Telemetry, decode
 from services.aggregator.live import LiveOptions, run_live
@@ -52,7 +51,7 @@ def test_live_aggregator_under_the_profile_serves_a_monitor_and_a_declared_publi
                 watcher.declare_subscriber(f"{B}/**", lambda s: tel.put(decode(s.payload.to_bytes(), Telemetry)))]
         token = gw.liveliness().declare_token(f"{B}/alive/station/gw-1")
         status = publisher(gw, f"{B}/ev/ev-3/status")
-        opts = LiveOptions(period_s=PERIOD, stop=stop, expected_daily_kwh=simulated_daily_kwh(Config()))
+        opts = LiveOptions(period_s=PERIOD, stop=stop)
         agg = threading.Thread(target=lambda: result.setdefault("steps", run_live(
             Config(), agg_bus, Case.load, make_policy("greedy"), opts)), daemon=True)
         agg.start()

@@ -75,3 +75,26 @@ def test_a_paced_run_slower_than_the_step_timeouts_finishes():
     for col, values in ref.trace.items():
         np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
     assert stats["orphan_steps"] == 0
+
+
+@pytest.mark.parametrize("epoch", ["2020-03-07T00:00:00", "2020-10-31T00:00:00"])
+def test_bus_trajectory_across_a_dst_switch(epoch):
+    """Lockstep over a 23- and a 25-hour day: the simulator's side publishes the curve on the wall clock, the
+    aggregator finds the day's steps from its own calendar, and both equal the in-process run."""
+    config = Config.model_validate({"seed": 2, "case": "load", "time": {"epoch": epoch}}).with_fleet_size(12)
+    got, stats = run_bus(config, Case.load, "greedy", 2, True)
+    ref = simulate(config, make_policy("greedy"), 2, Case.load)
+    assert len(ref.trace["step"]) in (144 + 138, 144 + 150)
+    for col, values in ref.trace.items():
+        np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
+    assert got.days == ref.days and stats["rejected"] == {}
+
+
+def test_deadline_misses_measured_from_the_statuses_equal_the_simulators():
+    """Stations too slow for their drivers (0.3 kW): the aggregator counts the misses and their shortfall from
+    the statuses that show the EVs gone, and they equal the simulator's own figures to the last bit."""
+    config = Config.model_validate({"seed": 3, "case": "ramp", "fleet": {"charge_power_kw": 0.3}}).with_fleet_size(10)
+    got, stats = run_bus(config, Case.ramp, "latest", 2, False)
+    ref = simulate(config, make_policy("latest"), 2, Case.ramp)
+    assert sum(d.deadline_misses for d in ref.days) > 0
+    assert got.days == ref.days and stats["rejected"] == {}

@@ -36,6 +36,7 @@ from common.wire.messages import (
     Message,
     MessageError,
     PVSample,
+    ReferenceSchedule,
     Telemetry,
     Tick,
     decode,
@@ -119,19 +120,18 @@ ev_kwh = st.floats(min_value=0, max_value=MAX_EV_KWH)
 
 @st.composite
 def ev_fields(draw: st.DrawFn, time: float | None = None) -> dict[str, Any]:
-    """One EV's status fields as the model takes them, valid: a plugged EV declares a departure not
-    before `time` and needs no more than fits; an unplugged one may carry anything in range."""
+    """One EV's status fields as the model takes them, valid: a plugged EV needs no more than fits (where
+    that is known); a departure, an energy to full and a SOC may be unknown (null), a departure past;
+    a station's minimum power is not above its maximum; an unplugged EV may carry anything in range."""
     t = draw(epochs) if time is None else time
     plugged = draw(st.booleans())
-    to_full = draw(ev_kwh)
-    if plugged:
-        departure: float | None = draw(st.floats(min_value=t, max_value=MAX_TIME_S))
-        needed = draw(st.floats(min_value=0, max_value=to_full))
-    else:
-        departure = draw(st.none() | epochs)
-        needed = draw(ev_kwh)
+    to_full = draw(st.none() | ev_kwh)
+    departure = draw(st.none() | epochs)
+    needed = draw(st.floats(min_value=0, max_value=to_full) if plugged and to_full is not None else ev_kwh)
+    high = draw(ev_kw)
     return {"time": t, "plugged": plugged, "departure": departure, "energy_needed_kwh": needed,
-            "energy_to_full_kwh": to_full, "power_kw": draw(ev_kw), "max_power_kw": draw(ev_kw),
+            "energy_to_full_kwh": to_full, "power_kw": draw(ev_kw), "max_power_kw": high,
+            "min_power_kw": draw(st.floats(min_value=0, max_value=high)), "modulating": draw(st.booleans()),
             "soc": draw(st.none() | st.floats(min_value=0, max_value=1))}
 
 
@@ -193,10 +193,14 @@ def status_columns(draw: st.DrawFn) -> EVStatusColumns:
     rows = [draw(ev_fields(t)) for _ in evs]
     col = {name: [r[name] for r in rows] for name in ("departure", "energy_needed_kwh", "energy_to_full_kwh",
                                                         "power_kw", "max_power_kw", "soc")}
+    optional = {}
+    if draw(st.booleans()):  # the station-kind columns may be left out
+        optional = {"min_power_kw": _f64([r["min_power_kw"] for r in rows]),
+                    "modulating": u8_bytes(np.array([r["modulating"] for r in rows], dtype=bool))}
     return EVStatusColumns(
         seq=draw(seqs), time=t, gateway_id=draw(ids), ev_id=evs, station_id=[draw(ids) for _ in evs],
         plugged=u8_bytes(np.array([r["plugged"] for r in rows], dtype=bool)),
-        **{name: _f64(values) for name, values in col.items()},
+        **{name: _f64(values) for name, values in col.items()}, **optional,
     )
 
 
@@ -211,10 +215,19 @@ def command_columns(draw: st.DrawFn) -> ChargeCommandColumns:
     )
 
 
+@st.composite
+def reference_schedules(draw: st.DrawFn) -> ReferenceSchedule:
+    step = draw(st.floats(min_value=1.0, max_value=86_400.0))
+    values = draw(st.lists(st.floats(min_value=0, max_value=MAX_SITE_KW), min_size=1, max_size=8))
+    start = draw(st.floats(min_value=0, max_value=MAX_TIME_S - len(values) * step))
+    return ReferenceSchedule(seq=draw(seqs), time=draw(epochs), start=start, step_s=step, values_kw=values)
+
+
 STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     EVStatus: ev_statuses(), PVSample: pv_samples, ChargeCommand: charge_commands(), Tick: ticks,
     Telemetry: telemetries, EVStatusBatch: status_batches(), ChargeCommandBatch: command_batches(),
     EVStatusColumns: status_columns(), ChargeCommandColumns: command_columns(),
+    ReferenceSchedule: reference_schedules(),
 }
 any_message = st.one_of(*STRATEGIES.values())
 
@@ -314,9 +327,9 @@ def test_a_column_entry_out_of_range_is_rejected(msg: Message, value: float, dat
     if isinstance(msg, ChargeCommandColumns):
         columns = ["power_kw", "valid_until"]
     else:
-        columns = ["energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw"]
+        columns = ["energy_needed_kwh", "power_kw", "max_power_kw"]
         if not math.isnan(value):
-            columns.append("soc")  # NaN is a null SOC; every other value here is outside 0–1
+            columns += ["soc", "energy_to_full_kwh"]  # NaN is null there; every other value here is out of range
     name = data.draw(st.sampled_from(columns))
     raw = _raw(msg)
     col = np.frombuffer(raw[name], dtype="<f8").copy()
@@ -333,12 +346,16 @@ def test_a_sequence_number_beyond_int64_or_negative_is_rejected(msg: Message, va
 
 @FUZZ
 @given(msg=ev_statuses(), data=st.data())
-def test_a_plugged_ev_with_a_departure_in_the_past_or_none(msg: EVStatus, data: st.DataObject) -> None:
+def test_a_plugged_ev_with_a_past_or_unknown_departure_or_energy_to_full_is_accepted(
+        msg: EVStatus, data: st.DataObject) -> None:
+    """Drivers who stay on and stations that cannot tell are reality, not errors (docs/design.md §9.2, §9.4)."""
     raw = _raw(msg) | {"plugged": True, "energy_needed_kwh": 0.0}
-    assert reason_of(_packed(raw | {"departure": None}), EVStatus) == "departure_missing"
+    assert reason_of(_packed(raw | {"departure": None, "energy_to_full_kwh": None}), EVStatus) is None
     assume(msg.time > 0)
     past = data.draw(st.floats(min_value=0, max_value=msg.time, exclude_max=True))
-    assert reason_of(_packed(raw | {"departure": past}), EVStatus) == "departure_past"
+    assert reason_of(_packed(raw | {"departure": past}), EVStatus) is None
+    over = {"energy_needed_kwh": 2.0, "energy_to_full_kwh": 1.0}
+    assert reason_of(_packed(raw | over), EVStatus) == "inconsistent"
 
 
 @FUZZ
@@ -362,8 +379,9 @@ def test_an_expired_command_in_columns_is_rejected(msg: ChargeCommandColumns, da
 @FUZZ
 @given(msg=status_columns(), data=st.data())
 def test_columns_check_a_plugged_ev_like_the_per_ev_model(msg: EVStatusColumns, data: st.DataObject) -> None:
-    """Making one EV of a valid columnar batch plugged without a departure or with a past one is rejected
-    with the per-EV reason (the vectorised check agrees with `EVStatus`)."""
+    """Making one EV of a valid columnar batch plugged without a departure or with a past one is accepted,
+    and one that needs more than fits is rejected with the per-EV reason (the vectorised check agrees
+    with `EVStatus`)."""
     assume(msg.ev_id)
     i = data.draw(st.integers(0, len(msg.ev_id) - 1))
     raw = _raw(msg)
@@ -374,10 +392,13 @@ def test_columns_check_a_plugged_ev_like_the_per_ev_model(msg: EVStatusColumns, 
     raw |= {"plugged": u8_bytes(plugged), "energy_needed_kwh": f64_bytes(needed)}
     dep = msg.column("departure").copy()
     dep[i] = math.nan
-    assert reason_of(_packed(raw | {"departure": f64_bytes(dep)}), EVStatusColumns) == "departure_missing"
-    assume(msg.time > 0)
-    dep[i] = data.draw(st.floats(min_value=0, max_value=msg.time, exclude_max=True))
-    assert reason_of(_packed(raw | {"departure": f64_bytes(dep)}), EVStatusColumns) == "departure_past"
+    assert reason_of(_packed(raw | {"departure": f64_bytes(dep)}), EVStatusColumns) is None
+    dep[i] = data.draw(st.floats(min_value=0, max_value=max(msg.time, 0.0)))
+    assert reason_of(_packed(raw | {"departure": f64_bytes(dep)}), EVStatusColumns) is None
+    to_full = msg.column("energy_to_full_kwh").copy()
+    needed[i], to_full[i] = 2.0, 1.0
+    over = {"energy_needed_kwh": f64_bytes(needed), "energy_to_full_kwh": f64_bytes(to_full)}
+    assert reason_of(_packed(raw | over), EVStatusColumns) == "inconsistent"
 
 
 @FUZZ

@@ -100,3 +100,34 @@ def test_rejections_count_exactly_from_many_threads():
     for t in threads:
         t.join()
     assert r.snapshot() == {"flood": 80_000}
+
+
+def test_a_stamp_ahead_of_the_clock_cannot_lock_a_key_and_one_beyond_the_skew_is_future():
+    """The tolerated skew is a setting (`site.clock_skew_s`, default two control steps). Within it, a forged
+    seq 2⁶³−1 stamped 10 min ahead is accepted but not trusted as the bar: the good messages go on."""
+    from common.model.config import Config
+
+    assert Config().clock_skew_s() == 2400.0
+    assert Config.model_validate({"site": {"clock_skew_s": 90}}).clock_skew_s() == 90.0
+    inbox = Inbox("t", skew_s=Config().clock_skew_s())
+    g = inbox.guard
+    g.now = 1000.0
+    assert g.order(KEY, 5, 1000.0) is None
+    assert g.order(KEY, 2**63 - 1, 1600.0) is None  # 10 min ahead: within the skew
+    for seq, t in ((6, 1010.0), (7, 1020.0)):  # the clock moves on with the good messages
+        g.now = t
+        assert g.order(KEY, seq, t) is None
+    assert g.order(KEY, 7, 1020.0) == "duplicate" and g.order(KEY, 6, 1010.0) == "out_of_order"
+    assert g.order(KEY, 8, 1020.0 + 2401.0) == "future"
+    assert Inbox("t", skew_s=90.0).guard.horizon_s == 90.0
+
+
+def test_lockstep_stamps_a_step_ahead_keep_the_order_check_strict():
+    """Sim mode: a step's messages are stamped one step after the last tick served (`lead_s`), so an older `seq`
+    at that same stamp (a sprayed replay) is still out of order."""
+    inbox = Inbox("t", step_s=600.0)
+    g = inbox.guard
+    g.now = 1000.0
+    assert g.order(KEY, 5, 1600.0) is None
+    assert g.order(KEY, 4, 1600.0) == "out_of_order" and g.order(KEY, 5, 1600.0) == "duplicate"
+    assert g.order(KEY, 0, 2200.0) is None and g.restarts == 1  # a restarted simulator, a step later

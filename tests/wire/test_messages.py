@@ -22,6 +22,7 @@ from common.wire.messages import (
     EVStatusColumns,
     MessageError,
     PVSample,
+    ReferenceSchedule,
     Telemetry,
     Tick,
     _reason,  # private: the pydantic type → reason map, for its fallback
@@ -48,6 +49,7 @@ SAMPLES = [
               reference_kw=20.0, reward=-25.0, forced=1, n_plugged=9, n_charging=3, policy="greedy",
               rejected={"not_msgpack": 1}),
     EVStatusBatch(seq=6, time=0.0, gateway_id="sim", statuses=[EVStatus(**STATUS)]),
+    ReferenceSchedule(seq=7, time=0.0, start=1585724400.0, step_s=900.0, values_kw=[40.6, 40.6, 0.0]),
 ]
 
 
@@ -96,10 +98,10 @@ BAD_STATUSES = [
     (msgpack.packb({"v": 1, **STATUS, "ev_id": "a/b"}), "invalid_id"),
     (msgpack.packb({"v": 1, **STATUS, "station_id": "st*"}), "invalid_id"),
     (msgpack.packb({"v": 1, **STATUS, "ev_id": "x" * 129}), "invalid_id"),
-    (msgpack.packb({"v": 1, **STATUS, "departure": None}), "departure_missing"),
-    (msgpack.packb({"v": 1, **{k: x for k, x in STATUS.items() if k != "departure"}}), "departure_missing"),
-    (msgpack.packb({"v": 1, **STATUS, "departure": STATUS["time"] - 1}), "departure_past"),
+    (msgpack.packb({"v": 1, **{k: x for k, x in STATUS.items() if k != "energy_to_full_kwh"}}), "missing_field"),
     (msgpack.packb({"v": 1, **STATUS, "energy_needed_kwh": 4.5}), "inconsistent"),
+    (msgpack.packb({"v": 1, **STATUS, "min_power_kw": 6.0}), "inconsistent"),  # above max_power_kw
+    (msgpack.packb({"v": 1, **STATUS, "modulating": 1}), "wrong_type"),
     (msgpack.packb({"v": 1, **STATUS, "ev_id": b"\xff"}, use_bin_type=False), "not_msgpack"),  # str, not UTF-8
 ]
 
@@ -117,8 +119,7 @@ def test_bad_bytes_raise_one_error_type_with_a_reason(data, reason):
     ({"energy_needed_kwh": -1}, "energy_needed_kwh"),
     ({"ev_id": "a/b"}, "ev_id"),
     ({"extra": 1}, "extra"),
-    ({"departure": None}, "departure"),
-    ({"departure": 0.0}, "departure"),
+    ({"min_power_kw": 6.0}, "min_power_kw"),
     ({"energy_needed_kwh": 4.5}, "energy_needed_kwh"),
 ])
 def test_the_message_names_the_field(over, field):
@@ -127,11 +128,16 @@ def test_the_message_names_the_field(over, field):
 
 
 def test_edge_values_are_accepted():
-    """What is legal at the boundary: a departure at the status's own instant, an unplugged EV without one
-    (or with a stale one), a need equal to the energy to full (plus float noise), integers for numbers."""
+    """What is legal at the boundary: a departure at the status's own instant or past (a driver staying on),
+    none declared, an energy to full not known, an unplugged EV without a departure (or with a stale one),
+    a need equal to the energy to full (plus float noise), integers for numbers, a modulating station."""
     t = STATUS["time"]
     ok = [
         {"departure": t},
+        {"departure": t - 3600},
+        {"departure": None},
+        {"energy_to_full_kwh": None, "energy_needed_kwh": 50.0},
+        {"min_power_kw": 4.1, "modulating": True},
         {"plugged": False, "departure": None, "soc": None},
         {"plugged": False, "departure": t - 3600},  # the unplugged EV's old departure is ignored, not checked
         {"plugged": False, "energy_needed_kwh": 5.0, "energy_to_full_kwh": 0.0},  # ignored while unplugged
@@ -147,8 +153,8 @@ def test_edge_values_are_accepted():
 
 def test_models_check_what_decode_checks():
     """The constructors run the same semantic checks (a service building a bad message fails at once)."""
-    with pytest.raises(ValidationError, match="departure_past"):
-        EVStatus(**(STATUS | {"departure": 0.0}))
+    with pytest.raises(ValidationError, match="inconsistent"):
+        EVStatus(**(STATUS | {"energy_needed_kwh": 9.0}))
     with pytest.raises(ValidationError, match="expired"):
         ChargeCommand(seq=0, time=100.0, ev_id="ev-1", power_kw=5.0, forced=False, valid_until=99.0)
 
@@ -174,7 +180,7 @@ def test_batches_reject_duplicates_and_check_their_items():
     batch = {"v": 1, "seq": 1, "time": 0.0, "gateway_id": "gw"}
     cases = [
         (batch | {"statuses": [item, item]}, "duplicate_id"),
-        (batch | {"statuses": [item, item | {"ev_id": "ev-2", "departure": 0.0}]}, "departure_past"),
+        (batch | {"statuses": [item, item | {"ev_id": "ev-2", "energy_needed_kwh": 9.0}]}, "inconsistent"),
         (batch | {"statuses": [item | {"v": 2}]}, "version"),
         (batch | {"statuses": item}, "wrong_type"),
     ]
@@ -182,9 +188,9 @@ def test_batches_reject_duplicates_and_check_their_items():
         with pytest.raises(MessageError) as info:
             decode(pack(fields), EVStatusBatch)
         assert info.value.reason == reason, fields
-    with pytest.raises(MessageError, match=r"statuses\.1: departure: null") as info:
-        decode(pack(batch | {"statuses": [item, item | {"ev_id": "ev-2", "departure": None}]}), EVStatusBatch)
-    assert info.value.reason == "departure_missing"
+    with pytest.raises(MessageError, match=r"statuses\.1: min_power_kw: 9") as info:
+        decode(pack(batch | {"statuses": [item, item | {"ev_id": "ev-2", "min_power_kw": 9.0}]}), EVStatusBatch)
+    assert info.value.reason == "inconsistent"
     cmd = {"v": 1, "seq": 1, "time": 0.0, "gateway_id": "gw", "commands": [CMD, CMD]}
     with pytest.raises(MessageError) as info:
         decode(pack(cmd), ChargeCommandBatch)
@@ -266,9 +272,10 @@ def test_columnar_status_round_trip_and_columns():
     ({"plugged": bytes([0, 2, 1])}, "wrong_type"),  # not a boolean
     ({"plugged": "\x01\x00\x01"}, "wrong_type"),  # a str, not a bin
     ({"ev_id": ["a", "b/c", "d"]}, "invalid_id"),  # an id that is not a key chunk
-    ({"departure": f64_bytes([100.0, float("nan"), float("nan")])}, "departure_missing"),  # index 2 is plugged
-    ({"departure": f64_bytes([100.0, float("nan"), 9.0])}, "departure_past"),  # before time = 10
     ({"energy_needed_kwh": f64_bytes([1.0, 1.0, 2.5])}, "inconsistent"),  # index 2 needs more than fits
+    ({"min_power_kw": f64_bytes([0.0, 9.0, 0.0])}, "inconsistent"),  # above max_power_kw
+    ({"min_power_kw": f64_bytes([0.0, 0.0])}, "column_length"),
+    ({"modulating": bytes([0, 2, 1])}, "wrong_type"),
     ({"extra": 1}, "unknown_field"),
 ])
 def test_columnar_status_is_validated_vectorised(over, reason):
@@ -280,8 +287,12 @@ def test_columnar_status_is_validated_vectorised(over, reason):
 def test_columnar_status_edge_values_and_named_entry():
     ok = decode(pack(_columns(departure=f64_bytes([10.0, 5.0, 300.0]))), EVStatusColumns)  # at `time`; unplugged stale
     assert ok.column("departure")[0] == 10.0
-    with pytest.raises(MessageError, match=r"departure\[2\] \('ev-2'\)"):
-        decode(pack(_columns(departure=f64_bytes([100.0, float("nan"), 9.0]))), EVStatusColumns)
+    assert ok.column("min_power_kw").tolist() == [0.0] * 3 and not ok.column("modulating").any()  # left out
+    unknown = decode(pack(_columns(departure=f64_bytes([9.0, 5.0, float("nan")]),  # past; not declared
+                                   energy_to_full_kwh=f64_bytes([float("nan"), 1.0, 3.0]))), EVStatusColumns)
+    assert np.isnan(unknown.column("energy_to_full_kwh")[0])
+    with pytest.raises(MessageError, match=r"energy_needed_kwh\[2\] \('ev-2'\)"):
+        decode(pack(_columns(energy_needed_kwh=f64_bytes([1.0, 1.0, 2.5]))), EVStatusColumns)
     assert decode(pack(_columns(0)), EVStatusColumns).ev_id == []  # an empty batch is a batch
 
 
@@ -351,7 +362,9 @@ def _full_wire_maps() -> dict[str, dict]:
         ChargeCommandBatch(seq=7, time=0.0, gateway_id="gw", commands=[ChargeCommand(**command)]),
     ]
     maps = {m.kind: msgpack.unpackb(encode(m)) for m in messages}
-    maps[EVStatusColumns.kind] = _columns()
+    maps[EVStatusColumns.kind] = _columns() | {"min_power_kw": f64_bytes([0.0, 0.0, 1.4]),
+                                               "modulating": u8_bytes([False, False, True])}
+    maps[ReferenceSchedule.kind] = msgpack.unpackb(encode(SAMPLES[-1]))
     maps[ChargeCommandColumns.kind] = {"v": 1, "seq": 1, "time": 10.0, "gateway_id": "gw", "ev_id": ["a", "b"],
                                        "power_kw": f64_bytes([5.0, 0.0]), "forced": u8_bytes([True, False]),
                                        "valid_until": f64_bytes([20.0, 30.0])}
@@ -372,3 +385,19 @@ def test_the_schema_requires_v_as_the_decoder_does(model):
     with pytest.raises(MessageError) as info:  # and the one it now requires is required
         decode(pack(without_v), model)
     assert info.value.reason == "version"
+
+
+@pytest.mark.parametrize(("over", "reason"), [
+    ({"values_kw": []}, "invalid_value"),  # a schedule carries at least one value
+    ({"values_kw": [1.0, -1.0]}, "out_of_range"),
+    ({"values_kw": [1.0, float("nan")]}, "out_of_range"),
+    ({"step_s": 0.0}, "out_of_range"),
+    ({"step_s": 90_000.0}, "out_of_range"),  # more than a day per value
+    ({"start": 1e11 - 100.0, "step_s": 60.0}, "out_of_range"),  # ends beyond the time bound
+    ({"values_kw": "40"}, "wrong_type"),
+])
+def test_bad_reference_schedules(over, reason):
+    good = msgpack.unpackb(encode(SAMPLES[-1]))
+    with pytest.raises(MessageError) as info:
+        decode(pack(good | over), ReferenceSchedule)
+    assert info.value.reason == reason, over

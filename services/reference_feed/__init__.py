@@ -1,0 +1,1 @@
+"""The reference feed: a site's purchased curve on the bus (`evfleet reference-feed`)."""
