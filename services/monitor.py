@@ -1,17 +1,181 @@
-"""`evfleet monitor`: a live terminal view of the aggregator's telemetry."""
+"""`evfleet monitor`: what a monitor sees of a site — one line per telemetry in a terminal, or a live web page.
+
+Both read the bus through `MonitorFeed`: telemetry always; EV statuses, commands, the lockstep clock
+and presence when asked (`Watch`). Every sample passes the same admission as the services' own
+(`common.wire.bus.Inbox`: flood cap, decode, per-source order), because a monitor trusts the bus no
+more than they do; what it refuses is counted by reason. A monitor never publishes: it declares
+subscribers and liveliness subscribers only, so the `monitor` role of `secure-profile` (which may
+subscribe to the whole site and receives telemetry) is all it needs.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import queue
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from datetime import datetime
 from zoneinfo import ZoneInfo
 
+import zenoh
 from rich.console import Console
 
-from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, open_session, subscribe
-from common.wire.messages import Telemetry
+from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session
+from common.wire.messages import (
+    ChargeCommand,
+    ChargeCommandBatch,
+    ChargeCommandColumns,
+    EVStatus,
+    EVStatusBatch,
+    EVStatusColumns,
+    Message,
+    Telemetry,
+    Tick,
+)
+
+# A monitor's flood window: a step (one telemetry) or a wall second, whichever comes first. Live
+# stations may publish every second while telemetry comes every control step (20 min), far too long
+# a window for the caps; lockstep at speed 0 runs many steps a second, each its own window.
+WINDOW_S = 1.0
+
+
+@dataclass(frozen=True)
+class Watch:
+    """What a monitor subscribes to besides telemetry."""
+
+    statuses: bool = False  # per-EV statuses and gateway batches
+    commands: bool = False  # per-EV commands and gateway batches
+    clock: bool = False  # the lockstep's ticks and acks (sim mode): decision latency, fail-safe steps
+    presence: bool = False  # liveliness tokens of the services and the stations
+
+    @classmethod
+    def everything(cls) -> Watch:
+        return cls(statuses=True, commands=True, clock=True, presence=True)
+
+
+@dataclass(frozen=True)
+class BusEvent:
+    """One admitted message (or a presence change), stamped with its wall-clock arrival in zenoh's thread."""
+
+    tag: str  # telemetry, status, status_batch, cmd, cmd_batch, tick, ack, presence
+    key: str
+    message: Message | None
+    at: float  # time.time() when it arrived: latency is measured from here, not from when a loop got to it
+    presence: tuple[str, bool, bool] | None = None  # (name, up, is a station) for tag "presence"
+
+
+class MonitorFeed:
+    """A monitor's subscriptions on one site, as `BusEvent`s in arrival order (`get`)."""
+
+    def __init__(self, session: zenoh.Session, site: str, watch: Watch = Watch(), name: str = "monitor") -> None:
+        self.keys = keys = Keys(site)
+        self.session = session
+        self.watch = watch
+        self.inbox = Inbox(name)
+        self.q: queue.Queue[BusEvent] = queue.Queue()
+        self._subs: list[zenoh.Subscriber] = []
+        self._watches: list[LivelinessWatch] = []
+        self._window_at = time.monotonic()
+        self._site_clock = 0.0  # the latest tick's or telemetry's time (a simulated run may be stamped ahead)
+        self._subscribe(keys.telemetry, Telemetry, "telemetry")
+        if watch.statuses:
+            self._subscribe(keys.all_status, EVStatus, "status")
+            self._subscribe(keys.all_gateway_status, (EVStatusColumns, EVStatusBatch), "status_batch")
+        if watch.commands:
+            self._subscribe(keys.all_cmd, ChargeCommand, "cmd")
+            self._subscribe(f"{keys.base}/gateway/*/cmd", (ChargeCommandColumns, ChargeCommandBatch), "cmd_batch")
+        if watch.clock:
+            self._subscribe(keys.clock, Tick, "tick")
+            self._subscribe(keys.ack, Tick, "ack")
+        if watch.presence:
+            # Two watches: a station's token is alive/station/<id>, one chunk deeper than a service's.
+            for expr, station in ((keys.alive("*"), False), (keys.all_station_alive, True)):
+                self._watches.append(LivelinessWatch(session, expr, clock=time.time,
+                                                     on_change=self._presence_handler(expr, station)))
+
+    def _subscribe(self, key: str, model: type[Message] | tuple[type[Message], ...], tag: str) -> None:
+        inbox, q = self.inbox, self.q
+
+        clock = tag in ("telemetry", "tick")
+        guard = inbox.guard
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            at = time.time()
+            # `future` is judged against the wall clock (or a simulated site clock ahead of it), not against a
+            # source's own last stamp: an EV's commands come hours apart while it is away, and zenoh does not
+            # keep the order between keys, so the tick of the same instant may come after the command.
+            guard.now = max(at, self._site_clock)
+            k = str(sample.key_expr)
+            msg = inbox.admit(k, sample.payload.to_bytes(), model)
+            if msg is None:
+                return
+            if clock and msg.time > self._site_clock:
+                self._site_clock = msg.time
+            q.put(BusEvent(tag, k, msg, at))
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def _presence_handler(self, expr: str, station: bool) -> Callable[[str, bool, float], None]:
+        def on_change(name: str, up: bool, at: float) -> None:
+            self.q.put(BusEvent("presence", expr, None, at, (name, up, station)))
+
+        return on_change
+
+    def get(self, timeout: float | None = None) -> BusEvent:
+        """The next event; raises `queue.Empty` after `timeout` seconds. Each telemetry (a step) or wall
+        second opens a new flood window."""
+        now = time.monotonic()
+        if now - self._window_at >= WINDOW_S:
+            self._new_window(now)
+        ev = self.q.get(timeout=timeout)
+        if ev.tag == "telemetry":
+            self._new_window(time.monotonic())
+        return ev
+
+    def _new_window(self, now: float) -> None:
+        self.inbox.new_window()
+        self._window_at = now
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """What this monitor refused, by reason (the aggregator's own counts come in its telemetry)."""
+        return self.inbox.rejected.snapshot()
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        for w in self._watches:
+            w.undeclare()
+        self._subs, self._watches = [], []
+
+
+def where(bus: BusConfig) -> str:
+    """The endpoints a monitor connects to, as said in its messages."""
+    return ", ".join(bus.connect) or "the --zenoh-config endpoints"
+
+
+@contextlib.contextmanager
+def open_feed(bus: BusConfig, watch: Watch = Watch(), name: str = "monitor") -> Iterator[MonitorFeed]:
+    """A session on `bus` and a `MonitorFeed` on its site, both closed however the block ends.
+
+    No router within `bus.connect_timeout_ms` (when not -1) raises `BusTimeoutError` saying where and
+    how long the monitor waited.
+    """
+    with contextlib.ExitStack() as stack:
+        try:
+            session = stack.enter_context(open_session(bus))
+        except BusTimeoutError as exc:
+            if "Timeout" not in str(exc):
+                raise
+            raise BusTimeoutError(f"monitor: no router answered at {where(bus)} within "
+                                  f"{bus.connect_timeout_ms / 1000:g} s") from None
+        feed = MonitorFeed(session, bus.site, watch, name)
+        stack.callback(feed.close)
+        yield feed
+
+
+# -- the terminal monitor ---------------------------------------------------------------------------
 
 
 def format_line(t: Telemetry, zone: ZoneInfo) -> str:
@@ -36,30 +200,16 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
     router within `bus.connect_timeout_ms` (when not -1) raises `BusTimeoutError` saying so.
     """
     console = console or Console()
-    inbox = Inbox("monitor")
     n = 0
-    key = Keys(bus.site).telemetry
-    where = ", ".join(bus.connect) or "the --zenoh-config endpoints"
-    with contextlib.ExitStack() as stack:
-        try:
-            session = stack.enter_context(open_session(bus))
-        except BusTimeoutError as exc:
-            if "Timeout" not in str(exc):
-                raise
-            raise BusTimeoutError(f"monitor: no router answered at {where} within "
-                                  f"{bus.connect_timeout_ms / 1000:g} s") from None
-        sub = subscribe(session, key, inbox, Telemetry, "tel")
+    with open_feed(bus) as feed:
         if on_ready is not None:
-            on_ready(f"waiting for telemetry on {key} via {where}")
-        try:
-            while count is None or n < count:
-                try:
-                    _, _, t = inbox.get(timeout=idle_timeout_s)
-                except queue.Empty:
-                    break
-                n += 1
-                inbox.new_window()  # one telemetry per step: the flood cap counts per message here
-                console.print(format_line(t, zone), highlight=False, markup=False, soft_wrap=True)
-        finally:
-            sub.undeclare()
+            on_ready(f"waiting for telemetry on {feed.keys.telemetry} via {where(bus)}")
+        while count is None or n < count:
+            try:
+                ev = feed.get(timeout=idle_timeout_s)
+            except queue.Empty:
+                break
+            assert isinstance(ev.message, Telemetry)
+            n += 1
+            console.print(format_line(ev.message, zone), highlight=False, markup=False, soft_wrap=True)
     return n
