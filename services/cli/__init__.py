@@ -16,7 +16,7 @@ import typer
 from typer.exceptions import TyperException
 
 from common.model.config import ConfigError
-from services.cli import bus, evaluate, offline
+from services.cli import bus, evaluate, monitor, offline
 from services.cli.helpers import UserError
 
 app = typer.Typer(
@@ -53,6 +53,7 @@ def _root(
 offline.register(app)
 evaluate.register(app)
 bus.register(app)
+monitor.register(app)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -479,30 +479,4 @@ def register(app: typer.Typer) -> None:
         print_day_table(read_summary(opts.out / "summary.json"))
         out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'} (logs in {opts.out / 'logs'})")
 
-    @app.command()
-    def monitor(
-        count: Annotated[int | None, typer.Option(min=1, help="Exit after this many telemetry messages.")] = None,
-        timeout: Annotated[float | None, typer.Option(help="Exit after this many seconds without a router or "
-                                                      "without telemetry (default: wait forever).")] = None,
-        site: SiteOpt = "demo",
-        connect: ConnectOpt = None,
-        mode: ModeOpt = "client",
-        config: ConfigOpt = None,
-    ) -> None:
-        """Show fleet power against the reference or PV, n_min/n_max, action and reward as they stream."""
-        from zoneinfo import ZoneInfo
-
-        from services.monitor import run_monitor
-
-        if timeout is not None and not timeout > 0:  # also NaN
-            raise UserError(f"--timeout: must be more than 0 seconds, not {timeout:g}")
-        cfg = load_cli_config(config)
-        bus = _bus(site, connect, mode)
-        if timeout is not None:  # zenoh's own wait for a router is bounded too
-            bus = bus.model_copy(update={"connect_timeout_ms": max(1, round(timeout * 1000))})
-        zone = ZoneInfo(cfg.time.timezone)
-        n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout,
-                                                on_ready=lambda m: typer.echo(f"monitor: {m}", err=True)))
-        typer.echo(f"monitor: {n} telemetry messages", err=True)
-
     __import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile

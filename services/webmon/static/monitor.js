@@ -1,0 +1,544 @@
+/* evfleet monitor: the live page (Server-Sent Events from `evfleet monitor --web`) and the report of a
+   finished run (`evfleet report`, data embedded in the file). No library, nothing fetched from elsewhere:
+   the chart is hand-written SVG. Every figure's element carries its raw value in `data-value`. */
+(function () {
+  "use strict";
+
+  const SVGNS = "http://www.w3.org/2000/svg";
+  const MAX_ROWS = 500; // EV rows drawn at once: a 10,000-EV site stays responsive (filter to see others)
+  const LOST_AFTER_MS = 5000; // no event from the monitor server this long: it is unreachable
+  const $ = (id) => document.getElementById(id);
+
+  const S = {
+    meta: {}, chart: { day: null, points: [] }, latest: null, today: null, days: [], evs: new Map(),
+    counters: null, status: null, statusAt: 0, lastEventAt: 0, sort: { key: "laxity_min", dir: 1 },
+    report: null, reportDay: null,
+  };
+
+  // -- formatting ----------------------------------------------------------------------------------
+
+  const isNum = (v) => typeof v === "number" && Number.isFinite(v);
+  function num(v, digits) {
+    if (!isNum(v)) return "—";
+    return v.toLocaleString("en-US", { minimumFractionDigits: digits, maximumFractionDigits: digits });
+  }
+  function pct(v) { return isNum(v) ? (100 * v).toFixed(1) + "%" : "—"; }
+  function setv(id, value, text) {
+    const el = $(id);
+    if (!el) return;
+    el.dataset.value = value === null || value === undefined ? "" : String(value);
+    el.textContent = text === undefined ? String(value) : text;
+  }
+  let siteFormat = null;
+  function siteTime(epoch) {
+    if (!isNum(epoch)) return "—";
+    if (!siteFormat) {
+      const opts = { month: "2-digit", day: "2-digit", hour: "2-digit", minute: "2-digit", hourCycle: "h23" };
+      try { siteFormat = new Intl.DateTimeFormat("en-GB", Object.assign({ timeZone: S.meta.zone }, opts)); }
+      catch (e) { siteFormat = new Intl.DateTimeFormat("en-GB", opts); }
+    }
+    return siteFormat.format(new Date(epoch * 1000));
+  }
+  function wallTime(epoch) {
+    return new Date(epoch * 1000).toLocaleTimeString("en-GB", { hour12: false });
+  }
+  function hhmm(minutes) {
+    const m = Math.round(minutes);
+    return String(Math.floor(m / 60)).padStart(2, "0") + ":" + String(m % 60).padStart(2, "0");
+  }
+  function duration(minutes) {
+    if (!isNum(minutes)) return "—";
+    const sign = minutes < 0 ? "−" : "";
+    const m = Math.round(Math.abs(minutes));
+    return sign + Math.floor(m / 60) + ":" + String(m % 60).padStart(2, "0");
+  }
+  function el(tag, attrs, text) {
+    const e = document.createElement(tag);
+    for (const k in attrs || {}) e.setAttribute(k, attrs[k]);
+    if (text !== undefined) e.textContent = text;
+    return e;
+  }
+  function svg(tag, attrs) {
+    const e = document.createElementNS(SVGNS, tag);
+    for (const k in attrs || {}) e.setAttribute(k, attrs[k]);
+    return e;
+  }
+  const signalName = () => (S.meta.signal === "pv" ? "PV" : "reference");
+
+  // -- the chart -----------------------------------------------------------------------------------
+
+  function niceMax(v) {
+    if (!(v > 0)) return 1;
+    const p = Math.pow(10, Math.floor(Math.log10(v)));
+    for (const m of [1, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10]) if (m * p >= v) return m * p;
+    return 10 * p;
+  }
+
+  function drawChart(points, dayMinutes) {
+    const box = $("chart");
+    while (box.firstChild) box.removeChild(box.firstChild);
+    const W = 960, H = 320, L = 56, R = 12, T = 12, B = 28;
+    const P = S.meta.p_kw || 0;
+    const xmax = dayMinutes || 1440;
+    // The scale follows what is drawn as lines (and the band's floor): a large fleet's P·n_max would
+    // otherwise flatten the fleet and its signal into the axis, so the band is cut at the top instead.
+    let top = 1, bandTop = 0;
+    for (const p of points) {
+      top = Math.max(top, p.fleet_kw, p.signal_kw, P * p.action, P * p.n_min);
+      bandTop = Math.max(bandTop, P * p.n_max);
+    }
+    const ymax = niceMax(top * 1.25);
+    const X = (m) => L + (W - L - R) * Math.min(1, Math.max(0, m / xmax));
+    const Y = (kw) => T + (H - T - B) * (1 - Math.min(kw, ymax) / ymax);
+    const axis = svg("g", { class: "axis" });
+    for (let i = 0; i <= 5; i++) {
+      const kw = (ymax * i) / 5;
+      axis.appendChild(svg("line", { x1: L, x2: W - R, y1: Y(kw), y2: Y(kw), class: "grid-line" }));
+      const t = svg("text", { x: L - 6, y: Y(kw) + 4, "text-anchor": "end" });
+      t.textContent = num(kw, kw < 10 ? 1 : 0);
+      axis.appendChild(t);
+    }
+    for (let m = 0; m <= xmax; m += 180) {
+      const t = svg("text", { x: X(m), y: H - 8, "text-anchor": "middle" });
+      t.textContent = hhmm(m);
+      axis.appendChild(t);
+    }
+    const unit = svg("text", { x: 4, y: T + 10 });
+    unit.textContent = "kW";
+    axis.appendChild(unit);
+    box.appendChild(axis);
+    box.dataset.points = String(points.length);
+    box.dataset.day = S.chart.day === null || S.chart.day === undefined ? "" : String(S.chart.day);
+    if (!points.length) {
+      const t = svg("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "empty" });
+      t.textContent = S.report ? "no steps this day" : "waiting for telemetry…";
+      box.appendChild(t);
+      delete box.dataset.lastStep;
+      return;
+    }
+    box.dataset.lastStep = String(points[points.length - 1].step);
+    if (bandTop > ymax) {
+      const t = svg("text", { x: W - R - 4, y: T + 12, "text-anchor": "end", class: "clip-note" });
+      t.textContent = "band cut at the top: P·n_max reaches " + num(bandTop, 0) + " kW";
+      box.appendChild(t);
+    }
+    // Each point holds until the next one (a step, or a control step live); the last for the usual gap.
+    const gaps = [];
+    for (let i = 1; i < points.length; i++) gaps.push(points[i].minute - points[i - 1].minute);
+    const usual = gaps.length ? gaps.slice().sort((a, b) => a - b)[Math.floor(gaps.length / 2)] : S.meta.step_min;
+    const end = (i) => (i + 1 < points.length ? points[i + 1].minute : points[i].minute + usual);
+    const steps = (f) => {
+      let d = "";
+      points.forEach((p, i) => { d += (i ? " L" : "M") + X(p.minute) + "," + Y(f(p)) + " L" + X(end(i)) + "," + Y(f(p)); });
+      return d;
+    };
+    let band = "";
+    points.forEach((p, i) => { band += (i ? " L" : "M") + X(p.minute) + "," + Y(P * p.n_max) + " L" + X(end(i)) + "," + Y(P * p.n_max); });
+    for (let i = points.length - 1; i >= 0; i--) {
+      const p = points[i];
+      band += " L" + X(end(i)) + "," + Y(P * p.n_min) + " L" + X(p.minute) + "," + Y(P * p.n_min);
+    }
+    box.appendChild(svg("path", { d: band + " Z", class: "band" }));
+    box.appendChild(svg("path", { d: steps((p) => P * p.action), class: "action", "data-series": "action" }));
+    box.appendChild(svg("path", { d: steps((p) => p.signal_kw), class: "signal", "data-series": "signal" }));
+    box.appendChild(svg("path", { d: steps((p) => p.fleet_kw), class: "fleet", "data-series": "fleet" }));
+    const hits = svg("g", { class: "hits" });
+    points.forEach((p, i) => {
+      const c = svg("circle", {
+        cx: (X(p.minute) + X(end(i))) / 2, cy: Y(p.fleet_kw), r: 4, class: "hit", "data-step": p.step,
+        "data-minute": p.minute, "data-fleet": p.fleet_kw, "data-signal": p.signal_kw, "data-action": p.action,
+        "data-n-min": p.n_min, "data-n-max": p.n_max, "data-reward": p.reward,
+      });
+      c.addEventListener("mouseenter", () => showTip(c, p));
+      c.addEventListener("mouseleave", () => { $("chart-tip").hidden = true; });
+      hits.appendChild(c);
+    });
+    box.appendChild(hits);
+  }
+
+  function showTip(circle, p) {
+    const tip = $("chart-tip");
+    tip.textContent = hhmm(p.minute) + "  step " + p.step + "\nfleet " + num(p.fleet_kw, 1) + " kW\n" + signalName() +
+      " " + num(p.signal_kw, 1) + " kW\na " + p.action + " in [" + p.n_min + ", " + p.n_max + "]\nreward " + num(p.reward, 2);
+    const box = $("chart").getBoundingClientRect(), card = tip.parentElement.getBoundingClientRect();
+    const r = circle.getBoundingClientRect();
+    tip.style.left = Math.min(box.right - card.left - 160, r.left - card.left + 10) + "px";
+    tip.style.top = (r.top - card.top + 10) + "px";
+    tip.hidden = false;
+  }
+
+  // -- tiles, lists, tables ------------------------------------------------------------------------
+
+  function renderTiles() {
+    const t = S.latest || {};
+    const sig = S.meta.signal === "pv" ? t.pv_kw : t.reference_kw;
+    $("l-signal").textContent = signalName();
+    $("legend-signal").textContent = signalName();
+    setv("v-fleet", t.fleet_kw, num(t.fleet_kw, 1));
+    setv("v-signal", sig, num(sig, 1));
+    setv("v-when", t.time, isNum(t.time) ? siteTime(t.time) + " · step " + t.step : "—");
+    setv("v-action", t.action, isNum(t.action) ? String(t.action) : "—");
+    setv("v-nmin", t.n_min, isNum(t.n_min) ? String(t.n_min) : "—");
+    setv("v-nmax", t.n_max, isNum(t.n_max) ? String(t.n_max) : "—");
+    setv("v-p", S.meta.p_kw, num(S.meta.p_kw, 1));
+    const flags = t.flags || {};
+    setv("v-policy", t.policy, t.policy ? t.policy + (flags.policy ? " (fallback)" : "") : "—");
+    const d = S.today || {};
+    setv("v-reward-today", d.reward, num(d.reward, S.meta.signal === "pv" ? 1 : 0));
+    if (S.meta.signal === "pv") {
+      $("l-metric").textContent = "PV utilisation";
+      setv("v-metric-today", d.pv_utilisation, pct(d.pv_utilisation));
+    } else {
+      $("l-metric").textContent = "tracking RMSE";
+      setv("v-metric-today", d.tracking_rmse_kw, isNum(d.tracking_rmse_kw) ? num(d.tracking_rmse_kw, 2) + " kW" : "—");
+    }
+    setv("v-day", d.day, isNum(d.day) ? "day " + d.day + " · " + d.steps_seen + " steps" + (d.partial ? " so far" : "") : "—");
+    setv("v-plugged", t.n_plugged, isNum(t.n_plugged) ? String(t.n_plugged) : "—");
+    setv("v-charging", t.n_charging, isNum(t.n_charging) ? String(t.n_charging) : "—");
+    setv("v-forced", t.forced, isNum(t.forced) ? String(t.forced) : "—");
+    setv("v-overstays", t.overstays, isNum(t.overstays) ? String(t.overstays) : "—");
+    const fb = t.fallbacks || {};
+    const fbKeys = Object.keys(fb).filter((k) => fb[k]);
+    setv("v-fallbacks", fbKeys.reduce((a, k) => a + fb[k], 0),
+      fbKeys.length ? fbKeys.map((k) => k + " " + fb[k]).join(", ") : (t.fallbacks ? "none" : "—"));
+    setv("v-departures", t.departures, isNum(t.departures) ? String(t.departures) : "—");
+    setv("v-misses", t.deadline_misses, isNum(t.deadline_misses) ? String(t.deadline_misses) : "—");
+    setv("v-shortfall", t.shortfall_kwh, num(t.shortfall_kwh, 1));
+    setv("v-left-early", t.left_early, isNum(t.left_early) ? String(t.left_early) : "—");
+    setv("v-left-early-kwh", t.left_early_kwh, num(t.left_early_kwh, 1));
+    const c = S.counters;
+    if (!c) return;
+    const lat = c.latency || {};
+    setv("v-latency-p50", lat.p50_ms, num(lat.p50_ms, 1));
+    setv("v-latency-p95", lat.p95_ms, num(lat.p95_ms, 1));
+    setv("v-latency-last", lat.last_ms, num(lat.last_ms, 1));
+    setv("v-latency-source", lat.source, lat.source ? lat.source + " · " + lat.n + " decisions" : "no decision timed yet");
+    const st = c.stations || {};
+    const absent = Object.keys(st.absent || {});
+    setv("v-stations-present", (st.present || []).length, String((st.present || []).length));
+    setv("v-stations-absent", absent.length, absent.length
+      ? absent.length + " (" + absent.slice(0, 5).map((k) => k + " since " + wallTime(st.absent[k])).join(", ") +
+        (absent.length > 5 ? ", …" : "") + ")" : "none");
+    const svc = c.services || {};
+    setv("v-services", Object.keys(svc).join(","),
+      Object.keys(svc).map((k) => k + (svc[k].up ? " ✓" : " ✗")).join(" · ") || "no service tokens seen");
+    setv("v-failsafe-steps", c.failsafe_steps, c.failsafe_steps === null ? "—" : String(c.failsafe_steps));
+    setv("v-failsafe-evs", c.evs_on_failsafe, String(c.evs_on_failsafe));
+    setv("v-telemetry-n", c.telemetry, String(c.telemetry));
+  }
+
+  function renderLists() {
+    const t = S.latest || {};
+    const flags = $("flags");
+    flags.replaceChildren();
+    const fk = Object.keys(t.flags || {});
+    if (!fk.length) flags.appendChild(el("li", { class: "muted" }, "none"));
+    for (const k of fk) { // whatever the aggregator flags, shown as it comes
+      const li = el("li", { "data-flag": k });
+      li.appendChild(el("b", {}, k));
+      li.appendChild(document.createTextNode(t.flags[k]));
+      flags.appendChild(li);
+    }
+    const rej = $("rejected");
+    rej.replaceChildren();
+    const a = (S.counters && S.counters.rejected) || {}, m = (S.counters && S.counters.monitor_rejected) || {};
+    const reasons = Array.from(new Set(Object.keys(a).concat(Object.keys(m)))).sort();
+    if (!reasons.length) {
+      const tr = el("tr");
+      tr.appendChild(el("td", { colspan: "3", class: "muted" }, "none"));
+      rej.appendChild(tr);
+    }
+    for (const r of reasons) {
+      const tr = el("tr", { "data-reason": r });
+      tr.appendChild(el("td", {}, r));
+      tr.appendChild(el("td", { "data-value": a[r] || 0 }, String(a[r] || 0)));
+      tr.appendChild(el("td", { "data-value": m[r] || 0 }, String(m[r] || 0)));
+      rej.appendChild(tr);
+    }
+    const state = $("state");
+    state.replaceChildren();
+    const sk = Object.keys(t.state || {});
+    if (!sk.length) state.appendChild(el("li", { class: "muted" }, "—"));
+    for (const k of sk) {
+      const li = el("li");
+      li.appendChild(el("b", {}, k));
+      li.appendChild(document.createTextNode(num(t.state[k], 3)));
+      state.appendChild(li);
+    }
+  }
+
+  function flagsOf(r) {
+    const f = [];
+    if (r.overstay) f.push(["overstay", "overstay"]);
+    for (const a of r.assumed || []) f.push(["assumed", a + " assumed"]);
+    if (r.failsafe) f.push(["failsafe", "fail-safe"]);
+    return f;
+  }
+  function sortValue(r, key) {
+    if (key === "need") return isNum(r.soc) ? r.soc : r.energy_needed_kwh;
+    if (key === "flags") return flagsOf(r).length;
+    if (key === "plugged" || key === "forced") return r[key] ? 1 : 0;
+    return r[key];
+  }
+  function compare(a, b) {
+    const k = S.sort.key, d = S.sort.dir;
+    const x = sortValue(a, k), y = sortValue(b, k);
+    const xn = x === null || x === undefined, yn = y === null || y === undefined;
+    if (xn || yn) return xn === yn ? (a.ev_id < b.ev_id ? -1 : 1) : xn ? 1 : -1; // unknowns last, either way
+    if (x < y) return -d;
+    if (x > y) return d;
+    return a.ev_id < b.ev_id ? -1 : 1;
+  }
+
+  function renderEVs() {
+    const text = $("ev-filter").value.trim().toLowerCase();
+    const show = $("ev-show").value;
+    let rows = Array.from(S.evs.values()).filter((r) => {
+      if (text && !(r.ev_id.toLowerCase().includes(text) || String(r.station_id || "").toLowerCase().includes(text))) return false;
+      if (show === "plugged") return !!r.plugged;
+      if (show === "charging") return r.cmd_kw > 0;
+      if (show === "flagged") return flagsOf(r).length > 0 || r.forced;
+      return true;
+    });
+    rows.sort(compare);
+    const total = rows.length;
+    rows = rows.slice(0, MAX_ROWS);
+    const body = $("evs").tBodies[0];
+    const frag = document.createDocumentFragment();
+    for (const r of rows) {
+      const tr = el("tr", { "data-ev": r.ev_id });
+      const td = (key, value, text, cls) => {
+        const c = el("td", { "data-key": key, "data-value": value === null || value === undefined ? "" : String(value) }, text);
+        if (cls) c.className = cls;
+        tr.appendChild(c);
+        return c;
+      };
+      td("ev_id", r.ev_id, r.ev_id);
+      td("station_id", r.station_id, (r.station_id || "—") + (r.gateway_id && r.gateway_id !== r.station_id ? " @" + r.gateway_id : ""));
+      td("plugged", r.plugged, r.plugged === null ? "—" : r.plugged ? "yes" : "no");
+      const need = isNum(r.energy_needed_kwh) ? num(r.energy_needed_kwh, 2) + " kWh" : "—";
+      td("need", isNum(r.soc) ? r.soc : r.energy_needed_kwh, isNum(r.soc) ? pct(r.soc) + " · " + need : need, "num");
+      const assumedDep = (r.assumed || []).includes("departure");
+      td("departure", r.departure, isNum(r.departure) ? siteTime(r.departure) : assumedDep ? "assumed" : "—");
+      td("laxity_min", r.laxity_min, duration(r.laxity_min), "num" + (r.laxity_min < 0 ? " neg" : ""));
+      td("power_kw", r.power_kw, num(r.power_kw, 1), "num");
+      td("cmd_kw", r.cmd_kw, num(r.cmd_kw, 1), "num");
+      td("forced", r.forced, r.forced ? "forced" : "");
+      const f = td("flags", flagsOf(r).map((x) => x[1]).join(","), "");
+      for (const [cls, label] of flagsOf(r)) f.appendChild(el("span", { class: "flag " + cls }, label));
+      frag.appendChild(tr);
+    }
+    body.replaceChildren(frag);
+    setv("ev-count", S.evs.size, S.evs.size ? "(" + S.evs.size + ")" : "");
+    $("ev-more").textContent = total > MAX_ROWS ? "showing " + MAX_ROWS + " of " + total + ": filter to see others" :
+      S.evs.size ? "" : "no EV status received yet (a secure profile's monitor role receives telemetry only)";
+    for (const th of $("evs").tHead.rows[0].cells) {
+      if (th.dataset.key === S.sort.key) th.dataset.sort = String(S.sort.dir); else delete th.dataset.sort;
+    }
+  }
+
+  function renderDays() {
+    const pv = S.meta.signal === "pv";
+    const cols = [["day", "day", 0], ["reward", "reward", pv ? 1 : 0], ["energy_kwh", "energy kWh", 1],
+      ["forced", "forced", 0], ["deadline_misses", "misses", 0], ["departures", "departures", 0],
+      ["shortfall_kwh", "shortfall kWh", 1]].concat(pv
+      ? [["pv_kwh", "PV kWh", 1], ["pv_used_kwh", "PV used kWh", 1], ["pv_utilisation", "PV utilisation", -1]]
+      : [["reference_kwh", "ref kWh", 1], ["tracking_rmse_kw", "RMSE kW", 2]]);
+    if (!S.report) cols.push(["steps_seen", "steps seen", 0]);
+    const head = $("days").tHead;
+    head.replaceChildren();
+    const hr = el("tr");
+    for (const c of cols) hr.appendChild(el("th", {}, c[1]));
+    head.appendChild(hr);
+    const body = $("days").tBodies[0];
+    body.replaceChildren();
+    if (!S.days.length) {
+      const tr = el("tr");
+      tr.appendChild(el("td", { colspan: String(cols.length), class: "muted" }, "no day closed yet"));
+      body.appendChild(tr);
+    }
+    for (const d of S.days) {
+      const tr = el("tr", { "data-day": d.day });
+      if (d.partial) tr.className = "partial";
+      for (const [k, , digits] of cols) {
+        const v = d[k];
+        tr.appendChild(el("td", { "data-key": k, "data-value": v === null || v === undefined ? "" : String(v), class: "num" },
+          digits < 0 ? pct(v) : num(v, digits) + (k === "steps_seen" && d.partial ? " (partial)" : "")));
+      }
+      body.appendChild(tr);
+    }
+  }
+
+  function renderStatus() {
+    const conn = $("conn"), banner = $("quiet");
+    if (S.report) {
+      conn.dataset.state = "report";
+      conn.textContent = "finished run";
+      banner.hidden = true;
+      return;
+    }
+    const now = Date.now();
+    if (now - S.lastEventAt > LOST_AFTER_MS) {
+      conn.dataset.state = "lost";
+      conn.textContent = "monitor unreachable";
+      banner.dataset.state = "lost";
+      banner.textContent = "The monitor server is unreachable since " + wallTime(S.lastEventAt / 1000) +
+        " — the page reconnects by itself.";
+      banner.hidden = false;
+      return;
+    }
+    const st = S.status;
+    if (!st) return;
+    // The server's clock, moved on by the time since its last word: ages do not depend on this machine's clock.
+    const serverNow = st.now + (now - S.statusAt) / 1000;
+    const since = st.last_telemetry_at === null ? st.started_at : st.last_telemetry_at;
+    const age = Math.max(0, serverNow - since);
+    const quiet = age > st.quiet_after_s;
+    if (st.waiting && !quiet) {
+      conn.dataset.state = "waiting";
+      conn.textContent = "waiting for telemetry · " + st.bus;
+    } else if (quiet) {
+      conn.dataset.state = "quiet";
+      conn.textContent = "quiet";
+    } else {
+      conn.dataset.state = "live";
+      conn.textContent = "live · " + st.bus;
+    }
+    banner.dataset.state = "quiet";
+    banner.hidden = !quiet;
+    if (quiet) {
+      banner.textContent = (st.waiting ? "No telemetry yet: waiting since " : "No data since ") + wallTime(since) +
+        " (" + Math.round(age) + " s ago; quiet after " + Math.round(st.quiet_after_s) + " s) · " + st.bus;
+    }
+  }
+
+  let pending = false;
+  function schedule() {
+    if (pending) return;
+    pending = true;
+    setTimeout(render, 0);
+  }
+  function render() {
+    pending = false;
+    $("site").textContent = S.report ? "" : "site " + (S.meta.site || "?");
+    renderStatus();
+    renderTiles();
+    renderLists();
+    if (S.report) {
+      drawChart(S.chart.points, S.chart.minutes);
+    } else {
+      drawChart(S.chart.points, 1440);
+      renderEVs();
+    }
+    renderDays();
+  }
+
+  // -- live: Server-Sent Events --------------------------------------------------------------------
+
+  function applySnapshot(s) {
+    S.meta = { site: s.site, zone: s.zone, step_min: s.step_min, p_kw: s.p_kw, signal: s.signal };
+    siteFormat = null;
+    S.chart = { day: s.chart.day, points: s.chart.points || [] };
+    S.latest = s.latest; S.today = s.today; S.days = s.days || []; S.counters = s.counters;
+    S.status = s.status; S.statusAt = Date.now();
+    S.evs = new Map((s.evs || []).map((r) => [r.ev_id, r]));
+    schedule();
+  }
+
+  function applyDelta(d) {
+    const c = d.chart;
+    if (c.day !== S.chart.day) {
+      if (c.from !== 0) return false; // a day we have not seen begin: ask for a fresh snapshot
+      S.chart = { day: c.day, points: [] };
+    }
+    if (c.from > S.chart.points.length) return false; // a gap: a fresh snapshot
+    S.chart.points = S.chart.points.slice(0, c.from).concat(c.points);
+    if (d.signal) S.meta.signal = d.signal;
+    S.latest = d.latest; S.today = d.today; S.counters = d.counters; S.status = d.status; S.statusAt = Date.now();
+    if (d.days) S.days = d.days;
+    for (const r of d.evs || []) S.evs.set(r.ev_id, r);
+    schedule();
+    return true;
+  }
+
+  function connect(boot) {
+    let source = null;
+    const open = () => {
+      source = new EventSource(boot.events);
+      source.addEventListener("snapshot", (e) => { S.lastEventAt = Date.now(); applySnapshot(JSON.parse(e.data)); });
+      source.addEventListener("delta", (e) => {
+        S.lastEventAt = Date.now();
+        if (!applyDelta(JSON.parse(e.data))) { source.close(); setTimeout(open, 100); }
+      });
+      source.addEventListener("status", (e) => {
+        S.lastEventAt = Date.now();
+        S.status = JSON.parse(e.data);
+        S.statusAt = Date.now();
+        renderStatus();
+      });
+    };
+    S.lastEventAt = Date.now();
+    open();
+    setInterval(renderStatus, 1000);
+  }
+
+  // -- report: a finished run ----------------------------------------------------------------------
+
+  function showReportDay(day) {
+    const rep = S.report;
+    const chart = rep.charts.find((c) => c.day === day) || { day: day, points: [], minutes: 1440 };
+    S.reportDay = day;
+    S.chart = { day: day, points: chart.points, minutes: chart.minutes };
+    const last = chart.points[chart.points.length - 1];
+    const summary = rep.days.find((d) => d.day === day) || {};
+    S.latest = last ? {
+      fleet_kw: last.fleet_kw, pv_kw: S.meta.signal === "pv" ? last.signal_kw : null,
+      reference_kw: S.meta.signal === "pv" ? null : last.signal_kw, action: last.action, n_min: last.n_min,
+      n_max: last.n_max, forced: last.forced, n_plugged: last.n_plugged, n_charging: last.n_charging,
+      policy: rep.run.policy, departures: summary.departures, deadline_misses: summary.deadline_misses,
+      shortfall_kwh: summary.shortfall_kwh,
+    } : { policy: rep.run.policy };
+    S.today = summary;
+    render();
+    $("v-when").textContent = last ? "day " + day + " at " + hhmm(last.minute) + " · its last step" : "—";
+  }
+
+  function report(data) {
+    S.report = data;
+    S.meta = { zone: data.zone, step_min: data.step_min, p_kw: data.p_kw, signal: data.signal };
+    S.days = data.days || [];
+    document.body.dataset.mode = "report";
+    document.title = "evfleet report · " + data.run.case + " · " + data.run.policy;
+    $("title-kind").textContent = "report";
+    const r = data.run;
+    $("run-meta").textContent = [r.case + " case", r.policy, "seed " + r.seed, r.n_evs + " EVs",
+      r.days + (r.days === 1 ? " day" : " days"), "config " + String(r.config_digest || "").slice(0, 12)].join(" · ");
+    $("l-reward").textContent = "Day's reward";
+    $("footer-note").textContent = "a finished run: " + (r.source || "") + (data.note ? " · " + data.note : "");
+    const sel = $("day-select");
+    for (const c of data.charts) sel.appendChild(el("option", { value: String(c.day) }, "day " + c.day));
+    sel.addEventListener("change", () => showReportDay(Number(sel.value)));
+    const lastDay = data.charts.length ? data.charts[data.charts.length - 1].day : 0;
+    sel.value = String(lastDay);
+    $("chart-title").textContent = "Fleet power";
+    showReportDay(lastDay);
+  }
+
+  // -- start ---------------------------------------------------------------------------------------
+
+  document.addEventListener("DOMContentLoaded", () => {
+    for (const th of $("evs").tHead.rows[0].cells) {
+      th.addEventListener("click", () => {
+        const k = th.dataset.key;
+        S.sort = { key: k, dir: S.sort.key === k ? -S.sort.dir : 1 };
+        renderEVs();
+      });
+    }
+    $("ev-filter").addEventListener("input", renderEVs);
+    $("ev-show").addEventListener("change", renderEVs);
+    const data = $("evfleet-data");
+    if (data) { report(JSON.parse(data.textContent)); return; }
+    $("footer-note").textContent = "figures as the bus carries them; nothing is sent back";
+    connect(JSON.parse($("evfleet-boot").textContent));
+  });
+})();
