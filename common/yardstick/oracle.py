@@ -36,6 +36,14 @@ charging at full power at every plugged step since the horizon start (of that pr
 continuous or whole steps), the target is lowered to the reachable maximum — the soft target with
 an infinite penalty: the miss is as small as physics allows — and the miss is reported.
 
+Mixed fleets (`fleet.chargers`, docs/design.md §9.3): each EV has its own max power, and a
+modulating station's EV is treated continuously (power in [0, max], its minimum relaxed) while an
+on/off one stays on/off. The continuous program takes each EV's max as its bound. The on/off
+program of a fleet that is not the paper's homogeneous on/off one is a MILP (`_solve_mixed`): the
+same whole-step stays per EV in its own step energy (fractional for a modulating EV), the fleet's
+kW the sum of the EVs', and the reward's exact piecewise-linear form through the integer kW
+(tracking) or `min(PV, P)` (PV) as the objective; HiGHS branch and bound within `time_limit`.
+
 `OraclePolicy` replays a solution's fleet count per control step inside `common.sim.simulator`, so
 its figures come from the same code as every other policy's.
 
@@ -97,6 +105,8 @@ class Horizon:
     stay_target_kwh: np.ndarray  # energy asked for at departure
     stay_trip_kwh: np.ndarray  # energy of the trip that led into the stay (0 for an EV's first stay)
     stay_first: np.ndarray  # bool: the EV's first stay (plugged at the epoch)
+    ev_max_kw: np.ndarray | None = None  # (n_evs,) each EV's station; None: `power_kw` for all
+    ev_modulating: np.ndarray | None = None  # (n_evs,) bool; None: all on/off
 
     @property
     def n_stays(self) -> int:
@@ -105,6 +115,19 @@ class Horizon:
     @property
     def step_kwh(self) -> float:
         return self.power_kw * self.dt_h
+
+    @property
+    def max_kw(self) -> np.ndarray:
+        return self.ev_max_kw if self.ev_max_kw is not None else np.full(self.n_evs, self.power_kw)
+
+    @property
+    def modulating(self) -> np.ndarray:
+        return self.ev_modulating if self.ev_modulating is not None else np.zeros(self.n_evs, dtype=bool)
+
+    @property
+    def homogeneous(self) -> bool:
+        """The paper's fleet: every EV on/off at `power_kw` (the network LP applies)."""
+        return bool(np.all(self.max_kw == self.power_kw) and not self.modulating.any())
 
     @property
     def stay_len(self) -> np.ndarray:
@@ -179,6 +202,7 @@ def build_horizon(config: Config, case: Case, days: int) -> Horizon:
         signal_kw=np.asarray(signal, dtype=np.float64), initial_kwh=initial,
         stay_ev=ev, stay_start=start, stay_end=end, stay_deadline=deadline,
         stay_target_kwh=target[ev, start] * fleet.capacity, stay_trip_kwh=trip, stay_first=first,
+        ev_max_kw=fleet.max_power_kw.copy(), ev_modulating=fleet.modulating.copy(),
     )
 
 
@@ -223,6 +247,7 @@ class OracleSolution:
     step_min: int
     max_fractionality: float = 0.0  # on/off: largest distance of an x from {0, 1}
     pv_utilisation_per_day: np.ndarray | None = field(default=None)
+    objective_bound: float | None = None  # a mixed fleet's MILP: the best `objective` possible (reward units)
 
     @property
     def reward(self) -> float:
@@ -253,11 +278,12 @@ class OracleSolution:
 
 
 def _continuous_reach(h: Horizon) -> np.ndarray:
-    """Most energy at each stay's departure, charging at P at every plugged step (SOC chain)."""
+    """Most energy at each stay's departure, charging at its max power at every plugged step (SOC chain)."""
     reach = np.zeros(h.n_stays)
+    step_kwh = h.max_kw[h.stay_ev] * h.dt_h
     for s in range(h.n_stays):
         arr = h.initial_kwh[h.stay_ev[s]] if h.stay_first[s] else max(0.0, reach[s - 1] - h.stay_trip_kwh[s])
-        reach[s] = min(h.capacity_kwh, arr + h.step_kwh * h.stay_len[s])
+        reach[s] = min(h.capacity_kwh, arr + step_kwh[s] * h.stay_len[s])
     return reach
 
 
@@ -272,42 +298,48 @@ def _continuous_targets(h: Horizon) -> tuple[np.ndarray, list[Miss]]:
 
 
 def _step_bounds(h: Horizon) -> tuple[np.ndarray, np.ndarray, list[Miss]]:
-    """Integer bounds [lo, hi] on the cumulative charged steps Y at each stay's departure.
+    """Bounds [lo, hi] on the cumulative charged steps Y at each stay's departure, in steps of the EV's own
+    step energy q (its max power × δs): whole steps for an on/off EV, any fraction for a modulating one.
 
     Per EV, energy since the last full charge is `E_base − trips + q·(Y − Y_base)`; a stay whose
     target is 100% (or whose target cannot be met in whole steps without filling up) is pinned to
     the steps to full and resets the chain to full. Targets out of reach are lowered to the reach.
     """
-    q, cap = h.step_kwh, h.capacity_kwh
-    lo = np.zeros(h.n_stays, dtype=np.int64)
-    hi = np.zeros(h.n_stays, dtype=np.int64)
+    cap = h.capacity_kwh
+    q_ev = h.max_kw * h.dt_h
+    whole_ev = ~h.modulating
+    lo = np.zeros(h.n_stays)
+    hi = np.zeros(h.n_stays)
     misses: list[Miss] = []
-    base, e_base, trips, y_reach = 0, 0.0, 0.0, 0
+    base, e_base, trips, y_reach = 0.0, 0.0, 0.0, 0.0
     for s in range(h.n_stays):
+        q, whole = float(q_ev[h.stay_ev[s]]), bool(whole_ev[h.stay_ev[s]])
+        up_to = (lambda x: math.ceil(x - _STEP_TOL)) if whole else (lambda x: x)
+        down_to = (lambda x: math.floor(x + _STEP_TOL)) if whole else (lambda x: x)
         if h.stay_first[s]:
-            base, e_base, trips, y_reach = 0, float(h.initial_kwh[h.stay_ev[s]]), 0.0, 0
+            base, e_base, trips, y_reach = 0.0, float(h.initial_kwh[h.stay_ev[s]]), 0.0, 0.0
         else:
             trips += float(h.stay_trip_kwh[s])
         level = e_base - trips  # energy here if nothing was charged since the base
         room = cap - level
-        up = max(0, math.ceil(room / q - _STEP_TOL))  # steps to full (the last one partial)
-        down = max(0, math.floor(room / q + _STEP_TOL))  # whole steps that fit
+        up = max(0, up_to(room / q))  # steps to full (the last one partial)
+        down = max(0, down_to(room / q))  # whole steps that fit
         y_reach = min(y_reach + int(h.stay_len[s]), base + up)  # charging at every plugged step
         if not h.stay_deadline[s]:
             lo[s], hi[s] = 0, base + up  # no departure inside the horizon: anything up to full
             continue
-        need = max(0, math.ceil((h.stay_target_kwh[s] - level) / q - _STEP_TOL))
+        need = max(0, up_to((h.stay_target_kwh[s] - level) / q))
         full = h.stay_target_kwh[s] >= cap - ENERGY_EPS_KWH or need > down  # then need == up
         lo[s], hi[s] = base + need, base + (up if full else down)
-        if lo[s] > y_reach:
+        if lo[s] > y_reach + 1e-9:
             got = min(cap, level + q * (y_reach - base))
             misses.append(Miss(int(h.stay_ev[s]), int(h.stay_start[s]), int(h.stay_end[s]),
                                float(h.stay_target_kwh[s] - got)))
             lo[s] = y_reach  # leaves below target, not full: the chain carries on from the same base
             continue
-        y_reach = min(y_reach, int(hi[s]))
+        y_reach = min(y_reach, hi[s])
         if full:
-            base, e_base, trips, y_reach = int(hi[s]), cap, 0.0, int(hi[s])
+            base, e_base, trips, y_reach = hi[s], cap, 0.0, hi[s]
     return lo, hi, misses
 
 
@@ -370,7 +402,7 @@ def _solve_continuous(h: Horizon, t0: float) -> OracleSolution:
                            np.zeros(n_k)])
     lb = np.zeros(nv)
     ub = np.full(nv, np.inf)
-    ub[:m] = h.power_kw
+    ub[:m] = h.max_kw[pair_ev]
     lb[o_dep : o_dep + n_s] = tgt
     ub[o_dep : o_dep + n_s] = h.capacity_kwh
     cost = np.zeros(nv)
@@ -420,7 +452,7 @@ def _solve_continuous(h: Horizon, t0: float) -> OracleSolution:
             raise OracleError(f"Clarabel: {status}")
         x = np.asarray(sol.x)
         objective = -float(np.square(x[o_y:]).sum())
-    p = np.clip(x[:m], 0.0, h.power_kw)
+    p = np.clip(x[:m], 0.0, h.max_kw[pair_ev])
     p[p < 1e-9] = 0.0
     power = sp.csr_matrix((p, (pair_ev, pair_k)), shape=(h.n_evs, n_k))
     n_on = np.bincount(pair_k[p > 1e-6], minlength=n_k)
@@ -452,15 +484,19 @@ def _segments(h: Horizon, cap_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _execute_on_off(h: Horizon, pair_stay, pair_ev, pair_k, on: np.ndarray) -> sp.csr_matrix:
-    """Per-EV power of an on/off schedule under the simulator's physics (an EV takes only what fits)."""
-    q, cap = h.step_kwh, h.capacity_kwh
+    """Per-EV power of a schedule under the simulator's physics (an EV takes only what fits). `on` is the
+    share of each pair's step energy: 0 or 1 for an on/off EV, any fraction for a modulating one."""
+    cap = h.capacity_kwh
+    q_ev = h.max_kw * h.dt_h
+    share = np.asarray(on, dtype=np.float64)
     power = np.zeros(pair_stay.size)
     energy = 0.0
     for s in range(h.n_stays):
+        q = q_ev[h.stay_ev[s]]
         lo, hi = np.searchsorted(pair_stay, [s, s + 1])
         energy = h.initial_kwh[h.stay_ev[s]] if h.stay_first[s] else max(0.0, energy - h.stay_trip_kwh[s])
-        for j in np.flatnonzero(on[lo:hi]) + lo:
-            e = min(q, cap - energy)
+        for j in np.flatnonzero(share[lo:hi] > 0) + lo:
+            e = min(q if share[j] == 1.0 else q * share[j], cap - energy)
             if e < ENERGY_EPS_KWH:
                 continue
             energy = min(cap, energy + e)
@@ -473,6 +509,10 @@ def _solve_on_off(h: Horizon, hold: bool, t0: float, time_limit: float) -> Oracl
     Σ w − Σ x = 0 per step (network), and n_t − n_{t+1} = 0 per control step when holding."""
     from scipy.optimize import LinearConstraint, milp
 
+    if not h.homogeneous:
+        if hold:
+            raise ValueError("hold_control_step applies to the paper's homogeneous on/off fleet")
+        return _solve_mixed(h, t0, time_limit)
     pair_stay, _pair_ev, pair_k = h.pairs
     m, n_s, n_k = pair_stay.size, h.n_stays, h.n_steps
     lo, hi, misses = _step_bounds(h)
@@ -528,6 +568,82 @@ def _solve_on_off(h: Horizon, hold: bool, t0: float, time_limit: float) -> Oracl
     n_on = np.bincount(pair_k[on], minlength=n_k)
     return _finish(h, on_off=True, hold=hold, power=power, n_on=n_on, objective=objective, misses=misses,
                    solve_s=solve_s, build_s=build_s, status=status, frac=frac)
+
+
+def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
+    """The on/off program of a mixed fleet: variables [x (pairs), Y (n_s), fleet kW per step, objective].
+
+    x is the share of a step an EV charges at its max (integral for on/off EVs); `P_t = Σ max_i x_it`.
+    Tracking: P_t is the sum of unit kW segments of increasing cost `(r − (m+1))² − (r − m)²` — the exact
+    piecewise-linear form through the integer kW, within 0.25 kW² a step of the square. PV: u_t ≤ PV_t,
+    u_t ≤ P_t, maximise Σ u_t.
+    """
+    from scipy.optimize import LinearConstraint, milp
+
+    pair_stay, pair_ev, pair_k = h.pairs
+    m, n_s, n_k = pair_stay.size, h.n_stays, h.n_steps
+    lo, hi, misses = _step_bounds(h)
+    kw = h.max_kw[pair_ev]
+    cap_k = np.bincount(pair_k, weights=kw, minlength=n_k)  # the most the plugged EVs draw per step
+    ar = np.arange
+    nf = ~h.stay_first
+    o_y = m
+    rows = [pair_stay, ar(n_s), np.flatnonzero(nf)]
+    cols = [ar(m), o_y + ar(n_s), o_y + ar(n_s)[nf] - 1]
+    vals = [-np.ones(m), np.ones(n_s), -np.ones(int(nf.sum()))]
+    r = h.signal_kw
+    if h.case is Case.pv:
+        o_u = m + n_s
+        nv = o_u + n_k
+        # u_t − Σ kw x ≤ 0 (rows n_s …), as the last block of rows with an upper bound of 0
+        rows += [n_s + pair_k, n_s + ar(n_k)]
+        cols += [ar(m), o_u + ar(n_k)]
+        vals += [-kw, np.ones(n_k)]
+        cost = np.zeros(nv)
+        cost[o_u:] = -1.0
+        lb = np.concatenate([np.zeros(m), lo, np.zeros(n_k)])
+        ub = np.concatenate([np.ones(m), hi, r])
+        row_lo = np.concatenate([np.zeros(n_s), np.full(n_k, -np.inf)])
+        row_hi = np.zeros(n_s + n_k)
+        const = 0.0
+    else:
+        seg_k = np.repeat(ar(n_k), np.ceil(cap_k).astype(np.int64))
+        offsets = np.concatenate(([0], np.cumsum(np.ceil(cap_k).astype(np.int64))[:-1]))
+        mm = ar(seg_k.size) - offsets[seg_k]
+        o_w = m + n_s
+        nv = o_w + seg_k.size
+        rows += [n_s + pair_k, n_s + seg_k]  # Σ w − Σ kw x = 0 per step
+        cols += [ar(m), o_w + ar(seg_k.size)]
+        vals += [-kw, np.ones(seg_k.size)]
+        cost = np.concatenate([np.zeros(m + n_s), np.square(r[seg_k] - (mm + 1)) - np.square(r[seg_k] - mm)])
+        lb = np.concatenate([np.zeros(m), lo, np.zeros(seg_k.size)])
+        ub = np.concatenate([np.ones(m), hi, np.ones(seg_k.size)])
+        row_lo = row_hi = np.zeros(n_s + n_k)
+        const = float(np.square(r).sum())
+    a = _coo(rows, cols, vals, (n_s + n_k, nv))
+    integrality = np.zeros(nv)
+    integrality[:m] = ~h.modulating[pair_ev]
+    build_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    res = milp(cost, integrality=integrality, bounds=(lb, ub), constraints=LinearConstraint(a, row_lo, row_hi),
+               options={"time_limit": time_limit, "mip_rel_gap": 1e-4})
+    solve_s = time.perf_counter() - t1
+    if not (res.status == 0 or (res.status == 1 and res.x is not None)):
+        raise OracleError(f"HiGHS: {res.message}")
+    status = "optimal" if res.status == 0 else "time limit"
+    bound = getattr(res, "mip_dual_bound", None)  # how good the optimum can be, for a schedule stopped early
+    x = np.clip(res.x[:m], 0.0, 1.0)
+    on_off = ~h.modulating[pair_ev]
+    x = np.where(on_off, (x > 0.5).astype(np.float64), np.where(x < 1e-9, 0.0, x))
+    frac = float(np.max(np.minimum(res.x[:m], 1.0 - res.x[:m])[on_off], initial=0.0))
+    objective = -(float(res.fun) + const) if h.case is not Case.pv else -float(res.fun)
+    power = _execute_on_off(h, pair_stay, pair_ev, pair_k, x)
+    n_on = np.bincount(pair_k[x > 0], minlength=n_k)
+    sol = _finish(h, on_off=True, hold=False, power=power, n_on=n_on, objective=objective, misses=misses,
+                  solve_s=solve_s, build_s=build_s, status=status, frac=frac)
+    if bound is not None and np.isfinite(bound):
+        sol.objective_bound = -(float(bound) + const) if h.case is not Case.pv else -float(bound)
+    return sol
 
 
 def solve_oracle(config: Config, case: Case | str | None, days: int, *, on_off: bool = False,

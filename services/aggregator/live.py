@@ -71,6 +71,7 @@ class LiveOptions:
     presence_grace_s: float = PRESENCE_GRACE_S  # a station's token gone this long (wall s): its EVs are unavailable
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
     reference: Curve | None = None  # the purchased curve from a file (beside, or instead of, the bus's)
+    validity_s: float | None = None  # commands' validity in the clock's seconds (default: 1.25 periods)
     query_timeout_s: float = 2.0  # how long the start-up and rejoin queries wait for replies
 
 
@@ -81,7 +82,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
     core.flags.update(opts.flags)
     control_s = config.time.control_step_min * 60.0
     period = opts.period_s or control_s
-    validity_s = period * core.validity_min / config.time.control_step_min
+    validity_s = opts.validity_s or period * core.validity_min / config.time.control_step_min
     align = opts.align if opts.align is not None else opts.period_s is None
     stop = opts.stop or threading.Event()
     keys = Keys(bus.site)

@@ -91,7 +91,10 @@ def query_references(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
     subscription's copy of one, if it comes after, is not taken for a replay.
     """
     got = []
-    for sample in [r.ok for r in session.get(keys.reference, timeout=timeout_s) if r.ok is not None]:
+    # Every schedule the feeds hold, all on one key: no consolidation (zenoh's default keeps one reply a key).
+    replies = session.get(keys.reference, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    for sample in [r.ok for r in replies if r.ok is not None]:
         try:
             got.append(decode(sample.payload.to_bytes(), ReferenceSchedule))
         except MessageError as exc:
@@ -292,7 +295,8 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
     """
     added = 0
     for selector in (keys.all_status, keys.all_gateway_status):
-        replies = [r.ok for r in session.get(selector, timeout=timeout_s) if r.ok is not None]
+        replies = [r.ok for r in session.get(selector, timeout=timeout_s, target=zenoh.QueryTarget.ALL)
+                   if r.ok is not None]
         for sample in sorted(replies, key=lambda r: str(r.key_expr)):
             key = str(sample.key_expr)
             tag = "status" if selector == keys.all_status else "batch"

@@ -163,11 +163,12 @@ def _from_json(text: str, path: Path, zone: ZoneInfo) -> Curve:
 
 
 class CurveFeeder:
-    """The schedules a curve gives as time passes: its dated ones once, its daily profile day by day.
+    """The schedules a curve gives as time passes: its daily profile day by day, its dated schedules over it.
 
-    `due(now_s)` returns what has not been handed out yet: for a profile, every local day from the one
-    containing `now_s` to `days_ahead` days after it (today and tomorrow by default: the controller
-    looks 24 h ahead).
+    `due(now_s)` returns what has not been handed out yet, in the order to apply it: for a profile, every
+    local day from the one containing `now_s` to `days_ahead` days after it (today and tomorrow by
+    default: the controller looks 24 h ahead); then the dated schedules — all of them the first time, and
+    again those over a profile day handed out later, so that a dated schedule always wins over the profile.
     """
 
     def __init__(self, curve: Curve, calendar: Calendar, days_ahead: int = 1) -> None:
@@ -177,9 +178,7 @@ class CurveFeeder:
 
     def due(self, now_s: float) -> list[Schedule]:
         out: list[Schedule] = []
-        if not self._dated_done:
-            out += self.curve.dated
-            self._dated_done = True
+        spans: list[tuple[float, float]] = []  # the profile days handed out now
         if self.curve.daily is not None:
             step_min, profile = self.curve.daily
             today = self.calendar.day_of_min((now_s - self.calendar.epoch_s) / 60.0)
@@ -187,6 +186,12 @@ class CurveFeeder:
                 if d not in self._days_done:
                     start, step, values = daily_schedule(self.calendar, profile, step_min, d, 1)
                     out.append((start, step, values.tolist()))
+                    spans.append((start, start + step * values.size))
                     self._days_done.add(d)
             self._days_done = {d for d in self._days_done if d >= today - 1}
+        for start, step, values in self.curve.dated:
+            end = start + step * len(values)
+            if not self._dated_done or any(start < b and a < end for a, b in spans):
+                out.append((start, step, values))
+        self._dated_done = True
         return out

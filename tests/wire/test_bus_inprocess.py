@@ -98,3 +98,18 @@ def test_deadline_misses_measured_from_the_statuses_equal_the_simulators():
     ref = simulate(config, make_policy("latest"), 2, Case.ramp)
     assert sum(d.deadline_misses for d in ref.days) > 0
     assert got.days == ref.days and stats["rejected"] == {}
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_bus_trajectory_of_a_mixed_modulating_fleet(batch):
+    """3.7–22 kW stations, modulating: the commands carry the marginal EV's kW limit, the simulated stations
+    follow it, and the run equals the in-process one."""
+    kinds = [{"share": 0.5, "max_power_kw": 3.7, "min_power_kw": 1.4, "modulating": True},
+             {"share": 0.3, "max_power_kw": 11.0, "min_power_kw": 4.1, "modulating": True},
+             {"share": 0.2, "max_power_kw": 22.0}]
+    config = Config.model_validate({"seed": 6, "case": "load", "fleet": {"n_evs": 15, "chargers": kinds}})
+    got, stats = run_bus(config, Case.load, "greedy", 1, batch)
+    ref = simulate(config, make_policy("greedy"), 1, Case.load)
+    for col, values in ref.trace.items():
+        np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
+    assert got.days == ref.days and stats["rejected"] == {}
