@@ -13,8 +13,9 @@ What the monitor computes itself, and how:
   run's own figures;
 - a day's departures, deadline misses and shortfall: the day's increase of the aggregator's
   cumulative counts (a restarted aggregator counts from 0 again: its counts are added on);
-- laxity: time to the declared departure less the time to deliver the need at the EV's power in
-  whole simulation steps (`common.control.state.whole_steps_min`, the dispatcher's own rule);
+- laxity (of an EV that still needs energy): time to the declared departure less the time to deliver
+  the need at the EV's power in whole simulation steps (`common.control.state.whole_steps_min`, the
+  dispatcher's own rule);
 - decision latency: in lockstep, a control step's tick to its ack (both on the bus); live, a
   telemetry's `time` (the decision's wall clock) to its arrival;
 - fail-safe steps (lockstep): ticks that the next tick overtook without an ack.
@@ -303,7 +304,8 @@ class MonitorState:
         if plugged and row["energy_to_full_kwh"] is None:
             assumed.append("energy_to_full")
         row["assumed"] = assumed
-        if plugged and dep is not None and t is not None and row["energy_needed_kwh"] is not None \
+        # Laxity of the EVs that still need energy: a full one is never urgent, whatever its departure.
+        if plugged and dep is not None and t is not None and (row["energy_needed_kwh"] or 0.0) > 0 \
                 and row["max_power_kw"] is not None:
             need_min = whole_steps_min(np.array([row["energy_needed_kwh"]]), np.array([row["max_power_kw"]]),
                                        self.step_min)[0]

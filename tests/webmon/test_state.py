@@ -104,7 +104,8 @@ def test_the_ev_table_from_statuses_and_commands_with_laxity_overstay_assumed_an
     st = state()
     t = EPOCH + 3600.0
     st.apply(event("status", _status("a", t)))  # 3 h to go, 2 h of charging at 5 kW: laxity 60 min
-    st.apply(event("status", _status("b", t, departure=t - 600.0, energy_needed_kwh=0.0)))  # overstaying
+    st.apply(event("status", _status("b", t, departure=t - 600.0, energy_needed_kwh=1.0)))  # overstaying
+    st.apply(event("status", _status("e", t, energy_needed_kwh=0.0, soc=1.0)))  # full: never urgent
     st.apply(event("status", _status("c", t, departure=None, energy_to_full_kwh=None, soc=None)))  # unknowns
     st.apply(event("status", _status("d", t, plugged=False, departure=None)))
     st.apply(event("cmd", ChargeCommand(seq=1, time=t, ev_id="a", power_kw=5.0, forced=True, valid_until=t + 1500)))
@@ -114,11 +115,12 @@ def test_the_ev_table_from_statuses_and_commands_with_laxity_overstay_assumed_an
     a, b, c, d = rows["a"], rows["b"], rows["c"], rows["d"]
     assert a["laxity_min"] == pytest.approx(180 - 120) and a["cmd_kw"] == 5.0 and a["forced"] and not a["failsafe"]
     assert a["soc"] == 0.3 and a["assumed"] == [] and not a["overstay"]
-    assert b["overstay"] and b["laxity_min"] == pytest.approx(-10)
+    assert b["overstay"] and b["laxity_min"] == pytest.approx(-10 - 20)  # 1 kWh at 5 kW: two 10-min steps
+    assert rows["e"]["laxity_min"] is None and not rows["e"]["overstay"]
     assert c["assumed"] == ["departure", "energy_to_full"] and c["laxity_min"] is None and c["soc"] is None
     assert c["failsafe"]  # its command expired before its latest status
     assert d["plugged"] is False and d["departure"] is None and d["laxity_min"] is None
-    assert st.counters()["evs_on_failsafe"] == 1 and st.counters()["evs_plugged"] == 3
+    assert st.counters()["evs_on_failsafe"] == 1 and st.counters()["evs_plugged"] == 4
 
 
 def test_gateway_batches_and_columns_fill_the_same_rows() -> None:
