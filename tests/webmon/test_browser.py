@@ -19,6 +19,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -69,8 +70,9 @@ def chromium():
 
 
 def _stop(proc: subprocess.Popen) -> None:
+    """Stop a process as Ctrl-C would: `up` then stops its router and services itself (a SIGTERM would not)."""
     if proc.poll() is None:
-        proc.terminate()
+        proc.send_signal(signal.SIGINT)
         try:
             proc.wait(15)
         except subprocess.TimeoutExpired:
