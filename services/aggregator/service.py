@@ -41,6 +41,7 @@ from common.wire.messages import (
     pack,
 )
 from services.aggregator.core import AggregatorCore, Command, StepOutput
+from services.reference_feed.curve import Curve, CurveFeeder
 
 SERVICE = "aggregator"
 JOIN_QUIET_S = 0.3  # joining mid-run: how long to let in-flight statuses arrive before asking the stations
@@ -55,7 +56,7 @@ class AggregatorOptions:
     flags: dict[str, str] = field(default_factory=dict)  # degraded start-up conditions (policy fallback)
     # The simulated fleet's `E` for the summary (sim mode; handed in by the simulator's side, never controlled on).
     expected_daily_kwh: float | None = None
-    reference: list[tuple[float, float, list[float]]] = field(default_factory=list)  # schedules from a file
+    reference: Curve | None = None  # the purchased curve from a file (`--reference`), beside the bus's
 
 
 def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
@@ -177,8 +178,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
     core.records.on_day_end = on_day_end
     core.flags.update(opts.flags)
-    for schedule in opts.reference:
-        core.reference.put(*schedule)
+    feeder = CurveFeeder(opts.reference, config.time.calendar()) if opts.reference is not None else None
     if core_hook is not None:
         core_hook(core)
     keys = Keys(bus.site)
@@ -243,6 +243,9 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                     recovered_at = tick.time
                 if got.get(tick.time, 0) < need:
                     continue
+                if feeder is not None and core.reference is not None:  # a file's days, as they come
+                    for schedule in feeder.due(tick.time):
+                        core.reference.put(*schedule)
                 # The purchased curve 24 h ahead (what the decision reads): published by the simulator's side
                 # as the run starts; a schedule not yet received (or missed before we joined) is asked for.
                 if not tick.end and core.reference_missing(tick.step, config.time.steps_per_day) \

@@ -385,13 +385,11 @@ def register(app: typer.Typer) -> None:
         else:
             pol, flags = _service_policy(policy, model, cfg, case)
         from common.sim.simulator import simulated_daily_kwh
-        from services.reference_feed.curve import CurveFeeder
 
         # Sim mode: the summary names the simulated fleet's expected energy, a figure of the simulator's side; the
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
-        file_schedules = CurveFeeder(curve, cfg.time.calendar()).due(cfg.time.calendar().epoch_s) if curve else []
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
-                                     reference=file_schedules)
+                                     reference=curve)
         try:
             result = _service_errors(lambda: run_aggregator(
                 cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))

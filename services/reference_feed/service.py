@@ -94,16 +94,16 @@ def run_reference_feed(config: Config, bus: BusConfig, opts: FeedOptions, now: C
                 if stop.wait(opts.check_s):
                     break
                 try:
-                    changed = opts.file.stat().st_mtime_ns != mtime
+                    seen = opts.file.stat().st_mtime_ns
                 except OSError:
-                    changed = False  # being replaced: read it at the next check
-                if changed:
+                    seen = mtime  # being replaced: read it at the next check
+                if seen != mtime:
+                    mtime = seen  # one line per change, however long a broken file stays broken
                     try:
                         curve = load_curve(opts.file, zone)
                     except Exception as exc:  # a half-written or broken update: keep serving the last good curve
                         print(f"{SERVICE}: {exc}; keeping the curve in force", file=sys.stderr, flush=True)
                     else:
-                        mtime = opts.file.stat().st_mtime_ns
                         feeder = CurveFeeder(curve, calendar, opts.days_ahead)
                         print(f"{SERVICE}: {opts.file} changed: publishing it again", file=sys.stderr, flush=True)
         finally:

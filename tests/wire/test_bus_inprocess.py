@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 
 
 def run_bus(config: Config, case: Case, policy: str, days: int, batch: bool, speed: float = 0.0,
-            step_timeout_s: float = 30.0):
+            step_timeout_s: float = 30.0, agg: dict | None = None, sim: dict | None = None):
     ep = f"tcp/127.0.0.1:{free_port()}"
     bus = BusConfig(connect=(ep,), site="inproc")
     res: dict = {}
@@ -37,14 +37,16 @@ def run_bus(config: Config, case: Case, policy: str, days: int, batch: bool, spe
         threads = [
             guard("agg", lambda: run_aggregator(config, bus, case, make_policy(policy),
                                                 AggregatorOptions(start_timeout_s=60, step_timeout_s=step_timeout_s,
-                                                                  expected_daily_kwh=simulated_daily_kwh(config)))),
+                                                                  expected_daily_kwh=simulated_daily_kwh(config),
+                                                                  **(agg or {})))),
             guard("pv", lambda: run_pv_feed(config, bus, PVOptions(start_timeout_s=60,
                                                                    step_timeout_s=step_timeout_s))),
         ]
         for t in threads:
             t.start()
         stats = run_charger_sim(config, bus, SimOptions(days=days, batch=batch, ack_timeout_s=30, speed=speed,
-                                                        start_timeout_s=60, wait_for=("aggregator", "pv_feed")))
+                                                        start_timeout_s=60, wait_for=("aggregator", "pv_feed"),
+                                                        **(sim or {})))
         for t in threads:
             t.join(60)
     assert not errors, errors
@@ -113,3 +115,15 @@ def test_bus_trajectory_of_a_mixed_modulating_fleet(batch):
     for col, values in ref.trace.items():
         np.testing.assert_array_equal(got.trace[col], values, err_msg=col)
     assert got.days == ref.days and stats["rejected"] == {}
+
+
+def test_a_lockstep_run_on_a_purchased_curve_from_a_file():
+    """`aggregator --reference FILE` in sim mode: a daily profile, bought again every day (the file's days are
+    handed out as the run reaches them), and nothing from the simulator's side (`reference_case` pv: none)."""
+    from services.reference_feed.curve import Curve
+
+    profile = np.where(np.arange(24) % 3 == 0, 6.0, 2.0)  # kW per hour
+    config = Config(seed=4, case=Case.load).with_fleet_size(8)
+    got, _ = run_bus(config, Case.load, "greedy", 2, True, agg={"reference": Curve(daily=(60.0, profile))},
+                     sim={"reference_case": Case.pv})
+    np.testing.assert_array_equal(got.trace["signal_kw"], np.tile(np.repeat(profile, 6), 2))
