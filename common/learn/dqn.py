@@ -141,6 +141,11 @@ class FeasibleDiscrete(spaces.Discrete):
         lo, hi = self._bounds()
         return np.int64(self.np_random.integers(lo, hi + 1))
 
+    def __reduce__(self) -> tuple:
+        # SB3's save pickles the action space; the sampler reaches into the live env (the PV source holds a
+        # lock), and a saved model needs only the plain space it acts in.
+        return (spaces.Discrete, (int(self.n),))
+
 
 class DQNEnv(gym.Wrapper):
     """`EVFleetEnv` with the DQN's normalised observation, scaled reward and H_t-uniform sampling."""

@@ -41,7 +41,7 @@ from common.control.policy import Decision, Policy
 from common.control.state import all_feature_names, feature_names
 from common.learn.experience import Experience
 from common.learn.forest import FlatForest
-from common.learn.qfunction import QFunction, post_columns, state_action_rows, window_bounds
+from common.learn.qfunction import QFunction, margin_for, post_columns, state_action_rows, window_bounds
 from common.model.config import Case, Config
 from common.model.rng import stream
 
@@ -156,7 +156,8 @@ class FittedQIteration:
     post_decision: give the regressor the energy the action delivers this step and what it leaves of the
         fleet's need, room and due energies (the post-decision state: what an action changes is in it).
     deviation_margin: acting, keep greedy's action unless the best action's Q beats it by more than this
-        (reward units: kW² in the tracking cases, kW·steps in PV). 0: the plain argmax.
+        (reward units: kW² in the tracking cases, kW·steps in PV). 0: the plain argmax; None: the case's
+        default (`common.learn.qfunction.DEFAULT_MARGIN`).
     features: the state features Q reads: "evfleet" (the paper's state and the foresight features),
         "paper" (the paper's state) or a tuple of names.
     explore, explore_width: how the acting policy explores while training: "incumbent" (the current
@@ -167,11 +168,11 @@ class FittedQIteration:
     """
 
     def __init__(self, regressor: str = "extra_trees", n_estimators: int = 50, gamma: float = 0.95,
-                 n_iterations: int = 25, min_samples_leaf: int = 1, max_features: float | None = 1.0,
-                 exact: bool = False, warm_start: bool = True, regrow: int = 1, regrow_days: int = 1,
+                 n_iterations: int = 25, min_samples_leaf: int = 5, max_features: float | None = 0.5,
+                 exact: bool = False, warm_start: bool = True, regrow: int = 1, regrow_days: int = 2,
                  residual: bool = True,
-                 relative_action: bool = True, action_window: int | None = 8, deviation_margin: float = 0.0,
-                 post_decision: bool = False,
+                 relative_action: bool = True, action_window: int | None = 8,
+                 deviation_margin: float | None = None, post_decision: bool = True,
                  features: str | tuple[str, ...] = "evfleet",
                  explore: str = "incumbent", explore_width: int = 2, epsilon_start: float = 1.0,
                  epsilon_floor: float = 0.05, epsilon_decay: float = 0.025, random_state: int = 0,
@@ -210,7 +211,8 @@ class FittedQIteration:
         """The paper's algorithm as published (`--exact-paper`): Q itself, regrown K times a day from Q⁰ = 0,
         on the paper's state, exploring uniformly over H_t; its random forest by default."""
         settings = dict(exact=True, residual=False, relative_action=False, action_window=None, deviation_margin=0.0,
-                        post_decision=False, features="paper", explore="uniform")
+                        post_decision=False, features="paper", explore="uniform", min_samples_leaf=1, max_features=1.0,
+                        regrow_days=1)
         return cls(regressor=regressor, **{**settings, **params})  # type: ignore[arg-type]
 
     _PARAMS = ("regressor", "n_estimators", "gamma", "n_iterations", "min_samples_leaf", "max_features", "exact",
@@ -386,7 +388,7 @@ class FittedQIteration:
         if self.forest_ is None:
             raise RuntimeError("FittedQIteration is not fitted")
         return QFunction(self.forest_, self.feature_names(case), self.residual, self.relative_action,
-                         self.action_window, self.deviation_margin, self.post_decision)
+                         self.action_window, margin_for(self.deviation_margin, case), self.post_decision)
 
     def q_values(self, state: np.ndarray, n_min: int, n_max: int, rhat: np.ndarray | None = None,
                  greedy: int | None = None) -> np.ndarray:

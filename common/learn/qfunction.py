@@ -8,6 +8,19 @@ import numpy as np
 
 from common.control.policy import Decision
 from common.learn.forest import FlatForest
+from common.model.config import Case
+
+# Acting trusts a learned deviation from greedy only beyond this margin (reward units), per case, where the
+# learner's `deviation_margin` is None. In the PV case r̂ is flat above greedy's action (every count that covers
+# the PV gets all of it), so without a margin the regression's noise alone picks among those counts, and
+# charging more than needed wastes the room the afternoon's PV needs. Tuned on training seeds 100–102.
+DEFAULT_MARGIN: dict[Case, float] = {Case.load: 0.0, Case.ramp: 0.0, Case.pv: 8.0}
+
+
+def margin_for(margin: float | None, case: Case) -> float:
+    """The deviation margin in force: the given one, or the case's default."""
+    return DEFAULT_MARGIN[Case(case)] if margin is None else float(margin)
+
 
 # State features that an action changes in a known way: the energy it delivers this step comes off them.
 POST_DECISION = ("need_kwh", "room_kwh", "due_1h_kwh", "due_2h_kwh", "due_4h_kwh", "due_block_kwh")

@@ -18,7 +18,7 @@ import numpy as np
 
 from common.control.state import all_feature_names
 from common.learn.forest import ARRAY_NAMES, FlatForest, ForestFormatError
-from common.learn.qfunction import QFunction, post_columns
+from common.learn.qfunction import QFunction, margin_for, post_columns
 from common.model.config import Case, Config, ConfigError
 
 FORMAT = "evfleet-q-model"
@@ -95,7 +95,8 @@ class QModel:
         window = self.learner.get("action_window")
         return QFunction(self.forest, self.features, bool(self.learner.get("residual", False)),
                          bool(self.learner.get("relative_action", False)), None if window is None else int(window),
-                         float(self.learner.get("deviation_margin", 0.0)), bool(self.learner.get("post_decision")))
+                         margin_for(self.learner.get("deviation_margin", 0.0), self.case),
+                         bool(self.learner.get("post_decision")))
 
     def meta(self) -> dict:
         return {

@@ -20,7 +20,9 @@ from common.learn.training import evaluate, train
 from common.model.config import Case, Config
 
 GAMMA = 0.5
-PLAIN = dict(residual=False, relative_action=False, action_window=None)  # the paper's Q, read as the paper does
+# the paper's Q, read as the paper does
+PLAIN = dict(residual=False, relative_action=False, action_window=None, post_decision=False, max_features=1.0,
+             regrow_days=1)
 # A three-state chain, one state feature. From 0 or 1, action 1 moves right at a cost of 1, action 0
 # goes back to 0 for free; state 2 is absorbing, pays 2 per step and allows only action 0.
 # Hand-solved with γ = 0.5: V(2) = 2/(1−γ) = 4; Q(1,1) = −1 + γ·4 = 1; Q(1,0) = γ·V(0);

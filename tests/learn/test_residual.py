@@ -44,7 +44,7 @@ def test_whatever_r_hat_the_fixed_point_is_q_star(exact, guess) -> None:
     rhat = {"exact": lambda s, a: STEP[(s, a)][1], "zero": lambda s, a: 0.0,
             "wrong": lambda s, a: 7.0 * a - 3.0 * s}[guess]
     fqi = FittedQIteration(n_estimators=10, gamma=GAMMA, n_iterations=60, exact=exact, relative_action=False,
-                           action_window=None, random_state=3)
+                           action_window=None, post_decision=False, max_features=1.0, regrow_days=1, random_state=3)
     exp = _chain(rhat)
     for _ in range(1 if exact else 4):
         fqi.fit(exp)
@@ -94,11 +94,42 @@ def test_the_residual_targets_use_r_hat_of_the_window_only() -> None:
     s = Observed(np.array([0.0]), 0, 4, np.array([0.0, -1.0, -4.0, -9.0, -16.0]))
     s2 = Observed(np.array([1.0]), 2, 9, -np.square(np.arange(2, 10) - 6.0))  # greedy at 6
     exp.add_observed(s, 1, -1.5, s2)
-    fqi = FittedQIteration(action_window=2, relative_action=True)
-    x, base, cand, starts, cand_base = fqi._inputs(exp)
+    fqi = FittedQIteration(action_window=2, relative_action=True, post_decision=False)
+    x, base, cand, _, cand_base = fqi._inputs(exp)
     assert base.tolist() == [-1.5 - (-1.0)] and x[0].tolist() == [0.0, 1.0, 1.0]  # a − a_greedy(s) = 1 − 0
     assert cand[:, 1].tolist() == [4, 5, 6, 7, 8]
     assert cand_base.tolist() == (-np.square(np.arange(4, 9) - 6.0)).tolist()
+
+
+def test_post_decision_rows_are_the_same_for_fitting_and_acting() -> None:
+    """The energy of the action and what it leaves of need, room and due energy: in the fitted rows and in the
+    rows a decision is read with, computed by one function from the same prediction."""
+    cfg = Config(seed=12).with_fleet_size(30)
+    sim = FleetSim(cfg, Case.load)
+    d = sim.reset()
+    for _ in range(20):  # 06:40: EVs with energy due before they leave
+        d, _, _ = sim.step(d.greedy_action)
+    fqi = FittedQIteration(random_state=0)
+    names = fqi.feature_names(Case.load)
+    s = Observed.of(d, names)
+    np.testing.assert_allclose(s.energy, d.predicted_fleet_kw[d.n_min : d.n_max + 1].sum(axis=1) / 6.0)
+    exp = Experience(len(names), features=names)
+    a = min(d.n_max, d.greedy_action + 2)  # an action that delivers energy
+    exp.add_observed(s, a, -1.0, s)
+    x, _, cand, starts, _ = fqi._inputs(exp)
+    post = sorted(names.index(n) for n in ("need_kwh", "room_kwh", "due_1h_kwh", "due_2h_kwh", "due_4h_kwh",
+                                           "due_block_kwh"))
+    e = s.energy_of(a)
+    assert x[0, len(names) + 2] == pytest.approx(e)  # after a and a − a_greedy
+    np.testing.assert_allclose(x[0, len(names) + 3:], np.maximum(0.0, s.state[post] - e))
+    assert e > 0 and s.state[names.index("need_kwh")] > 0  # a case where the post-decision value moves
+    # acting builds the very same rows
+    model = ExtraTreesRegressor(n_estimators=3, random_state=0).fit(cand, np.arange(cand.shape[0], dtype=float))
+    q = QFunction(FlatForest.from_sklearn(model), names, residual=False, relative_action=True, window=8,
+                  post_decision=True)
+    lo, values = q.of(d)
+    np.testing.assert_allclose(values, FlatForest.from_sklearn(model).predict(cand))
+    assert lo == cand[0, len(names)] and starts.tolist() == [0]
 
 
 @pytest.mark.parametrize("width", [1, 3])
@@ -142,7 +173,7 @@ def test_leaf_refresh_is_exact_with_the_residual_base() -> None:
         s2 = Observed(rng.random(2), lo, lo + 3, rng.normal(size=4))
         exp.add_observed(s, int(rng.integers(0, 5)), float(rng.normal()), s2)
     fqi = FittedQIteration(n_estimators=6, gamma=0.9, n_iterations=2, min_samples_leaf=5, action_window=None,
-                           random_state=4)
+                           max_features=1.0, random_state=4)
     fqi.fit(exp)
     x, base, cand, starts, cand_base = fqi._inputs(exp)
     grown = ExtraTreesRegressor(n_estimators=6, min_samples_leaf=5, max_features=1.0, random_state=4).fit(x, base)
