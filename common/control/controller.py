@@ -107,25 +107,25 @@ class Controller:
         sets = self._sets(now_min)
         k = now_min // self.step_min
         day, i = self.calendar.day_step(k)
+        wall = self.calendar.minute_of_day(now_min)  # t: the site's wall clock (§2), not a fixed offset
         if self.case is Case.pv:
-            paper = build_state(self.view, sets, self.config, self.case, self.pv, self.forecast_class)
+            paper = build_state(self.view, sets, self.config, self.case, self.pv, self.forecast_class, wall)
             signal = np.full(self.spc, self.pv.latest_kw())
             clear = self.clear_sky_kw()[i:]
             ahead = clear * self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1]
             extra = pv_ahead(self.pv.latest_kw(), clear, self.step_h)
         else:
-            paper = build_state(self.view, sets, self.config, self.case)
+            paper = build_state(self.view, sets, self.config, self.case, minute_of_day=wall)
             signal = self.reference_steps(k, self.spc)
             ahead = self.reference_steps(k, self.spd)  # 24 h of the purchased curve from now
             today = self.reference_steps(k, self.calendar.steps_in_day(day) - i)  # until local midnight
             extra = tracking_ahead(today, self.step_h, due_kwh(self.view, sets, self.step_min,
                                                                block_steps(today) * self.step_min))
-        paper[0] = self.calendar.minute_of_day(now_min)  # t: the site's wall clock (§2), not a fixed offset
         state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min)])
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).
         self.view.target_kw = float(np.mean(signal))
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,
-                        ahead)
+                        ahead, self.calendar.steps_in_day(day) - i)
 
     def command(self, decision: Decision, action: int) -> Commands:
         """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command with its kW limit."""

@@ -77,7 +77,8 @@ class MPC(Policy):
     def _blocks(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
         """(start, length) of every block in simulation steps from now."""
         if self.horizon_h is None:
-            steps = (MINUTES_PER_DAY - d.minute_of_day) // d.step_min
+            steps = d.steps_to_midnight if d.steps_to_midnight is not None else (
+                (MINUTES_PER_DAY - d.minute_of_day) // d.step_min)
         else:
             steps = round(self.horizon_h * 60 / d.step_min)
         steps = max(steps, d.signal_kw.size)  # at least the control step being decided

@@ -16,7 +16,7 @@ import numpy as np
 from common.control.dispatch import predicted_fleet_kw
 from common.control.observation import FleetView
 from common.control.state import FleetSets
-from common.model.config import MINUTES_PER_DAY, Case, Config
+from common.model.config import Case, Config
 from common.model.rewards import reward
 
 
@@ -37,6 +37,7 @@ class Decision:
     # or the forecast clear sky × the forecast class's mean clear-sky index until midnight (PV: tomorrow's
     # class is not known yet). What MPC plans against.
     ahead_kw: np.ndarray | None = None
+    steps_to_midnight: int | None = None  # simulation steps until the site's local midnight (None: a 24-h day)
 
     @property
     def n_min(self) -> int:
@@ -48,7 +49,8 @@ class Decision:
 
     @property
     def minute_of_day(self) -> int:
-        return self.now_min % MINUTES_PER_DAY
+        """The site's wall-clock minute of the day: the state's `t`."""
+        return int(self.state[0])
 
     @cached_property
     def predicted_fleet_kw(self) -> np.ndarray:

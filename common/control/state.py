@@ -102,8 +102,10 @@ class PVHistory:
 
 
 def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
-                pv: PVHistory | None = None, forecast_class: int | None = None) -> np.ndarray:
-    """The state s_t = (t, n_min, n_max, T, Fr_ave, Fr_2, Fr_5, Fr_10[, I1, I2])."""
+                pv: PVHistory | None = None, forecast_class: int | None = None,
+                minute_of_day: float | None = None) -> np.ndarray:
+    """The state s_t = (t, n_min, n_max, T, Fr_ave, Fr_2, Fr_5, Fr_10[, I1, I2]); `t` is `minute_of_day` (the
+    site's wall clock, docs/design.md §2), by default the minutes since the last multiple of 24 h."""
     known = view.known
     step = config.time.sim_step_min
     to_full_min = whole_steps_min(view.energy_to_full_kwh[known], view.max_power_kw[known], step)
@@ -118,7 +120,8 @@ def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
         tails = np.percentile(freedom, _PERCENTILES)
     else:
         fr_ave, tails = 1.0, np.ones(len(_PERCENTILES))
-    values = [float(sets.now_min % MINUTES_PER_DAY), sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave,
+    t = float(sets.now_min % MINUTES_PER_DAY) if minute_of_day is None else float(minute_of_day)
+    values = [t, sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave,
               *tails.tolist()]
     if case is Case.pv:
         if pv is None or forecast_class is None:

@@ -27,7 +27,7 @@
   `action` (the action applied) and `clipped` (whether they differ).
 - **Reward**: the simulator's, per control step: the sum over its simulation steps of
   −(P_ref − P)² (cases load, ramp; kW²) or min(PV, P) (case pv; kW).
-- **Episode**: `days` simulated days from the epoch, `days × controls_per_day` steps (72 a day
+- **Episode**: `days` simulated days from the epoch, their control steps (72 a day
   with the defaults); `terminated` is always False, `truncated` is True at the last step. When a
   step closes a day, `info["day_summary"]` is its `DaySummary` as a dict.
 - **Seeding**: `reset(seed=s)` simulates with `config.seed = s` (the fleet, its days and the
@@ -51,7 +51,7 @@ from gymnasium import spaces
 
 from common.control.state import feature_names
 from common.model.config import MINUTES_PER_DAY, Case, Config
-from common.sim.simulator import FleetSim
+from common.sim.simulator import FleetSim, control_steps
 
 
 def observation_bounds(config: Config, case: Case) -> tuple[np.ndarray, np.ndarray]:
@@ -81,7 +81,7 @@ class EVFleetEnv(gym.Env):
             raise ValueError("days must be at least 1")
         self.days = int(days)
         self.features = feature_names(self.case)
-        self.episode_steps = self.days * self.config.time.controls_per_day
+        self.episode_steps = control_steps(self.config, self.days)
         n = self.config.fleet.n_evs
         low, high = observation_bounds(self.config, self.case)
         self.observation_space = spaces.Box(low=low, high=high, dtype=np.float64)

@@ -182,6 +182,11 @@ class FleetSim:
         self.control.begin_day(day, forecast)
 
 
+def control_steps(config: Config, days: int) -> int:
+    """Control steps in the first `days` local days from the epoch (72 a day, except across a DST switch)."""
+    return config.time.calendar().day_start_step(days) // config.time.steps_per_control
+
+
 def simulate(config: Config, policy: Policy, days: int, case: Case | None = None,
              on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
     """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries."""
@@ -191,7 +196,7 @@ def simulate(config: Config, policy: Policy, days: int, case: Case | None = None
     policy.reset(config, sim.case)
     decision = sim.reset()
     sim.on_day_end = on_day_end
-    for _ in range(config.time.calendar().day_start_step(days) // config.time.steps_per_control):
+    for _ in range(control_steps(config, days)):
         decision, _, _ = sim.step(policy.act(decision))
     return sim.records.result(policy.name, sim.expected_daily_kwh)
 

@@ -62,7 +62,7 @@ import scipy.sparse as sp
 
 from common.control.policy import Decision, Policy
 from common.model.commute import draw_day
-from common.model.config import Case, Config
+from common.model.config import Case, Config, ConfigError
 from common.model.fleet import ENERGY_EPS_KWH, HOME, WORK, Fleet
 from common.model.rewards import reference_kw, reward
 
@@ -151,6 +151,12 @@ def build_horizon(config: Config, case: Case, days: int) -> Horizon:
     fleet = Fleet(config)
     n, spd, step = fleet.n, config.time.steps_per_day, config.time.sim_step_min
     n_steps = days * spd
+    calendar = config.time.calendar()
+    short = [d for d in range(days) if calendar.steps_in_day(d) != spd]
+    if short:  # per-day figures below are reshapes of whole 24-hour days
+        raise ConfigError(f"the oracle needs 24-hour days, and local day {short[0]} of this horizon has "
+                          f"{calendar.day_minutes(short[0]) // 60} hours (a daylight-saving switch): choose an "
+                          "epoch or a number of days that crosses none")
     plugged = np.zeros((n, n_steps), dtype=bool)
     location = np.zeros((n, n_steps), dtype=np.int8)
     target = np.zeros((n, n_steps))

@@ -45,7 +45,7 @@ from common.control.policy import Policy
 from common.control.registry import make_policy
 from common.model.config import Case, Config
 from common.sim.records import TRACE_COLUMNS
-from common.sim.simulator import FleetSim
+from common.sim.simulator import FleetSim, control_steps
 from common.yardstick.oracle import OracleSolution, build_horizon, solve_oracle
 
 WARMUP_DAYS = 1
@@ -84,10 +84,10 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
     sim = FleetSim(config, case)
     policy.reset(config, case)
     decision = sim.reset()
-    spd_c = config.time.controls_per_day
+    warmup = control_steps(config, WARMUP_DAYS)
     socs: list[np.ndarray] = []
-    for k in range((WARMUP_DAYS + days) * spd_c):
-        if record_soc and k >= WARMUP_DAYS * spd_c:
+    for k in range(control_steps(config, WARMUP_DAYS + days)):
+        if record_soc and k >= warmup:
             socs.append(sim.fleet.soc.copy())
         decision, _, _ = sim.step(policy.act(decision))
     kept = sim.days[WARMUP_DAYS:]

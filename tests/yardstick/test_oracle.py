@@ -182,3 +182,17 @@ def test_oracle_policy_clips_and_checks_case() -> None:
     t = result.trace
     want = np.clip(sol.control_counts("first"), t["n_min"][0::2], t["n_max"][0::2])
     np.testing.assert_array_equal(t["action"][0::2], want)
+
+
+def test_the_oracle_refuses_a_horizon_across_a_daylight_saving_switch() -> None:
+    from datetime import datetime
+    from zoneinfo import ZoneInfo
+
+    from common.model.config import ConfigError, parse_config
+
+    base = Config().with_fleet_size(4).model_dump(mode="json")
+    base["time"]["epoch"] = datetime(2020, 10, 31, tzinfo=ZoneInfo("America/Los_Angeles")).isoformat()
+    cfg = parse_config(base)
+    build_horizon(cfg, Case.load, 1)  # Oct 31: a 24-hour day
+    with pytest.raises(ConfigError, match="daylight-saving"):
+        build_horizon(cfg, Case.load, 2)  # Nov 1 has 25 hours
