@@ -41,6 +41,7 @@ class UpOptions:
     site: str = "up"
     timeout_s: float | None = None  # whole-run limit (tests); None: no limit
     learn: tuple[str, int, int, float] | None = None  # --learn: (regressor, trees, iterations, gamma)
+    stations: str = "sim"  # ocpp: the simulated stations as OCPP charge points of an ocpp-gateway (--stations ocpp)
 
 
 class ServiceError(RuntimeError):
@@ -91,12 +92,37 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     router_args = ["router", "--listen", endpoint]
     if opts.config is not None:
         router_args += ["--config", str(opts.config)]
-    return {
+    commands = {
         "router": _cmd(*router_args),
         "aggregator": _cmd(*agg),
         "pv_feed": _cmd("pv-feed", *common),
         "charger_sim": _cmd(*sim),
     }
+    if opts.stations == "ocpp":
+        commands = _with_ocpp(commands, opts, port, sim)
+    return commands
+
+
+def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, port: int, sim: list[str]) -> dict[str, list[str]]:
+    """`--stations ocpp`: an OCPP gateway in lockstep before the simulator, whose stations then speak OCPP to it."""
+    import json
+
+    from common.wire.bus import free_port
+
+    ws = f"ws://127.0.0.1:{free_port()}"
+    gw_config = opts.out / "logs" / "ocpp_gateway.json"  # logs/: the run's result files stay those of `simulate`
+    gw_config.parent.mkdir(parents=True, exist_ok=True)
+    # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0).
+    gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True}) + "\n", encoding="utf-8")
+    gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
+                   "--connect", local_endpoint(port), "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
+    sim = [*sim, "--protocol", "ocpp", "--gateway", ws]
+    if "--batch" in sim:
+        sim.remove("--batch")  # the gateway batches
+    out = {k: v for k, v in commands.items() if k != "charger_sim"}
+    out["ocpp_gateway"] = gateway
+    out["charger_sim"] = _cmd(*sim)
+    return out
 
 
 def _local_env() -> dict[str, str]:

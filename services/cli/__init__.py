@@ -54,6 +54,7 @@ offline.register(app)
 evaluate.register(app)
 bus.register(app)
 monitor.register(app)
+__import__("services.cli.ocpp", fromlist=["register"]).register(app)  # evfleet ocpp-gateway
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -246,6 +246,14 @@ def register(app: typer.Typer) -> None:
         case: Annotated[Case | None, typer.Option(help="The case whose purchased curve the simulated site publishes "
                                                   "on the reference key (load, ramp; pv: none). Default: the "
                                                   "config's.")] = None,
+        protocol: Annotated[str, typer.Option(help="zenoh: statuses and commands on the bus; ocpp: every station an "
+                                              "OCPP 2.0.1 charge point of `evfleet ocpp-gateway --lockstep`.")]
+        = "zenoh",
+        gateway: Annotated[str, typer.Option(help="--protocol ocpp: the gateway's ws://HOST:PORT.")]
+        = "ws://127.0.0.1:9000",
+        gateway_id: Annotated[str, typer.Option(help="--protocol ocpp: the gateway's bus id.")] = "ocpp",
+        ocpp_exact: Annotated[bool, typer.Option(help="--protocol ocpp: add the evfleet customData (the simulator's "
+                                                 "energies to the bit); off: OCPP's standard fields only.")] = True,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -256,11 +264,24 @@ def register(app: typer.Typer) -> None:
         """The simulated stations: publish every EV's status each step, apply the commands."""
         from services.charger_sim.service import SimOptions, run_charger_sim
 
+        if protocol not in ("zenoh", "ocpp"):
+            raise UserError(f"--protocol: {protocol!r}: choose zenoh or ocpp")
         cfg = load_cli_config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case)
-        stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
+        if protocol == "ocpp":
+            from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
+            from services.ocpp_gateway.service import parse_listen
+
+            try:
+                parse_listen(gateway)
+            except ValueError as exc:
+                raise UserError(f"--gateway: {exc}") from None
+            ocpp = OcppSimOptions(gateway_url=gateway, gateway_id=gateway_id, exact=ocpp_exact)
+            stats = _service_errors(lambda: run_ocpp_stations(cfg, bus, opts, ocpp))
+        else:
+            stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
         typer.echo(f"charger_sim: {stats['steps']} steps ({stats['orphan_steps']} without an aggregator), "
                    f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
                    f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures, "
@@ -416,6 +437,8 @@ def register(app: typer.Typer) -> None:
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         batch: Annotated[bool, typer.Option(help="Batched statuses and commands (large fleets).")] = False,
+        stations: Annotated[str, typer.Option(help="sim: the simulated stations on the bus; ocpp: the same stations "
+                                              "as OCPP 2.0.1 charge points of an `evfleet ocpp-gateway`.")] = "sim",
         port: Annotated[int | None, typer.Option(help="Router port on 127.0.0.1 (default: a free one).")] = None,
         learn: LearnOpt = False,
         regressor: RegressorOpt = "extra_trees",
@@ -429,6 +452,8 @@ def register(app: typer.Typer) -> None:
         from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
 
         check_out_dir(out_dir)
+        if stations not in ("sim", "ocpp"):
+            raise UserError(f"--stations: {stations!r}: choose sim or ocpp")
         cfg = load_cli_config(config, seed, case, evs)
         if learn:
             from common.learn.fqi import REGRESSORS
@@ -447,6 +472,8 @@ def register(app: typer.Typer) -> None:
         learner = (regressor, trees, iterations, gamma) if learn else None
         opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
                          evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner)
+        if stations == "ocpp":
+            opts.stations = "ocpp"
         # The router's port is random unless --port: say how to watch this very run.
         typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
         total = days * cfg.time.steps_per_day

@@ -1,0 +1,214 @@
+"""The gateway's configuration file (`evfleet ocpp-gateway --config F`, TOML or JSON): pydantic at the boundary.
+
+Everything has a default, so a file only says what differs; an unknown key or a bad value exits 2 with
+one line naming it. The defaults a station without ISO 15118 needs is told live here (docs/ocpp.md):
+per id token first, then per station, then the gateway's `defaults`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from common.model.config import DEFAULT_TIMEZONE
+from common.wire.messages import Id
+
+# OCPP 2.0.1's identityString (the last URL segment) is at most 48 characters; it also becomes a
+# zenoh key chunk (`alive/station/<id>`), so the key alphabet applies too.
+STATION_PATTERN = r"^[A-Za-z0-9_.:@+=-]{1,48}$"
+StationId = Annotated[str, Field(pattern=STATION_PATTERN)]
+HHMM = re.compile(r"^([01]\d|2[0-3]):[0-5]\d$")
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Assumptions(_Model):
+    """What a driver did not declare (no NotifyEVChargingNeeds): the values the gateway reports instead.
+
+    Every value used from here is counted as assumed (`assumed` in the gateway's counters and log)."""
+
+    departure: str | None = Field(default=None, description="HH:MM on the site's wall clock: the next such time "
+                                  "after plug-in (null: not declared; the aggregator's default stay applies).")
+    stay_h: float | None = Field(default=None, gt=0, le=168, description="Or: a stay of this many hours from plug-in.")
+    energy_kwh: float | None = Field(default=None, ge=0, le=1e4, description="Energy the driver wants this stay.")
+    battery_kwh: float | None = Field(default=None, gt=0, le=1e4, description="Battery capacity: with the SoC the "
+                                      "station meters, the energy to full (null without it).")
+
+    @field_validator("departure")
+    @classmethod
+    def _hhmm(cls, v: str | None) -> str | None:
+        if v is not None and not HHMM.match(v):
+            raise ValueError(f"{v!r} is not HH:MM")
+        return v
+
+    @model_validator(mode="after")
+    def _one(self) -> Assumptions:
+        if self.departure is not None and self.stay_h is not None:
+            raise ValueError("give departure or stay_h, not both")
+        return self
+
+
+class IdTokenEntry(Assumptions):
+    """A driver's card or contract (the `idToken` of TransactionEvent): its EV id and what it usually needs."""
+
+    ev_id: Id | None = Field(default=None, description="The EV id on the bus (default: the token itself).")
+
+
+class StationEntry(Assumptions):
+    """A charging station allowed to connect, and what the gateway must know of it."""
+
+    id: StationId
+    rate_unit: Literal["W", "A"] = Field(default="W", description="The chargingRateUnit its profiles use.")
+    phases: int = Field(default=3, ge=1, le=3, description="Phases of an AC station (A limits are per phase).")
+    voltage_v: float = Field(default=230.0, gt=0, le=1500, description="Phase voltage for A ↔ kW.")
+    max_power_kw: float = Field(default=11.0, gt=0, le=1e4, description="The most it delivers (an EV's own "
+                                "maximum from its needs is taken when lower).")
+    min_power_kw: float = Field(default=0.0, ge=0, le=1e4, description="The least it delivers while charging "
+                                "(IEC 61851: 6 A).")
+    modulating: bool = Field(default=True, description="It follows a limit between min and max (smart charging); "
+                             "false: on/off.")
+    fail_safe_kw: float | None = Field(default=None, ge=0, le=1e4, description="The TxDefaultProfile's limit "
+                                       "(default: the gateway's; null there: full power).")
+
+
+class GatewayConfig(_Model):
+    """`evfleet ocpp-gateway --config F`."""
+
+    gateway_id: Id = Field(default="ocpp", description="The gateway's id on the bus: gateway/<id>/status, …/cmd.")
+    timezone: str = Field(default=DEFAULT_TIMEZONE, description="The site's IANA zone: `departure` HH:MM defaults "
+                          "are on its wall clock.")
+    stations: list[StationEntry] = Field(default_factory=list, description="The stations allowed to connect.")
+    allow_unknown: bool = Field(default=False, description="Accept station ids not listed (with `station` "
+                                "defaults); off: refused with HTTP 404.")
+    station: StationEntry = Field(default_factory=lambda: StationEntry(id="default"),
+                                  description="What an unlisted station (allow_unknown) is taken to be.")
+    id_tokens: dict[str, IdTokenEntry] = Field(default_factory=dict, description="Per idToken value.")
+    defaults: Assumptions = Field(default_factory=lambda: Assumptions(energy_kwh=10.0),
+                                  description="The last resort for every station (10 kWh: a day's commute).")
+    ev_id: Literal["id_token", "evse"] = Field(default="id_token", description="EV id: the transaction's idToken "
+                                               "(a listed token's ev_id), or <station>-<evse>; a transaction "
+                                               "without a token is always <station>-<evse>.")
+    fail_safe_kw: float | None = Field(default=None, ge=0, le=1e4, description="TxDefaultProfile limit sent at "
+                                       "boot; null: the station's full power (max_power_kw).")
+    heartbeat_s: int = Field(default=300, ge=1, le=86_400, description="The interval told in BootNotification.")
+    batch_s: float = Field(default=1.0, gt=0, le=60, description="Live: statuses that changed are published at "
+                           "most this often, in one batch.")
+    full_batch_s: float = Field(default=60.0, gt=0, le=1200, description="Live: every EV is published at least "
+                                "this often (the aggregator wants one per control step).")
+    presence_grace_s: float = Field(default=30.0, ge=0, le=3600, description="A station whose WebSocket dropped "
+                                    "this long has its EVs reported unplugged.")
+    rate_per_s: float = Field(default=20.0, gt=0, le=1e5, description="Messages a station may send per second, "
+                              "sustained; beyond: CALLERROR and dropped.")
+    burst: int = Field(default=200, ge=1, le=1_000_000, description="… and at once.")
+    response_timeout_s: float = Field(default=30.0, gt=0, le=600, description="How long a station may take to "
+                                      "answer a SetChargingProfile.")
+    security_profile: Literal[0, 1, 2] = Field(default=0, description="0: none (a lab); 1: HTTP basic auth; "
+                                               "2: basic auth over TLS (wss://).")
+    credentials: Path | None = Field(default=None, description="Profiles 1–2: the station credentials file of "
+                                     "`evfleet secure-profile` (ocpp/<gateway>/credentials.json).")
+    tls_cert: Path | None = Field(default=None, description="Profile 2: the gateway's certificate (PEM).")
+    tls_key: Path | None = Field(default=None, description="Profile 2: its private key (PEM).")
+
+    @field_validator("timezone")
+    @classmethod
+    def _zone(cls, v: str) -> str:
+        from zoneinfo import ZoneInfo
+
+        try:
+            ZoneInfo(v)
+        except Exception:
+            raise ValueError(f"unknown time zone {v!r}") from None
+        return v
+
+    @field_validator("credentials", "tls_cert", "tls_key")
+    @classmethod
+    def _exists(cls, p: Path | None) -> Path | None:
+        if p is not None and not p.is_file():
+            raise ValueError(f"no such file {p}")
+        return p
+
+    @model_validator(mode="after")
+    def _check(self) -> GatewayConfig:
+        ids = [s.id for s in self.stations]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"station listed twice: {', '.join(dup)}")
+        if self.security_profile >= 1 and self.credentials is None:
+            raise ValueError(f"security_profile {self.security_profile} needs `credentials`")
+        if self.security_profile == 2 and (self.tls_cert is None or self.tls_key is None):
+            raise ValueError("security_profile 2 needs tls_cert and tls_key")
+        return self
+
+    def station_entry(self, station_id: str) -> StationEntry | None:
+        """The station's entry; an unlisted one is the `station` template when unknown ids are allowed."""
+        for s in self.stations:
+            if s.id == station_id:
+                return s
+        return self.station.model_copy(update={"id": station_id}) if self.allow_unknown else None
+
+
+class StationCredential(_Model):
+    """One station's basic-auth password as the gateway keeps it: salted SHA-256 (the passwords are 32 random
+    characters, about 190 bits: no dictionary to guard against, so a slow hash would only slow 1,000 stations
+    reconnecting at once)."""
+
+    salt: str = Field(pattern=r"^[0-9a-f]{32}$")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+    @staticmethod
+    def make(password: str, salt: str) -> StationCredential:
+        return StationCredential(salt=salt, sha256=hashlib.sha256((salt + password).encode()).hexdigest())
+
+    def check(self, password: str) -> bool:
+        got = hashlib.sha256((self.salt + password).encode()).hexdigest()
+        return hmac.compare_digest(got, self.sha256)
+
+
+class CredentialsFile(_Model):
+    stations: dict[str, StationCredential]
+
+
+def _read(path: Path) -> object:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        return tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        kind = "TOML" if path.suffix.lower() == ".toml" else "JSON"
+        raise ValueError(f"{path}: not valid {kind}: {str(exc).splitlines()[0]}") from None
+
+
+def _one_line(path: Path, exc: ValidationError) -> str:
+    e = exc.errors()[0]
+    where = ".".join(str(p) for p in e["loc"])
+    msg = str(e["msg"]).removeprefix("Value error, ")
+    return f"{path}: {where + ': ' if where else ''}{msg}"
+
+
+def load_config(path: Path | None) -> GatewayConfig:
+    """The validated config (defaults without a file); ValueError with one line otherwise."""
+    if path is None:
+        return GatewayConfig()
+    data = _read(path)
+    try:
+        return GatewayConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ValueError(_one_line(path, exc)) from None
+
+
+def load_credentials(path: Path) -> CredentialsFile:
+    try:
+        return CredentialsFile.model_validate(_read(path))
+    except ValidationError as exc:
+        raise ValueError(_one_line(path, exc)) from None

@@ -1,0 +1,575 @@
+"""What the gateway knows of its stations and EVs, and the translation both ways (no network here).
+
+OCPP in (the payloads as the `ocpp` package hands them to handlers: snake_case keys) → one record per
+EV → `EVStatusColumns` fields. A charge command → a TxProfile for the EVSE that hosts the EV's ongoing
+transaction. The mapping is docs/ocpp.md's; what is refused raises `RefusedError` with the CALLERROR code
+the spec asks for, and the caller answers with it (the message never reaches the bus).
+
+The evfleet vendor extension: a station may add `customData` `{"vendorId": "org.evfleet", ...}` with
+`energyNeededKwh`, `energyToFullKwh`, `maxPowerKw`, `minPowerKw`, `modulating` (OCPP 2.0.1 allows
+customData on every message). The simulated stations do, because the standard fields cannot carry
+the simulator's numbers exactly (energyAmount is an integer of Wh, evMaxCurrent of A); a real station
+does not, and the standard fields are used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from zoneinfo import ZoneInfo
+
+import numpy as np
+
+from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, f64_bytes, u8_bytes, valid_id
+from services.ocpp_gateway.config import Assumptions, GatewayConfig, StationEntry
+
+VENDOR = "org.evfleet"
+TX_DEFAULT_ID = 1  # one TxDefaultProfile per station, on EVSE 0 (all EVSEs)
+TX_PROFILE_BASE = 100  # TxProfile id = base + evseId: one id per EVSE, reused for every transaction (K01.FR.06)
+PLUGGED_STATES = {"Charging", "EVConnected", "SuspendedEV", "SuspendedEVSE"}  # chargingState: an EV is connected
+NAN = float("nan")
+
+
+class RefusedError(Exception):
+    """An OCPP message that must be answered with a CALLERROR and kept off the bus."""
+
+    def __init__(self, code: str, reason: str, description: str) -> None:
+        super().__init__(description)
+        self.code, self.reason = code, reason
+
+
+def parse_time(text: object) -> float:
+    """An OCPP dateTime (RFC 3339) as epoch seconds; a stamp without an offset is UTC."""
+    if not isinstance(text, str):
+        raise RefusedError("TypeConstraintViolation", "bad_time", f"not a dateTime: {text!r}")
+    try:
+        dt = datetime.fromisoformat(text.replace("z", "Z"))
+    except ValueError:
+        raise RefusedError("FormatViolation", "bad_time", f"not an RFC 3339 dateTime: {text[:40]!r}") from None
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)
+    t = dt.timestamp()
+    if not 0 <= t <= MAX_TIME_S:
+        raise RefusedError("PropertyConstraintViolation", "bad_time", f"dateTime out of range: {text[:40]!r}")
+    return t
+
+
+def format_time(epoch_s: float) -> str:
+    """Epoch seconds as an OCPP dateTime (UTC, `Z`; milliseconds only when there are any)."""
+    dt = datetime.fromtimestamp(epoch_s, UTC)
+    if dt.microsecond:
+        return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
+    return dt.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _number(v: object, what: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise RefusedError("TypeConstraintViolation", "bad_value", f"{what}: not a number: {v!r}")
+    return float(v)
+
+
+_SCALE = {"W": 1e-3, "kW": 1.0, "Wh": 1e-3, "kWh": 1.0, "Percent": 1.0, "A": 1.0}
+
+
+def read_samples(meter_value: object) -> dict[str, float]:
+    """The measurands evfleet reads from `meterValue` (the latest sample of each): kW, kWh, SoC 0–1.
+
+    `Power.Active.Import` → `power_kw`, `Energy.Active.Import.Register` → `register_kwh`, `SoC` → `soc`
+    (units W / kW, Wh / kWh, Percent, with `multiplier` as a power of ten). Per-phase values are skipped:
+    the station's total is what counts.
+    """
+    out: dict[str, float] = {}
+    if not isinstance(meter_value, list):
+        return out
+    for mv in meter_value:
+        for sv in (mv.get("sampled_value") or []) if isinstance(mv, dict) else []:
+            if not isinstance(sv, dict) or sv.get("phase") is not None:
+                continue
+            measurand = sv.get("measurand", "Energy.Active.Import.Register")
+            name = {"Power.Active.Import": "power_kw", "Energy.Active.Import.Register": "register_kwh",
+                    "SoC": "soc"}.get(measurand)
+            if name is None:
+                continue
+            unit = sv.get("unit_of_measure") or {}
+            default = {"power_kw": "W", "register_kwh": "Wh", "soc": "Percent"}[name]
+            u = unit.get("unit", default) if isinstance(unit, dict) else default
+            if u not in _SCALE or (name == "soc") != (u == "Percent"):
+                raise RefusedError("PropertyConstraintViolation", "bad_unit", f"{measurand} in {u!r}")
+            mult = unit.get("multiplier", 0) if isinstance(unit, dict) else 0
+            value = _number(sv.get("value"), measurand) * _SCALE[u] * (10.0 ** int(mult) if mult else 1.0)
+            if name == "soc":
+                value /= 100.0
+                if not 0 <= value <= 1:
+                    raise RefusedError("PropertyConstraintViolation", "bad_value", f"SoC {value * 100:g} % out of 0–100")
+            elif not 0 <= value <= (MAX_EV_KW if name == "power_kw" else 1e9):
+                raise RefusedError("PropertyConstraintViolation", "bad_value", f"{measurand} {value:g} out of range")
+            out[name] = value
+    return out
+
+
+def _extension(custom: object) -> dict[str, float | bool]:
+    """The evfleet customData fields, when the vendor is ours (anything else is ignored, as OCPP says)."""
+    if not isinstance(custom, dict) or custom.get("vendor_id") != VENDOR:
+        return {}
+    out: dict[str, float | bool] = {}
+    for key, name in (("energy_needed_kwh", "need"), ("energy_to_full_kwh", "to_full"), ("max_power_kw", "max"),
+                      ("min_power_kw", "min")):
+        if key in custom:
+            v = custom[key]
+            if v is None and key == "energy_to_full_kwh":
+                out[name] = NAN
+                continue
+            v = _number(v, f"customData.{key}")
+            if not 0 <= v <= MAX_EV_KWH:
+                raise RefusedError("PropertyConstraintViolation", "bad_value", f"customData.{key} {v:g} out of range")
+            out[name] = v
+    if "modulating" in custom:
+        if not isinstance(custom["modulating"], bool):
+            raise RefusedError("TypeConstraintViolation", "bad_value", "customData.modulating: not a boolean")
+        out["modulating"] = custom["modulating"]
+    return out
+
+
+@dataclass
+class EV:
+    """One EV as the bus sees it (a row of the gateway's status batch)."""
+
+    ev_id: str
+    station_id: str
+    plugged: bool = False
+    departure: float = NAN
+    needed: float = 0.0
+    to_full: float = NAN
+    power: float = 0.0
+    max_kw: float = 0.0
+    min_kw: float = 0.0
+    modulating: bool = False
+    soc: float = NAN
+    evse: Evse | None = None  # where it is plugged now
+    changed: bool = True
+
+
+@dataclass
+class Evse:
+    """One EVSE of a station and its transaction."""
+
+    station: Station
+    evse_id: int
+    occupied: bool = False  # StatusNotification: connector Occupied
+    tx_id: str | None = None
+    ev_id: str | None = None
+    seq_no: int = -1
+    started_at: float = NAN
+    last_time: float = -math.inf
+    register_kwh: float | None = None
+    register0_kwh: float | None = None  # at the transaction's start (delivered = register − this)
+    power_kw: float = 0.0
+    soc: float = NAN
+    # ISO 15118 needs (NotifyEVChargingNeeds), or None
+    departure: float | None = None
+    need_kwh: float | None = None
+    need_at_kwh: float | None = None  # delivered when the needs came
+    capacity_kwh: float | None = None
+    ev_max_kw: float | None = None
+    ev_min_kw: float | None = None
+    exact: dict[str, float | bool] = field(default_factory=dict)  # the evfleet extension
+    sent: tuple[float, float] | None = None  # the TxProfile (limit kW, validTo) the station holds for tx_id
+    assumed: set[str] = field(default_factory=set)
+
+    def delivered(self) -> float:
+        if self.register_kwh is None or self.register0_kwh is None:
+            return 0.0
+        return max(0.0, self.register_kwh - self.register0_kwh)
+
+
+@dataclass
+class Station:
+    """A charging station the gateway knows (connected or not)."""
+
+    entry: StationEntry
+    evses: dict[int, Evse] = field(default_factory=dict)
+    connected: bool = False
+    booted: bool = False
+    dropped_at: float | None = None  # monotonic time of the WebSocket drop
+
+    @property
+    def id(self) -> str:
+        return self.entry.id
+
+    def evse(self, evse_id: object) -> Evse:
+        if isinstance(evse_id, bool) or not isinstance(evse_id, int) or not 1 <= evse_id <= 64:
+            raise RefusedError("PropertyConstraintViolation", "bad_evse", f"evseId {evse_id!r}: not an EVSE (1–64)")
+        e = self.evses.get(evse_id)
+        if e is None:
+            e = self.evses[evse_id] = Evse(self, evse_id)
+        return e
+
+
+class Site:
+    """Every station and EV of one gateway; OCPP handlers call in, the bus side reads batches out."""
+
+    def __init__(self, config: GatewayConfig) -> None:
+        self.config = config
+        self.zone = ZoneInfo(config.timezone)
+        self.stations: dict[str, Station] = {}
+        self.evs: dict[str, EV] = {}
+        self._order: list[str] = []  # EV ids, sorted: the batch order (the aggregator's slots, "ties by id")
+        self.assumed: dict[str, int] = {}  # value → EVs that stay got it from the config, not the EV
+
+    # -- stations ---------------------------------------------------------------------------------
+
+    def station(self, station_id: str) -> Station | None:
+        st = self.stations.get(station_id)
+        if st is None:
+            entry = self.config.station_entry(station_id)
+            if entry is None:
+                return None
+            st = self.stations[station_id] = Station(entry)
+        return st
+
+    def fail_safe_kw(self, st: Station) -> float:
+        """The TxDefaultProfile's limit: the station's own, the gateway's, or its full power."""
+        for v in (st.entry.fail_safe_kw, self.config.fail_safe_kw):
+            if v is not None:
+                return v
+        return st.entry.max_power_kw
+
+    # -- OCPP in ----------------------------------------------------------------------------------
+
+    def status_notification(self, st: Station, timestamp: object, connector_status: object, evse_id: object,
+                            connector_id: object = None, **_: object) -> None:
+        e = st.evse(evse_id)
+        t = parse_time(timestamp)
+        if t < e.last_time:
+            raise RefusedError("PropertyConstraintViolation", "out_of_order", f"StatusNotification at {timestamp} is "
+                          f"older than the EVSE's last message")
+        e.last_time = t
+        e.occupied = connector_status == "Occupied"
+        if e.ev_id is not None:
+            self._update(e, t)
+
+    def transaction_event(self, st: Station, event_type: object, timestamp: object, trigger_reason: object,
+                          seq_no: object, transaction_info: object, meter_value: object = None,
+                          evse: object = None, id_token: object = None, custom_data: object = None,
+                          **_: object) -> None:
+        t = parse_time(timestamp)
+        if not isinstance(transaction_info, dict) or not isinstance(transaction_info.get("transaction_id"), str):
+            raise RefusedError("OccurenceConstraintViolation", "bad_transaction", "transactionInfo.transactionId missing")
+        tx = transaction_info["transaction_id"]
+        if isinstance(seq_no, bool) or not isinstance(seq_no, int) or seq_no < 0:
+            raise RefusedError("TypeConstraintViolation", "bad_value", f"seqNo {seq_no!r}")
+        e = self._tx_evse(st, tx, evse, event_type)
+        if e.tx_id == tx and seq_no <= e.seq_no:
+            raise RefusedError("PropertyConstraintViolation", "out_of_sequence",
+                          f"transaction {tx}: seqNo {seq_no} not above {e.seq_no} (a replay or out of order)")
+        if t < e.last_time:
+            raise RefusedError("PropertyConstraintViolation", "out_of_order",
+                          f"transaction {tx}: {timestamp} is older than the EVSE's last message")
+        samples = read_samples(meter_value)
+        ext = _extension(custom_data)
+        if e.tx_id != tx:  # Started, or a transaction we first hear of (the gateway restarted): it begins here
+            self._begin(e, tx, t, id_token, samples)
+        e.seq_no, e.last_time = seq_no, t
+        self._meter(e, samples)
+        e.exact.update(ext)
+        state = transaction_info.get("charging_state")
+        if event_type == "Ended":
+            ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
+            self._end(e, t)
+            if ev is not None:
+                ev.changed = True
+            return
+        if state is not None:
+            e.occupied = state in PLUGGED_STATES
+        elif trigger_reason in ("CablePluggedIn", "EVDetected"):
+            e.occupied = True
+        elif trigger_reason == "EVDeparted":
+            e.occupied = False
+        self._update(e, t)
+
+    def meter_values(self, st: Station, evse_id: object, meter_value: object, custom_data: object = None,
+                     **_: object) -> None:
+        if evse_id == 0:
+            return  # the station's main meter: not an EV's
+        e = st.evse(evse_id)
+        times = [parse_time(mv.get("timestamp")) for mv in meter_value if isinstance(mv, dict)] \
+            if isinstance(meter_value, list) else []
+        t = max(times) if times else e.last_time
+        if t < e.last_time:
+            raise RefusedError("PropertyConstraintViolation", "out_of_order", "MeterValues older than the EVSE's last "
+                          "message")
+        e.last_time = t
+        self._meter(e, read_samples(meter_value))
+        e.exact.update(_extension(custom_data))
+        if e.ev_id is not None:
+            self._update(e, t)
+
+    def charging_needs(self, st: Station, charging_needs: object, evse_id: object, custom_data: object = None,
+                       **_: object) -> None:
+        e = st.evse(evse_id)
+        if not isinstance(charging_needs, dict):
+            raise RefusedError("FormatViolation", "bad_needs", "chargingNeeds missing")
+        if "departure_time" in charging_needs:
+            e.departure = parse_time(charging_needs["departure_time"])
+        ac = charging_needs.get("ac_charging_parameters")
+        dc = charging_needs.get("dc_charging_parameters")
+        volts = st.entry.voltage_v * st.entry.phases
+        if isinstance(ac, dict):
+            e.need_kwh = _number(ac.get("energy_amount"), "energyAmount") / 1000.0
+            if "ev_max_current" in ac:
+                e.ev_max_kw = _number(ac["ev_max_current"], "evMaxCurrent") * volts / 1000.0
+            if "ev_min_current" in ac:
+                e.ev_min_kw = _number(ac["ev_min_current"], "evMinCurrent") * volts / 1000.0
+        if isinstance(dc, dict):
+            if "energy_amount" in dc:
+                e.need_kwh = _number(dc["energy_amount"], "energyAmount") / 1000.0
+            if "ev_max_power" in dc:
+                e.ev_max_kw = _number(dc["ev_max_power"], "evMaxPower") / 1000.0
+            if "ev_energy_capacity" in dc:
+                e.capacity_kwh = _number(dc["ev_energy_capacity"], "evEnergyCapacity") / 1000.0
+            if "state_of_charge" in dc and math.isnan(e.soc):
+                e.soc = _number(dc["state_of_charge"], "stateOfCharge") / 100.0
+        if e.need_kwh is not None and not 0 <= e.need_kwh <= MAX_EV_KWH:
+            raise RefusedError("PropertyConstraintViolation", "bad_value", f"energyAmount {e.need_kwh * 1000:g} Wh")
+        e.need_at_kwh = e.delivered()
+        e.exact.update(_extension(custom_data))
+        e.assumed -= {"departure", "energy"} if e.departure is not None else {"energy"}
+        if e.ev_id is not None:
+            self._update(e, e.last_time)
+
+    def station_gone(self, st: Station) -> int:
+        """The station's WebSocket has been gone past the grace: its EVs are reported unplugged."""
+        n = 0
+        for e in st.evses.values():
+            if e.ev_id is not None:
+                ev = self.evs.get(e.ev_id)
+                self._end(e, e.last_time, keep_tx=True)
+                if ev is not None:
+                    ev.changed = True
+                    n += 1
+        return n
+
+    # -- the state machine -------------------------------------------------------------------------
+
+    def _tx_evse(self, st: Station, tx: str, evse: object, event_type: object) -> Evse:
+        for e in st.evses.values():
+            if e.tx_id == tx:
+                return e
+        evse_id = evse.get("id") if isinstance(evse, dict) else None
+        if evse_id is None:
+            raise RefusedError("OccurenceConstraintViolation", "bad_transaction",
+                          f"transaction {tx} is unknown and names no evse")
+        e = st.evse(evse_id)
+        if e.tx_id is not None and e.tx_id != tx and event_type != "Started":
+            raise RefusedError("PropertyConstraintViolation", "out_of_sequence",
+                          f"EVSE {evse_id} runs transaction {e.tx_id}, not {tx}")
+        return e
+
+    def _ev_id(self, st: Station, e: Evse, id_token: object) -> tuple[str, IdTokenEntryLike | None]:
+        token = id_token.get("id_token") if isinstance(id_token, dict) else None
+        entry = self.config.id_tokens.get(token) if isinstance(token, str) else None
+        if entry is not None and entry.ev_id is not None:
+            return entry.ev_id, entry
+        if self.config.ev_id == "id_token" and isinstance(token, str) and valid_id(token):
+            return token, entry
+        return f"{st.id}-{e.evse_id}", entry
+
+    def _begin(self, e: Evse, tx: str, t: float, id_token: object, samples: dict[str, float]) -> None:
+        if e.tx_id is not None:  # a new transaction replaces one whose end we never heard of
+            self._end(e, t)
+        st = e.station
+        ev_id, token = self._ev_id(st, e, id_token)
+        other = self.evs.get(ev_id)
+        if other is not None and other.evse is not None and other.evse is not e:
+            self._end(other.evse, t)  # the EV left the other EVSE without it telling us
+        e.tx_id, e.ev_id, e.seq_no, e.started_at = tx, ev_id, -1, t
+        e.register0_kwh = samples.get("register_kwh", e.register_kwh)
+        e.departure = e.need_kwh = e.need_at_kwh = e.capacity_kwh = e.ev_max_kw = e.ev_min_kw = None
+        e.exact, e.sent, e.assumed, e.soc = {}, None, set(), NAN
+        e.occupied = True
+        e._token = token  # type: ignore[attr-defined] - the id token's entry, for the defaults
+        if other is None:
+            other = self.evs[ev_id] = EV(ev_id, st.id)
+            self._order = sorted(self.evs)
+        other.evse = e
+        other.station_id = st.id
+
+    def _end(self, e: Evse, t: float, keep_tx: bool = False) -> None:
+        ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
+        if ev is not None and ev.evse is e:
+            ev.needed = self._lacked(e)
+            ev.power = e.power_kw  # the last interval's mean, reported once more with the departure
+            ev.plugged = False
+            ev.departure = ev.to_full = ev.soc = NAN
+            ev.evse = None
+            ev.changed = True
+        if not keep_tx:
+            e.tx_id = e.ev_id = None
+            e.sent = None
+            e.occupied = False
+            e.exact = {}
+
+    def _meter(self, e: Evse, samples: dict[str, float]) -> None:
+        if "register_kwh" in samples:
+            prev = e.register_kwh
+            e.register_kwh = samples["register_kwh"]
+            if e.register0_kwh is None:
+                e.register0_kwh = e.register_kwh
+            if "power_kw" not in samples and prev is not None:
+                pass  # without a power sample the last one stands (a station that meters energy only reports it)
+        if "power_kw" in samples:
+            e.power_kw = samples["power_kw"]
+        if "soc" in samples:
+            e.soc = samples["soc"]
+
+    def _defaults(self, e: Evse) -> list[Assumptions]:
+        token = getattr(e, "_token", None)
+        return [a for a in (token, e.station.entry, self.config.defaults) if a is not None]
+
+    def _lacked(self, e: Evse) -> float:
+        if "need" in e.exact:
+            return float(e.exact["need"])
+        return self._need(e)
+
+    def _need(self, e: Evse) -> float:
+        if e.need_kwh is not None:
+            return max(0.0, e.need_kwh - (e.delivered() - (e.need_at_kwh or 0.0)))
+        for a in self._defaults(e):
+            if a.energy_kwh is not None:
+                e.assumed.add("energy")
+                return max(0.0, a.energy_kwh - e.delivered())
+        e.assumed.add("energy")
+        return 0.0
+
+    def _departure(self, e: Evse) -> float:
+        if e.departure is not None:
+            return e.departure
+        for a in self._defaults(e):
+            if a.stay_h is not None:
+                e.assumed.add("departure")
+                return e.started_at + a.stay_h * 3600.0
+            if a.departure is not None:
+                e.assumed.add("departure")
+                h, m = (int(x) for x in a.departure.split(":"))
+                local = datetime.fromtimestamp(e.started_at, self.zone)
+                dep = local.replace(hour=h, minute=m, second=0, microsecond=0)
+                if dep.timestamp() <= e.started_at:
+                    dep = (local + timedelta(days=1)).replace(hour=h, minute=m, second=0, microsecond=0)
+                return dep.timestamp()
+        return NAN  # not declared: the aggregator's default stay
+
+    def _update(self, e: Evse, t: float) -> None:
+        """The EV's row from its EVSE's state (a plugged EV)."""
+        ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
+        if ev is None:
+            return
+        if ev.evse is None and e.tx_id is not None:  # a station back within its transaction: it resumes
+            ev.evse, ev.station_id = e, e.station.id
+        if ev.evse is not e:
+            return
+        entry = e.station.entry
+        before = set(e.assumed)
+        x = e.exact
+        high = float(x["max"]) if "max" in x else min(entry.max_power_kw, e.ev_max_kw or math.inf)
+        low = float(x["min"]) if "min" in x else max(entry.min_power_kw, e.ev_min_kw or 0.0)
+        to_full = NAN
+        if "to_full" in x:
+            to_full = float(x["to_full"])
+        else:
+            cap = e.capacity_kwh
+            if cap is None:
+                cap = next((a.battery_kwh for a in self._defaults(e) if a.battery_kwh is not None), None)
+            if cap is not None and not math.isnan(e.soc):
+                to_full = cap * (1.0 - e.soc)
+        needed = float(x["need"]) if "need" in x else self._need(e)
+        if not math.isnan(to_full):
+            needed = min(needed, to_full)  # the contract: a need that fits (which one is wrong cannot be told)
+        ev.plugged = e.occupied
+        ev.departure = self._departure(e) if e.occupied else NAN
+        ev.needed = needed
+        ev.to_full = to_full if e.occupied else NAN
+        ev.power = e.power_kw
+        ev.max_kw = high
+        ev.min_kw = min(low, high)
+        ev.modulating = bool(x["modulating"]) if "modulating" in x else entry.modulating
+        ev.soc = e.soc if e.occupied else NAN
+        ev.changed = True
+        for what in e.assumed - before:
+            self.assumed[what] = self.assumed.get(what, 0) + 1
+
+    # -- bus out ----------------------------------------------------------------------------------
+
+    def columns(self, seq: int, time_s: float, gateway_id: str, only_changed: bool = False) -> dict | None:
+        """Every EV (or those changed since the last batch) as one `EVStatusColumns` field map; None if none."""
+        ids = [i for i in self._order if self.evs[i].changed] if only_changed else list(self._order)
+        if not ids:
+            return None
+        rows = [self.evs[i] for i in ids]
+        f = np.array([[r.departure, r.needed, r.to_full, r.power, r.max_kw, r.min_kw, r.soc] for r in rows],
+                     dtype=np.float64).reshape(len(rows), 7)
+        return {
+            "v": 1, "seq": seq, "time": time_s, "gateway_id": gateway_id, "ev_id": ids,
+            "station_id": [r.station_id for r in rows], "plugged": u8_bytes(np.array([r.plugged for r in rows])),
+            "departure": f64_bytes(f[:, 0]), "energy_needed_kwh": f64_bytes(f[:, 1]),
+            "energy_to_full_kwh": f64_bytes(f[:, 2]), "power_kw": f64_bytes(f[:, 3]),
+            "max_power_kw": f64_bytes(f[:, 4]), "min_power_kw": f64_bytes(f[:, 5]),
+            "modulating": u8_bytes(np.array([r.modulating for r in rows])), "soc": f64_bytes(f[:, 6]),
+        }
+
+    def published(self) -> None:
+        """After a batch: an unplugged EV's last interval has been told, it draws nothing from now on."""
+        for ev in self.evs.values():
+            ev.changed = False
+            if not ev.plugged and ev.power:
+                ev.power = 0.0
+                ev.changed = True
+
+    # -- bus in: commands → TxProfiles ----------------------------------------------------------------
+
+    def profile_for(self, ev_id: str, power_kw: float, valid_until: float) -> tuple[Evse, dict] | None:
+        """The SetChargingProfile (snake_case, for `ocpp`'s call) a command needs, or None: nothing to send.
+
+        Sent when the limit changes, or when the command runs longer than the profile the station holds
+        (so an unchanged limit is re-sent once per control step, before the last one lapses); a repeat
+        of what the station holds is not sent. An EV without an ongoing transaction gets nothing (a
+        TxProfile needs one, K01.FR.03); the caller counts it.
+        """
+        ev = self.evs.get(ev_id)
+        e = ev.evse if ev is not None else None
+        if e is None or e.tx_id is None or not e.station.connected:
+            raise LookupError(ev_id)
+        entry = e.station.entry
+        if e.sent is not None and e.sent[0] == power_kw and e.sent[1] >= valid_until:
+            return None
+        return e, {"evse_id": e.evse_id, "charging_profile": {
+            "id": TX_PROFILE_BASE + e.evse_id, "stack_level": 0, "charging_profile_purpose": "TxProfile",
+            "charging_profile_kind": "Relative", "transaction_id": e.tx_id, "valid_to": format_time(valid_until),
+            "charging_schedule": [schedule(entry, power_kw, e.evse_id)]}}
+
+    def default_profile(self, st: Station) -> dict:
+        """The TxDefaultProfile of boot: the fail-safe, for every EVSE and every transaction to come."""
+        return {"evse_id": 0, "charging_profile": {
+            "id": TX_DEFAULT_ID, "stack_level": 0, "charging_profile_purpose": "TxDefaultProfile",
+            "charging_profile_kind": "Relative", "charging_schedule": [schedule(st.entry, self.fail_safe_kw(st), 1)]}}
+
+
+IdTokenEntryLike = Assumptions
+
+
+def limit_of(entry: StationEntry, power_kw: float) -> float:
+    """A kW limit in the station's unit, at most one decimal (W; or A per phase: kW / (V × phases))."""
+    if entry.rate_unit == "W":
+        return round(power_kw * 1000.0, 1)
+    return round(power_kw * 1000.0 / (entry.voltage_v * entry.phases), 1)
+
+
+def kw_of(entry: StationEntry, limit: float) -> float:
+    return limit / 1000.0 if entry.rate_unit == "W" else limit * entry.voltage_v * entry.phases / 1000.0
+
+
+def schedule(entry: StationEntry, power_kw: float, schedule_id: int) -> dict:
+    period: dict = {"start_period": 0, "limit": limit_of(entry, power_kw)}
+    if entry.rate_unit == "A":
+        period["number_phases"] = entry.phases
+    return {"id": schedule_id, "charging_rate_unit": entry.rate_unit, "charging_schedule_period": [period]}
