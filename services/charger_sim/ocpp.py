@@ -215,6 +215,12 @@ class OcppFleet:
 
     async def report(self) -> int:
         """Every station's OCPP messages of this step (stations at once, each in order); how many calls."""
+        before = self.calls
+        await asyncio.gather(*(self._send_in_order(msgs) for msgs in self.messages()))
+        return self.calls - before
+
+    def messages(self) -> list[list[tuple[SimStation, object]]]:
+        """This step's OCPP calls, one list per station that has news (in the order it sends them)."""
         st, f = self.st, self.st.fleet
         rep = f.report()
         now = st.clock.epoch(f.now)
@@ -222,7 +228,6 @@ class OcppFleet:
         ts = format_time(now)
         home = (f.location == HOME) | (f.location == TO_WORK)
         jobs = []
-        before = self.calls
         for i in range(st.n):
             ev = st.ids[i]
             plugged = bool(rep.plugged[i])
@@ -243,9 +248,8 @@ class OcppFleet:
                     custom_data=self._ext(rep, i))))
             self.at[i] = where
             if msgs:
-                jobs.append(self._send_in_order(msgs))
-        await asyncio.gather(*jobs)
-        return self.calls - before
+                jobs.append(msgs)
+        return jobs
 
     async def _send_in_order(self, msgs: list[tuple[SimStation, object]]) -> None:
         for cp, payload in msgs:

@@ -237,6 +237,7 @@ class Gateway:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._q: asyncio.Queue | None = None
         self.session: zenoh.Session | None = None
+        self.stopping = False  # set from any thread: the live loop ends within a batch interval
 
     # -- small helpers --------------------------------------------------------------------------
 
@@ -460,7 +461,7 @@ class Gateway:
         assert self._q is not None
         last = 0.0
         tasks: set[asyncio.Task] = set()
-        while True:
+        while not self.stopping:
             now = time.monotonic()
             timeout = max(0.0, min(self.config.batch_s, self.config.full_batch_s) - (now - last)) \
                 if last else 0.0
