@@ -106,17 +106,60 @@ class StationEntry(BaseModel):
         return evs
 
 
+class OcppGatewayEntry(BaseModel):
+    """An `evfleet ocpp-gateway` (docs/ocpp.md): its bus user, and the OCPP stations that may connect to it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: UserId = Field(description="The gateway's user name and its gateway_id on the bus.")
+    stations: list[Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:@+=-]{1,48}$")]] = Field(
+        min_length=1, description="The OCPP station ids (the last segment of their CSMS URL).")
+    hostnames: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1"],
+                                 description="Names of the gateway in its TLS certificate (OCPP security profile 2).")
+
+    @field_validator("stations")
+    @classmethod
+    def _unique(cls, ids: list[str]) -> list[str]:
+        dup = sorted({e for e in ids if ids.count(e) > 1})
+        if dup:
+            raise ValueError(f"station listed twice: {', '.join(dup)}")
+        return ids
+
+    @field_validator("hostnames")
+    @classmethod
+    def _names(cls, names: list[str]) -> list[str]:
+        for name in names:  # written into openssl's extension file: a name must not smuggle in another extension
+            if not (_is_ip(name) or re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?", name)):
+                raise ValueError(f"{name!r} is neither a DNS name nor an IP address")
+        if not names:
+            raise ValueError("at least one host name")
+        return names
+
+
 class StationsFile(BaseModel):
-    """The `--stations` file: `{"stations": [{"id": ..., "evs": [...], "gateway": false}, ...]}` (JSON or TOML)."""
+    """The `--stations` file: `{"stations": [{"id": ..., "evs": [...], "gateway": false}, ...]}` (JSON or TOML);
+    `ocpp_gateways` (optional): `[{"id": "depot-ocpp", "stations": ["CS-1", …]}]`."""
 
     model_config = ConfigDict(extra="forbid")
 
     stations: list[StationEntry] = Field(default_factory=list)
+    ocpp_gateways: list[OcppGatewayEntry] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _disjoint(self) -> StationsFile:
         seen_ids: set[str] = set()
         owner: dict[str, str] = {}
+        ocpp_owner: dict[str, str] = {}
+        for gw in self.ocpp_gateways:
+            if gw.id in SERVICE_USERS:
+                raise ValueError(f"gateway id {gw.id!r} is a service's user name ({', '.join(SERVICE_USERS)})")
+            if gw.id in seen_ids:
+                raise ValueError(f"gateway id {gw.id!r} listed twice")
+            seen_ids.add(gw.id)
+            for sid in gw.stations:
+                if sid in ocpp_owner:
+                    raise ValueError(f"OCPP station {sid!r} belongs to both {ocpp_owner[sid]!r} and {gw.id!r}")
+                ocpp_owner[sid] = gw.id
         for st in self.stations:
             if st.id in SERVICE_USERS:
                 raise ValueError(f"station id {st.id!r} is a service's user name ({', '.join(SERVICE_USERS)})")
@@ -199,6 +242,14 @@ def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
                         receive=(f"{b}/cmd/*", f"{b}/gateway/*/cmd", f"{b}/clock/ack"), subscribe=anywhere,
                         watch=(f"{b}/alive/**",),
                         answer=(f"{b}/ev/*/status", f"{b}/gateway/*/status")))
+    for gw in stations.ocpp_gateways:
+        # Only its own batch key, its command key and the presence of its own stations: an OCPP gateway never
+        # speaks for EVs on per-EV keys, and nothing else of the site is its business.
+        own = (f"{b}/gateway/{gw.id}/status",)
+        out.append(Role(gw.id, "ocpp_gateway", put=own,
+                        tokens=(f"{b}/alive/station/{gw.id}", f"{b}/alive/ocpp_gateway",
+                                *(f"{b}/alive/station/{sid}" for sid in gw.stations)),
+                        receive=(f"{b}/gateway/{gw.id}/cmd",), subscribe=anywhere, answer=own))
     for st in stations.stations:
         own = tuple(f"{b}/ev/{ev}/status" for ev in st.evs) + ((f"{b}/gateway/{st.id}/status",) if st.gateway else ())
         out.append(Role(st.id, "gateway" if st.gateway else "station", put=own,
@@ -515,7 +566,49 @@ def write_profile(opts: ProfileOptions) -> Profile:
                           f"EVFLEET_TLS_KEY={mount / 'clients' / r.user / 'key.pem'}"]
         env_files[r.user] = out / "env" / f"{r.user}.env"
         _write_private(env_files[r.user], "\n".join(lines) + "\n")
+    for gw in opts.stations.ocpp_gateways:
+        _write_ocpp(gw, out, mount, openssl, ca)
     return Profile(router_path, env_files, {r.user: r.kind for r in all_roles}, connect, listen)
+
+
+def _write_ocpp(gw: OcppGatewayEntry, out: Path, mount: Path, openssl: str, ca: tuple[Path, Path] | None) -> None:
+    """OCPP security profile 1 (basic auth) or 2 (and TLS): one password per station, the gateway's hashes of them.
+
+    ocpp/<gw>/credentials.json     salted SHA-256 of each station's password: the gateway's `credentials`
+    ocpp/<gw>/stations/<id>.txt    the station's own settings (BasicAuthPassword, its CSMS URL): 0600
+    ocpp/<gw>/gateway.toml         a starting gateway config: security profile, the stations, the paths
+    ocpp/<gw>/cert.pem, key.pem    (--tls) the gateway's certificate for wss://, and ca.pem for the stations
+    """
+    from services.ocpp_gateway.config import StationCredential
+
+    base = out / "ocpp" / gw.id
+    (base / "stations").mkdir(parents=True, exist_ok=True)
+    for d in (out / "ocpp", base, base / "stations"):
+        d.chmod(0o700)
+    creds = {}
+    scheme = "wss" if ca is not None else "ws"
+    for sid in gw.stations:
+        # OCPP 2.0.1 BasicAuthPassword: 16–40 characters; 32 random URL-safe ones.
+        password = secrets.token_urlsafe(24)
+        creds[sid] = StationCredential.make(password, secrets.token_hex(16)).model_dump()
+        lines = [f"# OCPP 2.0.1 settings of charging station {sid} for gateway {gw.id}. Keep private.",
+                 f"SecurityCtrlr.Identity={sid}", f"SecurityCtrlr.BasicAuthPassword={password}",
+                 f"SecurityCtrlr.SecurityProfile={2 if ca is not None else 1}",
+                 f"CSMS URL={scheme}://{gw.hostnames[0]}:9000/{sid}"]
+        if ca is not None:
+            lines.append(f"CSMS root certificate={mount / 'ocpp' / gw.id / 'ca.pem'}")
+        _write_private(base / "stations" / f"{sid}.txt", "\n".join(lines) + "\n")
+    _write_private(base / "credentials.json", json.dumps({"stations": creds}, indent=2) + "\n")
+    conf = [f"# evfleet ocpp-gateway --config for {gw.id} (docs/ocpp.md); add each station's unit and power.",
+            f'gateway_id = "{gw.id}"', f"security_profile = {2 if ca is not None else 1}",
+            f'credentials = "{mount / "ocpp" / gw.id / "credentials.json"}"']
+    if ca is not None:
+        issue(openssl, ca, base / "cert.pem", base / "key.pem", gw.id, gw.hostnames)
+        shutil.copyfile(ca[0], base / "ca.pem")
+        conf += [f'tls_cert = "{mount / "ocpp" / gw.id / "cert.pem"}"',
+                 f'tls_key = "{mount / "ocpp" / gw.id / "key.pem"}"']
+    conf += [f'\n[[stations]]\nid = "{sid}"' for sid in gw.stations]
+    _write_private(base / "gateway.toml", "\n".join(conf) + "\n")
 
 
 def read_env_file(path: Path) -> dict[str, str]:

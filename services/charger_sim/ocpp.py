@@ -24,6 +24,7 @@ simulator's numbers to the bit; without it, only what OCPP's standard fields car
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -176,10 +177,8 @@ class OcppFleet:
             await asyncio.gather(*(one(s) for s in self.station_ids()[start:start + 200]))
 
     async def _serve(self, cp: SimStation) -> None:
-        try:
+        with contextlib.suppress(websockets.ConnectionClosed):
             await cp.start()
-        except websockets.ConnectionClosed:
-            pass
 
     async def close(self) -> None:
         for cp in self.stations.values():
@@ -363,7 +362,6 @@ async def _run(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOp
                 reference.publish(*simulated_reference(config, case, 0, opts.days + REFERENCE_DAYS_AHEAD),
                                   now_s=st.clock.step_epoch(0))
             t0 = time.monotonic()
-            seq = 0
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
                 stats["departures"] += departed.count
@@ -371,8 +369,7 @@ async def _run(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOp
                 stats["shortfall_kwh"] += departed.shortfall_kwh
                 stats["ocpp_calls"] += await fleet.report()
                 stats["statuses"] += st.n
-                seq += 1
-                tick = Tick(seq=seq, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
+                tick = Tick(seq=k + 1, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
                             deadline_misses=departed.misses, shortfall_kwh=departed.shortfall_kwh, statuses=1)
                 present = watch.alive("aggregator") and watch.alive("ocpp_gateway")
                 clock_pub.put(tick)

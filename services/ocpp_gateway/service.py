@@ -161,10 +161,8 @@ class StationLink(ChargePoint):
                 reason = self._reason or str(frame[2])
                 self.gw.reject(reason, self.st.id, f"{frame[2]}: {frame[3]}")
             self._reason = None
-        try:
+        with contextlib.suppress(websockets.ConnectionClosed):  # the station left meanwhile: nobody to answer
             await super()._send(message)
-        except websockets.ConnectionClosed:
-            pass
 
     def _refuse(self, exc: RefusedError) -> _CallError:
         self._reason = exc.reason
@@ -267,13 +265,12 @@ class Gateway:
             self.counters.bump(self.counters.refused_connections, "unknown_station")
             self.reject("unknown_station", sid[:48], "not in the gateway's stations")
             return connection.respond(HTTPStatus.NOT_FOUND, "unknown charging station\n")
-        if self.config.security_profile >= 1:
-            if not self._authorised(sid, request.headers.get("Authorization", "")):
-                self.counters.bump(self.counters.refused_connections, "auth")
-                self.reject("auth", sid, "HTTP basic auth refused")
-                response = connection.respond(HTTPStatus.UNAUTHORIZED, "authentication required\n")
-                response.headers["WWW-Authenticate"] = 'Basic realm="evfleet-ocpp", charset="UTF-8"'
-                return response
+        if self.config.security_profile >= 1 and not self._authorised(sid, request.headers.get("Authorization", "")):
+            self.counters.bump(self.counters.refused_connections, "auth")
+            self.reject("auth", sid, "HTTP basic auth refused")
+            response = connection.respond(HTTPStatus.UNAUTHORIZED, "authentication required\n")
+            response.headers["WWW-Authenticate"] = 'Basic realm="evfleet-ocpp", charset="UTF-8"'
+            return response
         return None
 
     def _authorised(self, sid: str, header: str) -> bool:
@@ -520,7 +517,7 @@ class Gateway:
             try:
                 async with serve(self.handler, host, port, subprotocols=[SUBPROTOCOL], ssl=ctx,
                                  process_request=self.process_request, max_size=1 << 20, ping_interval=None,
-                                 compression=None):
+                                 compression=None, close_timeout=2):
                     self.say(f"listening on {self.opts.listen} for {len(self.config.stations)} listed station(s)"
                              f"{' and any other' if self.config.allow_unknown else ''}; bus gateway id {gw}"
                              f"{' (lockstep)' if self.opts.lockstep else ''}")

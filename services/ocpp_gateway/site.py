@@ -22,7 +22,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 
 from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, f64_bytes, u8_bytes, valid_id
-from services.ocpp_gateway.config import Assumptions, GatewayConfig, StationEntry
+from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, StationEntry
 
 VENDOR = "org.evfleet"
 TX_DEFAULT_ID = 1  # one TxDefaultProfile per station, on EVSE 0 (all EVSEs)
@@ -101,7 +101,8 @@ def read_samples(meter_value: object) -> dict[str, float]:
             if name == "soc":
                 value /= 100.0
                 if not 0 <= value <= 1:
-                    raise RefusedError("PropertyConstraintViolation", "bad_value", f"SoC {value * 100:g} % out of 0–100")
+                    raise RefusedError("PropertyConstraintViolation", "bad_value",
+                                       f"SoC {value * 100:g} % out of 0–100")
             elif not 0 <= value <= (MAX_EV_KW if name == "power_kw" else 1e9):
                 raise RefusedError("PropertyConstraintViolation", "bad_value", f"{measurand} {value:g} out of range")
             out[name] = value
@@ -175,6 +176,7 @@ class Evse:
     ev_min_kw: float | None = None
     exact: dict[str, float | bool] = field(default_factory=dict)  # the evfleet extension
     sent: tuple[float, float] | None = None  # the TxProfile (limit kW, validTo) the station holds for tx_id
+    token: IdTokenEntry | None = None  # the transaction's id token, where the config lists it (its defaults)
     assumed: set[str] = field(default_factory=set)
 
     def delivered(self) -> float:
@@ -255,7 +257,8 @@ class Site:
                           **_: object) -> None:
         t = parse_time(timestamp)
         if not isinstance(transaction_info, dict) or not isinstance(transaction_info.get("transaction_id"), str):
-            raise RefusedError("OccurenceConstraintViolation", "bad_transaction", "transactionInfo.transactionId missing")
+            raise RefusedError("OccurenceConstraintViolation", "bad_transaction",
+                               "transactionInfo.transactionId missing")
         tx = transaction_info["transaction_id"]
         if isinstance(seq_no, bool) or not isinstance(seq_no, int) or seq_no < 0:
             raise RefusedError("TypeConstraintViolation", "bad_value", f"seqNo {seq_no!r}")
@@ -366,7 +369,7 @@ class Site:
                           f"EVSE {evse_id} runs transaction {e.tx_id}, not {tx}")
         return e
 
-    def _ev_id(self, st: Station, e: Evse, id_token: object) -> tuple[str, IdTokenEntryLike | None]:
+    def _ev_id(self, st: Station, e: Evse, id_token: object) -> tuple[str, IdTokenEntry | None]:
         token = id_token.get("id_token") if isinstance(id_token, dict) else None
         entry = self.config.id_tokens.get(token) if isinstance(token, str) else None
         if entry is not None and entry.ev_id is not None:
@@ -387,8 +390,7 @@ class Site:
         e.register0_kwh = samples.get("register_kwh", e.register_kwh)
         e.departure = e.need_kwh = e.need_at_kwh = e.capacity_kwh = e.ev_max_kw = e.ev_min_kw = None
         e.exact, e.sent, e.assumed, e.soc = {}, None, set(), NAN
-        e.occupied = True
-        e._token = token  # type: ignore[attr-defined] - the id token's entry, for the defaults
+        e.occupied, e.token = True, token
         if other is None:
             other = self.evs[ev_id] = EV(ev_id, st.id)
             self._order = sorted(self.evs)
@@ -412,20 +414,16 @@ class Site:
 
     def _meter(self, e: Evse, samples: dict[str, float]) -> None:
         if "register_kwh" in samples:
-            prev = e.register_kwh
             e.register_kwh = samples["register_kwh"]
             if e.register0_kwh is None:
                 e.register0_kwh = e.register_kwh
-            if "power_kw" not in samples and prev is not None:
-                pass  # without a power sample the last one stands (a station that meters energy only reports it)
-        if "power_kw" in samples:
+        if "power_kw" in samples:  # without a power sample the last one stands
             e.power_kw = samples["power_kw"]
         if "soc" in samples:
             e.soc = samples["soc"]
 
     def _defaults(self, e: Evse) -> list[Assumptions]:
-        token = getattr(e, "_token", None)
-        return [a for a in (token, e.station.entry, self.config.defaults) if a is not None]
+        return [a for a in (e.token, e.station.entry, self.config.defaults) if a is not None]
 
     def _lacked(self, e: Evse) -> float:
         if "need" in e.exact:
@@ -552,9 +550,6 @@ class Site:
         return {"evse_id": 0, "charging_profile": {
             "id": TX_DEFAULT_ID, "stack_level": 0, "charging_profile_purpose": "TxDefaultProfile",
             "charging_profile_kind": "Relative", "charging_schedule": [schedule(st.entry, self.fail_safe_kw(st), 1)]}}
-
-
-IdTokenEntryLike = Assumptions
 
 
 def limit_of(entry: StationEntry, power_kw: float) -> float:

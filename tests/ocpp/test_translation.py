@@ -105,7 +105,8 @@ def test_limits_times_and_refusals():
     st.connected = True
     assert site.station("nobody") is None
     ev = {"event_type": "Started", "timestamp": "2020-04-01T07:00:00Z", "trigger_reason": "CablePluggedIn",
-          "seq_no": 0, "transaction_info": {"transaction_id": "t1"}, "evse": {"id": 1}, "id_token": {"id_token": "ev-1"}}
+          "seq_no": 0, "transaction_info": {"transaction_id": "t1"}, "evse": {"id": 1},
+          "id_token": {"id_token": "ev-1"}}
     site.transaction_event(st, **ev)
     with pytest.raises(RefusedError) as replay:
         site.transaction_event(st, **ev)
