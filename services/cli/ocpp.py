@@ -38,10 +38,13 @@ def register(app: typer.Typer) -> None:
 
         try:
             parse_listen(listen)
+        except ValueError as exc:
+            raise UserError(f"--listen: {exc}") from None
+        try:
             cfg = load_config(config)
             creds = load_credentials(cfg.credentials) if cfg.credentials is not None else None
         except ValueError as exc:
-            raise UserError(f"{'--listen' if 'ws' in str(exc)[:8] else '--config'}: {exc}") from None
+            raise UserError(f"--config: {exc}") from None
         if listen.startswith("wss://") and cfg.security_profile != 2:
             raise UserError("--listen wss:// is security profile 2: set security_profile = 2 with tls_cert and tls_key")
         if cfg.security_profile == 2 and not listen.startswith("wss://"):
