@@ -14,6 +14,8 @@ For every case and training seed (100 EVs, `Config(seed=S)`) it trains the defau
   due_1h_kwh, due_2h_kwh, due_4h_kwh), `no_need_room` (need_kwh, room_kwh); pv — `no_pv_latest`
   (pv_latest_kw), `no_clear_sky` (clear_sky_rest_kwh), `no_due` (due_1h/2h/4h_kwh), `no_need_room`;
 - `absolute_action`: the full set, without the action relative to greedy (`relative_action=False`).
+- `no_post`: the full set, without the post-decision inputs (`post_decision=False`: the energy the action
+  delivers this step and what it leaves of the need, room and due energies).
 
 Each final Q acts greedily on the seed's held-out days (`evaluate` with seed S + 1000, day 0 dropped),
 and myopic greedy runs on the same days. Printed per case and variant: the mean held-out figure (reward
@@ -54,7 +56,7 @@ PV_GROUPS: dict[str, tuple[str, ...]] = {
     "no_due": ("due_1h_kwh", "due_2h_kwh", "due_4h_kwh"),
     "no_need_room": ("need_kwh", "room_kwh"),
 }
-ALL_VARIANTS = ("full", "paper", *dict.fromkeys([*TRACKING_GROUPS, *PV_GROUPS]), "absolute_action")
+ALL_VARIANTS = ("full", "paper", *dict.fromkeys([*TRACKING_GROUPS, *PV_GROUPS]), "absolute_action", "no_post")
 
 
 def groups(case: Case) -> dict[str, tuple[str, ...]]:
@@ -69,6 +71,8 @@ def variant_params(name: str, case: Case, base: dict) -> tuple[dict | None, str]
         return {**base, "features": "paper"}, ""
     if name == "absolute_action":
         return {**base, "relative_action": False}, ""
+    if name == "no_post":
+        return {**base, "post_decision": False}, ""
     group = groups(case).get(name)
     if group is None:
         return None, f"not a {case.value} variant"
