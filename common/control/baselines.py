@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.control.policy import Decision, Policy
+from common.control.policy import Decision, Policy, PolicyStream
 from common.model.config import Case, Config
-from common.model.rng import stream
 
 
 class Uncontrolled(Policy):
@@ -37,16 +36,14 @@ class RandomPolicy(Policy):
 
     def __init__(self, stream_key: int = 0) -> None:
         self.stream_key = stream_key
-        self._rng: np.random.Generator | None = None
+        self._stream = PolicyStream(stream_key)
 
     def reset(self, config: Config, case: Case) -> None:
-        self._rng = stream(config.seed, "policy", self.stream_key)
+        self._stream.reset(config)
 
     @property
     def generator(self) -> np.random.Generator:
-        if self._rng is None:
-            raise RuntimeError(f"{type(self).__name__}.reset() must be called before act()")
-        return self._rng
+        return self._stream.generator
 
     def act(self, decision: Decision) -> int:
         return int(self.generator.integers(decision.n_min, decision.n_max + 1))

@@ -18,6 +18,7 @@ from common.control.observation import FleetView
 from common.control.state import FleetSets
 from common.model.config import Case, Config
 from common.model.rewards import reward
+from common.model.rng import stream
 
 
 @dataclass(frozen=True)
@@ -100,3 +101,20 @@ class Policy(ABC):
     @abstractmethod
     def act(self, decision: Decision) -> int:
         """The number of EVs to charge, within [decision.n_min, decision.n_max]."""
+
+
+class PolicyStream:
+    """A policy's own random generator: the run's `policy` stream `key`, set by `reset` (no global RNG)."""
+
+    def __init__(self, key: int) -> None:
+        self.key = key
+        self._rng: np.random.Generator | None = None
+
+    def reset(self, config: Config) -> None:
+        self._rng = stream(config.seed, "policy", self.key)
+
+    @property
+    def generator(self) -> np.random.Generator:
+        if self._rng is None:
+            raise RuntimeError("the policy's reset() must be called before it draws")
+        return self._rng

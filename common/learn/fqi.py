@@ -37,13 +37,12 @@ import numpy as np
 from scipy import sparse
 from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
-from common.control.policy import Decision, Policy
+from common.control.policy import Decision, Policy, PolicyStream
 from common.control.state import all_feature_names, feature_names
 from common.learn.experience import Experience
 from common.learn.forest import FlatForest
 from common.learn.qfunction import QFunction, margin_for, post_columns, state_action_rows, window_bounds
 from common.model.config import Case, Config
-from common.model.rng import stream
 
 REGRESSORS = ("extra_trees", "random_forest")
 EXPLORATIONS = ("incumbent", "uniform")
@@ -432,16 +431,14 @@ class FQIPolicy(Policy):
         self.explore = explore
         self.explore_width = explore_width
         self.stream_key = stream_key
-        self._rng: np.random.Generator | None = None
+        self._stream = PolicyStream(stream_key)
 
     def reset(self, config: Config, case: Case) -> None:
-        self._rng = stream(config.seed, "policy", self.stream_key)
+        self._stream.reset(config)
 
     @property
     def generator(self) -> np.random.Generator:
-        if self._rng is None:
-            raise RuntimeError(f"{type(self).__name__}.reset() must be called before exploring")
-        return self._rng
+        return self._stream.generator
 
     def incumbent(self, decision: Decision) -> int:
         """The action the current Q takes (greedy's without one)."""
