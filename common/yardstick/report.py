@@ -215,7 +215,9 @@ def format_tables(data: dict) -> str:
              f"−Σ (P_ref − P)² in kW²) or of PV utilisation (case 2). evfleet's learner: "
              f"{s['trees']} extra-trees, K = {s['iterations']}, Q = r̂ + C; the paper's: "
              f"{s['trees']} random-forest trees, K = {s['iterations']}, regrown from Q = 0 every day "
-             "(`--exact-paper`)." + (" **Quick run (CI sizes): not comparable with the paper.**"
+             "(`--exact-paper`)" + (f", trained on {_plural(len(s['paper_seeds']), 'seed')} "
+                                    f"({', '.join(map(str, s['paper_seeds']))}) only" if s.get("paper_seeds") else "")
+             + "." + (" **Quick run (CI sizes): not comparable with the paper.**"
                                       if s.get("quick") else ""), ""]
     head = ["controller", "reward / day", "× on/off error", "Δ greedy / day", "forced EV-steps / day", "misses"]
     head_pv = ["controller", "PV utilisation", "share of oracle", "Δ greedy (points)", "forced EV-steps / day",

@@ -51,6 +51,7 @@ class ReproduceSettings:
     iterations: int = 25
     paper: bool = True  # also train the paper's algorithm (`--exact-paper`: slow, ~20 min a case and seed)
     paper_regressor: str = "random_forest"
+    paper_seeds: tuple[int, ...] | None = None  # the seeds the paper's algorithm trains on; None: every seed
     dqn: bool = True
     dqn_gradient_steps_per_day: int = 300
     figures: bool = True
@@ -63,6 +64,10 @@ class ReproduceSettings:
 
     def days(self, case: Case) -> int:
         return dict(self.train_days)[case.value]
+
+    def trains_paper(self, seed: int) -> bool:
+        """Whether the paper's algorithm is trained (and evaluated) on training seed `seed`."""
+        return self.paper and (self.paper_seeds is None or seed in self.paper_seeds)
 
 
 class _Clock:
@@ -126,7 +131,7 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
             policies["fqi"] = FQIPolicy(ours.model.q_function())
             if figures and mdir is not None:
                 ours.model.save(mdir / f"fqi_seed{seed}.npz")
-            if settings.paper:
+            if settings.trains_paper(seed):
                 learner = FittedQIteration.paper(regressor=settings.paper_regressor, n_estimators=settings.trees,
                                                  n_iterations=settings.iterations, random_state=seed)
                 with clock("fqi_paper_train"):

@@ -1,5 +1,6 @@
 """The `evfleet evaluate` and `evfleet reproduce` commands; registered onto the main app."""
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated
 
@@ -123,6 +124,9 @@ def register(app: typer.Typer) -> None:
                                           "when absent).")] = True,
         paper: Annotated[bool, typer.Option("--paper/--no-paper", help="Train the paper's algorithm as published "
                                             "(--exact-paper: about 20 minutes a case and seed).")] = True,
+        paper_seeds: Annotated[list[int] | None, typer.Option(
+            "--paper-seeds", help="Train the paper's algorithm on these of the seeds only (repeat the option; "
+            "default every seed).")] = None,
         config: ConfigOpt = None,
     ) -> None:
         """Every controller on the same held-out days (3 seeds, 3 cases), and the paper's Tables II and III."""
@@ -131,9 +135,15 @@ def register(app: typer.Typer) -> None:
         from common.yardstick.reproduce import ReproduceSettings
         from common.yardstick.reproduce import reproduce as run_reproduce
 
-        check_out_dir(out_dir)
         settings = ReproduceSettings.quick_settings(dqn=dqn, paper=paper) if quick else ReproduceSettings(
             dqn=dqn, paper=paper)
+        if paper_seeds:
+            unknown = sorted(set(paper_seeds) - set(settings.seeds))
+            if unknown:
+                raise typer.BadParameter(f"{', '.join(map(str, unknown))} not among the run's seeds "
+                                         f"({', '.join(map(str, settings.seeds))})", param_hint="--paper-seeds")
+            settings = dataclasses.replace(settings, paper_seeds=tuple(sorted(set(paper_seeds))))
+        check_out_dir(out_dir)
         if dqn and not dqn_mod.available():
             err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")
         data = run_reproduce(settings, load_cli_config(config), out_dir, log=lambda m: err.print(m, markup=False))

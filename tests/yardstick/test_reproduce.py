@@ -19,10 +19,12 @@ CONTROLLERS = ("oracle", "oracle_on_off_schedule", "mpc", "greedy", "fqi", "fqi_
 def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
     out = tmp_path / "rep"
     with pytest.raises(SystemExit) as exc:
-        main(["reproduce", "--quick", "--out", str(out)])
+        # the paper's algorithm on seeds 0 and 1 only: its rows are empty on seed 2
+        main(["reproduce", "--quick", "--out", str(out), "--paper-seeds", "1", "--paper-seeds", "0"])
     assert exc.value.code == 0
     data = json.loads((out / "tables.json").read_text())
     assert data["settings"]["quick"] is True and data["settings"]["seeds"] == [0, 1, 2]
+    assert data["settings"]["paper_seeds"] == [0, 1]
     assert set(data["cases"]) == {"load", "ramp", "pv"}
     for case, c in data["cases"].items():
         rows = c["rows"]
@@ -32,7 +34,11 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
             assert all(len(v) == 3 for v in row.values()), (case, name)
             # nothing beats the bound (a policy could only on the reported days by spending on the warm-up)
             if name != "oracle" and case != "pv":
-                assert all(v <= o + 1e-6 * max(1.0, abs(o)) for v, o in zip(row["measure"], oracle, strict=True))
+                assert all(v is None or v <= o + 1e-6 * max(1.0, abs(o))
+                           for v, o in zip(row["measure"], oracle, strict=True))
+        for name in ("fqi_paper", "fqi_paper_day0", "fqi_paper_day1"):
+            paper = rows[name]["measure"]
+            assert paper[0] is not None and paper[1] is not None and paper[2] is None, (case, name)
         assert rows["greedy"]["vs_greedy"] == [0.0, 0.0, 0.0]
         if case != "pv":
             assert rows["oracle_on_off_schedule"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
@@ -51,6 +57,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
     md = (out / "tables.md").read_text()
     assert md == format_tables(data)
     assert "Table A" in md and "Table II" in md and "Table III" in md and "Quick run" in md
+    assert "trained on 2 seeds (0, 1) only" in md
     for case in ("load", "ramp", "pv"):
         assert (out / case / "results.md").exists() and (out / case / "power_day.png").exists()
     assert (out / "training_curves.png").exists()
@@ -69,3 +76,11 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
             p["name"] for p in ev["policies"]}
     else:
         assert t3 is None and "DQN not run" in md
+
+
+def test_reproduce_paper_seeds_must_be_among_the_seeds(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--quick", "--out", str(tmp_path / "rep"), "--paper-seeds", "7"])
+    assert exc.value.code == 2
+    assert "7 not among the run's seeds" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists()
