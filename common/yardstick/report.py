@@ -104,6 +104,8 @@ def _spread(values: list[float], pct: bool) -> str:
     if not values:
         return "—"
     a = np.asarray(values, dtype=float)
+    if a.size == 1:  # one seed has no spread: say so rather than print ± 0
+        return f"{a[0]:.1%} (1 seed)" if pct else f"{_num(a[0])} (1 seed)"
     if pct:
         return f"{a.mean():.1%} ± {a.std():.1%}"
     return f"{_num(a.mean())} ± {_num(a.std())}"

@@ -333,3 +333,9 @@ def test_reproduction_tables_count_days_and_seeds_in_good_english() -> None:
     assert "2 held-out days (" in two and "After 2 days (Q after day 2)" in two and "| After 2 days |" in two
     assert "2 seeds (0, 1)" in two
 
+
+
+def test_reproduction_tables_give_one_seed_no_spread() -> None:
+    one, two = format_tables(_tables_data(1)), format_tables(_tables_data(2))
+    assert "1 (1 seed)" in one and "100.0% (1 seed)" in one and "± 0" not in one
+    assert "1 ± 0" in two and "(1 seed)" not in two
