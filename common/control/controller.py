@@ -24,6 +24,7 @@ from common.control.state import (
     block_steps,
     build_state,
     due_kwh,
+    fill_under,
     fleet_ahead,
     fleet_sets,
     pv_ahead,
@@ -40,6 +41,11 @@ class Commands:
     forced: np.ndarray  # charging because critical (U, or critical on arrival)
     commanded: np.ndarray  # has a command this control step (charge or idle)
     power_kw: np.ndarray  # the kW limit commanded: max power, a modulating marginal EV's share, or 0
+    capped: np.ndarray | None = None  # critical EVs the site's power limit keeps idle (None: no limit)
+
+    @property
+    def n_capped(self) -> int:
+        return 0 if self.capped is None else int(np.count_nonzero(self.capped))
 
 
 class Controller:
@@ -129,16 +135,20 @@ class Controller:
 
     def command(self, decision: Decision, action: int) -> Commands:
         """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command with its kW limit."""
-        on = dispatch(decision.sets, self.view, int(action))
-        power = commanded_kw(decision.sets, self.view, int(action), self.view.target_kw)
-        return Commands(on=on, forced=decision.sets.critical.copy(), commanded=self.view.plugged.copy(),
-                        power_kw=power)
+        sets = decision.sets
+        on = dispatch(sets, self.view, int(action))
+        power = commanded_kw(sets, self.view, int(action), self.view.target_kw)
+        # Forced: charging because critical. Without a limit U is inside every action, so this is U itself.
+        return Commands(on=on, forced=sets.critical & on, commanded=self.view.plugged.copy(), power_kw=power,
+                        capped=None if sets.capped is None else sets.capped.copy())
 
     def no_commands(self) -> Commands:
         """Commands before any decision: nobody commanded yet (arrivals are admitted into them)."""
         n = self.view.n
+        limited = self.config.site.max_kw is not None
         return Commands(on=np.zeros(n, dtype=bool), forced=np.zeros(n, dtype=bool),
-                        commanded=np.zeros(n, dtype=bool), power_kw=np.zeros(n))
+                        commanded=np.zeros(n, dtype=bool), power_kw=np.zeros(n),
+                        capped=np.zeros(n, dtype=bool) if limited else None)
 
     def admit_arrivals(self, commands: Commands, now_min: int) -> np.ndarray:
         """EVs plugged in since the decision: idle until the next one, unless critical already (then at max power).
@@ -147,7 +157,20 @@ class Controller:
         """
         new = self.view.plugged & ~commands.commanded
         if new.any():
-            late = new & self._sets(now_min).critical
+            sets = self._sets(now_min)
+            late = new & sets.critical
+            limit = self.config.site.max_kw
+            if limit is not None and late.any():
+                # Late critical arrivals charge only within what the site limit leaves, least laxity first.
+                idx = np.flatnonzero(late)
+                idx = idx[np.lexsort((self.view.tie_rank[idx], sets.laxity_min[idx]))]
+                headroom = limit - float(commands.power_kw[commands.on].sum())
+                fits = fill_under(self.view.max_power_kw[idx], headroom)
+                late = np.zeros(self.view.n, dtype=bool)
+                late[idx[fits]] = True
+                if commands.capped is None:
+                    commands.capped = np.zeros(self.view.n, dtype=bool)
+                commands.capped[idx[~fits]] = True
             commands.on |= late
             commands.forced |= late
             commands.commanded |= new

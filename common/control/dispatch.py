@@ -49,6 +49,9 @@ def marginal_kw(sets: FleetSets, view: FleetView, order: np.ndarray, target_kw: 
     after the j EVs before it at their max, within [min, max]."""
     power = view.max_power_kw[order]
     eligible = view.modulating[order] & ~sets.critical[order]
+    limit = sets.limit_kw
+    if limit is not None:  # under the site limit the marginal EV fills up to the target or the limit, whichever first
+        target_kw = limit if target_kw is None else min(target_kw, limit)
     if target_kw is None or not eligible.any():
         return power
     before = np.concatenate([[0.0], np.cumsum(power)[:-1]])

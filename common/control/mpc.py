@@ -140,7 +140,8 @@ class MPC(Policy):
         # An EV whose need is out of reach even at full power takes all it can (dispatch makes it critical).
         reach = np.bincount(ev_i, weights=cap * energy, minlength=evs.size)
         need = np.minimum(need, reach)
-        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, evs.size)
+        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, evs.size,
+                           self._config.site.max_kw)
         self.solve_seconds.append(time.perf_counter() - t0)
         fine = np.flatnonzero(lens == 1)[: d.signal_kw.size]
         out = np.zeros(d.signal_kw.size)
@@ -164,12 +165,17 @@ class MPC(Policy):
 
     @staticmethod
     def _solve(case: Case, ev_i: np.ndarray, blk: np.ndarray, cap: np.ndarray, energy: np.ndarray,
-               need: np.ndarray, room: np.ndarray, signal: np.ndarray, lens: np.ndarray, n_evs: int) -> np.ndarray:
-        """Fleet kW per block. Variables: p (one per EV-block pair), then one per block (y or u)."""
+               need: np.ndarray, room: np.ndarray, signal: np.ndarray, lens: np.ndarray, n_evs: int,
+               limit_kw: float | None = None) -> np.ndarray:
+        """Fleet kW per block. Variables: p (one per EV-block pair), then one per block (y or u).
+
+        `limit_kw`: the site's power limit, a cap on every block's fleet power (Σ_i p_ib)."""
         m, nb = ev_i.size, signal.size
         ar = np.arange
         # Energy rows: −Σ_b e·p ≤ −need and Σ_b e·p ≤ room, one pair per EV.
         e_rows = sp.csc_matrix((energy, (ev_i, ar(m))), shape=(n_evs, m + nb))
+        # The site limit: Σ_i p_ib ≤ limit per block (a row per block over the block's EV pairs).
+        cap_rows = None if limit_kw is None else sp.csc_matrix((np.ones(m), (blk, ar(m))), shape=(nb, m + nb))
         if case is Case.pv:
             from scipy.optimize import linprog
 
@@ -179,6 +185,9 @@ class MPC(Policy):
                                  shape=(nb, m + nb))
             a_ub = sp.vstack([-e_rows, e_rows, link]).tocsc()
             b_ub = np.concatenate([-need, room, np.zeros(nb)])
+            if cap_rows is not None:
+                a_ub = sp.vstack([a_ub, cap_rows]).tocsc()
+                b_ub = np.concatenate([b_ub, np.full(nb, limit_kw)])
             # PV used sooner is worth a little more than PV used later: the forecast may not come true.
             sooner = lens * EARLIER_PV ** (np.cumsum(lens) - lens)
             cost = np.concatenate([GRID_COST * energy, -sooner])
@@ -196,13 +205,18 @@ class MPC(Policy):
         bounds_up = sp.csc_matrix((np.ones(m), (ar(m), ar(m))), shape=(m, m + nb))
         a = sp.vstack([link, -e_rows, e_rows, bounds_up, -bounds_up]).tocsc()
         b = np.concatenate([np.zeros(nb), -need, room, cap, np.zeros(m)])
+        n_rows = 2 * n_evs + 2 * m
+        if cap_rows is not None:
+            a = sp.vstack([a, cap_rows]).tocsc()
+            b = np.concatenate([b, np.full(nb, limit_kw)])
+            n_rows += nb
         w = lens.astype(np.float64)
         p_mat = sp.csc_matrix((2.0 * w, (m + ar(nb), m + ar(nb))), shape=(m + nb, m + nb))
         q = np.concatenate([np.zeros(m), -2.0 * w * signal])
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.max_iter = 400
-        cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(2 * n_evs + 2 * m)]
+        cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(n_rows)]
         sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
         if str(sol.status) not in ("Solved", "AlmostSolved"):
             raise MPCError(f"Clarabel: {sol.status}")

@@ -25,6 +25,7 @@ DUE_HOURS: tuple[float, ...] = (1.0, 2.0, 4.0)
 _PERCENTILES = (2.0, 5.0, 10.0)
 # A need just above a whole number of steps is float noise, not one step more.
 _STEP_TOL = 1e-6
+LIMIT_TOL_KW = 1e-9  # a sum of EV powers equal to the site limit fits it (float noise is not an excess)
 
 
 def feature_names(case: Case) -> tuple[str, ...]:
@@ -52,7 +53,12 @@ def whole_steps_min(energy_kwh: np.ndarray, power_kw: np.ndarray, step_min: int)
 
 @dataclass(frozen=True)
 class FleetSets:
-    """V, U and the times behind them at one instant. Arrays over the view's EV slots."""
+    """V, U and the times behind them at one instant. Arrays over the view's EV slots.
+
+    Under a site power limit (`site.max_kw`, docs/design.md §3.4) `n_fit` is how many EVs of the priority
+    order fit under it, each at its max power (a modulating marginal EV at its min): it caps both bounds of
+    H_t, and `capped` marks the critical EVs beyond it, which cannot charge now.
+    """
 
     now_min: int
     can_charge: np.ndarray  # V
@@ -60,14 +66,23 @@ class FleetSets:
     available_min: np.ndarray  # t_a (0 where unplugged)
     required_min: np.ndarray  # t_r to the stay's target
     laxity_min: np.ndarray  # t_a − t_r
+    limit_kw: float | None = None  # the site's power limit; None: none
+    n_fit: int | None = None  # EVs of the priority order that fit under it
+    capped: np.ndarray | None = None  # critical EVs the limit keeps from charging
 
     @property
     def n_min(self) -> int:
-        return int(np.count_nonzero(self.critical))
+        n = int(np.count_nonzero(self.critical))
+        return n if self.n_fit is None else min(n, self.n_fit)
 
     @property
     def n_max(self) -> int:
-        return int(np.count_nonzero(self.can_charge))
+        n = int(np.count_nonzero(self.can_charge))
+        return n if self.n_fit is None else min(n, self.n_fit)
+
+    @property
+    def n_capped(self) -> int:
+        return 0 if self.capped is None else int(np.count_nonzero(self.capped))
 
 
 def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
@@ -78,7 +93,31 @@ def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
     laxity = t_a - t_r
     can = plugged & (view.energy_to_full_kwh > 0) & (view.max_power_kw > 0)
     critical = can & (view.energy_needed_kwh > 0) & (laxity <= control)
-    return FleetSets(now_min, can, critical, t_a, t_r, laxity)
+    limit = config.site.max_kw
+    if limit is None:
+        return FleetSets(now_min, can, critical, t_a, t_r, laxity)
+    # The site limit: the priority order (dispatch's: U first, then laxity, then id) at max power fills it;
+    # the first EV that no longer fits ends every action. A modulating marginal EV fits at its minimum.
+    idx = np.flatnonzero(can)
+    order = idx[np.lexsort((view.tie_rank[idx], laxity[idx], ~critical[idx]))]
+    full = view.max_power_kw[order]
+    least = np.where(view.modulating[order] & ~critical[order], view.min_power_kw[order], full)
+    before = np.concatenate([[0.0], np.cumsum(full)[:-1]])
+    over = np.flatnonzero(before + least > limit + LIMIT_TOL_KW)
+    fit = int(over[0]) if over.size else int(order.size)
+    capped = np.zeros(view.n, dtype=bool)
+    capped[order[fit:]] = critical[order[fit:]]
+    return FleetSets(now_min, can, critical, t_a, t_r, laxity, float(limit), fit, capped)
+
+
+def fill_under(power_kw: np.ndarray, headroom_kw: float) -> np.ndarray:
+    """Which of `power_kw` (in priority order) fit under `headroom_kw` when taken in order, the first that does
+    not fit ending the run (as `fleet_sets` fills the limit)."""
+    over = np.flatnonzero(np.cumsum(power_kw) > headroom_kw + LIMIT_TOL_KW)
+    fit = np.ones(power_kw.size, dtype=bool)
+    if over.size:
+        fit[over[0]:] = False
+    return fit
 
 
 class PVHistory:

@@ -18,7 +18,15 @@ from typing import Literal
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 MINUTES_PER_DAY = 1440
 
@@ -277,6 +285,18 @@ class SiteConfig(_Model):
                                       "assumes; None: fleet.battery_kwh.")
     clock_skew_s: float | None = Field(default=None, gt=0, description="How far ahead of the aggregator's clock a "
                                        "message may be stamped before it is `future`; None: two control steps.")
+    max_kw: float | None = Field(default=None, gt=0, le=1e9, description="The site's connection or transformer "
+                                 "limit, kW: the dispatched EVs' power never exceeds it (docs/design.md §3.4); "
+                                 "None: no limit.")
+
+    @model_serializer(mode="wrap")
+    def _without_unset_limit(self, handler):  # noqa: ANN001, ANN202 - pydantic's serializer protocol
+        # A site without a limit dumps as it did before the limit existed: the same summary.json bytes and
+        # the same configuration digest (models trained on it stay valid).
+        data = handler(self)
+        if self.max_kw is None and isinstance(data, dict):
+            data.pop("max_kw", None)
+        return data
 
     def fallback_battery_kwh(self, fleet: FleetConfig) -> float:
         return self.battery_kwh if self.battery_kwh is not None else fleet.battery_kwh

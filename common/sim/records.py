@@ -17,6 +17,8 @@ TRACE_COLUMNS: tuple[str, ...] = (
     "day", "step", "minute", "fleet_kw", "signal_kw", "n_min", "n_max", "action", "forced",
     "n_plugged", "n_charging", "reward",
 )
+# Critical EVs kept idle by the site's power limit (`site.max_kw`): a column of sites that have one only.
+LIMIT_COLUMN = "capped"
 
 
 @dataclass(frozen=True)
@@ -37,9 +39,13 @@ class DaySummary:
     tracking_rmse_kw: float | None = None
     weather_class: int | None = None
     forecast_class: int | None = None
+    capped: int | None = None  # EV-steps a critical EV was kept idle by the site's power limit (None: no limit)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["capped"] is None:  # a site without a limit reports as it always has (summary.json byte for byte)
+            del d["capped"]
+        return d
 
 
 @dataclass
@@ -50,12 +56,14 @@ class DayTrace:
     cols: dict[str, np.ndarray] = field(init=False)
 
     def __post_init__(self) -> None:
-        ints = {"day", "step", "minute", "n_min", "n_max", "action", "forced", "n_plugged", "n_charging"}
-        self.cols = {c: np.zeros(self.n_steps, dtype=np.int64 if c in ints else np.float64) for c in TRACE_COLUMNS}
+        ints = {"day", "step", "minute", "n_min", "n_max", "action", "forced", "n_plugged", "n_charging", "capped"}
+        self.cols = {c: np.zeros(self.n_steps, dtype=np.int64 if c in ints else np.float64)
+                     for c in (*TRACE_COLUMNS, LIMIT_COLUMN)}
 
 
 def day_summary(case: Case, day: int, cols: dict[str, np.ndarray], dt_h: float, misses: int, departures: int,
-                shortfall_kwh: float, weather: int | None = None, forecast: int | None = None) -> DaySummary:
+                shortfall_kwh: float, weather: int | None = None, forecast: int | None = None,
+                limited: bool = False) -> DaySummary:
     """A day's figures from its trace columns and departures (the simulator and the aggregator alike)."""
     c = cols
     extra: dict = {}
@@ -70,7 +78,7 @@ def day_summary(case: Case, day: int, cols: dict[str, np.ndarray], dt_h: float, 
     return DaySummary(
         day=day, reward=float(c["reward"].sum()), energy_kwh=float(c["fleet_kw"].sum() * dt_h),
         forced=int(c["forced"].sum()), deadline_misses=misses, departures=departures, shortfall_kwh=shortfall_kwh,
-        **extra,
+        capped=int(c[LIMIT_COLUMN].sum()) if limited else None, **extra,
     )
 
 
@@ -91,8 +99,10 @@ class RunRecorder:
     """
 
     def __init__(self, case: Case, steps_per_day: int, step_min: int,
-                 on_day_end: Callable[[DaySummary], None] | None = None) -> None:
+                 on_day_end: Callable[[DaySummary], None] | None = None, limited: bool = False) -> None:
+        """`limited`: the site has a power limit, so its trace and summaries count `capped`."""
         self.case, self.steps_per_day, self.step_min = case, steps_per_day, step_min
+        self.limited = limited
         self.dt_h = step_min / 60.0
         self.on_day_end = on_day_end
         self.days: list[DaySummary] = []
@@ -120,7 +130,7 @@ class RunRecorder:
         self.shortfall_kwh += shortfall_kwh
 
     def record_step(self, i: int, *, fleet_kw: float, signal_kw: float, reward: float, n_min: int, n_max: int,
-                    action: int, forced: int, n_plugged: int, n_charging: int) -> None:
+                    action: int, forced: int, n_plugged: int, n_charging: int, capped: int = 0) -> None:
         """Simulation step `i` of the day (its row of `trace.csv`)."""
         assert self.trace is not None, "begin_day() first"
         c = self.trace.cols
@@ -128,12 +138,13 @@ class RunRecorder:
         c["fleet_kw"][i], c["signal_kw"][i], c["reward"][i] = fleet_kw, signal_kw, reward
         c["n_min"][i], c["n_max"][i], c["action"][i] = n_min, n_max, action
         c["forced"][i], c["n_plugged"][i], c["n_charging"][i] = forced, n_plugged, n_charging
+        c[LIMIT_COLUMN][i] = capped
 
     def close_day(self) -> DaySummary:
         assert self.trace is not None, "begin_day() first"
         c = self.trace.cols
         summary = day_summary(self.case, self.day, c, self.dt_h, self.misses, self.departures, self.shortfall_kwh,
-                              self.weather, self.forecast)
+                              self.weather, self.forecast, self.limited)
         self.days.append(summary)
         self.traces.append(c)
         if self.on_day_end is not None:
@@ -143,7 +154,8 @@ class RunRecorder:
     def trace_columns(self, skip_days: int = 0) -> dict[str, np.ndarray]:
         """The closed days' trace, concatenated (after the first `skip_days`)."""
         kept = self.traces[skip_days:]
-        return {c: np.concatenate([t[c] for t in kept]) if kept else np.zeros(0) for c in TRACE_COLUMNS}
+        names = (*TRACE_COLUMNS, LIMIT_COLUMN) if self.limited else TRACE_COLUMNS
+        return {c: np.concatenate([t[c] for t in kept]) if kept else np.zeros(0) for c in names}
 
     def result(self, policy: str, expected_daily_kwh: float | None) -> SimResult:
         return SimResult(self.case, policy, list(self.days), self.trace_columns(), expected_daily_kwh)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from common.model.config import Case, Config
-from common.sim.records import TRACE_COLUMNS, DaySummary, SimResult
+from common.sim.records import LIMIT_COLUMN, TRACE_COLUMNS, DaySummary, SimResult
 
 _FLOAT_COLUMNS = {"fleet_kw", "signal_kw", "reward"}
 
@@ -31,6 +31,8 @@ def summary_dict(result: SimResult, config: Config) -> dict:
         "deadline_misses": int(sum(d.deadline_misses for d in result.days)),
         "departures": int(sum(d.departures for d in result.days)),
     }
+    if any(d.capped is not None for d in result.days):  # a site with a power limit (site.max_kw)
+        total["capped"] = int(sum(d.capped or 0 for d in result.days))
     if result.case is Case.pv:
         pv = sum(d.pv_kwh or 0.0 for d in result.days)
         used = sum(d.pv_used_kwh or 0.0 for d in result.days)
@@ -64,13 +66,14 @@ def read_summary(path: Path) -> SimResult:
 
 def write_trace(result: SimResult, path: Path) -> None:
     """One row per simulation step; the signal column is named for the case."""
-    header = [signal_name(result.case) if c == "signal_kw" else c for c in TRACE_COLUMNS]
-    cols = [result.trace[c] for c in TRACE_COLUMNS]
+    names = (*TRACE_COLUMNS, LIMIT_COLUMN) if LIMIT_COLUMN in result.trace else TRACE_COLUMNS
+    header = [signal_name(result.case) if c == "signal_kw" else c for c in names]
+    cols = [result.trace[c] for c in names]
     with path.open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(header)
         for row in zip(*cols, strict=True):
-            w.writerow([f"{v:.6g}" if c in _FLOAT_COLUMNS else int(v) for c, v in zip(TRACE_COLUMNS, row, strict=True)])
+            w.writerow([f"{v:.6g}" if c in _FLOAT_COLUMNS else int(v) for c, v in zip(names, row, strict=True)])
 
 
 def plot_last_day(result: SimResult, path: Path) -> None:

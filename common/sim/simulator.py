@@ -79,7 +79,8 @@ class FleetSim:
             from common.model.pv import make_pv_source
 
             self._pv_source = make_pv_source(config)
-        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min)
+        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min,
+                                   limited=config.site.max_kw is not None)
 
     @property
     def days(self) -> list[DaySummary]:
@@ -105,7 +106,8 @@ class FleetSim:
             self.curve = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
         self.control = Controller(self.config, self.case, self.fleet.n, self.curve)
         self.view = self.control.view
-        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end)
+        self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end,
+                                   self.records.limited)
         self._begin_day(0)
         self._advance()  # nothing is due at the epoch, but the rule is the same
         self._decision = self.control.decide(self.fleet.now)
@@ -152,7 +154,7 @@ class FleetSim:
         self.records.record_step(k, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
                                  action=action, forced=int(np.count_nonzero(charging & commands.forced)),
                                  n_plugged=int(np.count_nonzero(plugged)),
-                                 n_charging=int(np.count_nonzero(charging)))
+                                 n_charging=int(np.count_nonzero(charging)), capped=commands.n_capped)
         if self.case is Case.pv:
             self.control.observe_pv(signal)  # the sample of this step is seen from the next on
         self.fleet.tick()

@@ -360,7 +360,9 @@ class Inbox:
                  step_s: float | None = None, skew_s: float | None = None) -> None:
         """`skew_s`: the tolerated clock skew (`Config.clock_skew_s`); `step_s` (sim mode): messages are
         stamped a step ahead of the last tick served."""
-        self.q: queue.Queue = queue.Queue()
+        # SimpleQueue (C): a site of per-EV gateways puts ~25,000 samples through here per control step, and
+        # queue.Queue's lock and condition cost more than the decode itself (profiled: 3.5 µs a put and get).
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.rejected = rejected if rejected is not None else Rejections()
         self.guard = guard or SourceGuard()
         if skew_s is not None:
@@ -400,11 +402,13 @@ class Inbox:
         return msg
 
     def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
+        admit, put = self.admit, self.q.put
+
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            msg = self.admit(key, sample.payload.to_bytes(), model)
+            msg = admit(key, sample.payload.to_bytes(), model)
             if msg is not None:
-                self.q.put((tag, key, msg))
+                put((tag, key, msg))
 
         return on_sample
 

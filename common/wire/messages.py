@@ -310,6 +310,15 @@ class Telemetry(Message):
     fallbacks: dict[Text, Count] = Field(
         default_factory=dict, max_length=MAX_ENTRIES,
         description="Plugged EVs on a fallback now: departure (default stay), energy_to_full (site's assumption).")
+    # The site's power limit (`site.max_kw`, docs/design.md §3.4) and what a portfolio splits on (§9.7).
+    capped: Count = Field(default=0, description="Critical EVs the site's power limit keeps idle now.")
+    max_kw: float | None = Field(default=None, ge=0, le=MAX_SITE_KW, description="The site's power limit; null: none.")
+    headroom_kw: float | None = Field(default=None, ge=-MAX_SITE_KW, le=MAX_SITE_KW,
+                                      description="The limit less the fleet power; null: no limit.")
+    band_min_kw: float | None = Field(default=None, ge=0, le=MAX_SITE_KW, description="The decision in force's "
+                                      "least power: its n_min EVs (priority order) at their max.")
+    band_max_kw: float | None = Field(default=None, ge=0, le=MAX_SITE_KW, description="… and its most: n_max EVs, "
+                                      "within the limit.")
 
 
 class ReferenceSchedule(Message):
@@ -571,7 +580,8 @@ def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Mes
     try:
         # Strict: a wire value must already have its field's msgpack type (an integer passes for a
         # number, nothing else converts: no "3" for 3, no 1 for true, no str for bin), as the schema says.
-        return model.model_validate(raw, strict=True)
+        # The validator itself: `model_validate`'s Python wrapper costs a fifth of a per-EV status's validation.
+        return model.__pydantic_validator__.validate_python(raw, strict=True)
     except ValidationError as exc:
         e = exc.errors(include_url=False, include_input=False)[0]
         where = ".".join(str(p) for p in e["loc"])

@@ -352,6 +352,18 @@ def _step_bounds(h: Horizon) -> tuple[np.ndarray, np.ndarray, list[Miss]]:
 # -- helpers --------------------------------------------------------------------------------------
 
 
+def _limit_kw(h: Horizon) -> float | None:
+    """The site's power limit (`site.max_kw`): every program bounds the fleet's power per step by it."""
+    return h.config.site.max_kw
+
+
+def _infeasible(h: Horizon, solver: str, message: str) -> OracleError:
+    limit = _limit_kw(h)
+    if limit is None:
+        return OracleError(f"{solver}: {message}")
+    return OracleError(f"{solver}: {message} (site.max_kw {limit:g} kW: the targets may not fit under the limit)")
+
+
 def _coo(rows: list[np.ndarray], cols: list[np.ndarray], vals: list[np.ndarray], shape) -> sp.csc_matrix:
     return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape)
 
@@ -421,15 +433,19 @@ def _solve_continuous(h: Horizon, t0: float) -> OracleSolution:
         n_eq = 2 * n_s
         a_eq = _coo(eq_rows[:6], eq_cols[:6], eq_vals[:6], (n_eq, nv))
         a_ub = _coo([eq_rows[6] - 2 * n_s, eq_rows[7] - 2 * n_s], eq_cols[6:], eq_vals[6:], (n_k, nv))
+        b_ub = np.zeros(n_k)
+        if (limit := _limit_kw(h)) is not None:  # Σ_i p_ik ≤ the site limit, every step
+            a_ub = sp.vstack([a_ub, sp.csc_matrix((np.ones(m), (pair_k, ar(m))), shape=(n_k, nv))]).tocsc()
+            b_ub = np.concatenate([b_ub, np.full(n_k, limit)])
         ub[o_y:] = h.signal_kw
         cost[o_y:] = -1.0
         build_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        res = linprog(cost, A_ub=a_ub, b_ub=np.zeros(n_k), A_eq=a_eq, b_eq=b_eq[:n_eq],
+        res = linprog(cost, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=b_eq[:n_eq],
                       bounds=np.column_stack([lb, ub]), method="highs")
         solve_s = time.perf_counter() - t1
         if res.status != 0:
-            raise OracleError(f"HiGHS: {res.message}")
+            raise _infeasible(h, "HiGHS", res.message)
         x = res.x
         objective = float(x[o_y:].sum())
         status = "optimal"
@@ -437,6 +453,8 @@ def _solve_continuous(h: Horizon, t0: float) -> OracleSolution:
         import clarabel
 
         b_eq[2 * n_s :] = -h.signal_kw  # y − Σ p = −P_ref
+        if (limit := _limit_kw(h)) is not None:  # y = P_t − P_ref_t, and P_t ≤ the site limit
+            ub[o_y:] = limit - h.signal_kw
         a_eq = _coo(eq_rows, eq_cols, eq_vals, (2 * n_s + n_k, nv))
         # Inequalities from the finite bounds: x ≤ ub and −x ≤ −lb.
         up = np.flatnonzero(np.isfinite(ub))
@@ -455,7 +473,7 @@ def _solve_continuous(h: Horizon, t0: float) -> OracleSolution:
         solve_s = time.perf_counter() - t1
         status = str(sol.status)
         if status not in ("Solved", "AlmostSolved"):
-            raise OracleError(f"Clarabel: {status}")
+            raise _infeasible(h, "Clarabel", status)
         x = np.asarray(sol.x)
         objective = -float(np.square(x[o_y:]).sum())
     p = np.clip(x[:m], 0.0, h.max_kw[pair_ev])
@@ -476,10 +494,20 @@ def _segments(h: Horizon, cap_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     PV: gain P for each of ⌊PV/P⌋ EVs, PV mod P for one more, nothing above (as negative costs).
     """
     p_kw, r = h.power_kw, h.signal_kw
+    limit = _limit_kw(h)
+    most = None if limit is None else math.floor(limit / p_kw + 1e-9)  # EVs at P the site limit allows
+    if most is not None:
+        cap_k = np.minimum(cap_k, most)
     if h.case is Case.pv:
         full = np.floor(r / p_kw + 1e-12)
         steps = np.repeat(np.arange(h.n_steps), 3)
-        ub = np.column_stack([full, np.ones(h.n_steps), np.full(h.n_steps, np.inf)]).ravel()
+        ub = np.column_stack([full, np.ones(h.n_steps), np.full(h.n_steps, np.inf)])
+        if most is not None:
+            # The segments fill in order (their gains fall), so capping them in order caps the count exactly.
+            first = np.minimum(ub[:, 0], most)
+            second = np.minimum(ub[:, 1], most - first)
+            ub = np.column_stack([first, second, most - first - second])
+        ub = ub.ravel()
         gain = np.column_stack([np.full(h.n_steps, p_kw), r - p_kw * full, np.zeros(h.n_steps)]).ravel()
         return steps, ub, -gain
     steps = np.repeat(np.arange(h.n_steps), cap_k)
@@ -565,7 +593,7 @@ def _solve_on_off(h: Horizon, hold: bool, t0: float, time_limit: float) -> Oracl
         status = "optimal"
     solve_s = time.perf_counter() - t1
     if not ok:
-        raise OracleError(f"HiGHS: {res.message}")
+        raise _infeasible(h, "HiGHS", res.message)
     x = res.x[:m]
     frac = float(np.max(np.minimum(x, 1.0 - x), initial=0.0))
     on = x > 0.5
@@ -591,6 +619,9 @@ def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
     lo, hi, misses = _step_bounds(h)
     kw = h.max_kw[pair_ev]
     cap_k = np.bincount(pair_k, weights=kw, minlength=n_k)  # the most the plugged EVs draw per step
+    limit = _limit_kw(h)
+    if limit is not None:
+        cap_k = np.minimum(cap_k, limit)
     ar = np.arange
     nf = ~h.stay_first
     o_y = m
@@ -612,6 +643,12 @@ def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
         row_lo = np.concatenate([np.zeros(n_s), np.full(n_k, -np.inf)])
         row_hi = np.zeros(n_s + n_k)
         const = 0.0
+        if limit is not None:  # Σ kw x ≤ the site limit per step (rows n_s + n_k …)
+            rows += [n_s + n_k + pair_k]
+            cols += [ar(m)]
+            vals += [kw]
+            row_lo = np.concatenate([row_lo, np.full(n_k, -np.inf)])
+            row_hi = np.concatenate([row_hi, np.full(n_k, limit)])
     else:
         seg_k = np.repeat(ar(n_k), np.ceil(cap_k).astype(np.int64))
         offsets = np.concatenate(([0], np.cumsum(np.ceil(cap_k).astype(np.int64))[:-1]))
@@ -623,10 +660,12 @@ def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
         vals += [-kw, np.ones(seg_k.size)]
         cost = np.concatenate([np.zeros(m + n_s), np.square(r[seg_k] - (mm + 1)) - np.square(r[seg_k] - mm)])
         lb = np.concatenate([np.zeros(m), lo, np.zeros(seg_k.size)])
-        ub = np.concatenate([np.ones(m), hi, np.ones(seg_k.size)])
+        # Unit kW segments up to the most the step allows; a limit that is not whole kW shortens its last one.
+        seg_ub = np.ones(seg_k.size) if limit is None else np.minimum(1.0, cap_k[seg_k] - mm)
+        ub = np.concatenate([np.ones(m), hi, seg_ub])
         row_lo = row_hi = np.zeros(n_s + n_k)
         const = float(np.square(r).sum())
-    a = _coo(rows, cols, vals, (n_s + n_k, nv))
+    a = _coo(rows, cols, vals, (row_lo.size, nv))
     integrality = np.zeros(nv)
     integrality[:m] = ~h.modulating[pair_ev]
     build_s = time.perf_counter() - t0
@@ -635,7 +674,7 @@ def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
                options={"time_limit": time_limit, "mip_rel_gap": 1e-4})
     solve_s = time.perf_counter() - t1
     if not (res.status == 0 or (res.status == 1 and res.x is not None)):
-        raise OracleError(f"HiGHS: {res.message}")
+        raise _infeasible(h, "HiGHS", res.message)
     status = "optimal" if res.status == 0 else "time limit"
     bound = getattr(res, "mip_dual_bound", None)  # how good the optimum can be, for a schedule stopped early
     x = np.clip(res.x[:m], 0.0, 1.0)

@@ -121,7 +121,9 @@ class AggregatorCore:
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
-        self.records = RunRecorder(self.case, self.spd, self.step_min)
+        self.limit_kw = config.site.max_kw
+        self.records = RunRecorder(self.case, self.spd, self.step_min, limited=self.limit_kw is not None)
+        self._flex = (0.0, 0.0)  # the decision in force's band in kW: the power at n_min and at n_max
         self.decision: Decision | None = None
         self.commands: Commands | None = None
         self.action = 0
@@ -259,9 +261,10 @@ class AggregatorCore:
         self.power = np.concatenate([self.power, np.zeros(n - m)])
         self.col_gw = np.concatenate([self.col_gw, np.full(n - m, -1, dtype=np.int64)])
         if self.commands is not None:
-            for name in ("on", "forced", "commanded", "power_kw"):
+            for name in ("on", "forced", "commanded", "power_kw", "capped"):
                 old = getattr(self.commands, name)
-                setattr(self.commands, name, np.concatenate([old, np.zeros(n - m, dtype=old.dtype)]))
+                if old is not None:
+                    setattr(self.commands, name, np.concatenate([old, np.zeros(n - m, dtype=old.dtype)]))
 
     def _apply_pending(self, keep_power: bool = False) -> None:
         if not keep_power:  # lockstep: an EV that does not report this step draws nothing
@@ -357,6 +360,7 @@ class AggregatorCore:
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
+            self._flex = self._band(d)
             if self.on_transition is not None and self.observe is not None:
                 self._prev = (self._day, i // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
@@ -454,6 +458,7 @@ class AggregatorCore:
         self.decision = d
         self.action = int(self.policy.act(d))
         self.commands = self.control.command(d, self.action)
+        self._flex = self._band(d)
         self._live_until = now_s + validity_s
         out = StepOutput()
         self._columns = []
@@ -489,12 +494,25 @@ class AggregatorCore:
         out.columns = self._columns
         return out
 
+    def _band(self, d: Decision) -> tuple[float, float]:
+        """The decision's band in kW: the power of its first n_min and first n_max EVs in priority order (what a
+        portfolio may ask of this site over the control step), within the site's limit."""
+        from common.control.dispatch import priority_order
+
+        power = np.cumsum(self.view.max_power_kw[priority_order(d.sets, self.view)])
+        lo = float(power[d.n_min - 1]) if d.n_min > 0 else 0.0
+        hi = float(power[d.n_max - 1]) if d.n_max > 0 else 0.0
+        if self.limit_kw is not None:
+            lo, hi = min(lo, self.limit_kw), min(hi, self.limit_kw)
+        return lo, hi
+
     def _telemetry(self, time_s: float, step: int, fleet_kw: float, signal: float, r: float, forced: int,
                    n_plugged: int, n_charging: int) -> Telemetry:
         d = self.decision
         assert d is not None
         t = self.stays.total
         self._seq += 1
+        limit = self.limit_kw
         return Telemetry(
             seq=self._seq, time=time_s, step=step, day=max(0, self._day),
             state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
@@ -504,6 +522,9 @@ class AggregatorCore:
             departures=t.departures, deadline_misses=t.deadline_misses, shortfall_kwh=t.shortfall_kwh,
             left_early=t.left_early, left_early_kwh=t.left_early_kwh, overstays=t.overstays,
             fallbacks=self.stays.fallbacks(self.view.plugged),
+            capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
+            headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
+            band_max_kw=self._flex[1],
         )
 
     def _live_pv_kw(self, now_s: float) -> float:
@@ -567,7 +588,7 @@ class AggregatorCore:
         forced = int(np.count_nonzero(charging & self.commands.forced))
         self.records.record_step(i, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
                                  action=self.action, forced=forced, n_plugged=self._row["n_plugged"],
-                                 n_charging=int(np.count_nonzero(charging)))
+                                 n_charging=int(np.count_nonzero(charging)), capped=self.commands.n_capped)
         if self.case is Case.pv:
             self.control.observe_pv(signal)  # the sample of step k is seen from step k+1 on
         tel = self._telemetry(self.clock.step_epoch(k), k, fleet_kw, signal, r, forced, self._row["n_plugged"],
