@@ -43,6 +43,17 @@ def dispatch(sets: FleetSets, view: FleetView, action: int) -> np.ndarray:
     return on
 
 
+def band_kw(sets: FleetSets, view: FleetView) -> tuple[float, float]:
+    """The power band of H_t in kW: the first n_min and the first n_max EVs of the priority order at their max,
+    within the site's limit. What the site can be asked for over the control step (a portfolio splits on it)."""
+    power = np.cumsum(view.max_power_kw[priority_order(sets, view)])
+    lo = float(power[sets.n_min - 1]) if sets.n_min > 0 else 0.0
+    hi = float(power[sets.n_max - 1]) if sets.n_max > 0 else 0.0
+    if sets.limit_kw is not None:
+        lo, hi = min(lo, sets.limit_kw), min(hi, sets.limit_kw)
+    return lo, hi
+
+
 def marginal_kw(sets: FleetSets, view: FleetView, order: np.ndarray, target_kw: float | None) -> np.ndarray:
     """For each position j of `order`, the kW its EV is commanded when it is the marginal one (action j+1):
     its max power, or — on a modulating station, not critical, with a target — what is left of the target

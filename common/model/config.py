@@ -22,6 +22,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     field_validator,
     model_serializer,
@@ -290,7 +291,7 @@ class SiteConfig(_Model):
                                  "None: no limit.")
 
     @model_serializer(mode="wrap")
-    def _without_unset_limit(self, handler):  # noqa: ANN001, ANN202 - pydantic's serializer protocol
+    def _without_unset_limit(self, handler: SerializerFunctionWrapHandler) -> object:
         # A site without a limit dumps as it did before the limit existed: the same summary.json bytes and
         # the same configuration digest (models trained on it stay valid).
         data = handler(self)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.control.controller import Commands, Controller
+from common.control.dispatch import band_kw
 from common.control.observation import FleetView
 from common.control.policy import Decision, Policy
 from common.control.reference import ReferenceCurve
@@ -360,7 +361,7 @@ class AggregatorCore:
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
-            self._flex = self._band(d)
+            self._flex = band_kw(d.sets, self.view)
             if self.on_transition is not None and self.observe is not None:
                 self._prev = (self._day, i // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
@@ -458,7 +459,7 @@ class AggregatorCore:
         self.decision = d
         self.action = int(self.policy.act(d))
         self.commands = self.control.command(d, self.action)
-        self._flex = self._band(d)
+        self._flex = band_kw(d.sets, self.view)
         self._live_until = now_s + validity_s
         out = StepOutput()
         self._columns = []
@@ -493,18 +494,6 @@ class AggregatorCore:
         out.commands = self._commands_for(slots, now_s, until)
         out.columns = self._columns
         return out
-
-    def _band(self, d: Decision) -> tuple[float, float]:
-        """The decision's band in kW: the power of its first n_min and first n_max EVs in priority order (what a
-        portfolio may ask of this site over the control step), within the site's limit."""
-        from common.control.dispatch import priority_order
-
-        power = np.cumsum(self.view.max_power_kw[priority_order(d.sets, self.view)])
-        lo = float(power[d.n_min - 1]) if d.n_min > 0 else 0.0
-        hi = float(power[d.n_max - 1]) if d.n_max > 0 else 0.0
-        if self.limit_kw is not None:
-            lo, hi = min(lo, self.limit_kw), min(hi, self.limit_kw)
-        return lo, hi
 
     def _telemetry(self, time_s: float, step: int, fleet_kw: float, signal: float, r: float, forced: int,
                    n_plugged: int, n_charging: int) -> Telemetry:

@@ -80,7 +80,7 @@ def test_the_oracle_keeps_the_fleet_under_the_limit():
         assert capped.objective <= free.objective + 1e-6
     pv = {"seed": 2, "case": "pv", "fleet": {"n_evs": 10}}
     assert solve_oracle(limited(8.0, **pv), Case.pv, 1).fleet_kw.max() <= 8.0 + 1e-6
-    with pytest.raises(OracleError, match="site.max_kw"):  # targets that cannot fit: said, not hidden
+    with pytest.raises(OracleError, match=r"site\.max_kw"):  # targets that cannot fit: said, not hidden
         solve_oracle(limited(3.5, seed=2, fleet={"n_evs": 10}), Case.load, 1)
 
 
@@ -90,3 +90,54 @@ def test_mpc_plans_and_acts_under_the_limit():
     r = simulate(cfg, mpc, 1, Case.load)
     assert r.trace["fleet_kw"].max() <= 15.0 + 1e-9
     assert mpc.failures == 0
+
+
+def test_a_late_critical_arrival_charges_only_within_the_headroom():
+    ctl = Controller(limited(12.0), Case.load, 4)
+    view_of([{"departure": NOW + 900}, {"departure": NOW + 950}, {"departure": NOW + 990}, {"departure": NOW + 999}],
+            ctl)
+    ctl.view.plugged[2:] = False  # two arrive later
+    d = ctl.decide(NOW)
+    commands = ctl.command(d, 2)  # 10 kW of 12 on
+    assert commands.n_capped == 0
+    # Both arrive critical: only 2 kW are left, which neither of the 5 kW EVs fits into.
+    ctl.view.plugged[2:] = True
+    ctl.view.departure_min[2:] = NOW + 20
+    ctl.view.energy_needed_kwh[2:] = 1.5
+    new = ctl.admit_arrivals(commands, NOW + 10)
+    assert new.tolist() == [False, False, True, True]
+    assert commands.on.tolist() == [True, True, False, False] and commands.n_capped == 2
+    assert commands.power_kw[commands.on].sum() <= 12.0
+    free = Controller(Config(), Case.load, 1)
+    view_of([{"departure": NOW + 20, "needed": 1.5}], free)
+    assert free.no_commands().capped is None  # no limit, nothing counted
+
+
+def test_telemetry_shows_the_limit_the_headroom_and_the_capped():
+    from common.wire.messages import EVStatus, Telemetry, decode, encode
+    from services.aggregator.core import AggregatorCore
+
+    t0 = 1_585_724_400.0  # 2020-04-01 00:00 in Los Angeles, the epoch
+    core = AggregatorCore(limited(11.0), Case.load, make_policy("uncontrolled"))
+    for i, (dep_min, need) in enumerate([(20, 1.6), (30, 1.6), (40, 1.6), (900, 1.0)]):
+        core.on_status(EVStatus(seq=0, time=t0, ev_id=f"ev-{i}", station_id="s", plugged=True,
+                                departure=t0 + 60 * dep_min, energy_needed_kwh=need, energy_to_full_kwh=8.0,
+                                power_kw=0.0, max_power_kw=5.0))
+    tel = core.control_live(t0, 1500.0).telemetry
+    assert (tel.n_min, tel.n_max, tel.capped) == (2, 2, 1)  # three critical, two fit, one capped
+    assert tel.max_kw == 11.0 and tel.band_min_kw == tel.band_max_kw == 10.0
+    assert tel.headroom_kw == 11.0 - tel.fleet_kw
+    assert decode(encode(tel), Telemetry).headroom_kw == tel.headroom_kw  # on the wire as in the contract
+    free = AggregatorCore(Config(), Case.load, make_policy("uncontrolled"))
+    free.on_status(EVStatus(seq=0, time=t0, ev_id="ev-0", station_id="s", plugged=True, departure=t0 + 1200,
+                            energy_needed_kwh=1.6, energy_to_full_kwh=8.0, power_kw=0.0, max_power_kw=5.0))
+    tel = free.control_live(t0, 1500.0).telemetry
+    assert tel.max_kw is None and tel.headroom_kw is None and tel.capped == 0 and tel.band_max_kw == 5.0
+
+
+@pytest.mark.parametrize("case", [Case.load, Case.pv], ids=lambda c: c.value)
+def test_mpc_under_a_limit_the_critical_set_exceeds(case):
+    cfg = limited(12.0, seed=1, case=case.value)
+    r = simulate(cfg, MPC(), 1, case)
+    assert r.trace["fleet_kw"].max() <= 12.0 + 1e-9
+    assert r.days[0].capped > 0
