@@ -52,8 +52,10 @@ def _cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "services", *args]
 
 
-def _common(opts: UpOptions, endpoint: str) -> list[str]:
-    args = ["--site", opts.site, "--connect", endpoint]
+def _common(opts: UpOptions, endpoints: list[str]) -> list[str]:
+    args = ["--site", opts.site]
+    for endpoint in endpoints:  # in order: a client fails over to the next router (docs/deploy.md)
+        args += ["--connect", endpoint]
     if opts.config is not None:
         args += ["--config", str(opts.config)]
     if opts.seed is not None:
@@ -73,10 +75,25 @@ def monitor_command(site: str, port: int) -> str:
     return f"evfleet monitor --connect {local_endpoint(port)} --site {site}"
 
 
+def router_command(listen: str, connect: list[str] | tuple[str, ...] = (), config: Path | None = None) -> list[str]:
+    """`evfleet router` on `listen`, meshed with the routers at `connect` (already up: it waits for them)."""
+    args = ["router", "--listen", listen]
+    for endpoint in connect:
+        args += ["--connect", endpoint]
+    if config is not None:
+        args += ["--config", str(config)]
+    return _cmd(*args)
+
+
 def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     """The `evfleet` invocations `up` starts, in start order (the simulator last: it waits for the others)."""
-    endpoint = local_endpoint(port)
-    common = _common(opts, endpoint)
+    return {"router": router_command(local_endpoint(port), config=opts.config),
+            **site_commands(opts, [local_endpoint(port)])}
+
+
+def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]:
+    """One site's services (aggregator, PV feed, stations) on the routers at `endpoints`, in start order."""
+    common = _common(opts, endpoints)
     choice = ["--policy", opts.policy] if opts.policy is not None else ["--model", str(opts.model)]
     sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), "--case", opts.case.value, *common]
     if opts.batch:
@@ -89,21 +106,18 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
         agg += ["--learn", "--regressor", regressor, "--trees", str(trees), "--iterations", str(iterations),
                 "--gamma", repr(gamma), "--sync-refit" if opts.speed == 0 else "--no-sync-refit"]
         sim += ["--ack-timeout", "3600"]
-    router_args = ["router", "--listen", endpoint]
-    if opts.config is not None:
-        router_args += ["--config", str(opts.config)]
     commands = {
-        "router": _cmd(*router_args),
         "aggregator": _cmd(*agg),
         "pv_feed": _cmd("pv-feed", *common),
         "charger_sim": _cmd(*sim),
     }
     if opts.stations == "ocpp":
-        commands = _with_ocpp(commands, opts, port, sim)
+        commands = _with_ocpp(commands, opts, endpoints, sim)
     return commands
 
 
-def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, port: int, sim: list[str]) -> dict[str, list[str]]:
+def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[str],
+               sim: list[str]) -> dict[str, list[str]]:
     """`--stations ocpp`: an OCPP gateway in lockstep before the simulator, whose stations then speak OCPP to it."""
     import json
 
@@ -114,8 +128,8 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, port: int, sim: 
     gw_config.parent.mkdir(parents=True, exist_ok=True)
     # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0).
     gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True}) + "\n", encoding="utf-8")
-    gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
-                   "--connect", local_endpoint(port), "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
+    gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config),
+                   *_common(opts, endpoints), "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
     sim = [*sim, "--protocol", "ocpp", "--gateway", ws]
     if "--batch" in sim:
         sim.remove("--batch")  # the gateway batches
@@ -210,28 +224,44 @@ def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> 
     from common.wire.bus import free_port
 
     port = opts.port or free_port()
-    opts.out.mkdir(parents=True, exist_ok=True)
     logs = opts.out / "logs"
-    logs.mkdir(exist_ok=True)
+    run_processes({name: (cmd, logs / f"{name}.log") for name, cmd in service_commands(opts, port).items()},
+                  routers={"router"}, timeout_s=opts.timeout_s, on_poll=on_poll)
+
+
+def run_processes(commands: dict[str, tuple[list[str], Path]], routers: set[str], timeout_s: float | None = None,
+                  on_poll: Callable[[], None] | None = None,
+                  on_start: Callable[[dict[str, subprocess.Popen]], None] | None = None,
+                  router_loss_fatal: bool = True) -> None:
+    """Start `commands` (name → (argv, log file)) in order, wait until every one not in `routers` has exited 0,
+    then stop them all (routers last). A child that fails raises ServiceError, and so does a router that exits
+    unless `router_loss_fatal` is off (a mesh: its sites fail over or wait for the router to return).
+
+    `on_start(procs)` is called once all are started (a test's hook: it may kill one); `on_poll()` every 50 ms."""
     procs: dict[str, subprocess.Popen] = {}
     files = []
     try:
-        for name, cmd in service_commands(opts, port).items():
-            log = (logs / f"{name}.log").open("w", encoding="utf-8")
+        for name, (cmd, path) in commands.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            log = path.open("w", encoding="utf-8")
             files.append(log)
             procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                            start_new_session=True, env=_local_env())
+        if on_start is not None:
+            on_start(procs)
         started = time.monotonic()
-        services = [n for n in procs if n != "router"]
+        services = [n for n in procs if n not in routers]
         while True:
             for name, p in procs.items():
                 code = p.poll()
-                if code not in (None, 0) or (name == "router" and code is not None):
-                    raise ServiceError(f"{name} exited with code {code}: {_tail(logs / f'{name}.log')}")
+                if code is None or (code == 0 and name not in routers):
+                    continue
+                if name not in routers or router_loss_fatal:  # a mesh router gone: its sites fail over or wait
+                    raise ServiceError(f"{name} exited with code {code}: {_tail(commands[name][1])}")
             if all(procs[n].poll() == 0 for n in services):
                 break
-            if opts.timeout_s is not None and time.monotonic() - started > opts.timeout_s:
-                raise ServiceError(f"the run did not finish in {opts.timeout_s:g} s")
+            if timeout_s is not None and time.monotonic() - started > timeout_s:
+                raise ServiceError(f"the run did not finish in {timeout_s:g} s")
             if on_poll is not None:
                 on_poll()
             time.sleep(0.05)

@@ -66,7 +66,6 @@ import secrets
 import shutil
 import subprocess
 import tempfile
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -175,22 +174,13 @@ class StationsFile(BaseModel):
 
 def load_stations(path: Path) -> StationsFile:
     """The validated stations file; ValueError with one line on any problem."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
-    try:
-        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        kind = "TOML" if path.suffix.lower() == ".toml" else "JSON"
-        raise ValueError(f"{path}: not valid {kind}: {str(exc).splitlines()[0]}") from None
+    from services.files import read_table, validation_line
+
+    data = read_table(path)
     try:
         return StationsFile.model_validate(data)
     except ValidationError as exc:
-        e = exc.errors()[0]
-        where = ".".join(str(p) for p in e["loc"])
-        msg = str(e["msg"]).removeprefix("Value error, ")
-        raise ValueError(f"{path}: {where + ': ' if where else ''}{msg}") from None
+        raise ValueError(validation_line(path, exc)) from None
 
 
 # -- roles and the access-control block -------------------------------------------------------

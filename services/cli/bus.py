@@ -175,6 +175,52 @@ def _service_errors(fn):
         raise typer.Exit(130) from None
 
 
+def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -> None:
+    """`evfleet up --sites N [--routers M] [--sites-file F]`: a router mesh and its sites (services.mesh)."""
+    from common.model.config import ConfigError
+    from common.sim.results import read_summary
+    from common.wire.bus import free_port
+    from services.mesh import load_sites_file, plan_mesh
+    from services.runner import ServiceError
+
+    if stations != "sim":
+        raise UserError("--sites: the mesh runs the simulated stations (--stations sim)")
+    try:
+        spec = load_sites_file(sites_file) if sites_file is not None else None
+        m = n_routers or (spec.routers if spec is not None and spec.routers else 1)
+        ports = [port or free_port(), *[free_port() for _ in range(m - 1)]]
+        if len(set(ports)) != m:
+            raise ConfigError("--port: choose another, a free port the mesh picked is the same")
+        if learn:
+            if base.model is not None or base.policy not in (None, "random", "fqi"):
+                raise UserError("--learn acts with the learner (day 0 random, then FQI): give no --model, "
+                                "and --policy random or none")
+            base.policy = "random"
+        mesh = plan_mesh(base, cfg, n_sites, spec, ports)
+    except ConfigError as exc:
+        raise UserError(f"--sites-file: {exc}" if sites_file is not None else str(exc)) from None
+    for site in mesh.sites:  # fail fast, before any process starts
+        if site.opts.learn is None:
+            try:
+                _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
+            except UserError as exc:
+                raise UserError(f"site {site.name!r}: {exc}") from None
+    typer.echo(f"watch it live: evfleet monitor --connect {mesh.endpoint(0)} --site '*'", err=True)
+    try:
+        mesh.run()
+    except ServiceError as exc:
+        typer.echo(f"evfleet: error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        typer.echo("evfleet: interrupted; services stopped", err=True)
+        raise typer.Exit(130) from None
+    for site in mesh.sites:
+        out.print(f"site {site.name} (router {site.routers[0]}{', failover' if len(site.routers) > 1 else ''}):")
+        print_day_table(read_summary(site.opts.out / "summary.json"))
+    out.print(f"wrote {len(mesh.sites)} sites' summary.json and trace.csv under {base.out}/<site>/ (logs in "
+              f"{base.out}/<site>/logs, the routers' in {base.out}/logs)")
+
+
 def register(app: typer.Typer) -> None:
     """Add the service commands to `app`."""
     from common.model.config import Case
@@ -198,6 +244,10 @@ def register(app: typer.Typer) -> None:
             "--zenoh-config", envvar="EVFLEET_ZENOH_CONFIG",
             help="A zenoh JSON5 config to start from, e.g. the router.json5 of `evfleet secure-profile` "
                  "(user/password, access control, TLS); --listen, if given, replaces its endpoints.")] = None,
+        connect: Annotated[list[str] | None, typer.Option(
+            "--connect", help="Another router of the mesh to connect to (repeatable; it waits for the first "
+                              "link and keeps reconnecting to each); default none, or the --zenoh-config file's.")]
+        = None,
         config: ConfigOpt = None,
     ) -> None:
         """Run a Zenoh router in Python (no separate binary) until Ctrl-C or SIGTERM."""
@@ -212,7 +262,7 @@ def register(app: typer.Typer) -> None:
         # With a config file and no --listen, the file's endpoints stand (a secure profile listens on tls/).
         eps = tuple(listen or ([] if zenoh_config is not None else [f"tcp/0.0.0.0:{DEFAULT_PORT}"]))
         try:
-            bus = BusConfig(mode="router", connect=(), listen=eps, zenoh_config_file=zenoh_config)
+            bus = BusConfig(mode="router", connect=tuple(connect or ()), listen=eps, zenoh_config_file=zenoh_config)
         except ValidationError as exc:
             raise UserError(_bus_error(exc)) from None
         try:
@@ -226,7 +276,8 @@ def register(app: typer.Typer) -> None:
 
         def body() -> None:
             with open_session(bus):
-                typer.echo(f"evfleet router listening on {shown} (access control {'on' if acl else 'off'}, "
+                meshed = f", meshed with {', '.join(connect)}" if connect else ""
+                typer.echo(f"evfleet router listening on {shown}{meshed} (access control {'on' if acl else 'off'}, "
                            f"user/password {'required' if users else 'off'})", err=True)
                 threading.Event().wait()
 
@@ -445,6 +496,16 @@ def register(app: typer.Typer) -> None:
         trees: TreesOpt = 50,
         iterations: IterOpt = 25,
         gamma: GammaOpt = 0.95,
+        sites: Annotated[int | None, typer.Option(min=1, max=100, help="A mesh: N sites, each its own stations, "
+                                                  "PV feed, reference and aggregator under evfleet/<site>/ "
+                                                  "(site-0 … with seeds seed+i, or the --sites-file's), files in "
+                                                  "OUT/<site>/.")] = None,
+        routers: Annotated[int | None, typer.Option(min=1, max=16, help="--sites: routers in the mesh (default "
+                                                    "the sites file's, or 1); site i lives on router i mod M.")]
+        = None,
+        sites_file: Annotated[Path | None, typer.Option("--sites-file", help="--sites: a TOML or JSON file listing "
+                                                        "the sites (name, case, policy, evs, seed, settings, router, "
+                                                        "failover; docs/services.md).")] = None,
         config: ConfigOpt = None,
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
@@ -455,6 +516,11 @@ def register(app: typer.Typer) -> None:
         if stations not in ("sim", "ocpp"):
             raise UserError(f"--stations: {stations!r}: choose sim or ocpp")
         cfg = load_cli_config(config, seed, case, evs)
+        if sites is not None or sites_file is not None or routers is not None:
+            _up_mesh(cfg, sites, routers, sites_file, stations, port, learn, UpOptions(
+                case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed, evs=evs,
+                batch=batch, config=config, learn=(regressor, trees, iterations, gamma) if learn else None))
+            return
         if learn:
             from common.learn.fqi import REGRESSORS
 

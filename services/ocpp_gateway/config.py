@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import re
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -19,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from common.model.config import DEFAULT_TIMEZONE
 from common.wire.messages import Id
+from services.files import read_table, validation_line
 
 # OCPP 2.0.1's identityString (the last URL segment) is at most 48 characters; it also becomes a
 # zenoh key chunk (`alive/station/<id>`), so the key alphabet applies too.
@@ -177,38 +176,19 @@ class CredentialsFile(_Model):
     stations: dict[str, StationCredential]
 
 
-def _read(path: Path) -> object:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
-    try:
-        return tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        kind = "TOML" if path.suffix.lower() == ".toml" else "JSON"
-        raise ValueError(f"{path}: not valid {kind}: {str(exc).splitlines()[0]}") from None
-
-
-def _one_line(path: Path, exc: ValidationError) -> str:
-    e = exc.errors()[0]
-    where = ".".join(str(p) for p in e["loc"])
-    msg = str(e["msg"]).removeprefix("Value error, ")
-    return f"{path}: {where + ': ' if where else ''}{msg}"
-
-
 def load_config(path: Path | None) -> GatewayConfig:
     """The validated config (defaults without a file); ValueError with one line otherwise."""
     if path is None:
         return GatewayConfig()
-    data = _read(path)
+    data = read_table(path)
     try:
         return GatewayConfig.model_validate(data)
     except ValidationError as exc:
-        raise ValueError(_one_line(path, exc)) from None
+        raise ValueError(validation_line(path, exc)) from None
 
 
 def load_credentials(path: Path) -> CredentialsFile:
     try:
-        return CredentialsFile.model_validate(_read(path))
+        return CredentialsFile.model_validate(read_table(path))
     except ValidationError as exc:
-        raise ValueError(_one_line(path, exc)) from None
+        raise ValueError(validation_line(path, exc)) from None
