@@ -42,6 +42,8 @@ class UpOptions:
     timeout_s: float | None = None  # whole-run limit (tests); None: no limit
     learn: tuple[str, int, int, float] | None = None  # --learn: (regressor, trees, iterations, gamma)
     stations: str = "sim"  # ocpp: the simulated stations as OCPP charge points of an ocpp-gateway (--stations ocpp)
+    ack_timeout_s: float | None = None  # the stations' wait for an ack (None: charger-sim's, an hour with learn)
+    start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
 
 
 class ServiceError(RuntimeError):
@@ -106,6 +108,11 @@ def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]
         agg += ["--learn", "--regressor", regressor, "--trees", str(trees), "--iterations", str(iterations),
                 "--gamma", repr(gamma), "--sync-refit" if opts.speed == 0 else "--no-sync-refit"]
         sim += ["--ack-timeout", "3600"]
+    if opts.ack_timeout_s is not None:
+        sim += ["--ack-timeout", repr(opts.ack_timeout_s)]
+    if opts.start_timeout_s is not None:
+        sim += ["--start-timeout", repr(opts.start_timeout_s)]
+    sim += ["--stats", str(opts.out / "logs" / "charger_sim_stats.json")]  # the stations' counters (logs/)
     commands = {
         "aggregator": _cmd(*agg),
         "pv_feed": _cmd("pv-feed", *common),

@@ -134,6 +134,11 @@ class FleetSim:
         self._decision = self.control.decide(self.fleet.now)
         return self._decision, total, info
 
+    def redecide(self) -> Decision:
+        """The pending decision made again, on what the controller holds now (a reference changed since)."""
+        self._decision = self.control.decide(self.fleet.now)
+        return self._decision
+
     # -- internals ------------------------------------------------------------------------
 
     def _advance(self) -> None:

@@ -19,6 +19,7 @@ import json
 import queue
 import re
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -375,6 +376,8 @@ class Inbox:
         self.log = log or self.rejected.log or RateLimitedLog(name)
         self.rejected.log = self.log
         self.accepted = 0
+        self.name = name
+        self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
 
     def reject(self, reason: str, source: str, detail: str) -> None:
         """Count and log one rejected sample (a reply of a recovery query too)."""
@@ -415,6 +418,18 @@ class Inbox:
     def get(self, timeout: float | None = None) -> tuple[str, str, Message]:
         """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
         return self.q.get(timeout=timeout)
+
+    def on_simulator(self, name: str, up: bool, at: float) -> None:
+        """A `LivelinessWatch` callback (sim mode): when the simulator's token comes back after it was gone, its
+        clock is taken as it now is (`SourceGuard.resync`), as a service started then would."""
+        if name != "charger_sim":
+            return
+        if not up:
+            self._sim_gone = True
+        elif self._sim_gone:
+            self._sim_gone = False
+            self.guard.resync()
+            print(f"{self.name}: the simulator is back; following its clock from here", file=sys.stderr, flush=True)
 
     def new_window(self, now: float | None = None) -> None:
         """The loop's step: flood quotas start again; `now` (epoch s, simulated in sim mode) bounds how

@@ -146,6 +146,14 @@ class SourceGuard:
             self._last[source] = (seq, t, trusted)
             return None
 
+    def resync(self) -> None:
+        """Forget the clock and every source's stamps: the next message of each is taken as new. For a lockstep
+        service whose simulator came back after a lost router link: its clock moved on meanwhile, and a tick
+        beyond the tolerated skew of the last one seen would otherwise be `future` for good."""
+        with self._lock:
+            self.now = None
+            self._last.clear()
+
     def forget(self, source: str) -> None:
         with self._lock:
             self._last.pop(source, None)

@@ -337,6 +337,8 @@ class AggregatorCore:
         out = StepOutput()
         self._apply_pending()
         joined = self._last_k is not None and self._last_k == k - 1
+        if not joined:  # ticks were missed (a router lost a while): the control step in progress was not lived
+            self._prev = None  # whole, so it is no transition (its reward and s' would be wrong)
         self._last_k = k
         day, i = self.calendar.day_step(k)
         if k > 0 and joined and self.decision is not None:

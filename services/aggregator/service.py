@@ -186,7 +186,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                   skew_s=config.clock_skew_s())
     with open_session(bus) as session:
         subs = [*subscriptions(session, keys, inbox, case), subscribe(session, keys.clock, inbox, Tick, "tick")]
-        services = LivelinessWatch(session, keys.alive("*"))
+        services = LivelinessWatch(session, keys.alive("*"), on_change=inbox.on_simulator)
         pubs = Outbound.declare(session, keys)
         ack = publisher(session, keys.ack)
         token = session.liveliness().declare_token(keys.alive(SERVICE))

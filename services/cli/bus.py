@@ -291,6 +291,8 @@ def register(app: typer.Typer) -> None:
         wait_for: Annotated[str, typer.Option(help="Services to wait for before step 0.")] = "aggregator,pv_feed",
         ack_timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for each step's ack (a lockstep "
                                                    "refit holds the ack of a day's first step).")] = 60.0,
+        start_timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the --wait-for services "
+                                                     "at the start.")] = 60.0,
         absent_step: Annotated[float, typer.Option(min=0, help="Least wall seconds per step while no aggregator is "
                                                    "up (the stations run on the fail-safe meanwhile).")] = 0.0,
         stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the run's counters here (JSON).")] = None,
@@ -320,6 +322,7 @@ def register(app: typer.Typer) -> None:
         cfg = load_cli_config(config, seed, case, evs)
         bus = _bus(site, connect, mode)
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
+                          start_timeout_s=start_timeout,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case)
         if protocol == "ocpp":
             from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
@@ -387,6 +390,47 @@ def register(app: typer.Typer) -> None:
         bus = _bus(site, connect, mode)
         n = _service_errors(lambda: run_reference_feed(cfg, bus, FeedOptions(file=file, check_s=check)))
         typer.echo(f"reference_feed: {n} schedules published", err=True)
+
+    @app.command()
+    def portfolio(
+        sites: Annotated[str, typer.Option(help="The sites whose references it sets, comma-separated.")],
+        curve: Annotated[Path, typer.Option("--curve", help="The portfolio's purchased curve: CSV or JSON, as "
+                                            "`reference-feed --file` takes.")],
+        shares: Annotated[str | None, typer.Option(help="Each site's fixed share, comma-separated in --sites "
+                                                   "order (relative; default equal): what it follows beyond "
+                                                   "the next control step.")] = None,
+        site: SiteOpt = "portfolio",
+        connect: ConnectOpt = None,
+        mode: ModeOpt = "client",
+        config: ConfigOpt = None,
+    ) -> None:
+        """Split one purchased curve across the sites every control step, from their telemetry's flexibility."""
+        import re
+
+        from services.portfolio.service import PortfolioOptions, run_portfolio
+        from services.reference_feed.curve import load_curve
+
+        cfg = load_cli_config(config)
+        names = [s.strip() for s in sites.split(",") if s.strip()]
+        bad = [n for n in names if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", n)]
+        if not names or bad or len(set(names)) != len(names):
+            raise UserError(f"--sites: {', '.join(bad) or sites!r}: distinct site names (letters, digits, _.-)")
+        weights = None
+        if shares is not None:
+            try:
+                weights = [float(x) for x in shares.split(",")]
+            except ValueError:
+                raise UserError(f"--shares: {shares!r}: numbers, comma-separated") from None
+            if len(weights) != len(names) or any(not w >= 0 for w in weights) or sum(weights) <= 0:
+                raise UserError(f"--shares: one share ≥ 0 per site ({len(names)}), not all 0")
+        try:
+            table = load_curve(curve, cfg.time.calendar().zone)
+        except ValueError as exc:
+            raise UserError(f"--curve: {exc}") from None
+        bus = _bus(site, connect, mode)
+        n = _service_errors(lambda: run_portfolio(cfg, bus, PortfolioOptions(sites=names, curve=table,
+                                                                             shares=weights)))
+        typer.echo(f"portfolio: {n} control steps split", err=True)
 
     @app.command()
     def aggregator(

@@ -129,7 +129,7 @@ def run_pv_feed(config: Config, bus: BusConfig, opts: PVOptions) -> int:
         sub = subscribe(session, keys.clock, inbox, Tick, "tick")
         # A steady stream: a declared publisher, declared before our token (common.wire.bus).
         pv_pub = publisher(session, keys.pv(opts.feed_id))
-        sim = LivelinessWatch(session, keys.alive("charger_sim"))
+        sim = LivelinessWatch(session, keys.alive("charger_sim"), on_change=inbox.on_simulator)
         token = session.liveliness().declare_token(keys.alive(SERVICE))
         try:
             timeout = opts.start_timeout_s

@@ -1,0 +1,54 @@
+"""One purchased curve for many sites: each control step's portfolio kW split across the sites (docs/design.md §8.2).
+
+A site can take, over the next control step, between the power of its critical EVs and of every EV that can
+charge (`band_kw`: `n_min … n_max` at their max, within the site's limit); what it still needs (`need_kwh`) says
+how much it must take sooner or later. Each site starts from its fixed share (its part of the energy), brought
+into its band; a site that must take more than its share, or cannot take all of it, leaves the difference to the
+others: more goes to those that still need the most, less comes from those with the most room above their least
+(water-filling). A portfolio kW below the sites' least together, or above their most, cannot be met: every site
+then gets its least, or its most.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def split_kw(total_kw: float, least_kw: np.ndarray, most_kw: np.ndarray, need_kwh: np.ndarray,
+             shares: np.ndarray) -> np.ndarray:
+    """kW for each site: its fixed share of `total_kw` brought into its band [least, most], and what that leaves
+    over (or short) moved to the sites that can take it (or give it up): more by the energy each still needs,
+    less by the room each has above its least. Sums to the total when Σ least ≤ total ≤ Σ most."""
+    lo = np.asarray(least_kw, dtype=np.float64)
+    hi = np.maximum(np.asarray(most_kw, dtype=np.float64), lo)
+    need = np.maximum(np.asarray(need_kwh, dtype=np.float64), 0.0)
+    out = np.clip(float(total_kw) * np.asarray(shares, dtype=np.float64), lo, hi)
+    left = float(total_kw) - float(out.sum())
+    if left > 0:  # more to place: by need, then (nobody needing) by room
+        room = hi - out
+        for weights in (need, room):
+            left = _fill(out, room, weights, left, +1.0)
+    elif left < 0:  # less: from those furthest above their least
+        room = out - lo
+        _fill(out, room, room, -left, -1.0)
+    return out
+
+
+def _fill(out: np.ndarray, room: np.ndarray, weights: np.ndarray, amount: float, sign: float) -> float:
+    """Move `amount` into (sign +1) or out of (−1) `out` in proportion to `weights`, none beyond its `room`
+    (water-filling; both updated in place); what could not be moved."""
+    open_ = (room > 1e-12) & (weights > 0)
+    while amount > 1e-9 and open_.any():
+        w = np.where(open_, weights, 0.0)
+        take = np.minimum(amount * w / w.sum(), room)
+        out += sign * take
+        room -= take
+        amount -= float(take.sum())
+        open_ &= room > 1e-12
+    return amount
+
+
+def fixed_shares(expected_kwh: np.ndarray) -> np.ndarray:
+    """The independent alternative: each site follows a fixed share of the portfolio, its part of the energy."""
+    e = np.asarray(expected_kwh, dtype=np.float64)
+    return e / e.sum() if e.sum() > 0 else np.full(e.size, 1.0 / max(1, e.size))
