@@ -155,8 +155,12 @@ def where(bus: BusConfig) -> str:
     return ", ".join(bus.connect) or "the --zenoh-config endpoints"
 
 
+ALL_SITES = "*"  # `--site '*'`: every site's telemetry, and the portfolio's total
+
+
 @contextlib.contextmanager
-def open_feed(bus: BusConfig, watch: Watch = Watch(), name: str = "monitor") -> Iterator[MonitorFeed]:
+def open_feed(bus: BusConfig, watch: Watch = Watch(), name: str = "monitor",
+              site: str | None = None) -> Iterator[MonitorFeed]:
     """A session on `bus` and a `MonitorFeed` on its site, both closed however the block ends.
 
     No router within `bus.connect_timeout_ms` (when not -1) raises `BusTimeoutError` saying where and
@@ -170,7 +174,7 @@ def open_feed(bus: BusConfig, watch: Watch = Watch(), name: str = "monitor") -> 
                 raise
             raise BusTimeoutError(f"monitor: no router answered at {where(bus)} within "
                                   f"{bus.connect_timeout_ms / 1000:g} s") from None
-        feed = MonitorFeed(session, bus.site, watch, name)
+        feed = MonitorFeed(session, site or bus.site, watch, name)
         stack.callback(feed.close)
         yield feed
 
@@ -192,16 +196,44 @@ def format_line(t: Telemetry, zone: ZoneInfo) -> str:
             f"{''.join(bar)} {t.policy}{rejected}")
 
 
+class PortfolioView:
+    """Every site's latest telemetry (`--site '*'`): each one's power against its reference, and the total against
+    the portfolio's curve — the sum of the sites' references, which is the curve wherever the portfolio could split
+    it within the sites' bands (`evfleet portfolio`)."""
+
+    def __init__(self) -> None:
+        self.latest: dict[str, Telemetry] = {}
+
+    def take(self, key: str, t: Telemetry) -> str:
+        site = key.split("/")[1]
+        self.latest[site] = t
+        return site
+
+    def line(self, zone: ZoneInfo) -> str:
+        fleet = sum(t.fleet_kw for t in self.latest.values())
+        ref = sum(t.reference_kw or 0.0 for t in self.latest.values())
+        pv = sum(t.pv_kw or 0.0 for t in self.latest.values())
+        when = datetime.fromtimestamp(max(t.time for t in self.latest.values()), zone).strftime("%m-%d %H:%M")
+        headroom = [t.headroom_kw for t in self.latest.values() if t.headroom_kw is not None]
+        more = f"  headroom {sum(headroom):7.1f} kW" if headroom else ""
+        misses = sum(t.deadline_misses for t in self.latest.values())
+        return (f"{when} portfolio of {len(self.latest)}: fleet {fleet:8.1f} kW  ref {ref:8.1f} kW  "
+                f"error {fleet - ref:+8.1f} kW" + (f"  PV {pv:8.1f} kW" if pv else "") + f"{more}  misses {misses}")
+
+
 def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_timeout_s: float | None = None,
-                console: Console | None = None, on_ready: Callable[[str], None] | None = None) -> int:
+                console: Console | None = None, on_ready: Callable[[str], None] | None = None,
+                site: str | None = None) -> int:
     """Print one line per telemetry message; stop after `count` or `idle_timeout_s` of silence.
 
+    `site` '*' watches every site: each line is the site's, and a portfolio line (`PortfolioView`) follows it.
     `on_ready(text)` is told, once subscribed, what the monitor waits for (key and endpoints). No
     router within `bus.connect_timeout_ms` (when not -1) raises `BusTimeoutError` saying so.
     """
     console = console or Console()
     n = 0
-    with open_feed(bus) as feed:
+    portfolio = PortfolioView() if site == ALL_SITES else None
+    with open_feed(bus, site=site) as feed:
         if on_ready is not None:
             on_ready(f"waiting for telemetry on {feed.keys.telemetry} via {where(bus)}")
         while count is None or n < count:
@@ -211,5 +243,8 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
                 break
             assert isinstance(ev.message, Telemetry)
             n += 1
-            console.print(format_line(ev.message, zone), highlight=False, markup=False, soft_wrap=True)
+            line = format_line(ev.message, zone)
+            if portfolio is not None:
+                line = f"{portfolio.take(ev.key, ev.message):<12} {line}\n{portfolio.line(zone)}"
+            console.print(line, highlight=False, markup=False, soft_wrap=True)
     return n

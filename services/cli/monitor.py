@@ -67,8 +67,12 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--timeout: must be more than 0 seconds, not {timeout:g}")
         if web and count is not None:
             raise UserError("--count: the terminal monitor's; the web page runs until stopped")
+        from services.monitor import ALL_SITES
+
         cfg = load_cli_config(config)
-        bus = _bus(site, connect, mode)
+        if site == ALL_SITES and web:
+            raise UserError("--site '*': the portfolio view is the terminal monitor's (not yet --web)")
+        bus = _bus("portfolio" if site == ALL_SITES else site, connect, mode)
         if timeout is not None:  # zenoh's own wait for a router is bounded too
             bus = bus.model_copy(update={"connect_timeout_ms": max(1, round(timeout * 1000))})
         if web:
@@ -78,7 +82,8 @@ def register(app: typer.Typer) -> None:
 
         zone = ZoneInfo(cfg.time.timezone)
         n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout,
-                                                on_ready=lambda m: typer.echo(f"monitor: {m}", err=True)))
+                                                on_ready=lambda m: typer.echo(f"monitor: {m}", err=True),
+                                                site=site))
         typer.echo(f"monitor: {n} telemetry messages", err=True)
 
     @app.command()
