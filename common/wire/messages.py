@@ -310,7 +310,7 @@ class Telemetry(Message):
     fallbacks: dict[Text, Count] = Field(
         default_factory=dict, max_length=MAX_ENTRIES,
         description="Plugged EVs on a fallback now: departure (default stay), energy_to_full (site's assumption).")
-    # The site's power limit (`site.max_kw`, docs/design.md §3.4) and what a portfolio splits on (§9.7).
+    # The site's power limit (`site.max_kw`, docs/design.md §3.4) and what a portfolio splits on (§8.2).
     capped: Count = Field(default=0, description="Critical EVs the site's power limit keeps idle now.")
     max_kw: float | None = Field(default=None, ge=0, le=MAX_SITE_KW, description="The site's power limit; null: none.")
     headroom_kw: float | None = Field(default=None, ge=-MAX_SITE_KW, le=MAX_SITE_KW,
