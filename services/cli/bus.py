@@ -200,6 +200,9 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
     except ConfigError as exc:
         raise UserError(f"--sites-file: {exc}" if sites_file is not None else str(exc)) from None
     for site in mesh.sites:  # fail fast, before any process starts
+        if site.opts.learn is not None and (site.opts.out / "experience.sqlite").exists():
+            raise UserError(f"--out: {site.opts.out / 'experience.sqlite'} holds an earlier run; remove it or "
+                            "choose another --out")
         if site.opts.learn is None:
             try:
                 _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
