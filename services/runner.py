@@ -135,8 +135,9 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[
     gw_config.parent.mkdir(parents=True, exist_ok=True)
     # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0).
     gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True}) + "\n", encoding="utf-8")
-    gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config),
-                   *_common(opts, endpoints), "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
+    gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
+                   *[a for e in endpoints for a in ("--connect", e)],
+                   "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
     sim = [*sim, "--protocol", "ocpp", "--gateway", ws]
     if "--batch" in sim:
         sim.remove("--batch")  # the gateway batches
