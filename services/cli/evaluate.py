@@ -106,7 +106,12 @@ def register(app: typer.Typer) -> None:
             def on_progress(label: str, done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total, description=f"evaluating {opts.case.value}: {label}")
 
-            ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off, on_progress=on_progress)
+            from common.yardstick.oracle import OracleError
+
+            try:
+                ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off, on_progress=on_progress)
+            except OracleError as exc:  # e.g. targets a site's power limit cannot meet: said, not a traceback
+                raise UserError(f"the oracle: {exc}") from None
         if train_seed is not None:
             ev.notes.append(f"fqi model {model} (trained {qmodel.trained_days} days, seed {train_seed})")
         paths = write_evaluation(ev, opts.out)

@@ -141,3 +141,15 @@ def test_mpc_under_a_limit_the_critical_set_exceeds(case):
     r = simulate(cfg, MPC(), 1, case)
     assert r.trace["fleet_kw"].max() <= 12.0 + 1e-9
     assert r.days[0].capped > 0
+
+
+def test_evaluate_says_in_one_line_when_the_limit_leaves_the_oracle_no_schedule(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "tight.toml").write_text("[fleet]\nn_evs = 10\n[site]\nmax_kw = 3.5\n")
+    proc = subprocess.run([sys.executable, "-m", "services", "evaluate", "--case", "load", "--days", "1", "--seed",
+                           "2", "--config", str(tmp_path / "tight.toml"), "--out", str(tmp_path / "ev")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "site.max_kw 3.5 kW" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
