@@ -19,6 +19,7 @@ import json
 import queue
 import re
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -360,7 +361,9 @@ class Inbox:
                  step_s: float | None = None, skew_s: float | None = None) -> None:
         """`skew_s`: the tolerated clock skew (`Config.clock_skew_s`); `step_s` (sim mode): messages are
         stamped a step ahead of the last tick served."""
-        self.q: queue.Queue = queue.Queue()
+        # SimpleQueue (C): a site of per-EV gateways puts ~25,000 samples through here per control step, and
+        # queue.Queue's lock and condition cost more than the decode itself (profiled: 3.5 µs a put and get).
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.rejected = rejected if rejected is not None else Rejections()
         self.guard = guard or SourceGuard()
         if skew_s is not None:
@@ -373,6 +376,8 @@ class Inbox:
         self.log = log or self.rejected.log or RateLimitedLog(name)
         self.rejected.log = self.log
         self.accepted = 0
+        self.name = name
+        self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
 
     def reject(self, reason: str, source: str, detail: str) -> None:
         """Count and log one rejected sample (a reply of a recovery query too)."""
@@ -400,17 +405,31 @@ class Inbox:
         return msg
 
     def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
+        admit, put = self.admit, self.q.put
+
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            msg = self.admit(key, sample.payload.to_bytes(), model)
+            msg = admit(key, sample.payload.to_bytes(), model)
             if msg is not None:
-                self.q.put((tag, key, msg))
+                put((tag, key, msg))
 
         return on_sample
 
     def get(self, timeout: float | None = None) -> tuple[str, str, Message]:
         """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
         return self.q.get(timeout=timeout)
+
+    def on_simulator(self, name: str, up: bool, at: float) -> None:
+        """A `LivelinessWatch` callback (sim mode): when the simulator's token comes back after it was gone, its
+        clock is taken as it now is (`SourceGuard.resync`), as a service started then would."""
+        if name != "charger_sim":
+            return
+        if not up:
+            self._sim_gone = True
+        elif self._sim_gone:
+            self._sim_gone = False
+            self.guard.resync()
+            print(f"{self.name}: the simulator is back; following its clock from here", file=sys.stderr, flush=True)
 
     def new_window(self, now: float | None = None) -> None:
         """The loop's step: flood quotas start again; `now` (epoch s, simulated in sim mode) bounds how

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.control.controller import Commands, Controller
+from common.control.dispatch import band_kw
 from common.control.observation import FleetView
 from common.control.policy import Decision, Policy
 from common.control.reference import ReferenceCurve
@@ -121,7 +122,9 @@ class AggregatorCore:
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
-        self.records = RunRecorder(self.case, self.spd, self.step_min)
+        self.limit_kw = config.site.max_kw
+        self.records = RunRecorder(self.case, self.spd, self.step_min, limited=self.limit_kw is not None)
+        self._flex = (0.0, 0.0)  # the decision in force's band in kW: the power at n_min and at n_max
         self.decision: Decision | None = None
         self.commands: Commands | None = None
         self.action = 0
@@ -259,9 +262,10 @@ class AggregatorCore:
         self.power = np.concatenate([self.power, np.zeros(n - m)])
         self.col_gw = np.concatenate([self.col_gw, np.full(n - m, -1, dtype=np.int64)])
         if self.commands is not None:
-            for name in ("on", "forced", "commanded", "power_kw"):
+            for name in ("on", "forced", "commanded", "power_kw", "capped"):
                 old = getattr(self.commands, name)
-                setattr(self.commands, name, np.concatenate([old, np.zeros(n - m, dtype=old.dtype)]))
+                if old is not None:
+                    setattr(self.commands, name, np.concatenate([old, np.zeros(n - m, dtype=old.dtype)]))
 
     def _apply_pending(self, keep_power: bool = False) -> None:
         if not keep_power:  # lockstep: an EV that does not report this step draws nothing
@@ -333,6 +337,8 @@ class AggregatorCore:
         out = StepOutput()
         self._apply_pending()
         joined = self._last_k is not None and self._last_k == k - 1
+        if not joined:  # ticks were missed (a router lost a while): the control step in progress was not lived
+            self._prev = None  # whole, so it is no transition (its reward and s' would be wrong)
         self._last_k = k
         day, i = self.calendar.day_step(k)
         if k > 0 and joined and self.decision is not None:
@@ -357,6 +363,7 @@ class AggregatorCore:
             self.decision = d
             self.action = int(self.policy.act(d))
             self.commands = self.control.command(d, self.action)
+            self._flex = band_kw(d.sets, self.view)
             if self.on_transition is not None and self.observe is not None:
                 self._prev = (self._day, i // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
@@ -454,6 +461,7 @@ class AggregatorCore:
         self.decision = d
         self.action = int(self.policy.act(d))
         self.commands = self.control.command(d, self.action)
+        self._flex = band_kw(d.sets, self.view)
         self._live_until = now_s + validity_s
         out = StepOutput()
         self._columns = []
@@ -495,6 +503,7 @@ class AggregatorCore:
         assert d is not None
         t = self.stays.total
         self._seq += 1
+        limit = self.limit_kw
         return Telemetry(
             seq=self._seq, time=time_s, step=step, day=max(0, self._day),
             state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
@@ -504,6 +513,9 @@ class AggregatorCore:
             departures=t.departures, deadline_misses=t.deadline_misses, shortfall_kwh=t.shortfall_kwh,
             left_early=t.left_early, left_early_kwh=t.left_early_kwh, overstays=t.overstays,
             fallbacks=self.stays.fallbacks(self.view.plugged),
+            capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
+            headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
+            band_max_kw=self._flex[1],
         )
 
     def _live_pv_kw(self, now_s: float) -> float:
@@ -567,7 +579,7 @@ class AggregatorCore:
         forced = int(np.count_nonzero(charging & self.commands.forced))
         self.records.record_step(i, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
                                  action=self.action, forced=forced, n_plugged=self._row["n_plugged"],
-                                 n_charging=int(np.count_nonzero(charging)))
+                                 n_charging=int(np.count_nonzero(charging)), capped=self.commands.n_capped)
         if self.case is Case.pv:
             self.control.observe_pv(signal)  # the sample of step k is seen from step k+1 on
         tel = self._telemetry(self.clock.step_epoch(k), k, fleet_kw, signal, r, forced, self._row["n_plugged"],
