@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
-from datetime import datetime, timedelta
+from datetime import date, datetime, timedelta
 from enum import Enum, StrEnum
 from functools import lru_cache
 from pathlib import Path
@@ -256,11 +256,33 @@ class FleetConfig(_Model):
         default=(), description="A mixed fleet: station kinds and their shares (summing to 1), one drawn per EV; "
                                 "empty: every EV on an on/off station of `charge_power_kw` (the paper's fleet).")
 
+    # A second fleet source: recorded sessions replayed (docs/design.md §9.6, common/model/sessions.py).
+    source: Literal["commute", "sessions"] = Field(
+        default="commute", description="'commute': the paper's synthetic commuters; 'sessions': replay the "
+                                       "recorded charging sessions of `sessions_file` (one EV slot per station).")
+    sessions_file: Path | None = Field(default=None, description="ACN-Data sessions: the CSV(.gz) of the bundled "
+                                       "Caltech file or the site's JSON export (`_items`).")
+    sessions_start: date | None = Field(default=None, description="First local day replayed (day 0, the epoch); "
+                                        "None: the file's first day.")
+    station_power_kw: dict[str, float] = Field(default_factory=dict, description="Sessions: kW of a station by "
+                                               "its id; a station not listed charges at `charge_power_kw`.")
+    sessions_default_kwh: float = Field(default=10.0, gt=0, le=1e4, description="Sessions: the request of a "
+                                        "session without a user input (its departure: `site.default_stay_h`).")
+
     @model_validator(mode="after")
     def _shares(self) -> FleetConfig:
         total = sum(c.share for c in self.chargers)
         if self.chargers and abs(total - 1.0) > 1e-6:
             raise ValueError(f"charger shares must sum to 1, not {total:g}")
+        return self
+
+    @model_validator(mode="after")
+    def _sessions_named(self) -> FleetConfig:
+        if self.source == "sessions" and self.sessions_file is None:
+            raise ValueError("source = 'sessions' needs sessions_file")
+        bad = [k for k, v in self.station_power_kw.items() if not 0 < v <= 1e4]
+        if bad:
+            raise ValueError(f"station_power_kw[{bad[0]!r}] must be in (0, 1e4] kW")
         return self
 
 
@@ -468,8 +490,15 @@ class Config(_Model):
             del data["site"]
         if not self.fleet.chargers:
             del data["fleet"]["chargers"]
+        for key in _FLEET_SOURCE_KEYS:  # the sessions source's keys, while at their defaults
+            if data["fleet"][key] == _FLEET_SOURCE_DEFAULTS[key]:
+                del data["fleet"][key]
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+_FLEET_SOURCE_KEYS = ("source", "sessions_file", "sessions_start", "station_power_kw", "sessions_default_kwh")
+_FLEET_SOURCE_DEFAULTS = {k: v for k, v in FleetConfig().model_dump(mode="json").items() if k in _FLEET_SOURCE_KEYS}
 
 
 def _one_line(exc: ValidationError) -> str:

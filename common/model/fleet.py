@@ -30,8 +30,10 @@ class Departures:
     """EVs that unplugged at one instant and how they left."""
 
     count: int
-    misses: int  # left below their stay's target
+    misses: int  # left below their stay's target at or after the declared departure (the controller's)
     shortfall_kwh: float  # energy they lacked, summed
+    left_early: int = 0  # left below target before their declared departure (recorded sessions: the driver's doing)
+    left_early_kwh: float = 0.0  # what those lacked
 
 
 def draw_chargers(config: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ from common.model.commute import draw_ev_params
 from common.model.config import Case, Config
 from common.model.fleet import Fleet
 from common.model.rewards import reference_kw, reward
+from common.model.sessions import SessionFleet, build_replay, make_fleet
 from common.sim.records import DaySummary, RunRecorder, SimResult
 
 
@@ -34,8 +35,11 @@ def simulated_daily_kwh(config: Config) -> float:
     """The simulated fleet's expected daily energy `E` (docs/design.md §5): what its references carry.
 
     It comes from the commute model's hidden trip draws, which only the simulator side may read;
-    the aggregator is handed the number (or, at a real site, the purchased curve itself).
+    the aggregator is handed the number (or, at a real site, the purchased curve itself). A sessions replay's
+    is the mean of its days' declared requests (each day's reference carries that day's own, §9.6).
     """
+    if config.fleet.source == "sessions":
+        return build_replay(config).params.expected_daily_kwh
     return draw_ev_params(config).expected_daily_kwh
 
 
@@ -50,6 +54,11 @@ def simulated_reference(config: Config, case: Case, first_day: int, days: int,
     schedule (start epoch s, step s, kW per step): the case's reference (docs/design.md §5.2) carrying the
     simulated fleet's `E`, on the site's wall clock. What the simulator side publishes on the bus
     (`evfleet/<site>/reference`) and hands the in-process controller, through the same `ReferenceCurve`."""
+    if config.fleet.source == "sessions":  # each day carries its own declared requests (docs/design.md §9.6)
+        params = build_replay(config).params
+        parts = [daily_schedule(config.time.calendar(), reference_kw(config, Case(case), params.day_kwh(d)),
+                                config.time.sim_step_min, d, 1) for d in range(first_day, first_day + days)]
+        return parts[0][0], parts[0][1], np.concatenate([p[2] for p in parts])
     e = simulated_daily_kwh(config) if expected_daily_kwh is None else expected_daily_kwh
     return daily_schedule(config.time.calendar(), reference_kw(config, Case(case), e), config.time.sim_step_min,
                           first_day, days)
@@ -58,15 +67,16 @@ def simulated_reference(config: Config, case: Case, first_day: int, days: int,
 class FleetSim:
     """One fleet, one case, simulated step by step under any policy."""
 
-    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | None = None) -> None:
-        """`fleet` replaces the default `Fleet(config)` (an instrumented one, say)."""
+    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | SessionFleet | None = None) -> None:
+        """`fleet` replaces the default `make_fleet(config)`: the commute's `Fleet` or a sessions replay
+        (`fleet.source`), or an instrumented one."""
         self.config = config
         self.case = Case(case) if case is not None else config.case
         self.features = feature_names(self.case)
         t = config.time
         self.step_min, self.spc, self.steps_per_day = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.dt_h = self.step_min / 60.0
-        self.fleet = fleet if fleet is not None else Fleet(config)
+        self.fleet = fleet if fleet is not None else make_fleet(config)
         self.calendar = config.time.calendar()
         self.expected_daily_kwh = self.fleet.params.expected_daily_kwh  # == simulated_daily_kwh(config)
         # The day's purchased curve on the wall clock (the truth the rewards use), and what the controller is given.
@@ -188,11 +198,13 @@ def control_steps(config: Config, days: int) -> int:
 
 
 def simulate(config: Config, policy: Policy, days: int, case: Case | None = None,
-             on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
-    """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries."""
+             on_day_end: Callable[[DaySummary], None] | None = None,
+             fleet: Fleet | SessionFleet | None = None) -> SimResult:
+    """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries. `fleet` (default
+    `make_fleet(config)`) is left as the run left it (a sessions replay's deliveries, say)."""
     if days < 1:
         raise ValueError("days must be at least 1")
-    sim = FleetSim(config, case)
+    sim = FleetSim(config, case, fleet)
     policy.reset(config, sim.case)
     decision = sim.reset()
     sim.on_day_end = on_day_end

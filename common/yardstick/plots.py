@@ -17,6 +17,14 @@ def plot_evaluation(ev: CaseEvaluation, out: Path, prefix: str = "") -> list[Pat
     """The paper's Figs. 5–10 on our model: one day's fleet power per policy, one EV's SOC over three
     days, and fleet power against PV (or the reference) over three days."""
     out = Path(out)
+    if ev.drivers():  # a sessions replay: no battery to plot, the week and its shortfall instead (§9.6)
+        from common.yardstick.sessions import plot_sessions_week
+
+        paths = [out / f"{prefix}power_day.png", out / f"{prefix}three_days.png", out / f"{prefix}sessions_week.png"]
+        plot_power_day(ev, paths[0])
+        plot_three_days(ev, paths[1], days=min(3, ev.days))
+        plot_sessions_week(ev.runs, 1440.0 * ev.days / ev.runs["oracle"].fleet_kw.size, paths[2])
+        return paths
     paths = [out / f"{prefix}power_day.png", out / f"{prefix}soc_ev.png", out / f"{prefix}three_days.png"]
     plot_power_day(ev, paths[0])
     plot_soc(ev, paths[1])

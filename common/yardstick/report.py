@@ -78,6 +78,14 @@ def format_markdown(ev: CaseEvaluation) -> str:
                  + ("OK, no policy above the continuous oracle." if not ev.bound_violations
                     else f"VIOLATED by {', '.join(ev.bound_violations)}."))
     lines += [f"Note: {n}" for n in ev.notes]
+    if ev.drivers():  # a sessions replay (docs/design.md §9.6)
+        from common.yardstick.sessions import drivers_markdown
+
+        lines += ["", "Real drivers (the sessions that left on the reported days; shortfall against the requests: "
+                      "left early = the driver left before the declared departure; controller = a stay within "
+                      "reach at full power left short; unreachable = requested beyond the station over the whole "
+                      "stay). The oracle knows the real departures; every other policy sees only the declared "
+                      "ones.", "", drivers_markdown(ev.drivers())]
     return "\n".join(lines) + "\n"
 
 

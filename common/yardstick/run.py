@@ -46,7 +46,8 @@ from common.control.registry import make_policy
 from common.model.config import Case, Config
 from common.sim.records import TRACE_COLUMNS
 from common.sim.simulator import FleetSim, control_steps
-from common.yardstick.oracle import OracleSolution, build_horizon, solve_oracle
+from common.yardstick.oracle import OracleSolution, solve_oracle
+from common.yardstick.sessions import fleet_drivers, horizon_for, oracle_drivers
 
 WARMUP_DAYS = 1
 EVAL_SEED_OFFSET = 1000
@@ -71,6 +72,7 @@ class PolicyRun:
     horizon_reward: float  # warm-up included
     soc: np.ndarray | None = None  # (control steps of the reported days, n_evs), at each decision
     simulated: bool = True
+    drivers: dict | None = None  # a sessions replay: the real-driver figures of the reported days (§9.6)
 
     @property
     def total_reward(self) -> float:
@@ -93,6 +95,10 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
     kept = sim.days[WARMUP_DAYS:]
     trace = {c: np.concatenate([t[c] for t in sim.traces[WARMUP_DAYS:]]) for c in TRACE_COLUMNS}
     p = config.fleet.charge_power_kw
+    drivers = None
+    if config.fleet.source == "sessions":
+        drivers = fleet_drivers(sim.fleet, config, WARMUP_DAYS, WARMUP_DAYS + days)
+        drivers["forced_per_day"] = float(np.mean([d.forced for d in kept]))
     return PolicyRun(
         name=name or policy.name, case=case,
         reward=np.array([d.reward for d in kept]),
@@ -101,7 +107,7 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
         forced=np.array([d.forced for d in kept]), misses=np.array([d.deadline_misses for d in kept]),
         fleet_kw=trace["fleet_kw"], signal_kw=trace["signal_kw"], forced_kw=trace["forced"] * p,
         n_max_kw=trace["n_max"] * p, horizon_reward=float(sum(d.reward for d in sim.days)),
-        soc=np.array(socs) if record_soc else None,
+        soc=np.array(socs) if record_soc else None, drivers=drivers,
     )
 
 
@@ -127,6 +133,7 @@ def oracle_run(solution: OracleSolution, config: Config) -> PolicyRun:
         forced=None, misses=per_day_miss[WARMUP_DAYS:], fleet_kw=solution.fleet_kw[skip:],
         signal_kw=solution.signal_kw[skip:], forced_kw=None, n_max_kw=None, horizon_reward=solution.reward,
         simulated=False,
+        drivers=oracle_drivers(solution, config, WARMUP_DAYS) if config.fleet.source == "sessions" else None,
     )
 
 
@@ -223,7 +230,12 @@ class CaseEvaluation:
             "oracle_on_off_gap": self.oracle_on_off_gap, "oracle_seconds": self.oracle_seconds,
             "bound_violations": self.bound_violations,
             "beats_oracle_on_reported_days": self.beats_oracle_on_reported_days, "notes": self.notes,
+            **({"drivers": self.drivers()} if self.drivers() else {}),
         }
+
+    def drivers(self) -> dict[str, dict]:
+        """A sessions replay: the real-driver figures per policy (the oracle's knows the real departures)."""
+        return {n: r.drivers for n, r in self.runs.items() if r.drivers is not None}
 
 
 def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str, Policy] | None = None,
@@ -249,7 +261,8 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         done += 1
 
     horizon_days = WARMUP_DAYS + days
-    h = build_horizon(config, case, horizon_days)
+    h = horizon_for(config, case, horizon_days)
+    record_soc = record_soc and config.fleet.source != "sessions"  # a replay has no battery to read
     starting("continuous oracle")
     cont = solve_oracle(config, case, horizon_days, horizon=h)
     runs: dict[str, PolicyRun] = {"oracle": oracle_run(cont, config)}

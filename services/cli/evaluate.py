@@ -9,10 +9,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.model.config import Case
 from services.cli.helpers import (
     ConfigOpt,
+    SessionsOpt,
+    StartOpt,
     UserError,
     check_out_dir,
     err,
     load_cli_config,
+    note_sessions,
     out,
     progress,
     validated,
@@ -51,6 +54,8 @@ def register(app: typer.Typer) -> None:
         out_dir: Annotated[Path, typer.Option("--out", help="Directory for results.json, results.md, the PNGs.")] = (
             Path("out/evaluate")
         ),
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Every policy (oracles, fqi, dqn, greedy, uncontrolled, latest, random) on the same held-out days."""
@@ -63,7 +68,8 @@ def register(app: typer.Typer) -> None:
 
         opts = validated(EvaluateOptions, case=case, days=days, seed=seed, evs=evs, dqn_days=dqn_days, out=out_dir)
         check_out_dir(opts.out)
-        base = load_cli_config(config, None, opts.case, opts.evs)
+        base = load_cli_config(config, None, opts.case, opts.evs, sessions, start)
+        note_sessions(base)
         policies: dict[str, Policy] = {}
         train_seed: int | None = None
         qmodel = None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from datetime import date, datetime
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from common.model.config import Case, Config, load_config
+from common.model.config import Case, Config, load_config, parse_config
 from common.sim.records import SimResult
 
 out = Console()
@@ -69,11 +70,38 @@ def check_out_dir(path: Path, option: str = "--out") -> Path:
     return path
 
 
+SessionsOpt = Annotated[Path | None, typer.Option(
+    "--sessions", help="Replay recorded charging sessions (ACN-Data CSV(.gz) or JSON export) as the fleet: one EV "
+                       "slot per station (fleet.source = 'sessions').")]
+StartOpt = Annotated[datetime | None, typer.Option(
+    "--start", formats=["%Y-%m-%d"], help="Sessions: the first local day replayed (default: the file's first).")]
+
+
 def load_cli_config(path: Path | None, seed: int | None = None, case: Case | None = None,
-            evs: int | None = None) -> Config:
-    """The run's configuration: the defaults, a `--config` file over them, then the command's options."""
+            evs: int | None = None, sessions: Path | None = None, start: date | datetime | None = None) -> Config:
+    """The run's configuration: the defaults, a `--config` file over them, then the command's options.
+
+    `--sessions FILE` (or `[fleet] source = "sessions"`) makes the fleet a replay of the file's sessions:
+    its stations are the fleet and `--start` (or `fleet.sessions_start`) its first day (docs/design.md §9.6).
+    """
+    from common.model.sessions import resolve_sessions
+
     cfg = load_config(path)
     cfg = cfg.with_overrides(seed=seed, case=case.value if case is not None else None)
+    if sessions is not None or start is not None:
+        data = cfg.model_dump(mode="json")
+        if sessions is not None:
+            data["fleet"] |= {"source": "sessions", "sessions_file": str(sessions)}
+        if start is not None:
+            if data["fleet"]["source"] != "sessions":
+                raise UserError("--start: only a sessions replay (--sessions FILE) has a first day to choose")
+            day = start.date() if isinstance(start, datetime) else start
+            data["fleet"]["sessions_start"] = day.isoformat()
+        cfg = parse_config(data)
+    if cfg.fleet.source == "sessions":
+        if evs is not None:
+            raise UserError("--evs: a sessions replay's fleet is its file's stations")
+        return resolve_sessions(cfg)
     return cfg.with_fleet_size(evs) if evs is not None else cfg
 
 
@@ -101,4 +129,61 @@ def print_day_table(result: SimResult) -> None:
         else:
             row += [f"{d.reference_kwh:,.1f}", f"{d.tracking_rmse_kw:.2f}"]
         table.add_row(*row)
+    out.print(table)
+
+
+def note_sessions(cfg: Config) -> None:
+    """A sessions replay: say on stderr what its file held and what was skipped (by line, with the reason)."""
+    if cfg.fleet.source != "sessions":
+        return
+    from common.model.sessions import load_sessions
+
+    f = load_sessions(cfg.fleet.sessions_file)  # type: ignore[arg-type]
+    err.print(f.report_line(), markup=False, highlight=False, soft_wrap=True)
+    for p in f.problems[3:]:
+        err.print(f"  skipped {p}", markup=False, highlight=False, soft_wrap=True)
+
+
+def replay_days(cfg: Config, days: int | None, default: int) -> int:
+    """`--days`, or for a sessions replay the file's days from its first replayed day (else `default`)."""
+    if days is not None:
+        return days
+    if cfg.fleet.source != "sessions":
+        return default
+    from common.model.sessions import build_replay
+
+    n = build_replay(cfg).days(cfg)
+    if n < 1:
+        raise UserError(f"--start: no session of {cfg.fleet.sessions_file} arrives on or after "
+                        f"{cfg.fleet.sessions_start}")
+    return n
+
+
+DRIVER_COLUMNS = (("sess.", "sessions", "d"), ("dflt", "assumed", "d"), ("asked kWh", "requested_kwh", ",.0f"),
+                  ("got kWh", "delivered_kwh", ",.0f"), ("got", "delivered_share", ".0%"),
+                  ("served", "served", "d"), ("early kWh (n)", "left_early", None),
+                  ("ctrl kWh (n)", "controller", None), ("unreach. kWh (n)", "unreachable", None),
+                  ("overst.", "overstays", "d"))
+
+
+def drivers_cells(block: dict) -> list[str]:
+    """A real-driver block (`common.model.sessions.drivers_summary`) as table cells, in `DRIVER_COLUMNS` order."""
+    cells = []
+    for _, key, spec in DRIVER_COLUMNS:
+        v = block.get(key)
+        if spec is None:
+            cells.append(f"{block[key + '_kwh']:,.0f} ({v})")
+        else:
+            cells.append("—" if v is None else format(v, spec))
+    return cells
+
+
+def print_drivers_table(blocks: dict[str, dict], title: str = "real drivers") -> None:
+    """Real-driver figures per policy (a sessions replay) as a table on stdout."""
+    table = Table(title=title)
+    table.add_column("policy")
+    for head, _, _ in DRIVER_COLUMNS:
+        table.add_column(head, justify="right")
+    for name, block in blocks.items():
+        table.add_row(name, *drivers_cells(block))
     out.print(table)

@@ -13,12 +13,17 @@ from rich.table import Table
 from common.model.config import Case, ConfigError
 from services.cli.helpers import (
     ConfigOpt,
+    SessionsOpt,
+    StartOpt,
     UserError,
     check_out_dir,
     load_cli_config,
+    note_sessions,
     out,
     print_day_table,
+    print_drivers_table,
     progress,
+    replay_days,
     validated,
 )
 
@@ -69,38 +74,53 @@ def register(app: typer.Typer) -> None:
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
         policy: Annotated[str, typer.Option(help="uncontrolled, latest, random, greedy; fqi with --model.")] = "greedy",
         model: Annotated[Path | None, typer.Option(help="A model from `evfleet train` (implies --policy fqi).")] = None,
-        days: Annotated[int, typer.Option(help="Days to simulate.")] = 3,
+        days: Annotated[int | None, typer.Option(help="Days to simulate (default 3; a sessions replay: the "
+                                                 "file's days from --start).")] = None,
         seed: Annotated[int | None, typer.Option(help="Seed of every random stream (default: the config's).")] = None,
         evs: Annotated[int | None, typer.Option(help="Fleet size (default: the config's, 100).")] = None,
         out_dir: Annotated[Path, typer.Option("--out", help="Directory for summary.json, trace.csv, the PNG.")] = Path(
             "out/simulate"
         ),
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Simulate DAYS days of a case under a policy, in process; write the results to --out."""
         from common.control.registry import resolve_policy
+        from common.model.sessions import SessionFleet, make_fleet
         from common.sim.results import plot_last_day, write_summary, write_trace
+        from common.sim.sessions_files import attach_sessions, plot_week, write_sessions_files
         from common.sim.simulator import simulate as run
 
         if model is not None and policy == "greedy":
             policy = "fqi"
-        opts = validated(SimulateOptions, case=case, policy=policy, days=days, seed=seed, evs=evs, out=out_dir)
+        cfg = load_cli_config(config, seed, case, evs, sessions, start)
+        opts = validated(SimulateOptions, case=case, policy=policy, days=replay_days(cfg, days, 3), seed=seed,
+                         evs=evs, out=out_dir)
         check_out_dir(opts.out)
-        cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
+        note_sessions(cfg)
         try:
             pol = resolve_policy(opts.policy, cfg, opts.case, model)
         except ValueError as exc:  # a ModelError is a ConfigError: one line from main()
             if isinstance(exc, ConfigError):
                 raise
             raise UserError(f"--policy: {exc}") from None
+        fleet = make_fleet(cfg)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value}/{opts.policy}", total=opts.days)
-            result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task))
+            result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task), fleet=fleet)
         write_summary(result, cfg, opts.out / "summary.json")
         write_trace(result, opts.out / "trace.csv")
         plot_last_day(result, opts.out / "power_last_day.png")
         print_day_table(result)
-        out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'}, {opts.out / 'power_last_day.png'}")
+        written = [opts.out / "summary.json", opts.out / "trace.csv", opts.out / "power_last_day.png"]
+        if isinstance(fleet, SessionFleet):  # the real-driver figures, from the replay's truth
+            block = write_sessions_files(fleet, cfg, opts.days, opts.out)
+            attach_sessions(opts.out / "summary.json", block)
+            plot_week(result.trace, block, cfg, opts.out / "week.png", f"{opts.case.value}/{result.policy}")
+            print_drivers_table({result.policy: block})
+            written += [opts.out / "sessions.csv", opts.out / "sessions.json", opts.out / "week.png"]
+        out.print(f"wrote {', '.join(str(p) for p in written)}")
 
 
     @app.command()

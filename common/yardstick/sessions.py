@@ -1,0 +1,136 @@
+"""The yardsticks on a sessions replay (docs/design.md §9.6): the oracle's horizon, its real-driver figures, the
+table and the week's plot of `evfleet evaluate`.
+
+**The oracle knows the real departures.** Its horizon (`sessions_horizon`) has one EV per session, plugged
+from its arrival to its *real* departure, with room for what it requested. A driver who stays until the
+declared departure (or longer) must leave with the whole request — a target it cannot reach is lowered
+to the reach, the miss reported, as for the commute —, which every policy also guarantees (the critical
+EVs are inside every action) by the declared departure, earlier. A driver who leaves before the declared
+departure has no target: no policy, seeing only the declared time, guarantees one, so a target there
+would make the oracle's program stricter than the policies' and its objective no bound. Knowing when
+each driver really leaves, it may still serve them before they go: its row is labelled
+`oracle (real departures)`. Each session is its own EV: the chain of a battery across stays (the
+commute's trips) does not exist for different cars.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.model.config import Case, Config, ConfigError
+from common.model.sessions import build_replay, drivers_summary, outcomes
+from common.sim.simulator import simulated_reference
+from common.yardstick.oracle import Horizon, OracleSolution, build_horizon
+
+ORACLE_LABEL = "oracle (real departures)"
+
+
+def sessions_horizon(config: Config, case: Case, days: int) -> Horizon:
+    """The replay's truth over `days` local days from the epoch, one oracle EV per session that arrives in it."""
+    case = Case(case)
+    r = build_replay(config)
+    spd, step = config.time.steps_per_day, config.time.sim_step_min
+    cal = config.time.calendar()
+    short = [d for d in range(days) if cal.steps_in_day(d) != spd]
+    if short:
+        raise ConfigError(f"the oracle needs 24-hour days, and local day {short[0]} of this horizon has "
+                          f"{cal.day_minutes(short[0]) // 60} hours (a daylight-saving switch): choose a --start "
+                          "or a number of days that crosses none")
+    n_steps = days * spd
+    sel = np.flatnonzero(r.arrive_min < n_steps * step)
+    req = r.request_kwh[sel]
+    capacity = float(req.max()) if sel.size else 1.0
+    start = r.arrive_min[sel] // step
+    end = np.minimum(r.depart_min[sel] // step, n_steps)
+    if case is Case.pv:
+        from common.model.pv import make_pv_source
+
+        source = make_pv_source(config)
+        signal = np.concatenate([source.day(d).kw for d in range(days)])
+    else:
+        signal = simulated_reference(config, case, 0, days)[2][:n_steps]
+    return Horizon(
+        config=config, case=case, days=days, n_evs=int(sel.size), n_steps=n_steps, step_min=step, dt_h=step / 60.0,
+        capacity_kwh=capacity, power_kw=config.fleet.charge_power_kw, signal_kw=np.asarray(signal, dtype=np.float64),
+        initial_kwh=capacity - req, stay_ev=np.arange(sel.size), stay_start=start.astype(np.int64),
+        stay_end=end.astype(np.int64), stay_deadline=r.depart_min[sel] // step < n_steps,
+        stay_target_kwh=np.where(r.depart_min[sel] < r.declared_min[sel], capacity - req, capacity),
+        stay_trip_kwh=np.zeros(sel.size),
+        stay_first=np.ones(sel.size, dtype=bool), ev_max_kw=r.max_kw[r.slot[sel]].copy(),
+        ev_modulating=np.zeros(sel.size, dtype=bool),
+    )
+
+
+def horizon_for(config: Config, case: Case, days: int) -> Horizon:
+    """The oracle's horizon of the configuration's fleet source."""
+    if config.fleet.source == "sessions":
+        return sessions_horizon(config, case, days)
+    return build_horizon(config, case, days)
+
+
+def oracle_drivers(solution: OracleSolution, config: Config, from_day: int) -> dict:
+    """The real-driver figures of an oracle schedule over its days from `from_day` on."""
+    r = build_replay(config)
+    cal, step = config.time.calendar(), config.time.sim_step_min
+    sel = np.flatnonzero(r.arrive_min < solution.days * config.time.steps_per_day * step)
+    delivered = np.zeros(r.n_sessions)
+    delivered[sel] = np.asarray(solution.power_kw.sum(axis=1)).ravel() * step / 60.0
+    o = outcomes(r, delivered, step, cal.day_start_min(from_day), cal.day_start_min(solution.days))
+    return drivers_summary(r, o, step)
+
+
+def fleet_drivers(fleet: object, config: Config, from_day: int, to_day: int) -> dict:
+    """The real-driver figures of a simulated run's sessions fleet over local days [from_day, to_day)."""
+    r = fleet.replay  # type: ignore[attr-defined]
+    cal, step = config.time.calendar(), config.time.sim_step_min
+    delivered = fleet.delivered_kwh  # type: ignore[attr-defined]
+    o = outcomes(r, delivered, step, cal.day_start_min(from_day), cal.day_start_min(to_day))
+    return drivers_summary(r, o, step)
+
+
+def drivers_markdown(rows: dict[str, dict]) -> str:
+    """The real-driver table of an evaluation (policy → block), markdown."""
+    head = ["policy", "sessions", "delivered / requested kWh", "served", "shortfall: left early kWh (n)",
+            "controller kWh (n)", "unreachable kWh (n)", "overstays", "forced EV-steps / day"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for name, b in rows.items():
+        share = "—" if b["delivered_share"] is None else f"{b['delivered_share']:.1%}"
+        forced = b.get("forced_per_day")
+        label = ORACLE_LABEL if name == "oracle" else name
+        lines.append(f"| {label} | {b['sessions']} ({b['assumed']} assumed) | "
+                     f"{b['delivered_kwh']:,.1f} / {b['requested_kwh']:,.1f} ({share}) | {b['served']} | "
+                     f"{b['left_early_kwh']:,.1f} ({b['left_early']}) | "
+                     f"{b['controller_kwh']:,.1f} ({b['controller']}) | "
+                     f"{b['unreachable_kwh']:,.1f} ({b['unreachable']}) | {b['overstays']} | "
+                     f"{'—' if forced is None else f'{forced:,.1f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_sessions_week(runs: dict, step_min: float, path: object, names: tuple[str, ...] = (
+        "oracle", "mpc", "greedy", "fqi")) -> None:
+    """The reported days of an evaluation: fleet power of the main policies against the signal (top) and each
+    policy's shortfall split (bottom)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 7), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, height_ratios=(2, 1))
+    shown = [n for n in names if n in runs]
+    first = runs[shown[0]] if shown else next(iter(runs.values()))
+    h = np.arange(first.signal_kw.size) * step_min / 60.0
+    ax1.step(h, first.signal_kw, where="post", color="0.3", lw=1.5, label="signal (reference or PV)")
+    for i, n in enumerate(shown):
+        ax1.step(h, runs[n].fleet_kw, where="post", color=f"C{i}", lw=1, label=ORACLE_LABEL if n == "oracle" else n)
+    ax1.set(xlabel="hours from the first reported day", ylabel="kW", xlim=(0, h[-1] if h.size else 1))
+    ax1.legend(loc="upper right", fontsize=8)
+    blocks = {n: r.drivers for n, r in runs.items() if getattr(r, "drivers", None)}
+    x = np.arange(len(blocks))
+    bottom = np.zeros(len(blocks))
+    for key, colour in (("left_early_kwh", "C1"), ("controller_kwh", "C3"), ("unreachable_kwh", "0.6")):
+        v = np.array([b[key] for b in blocks.values()])
+        ax2.bar(x, v, bottom=bottom, color=colour, label=key.removesuffix("_kwh").replace("_", " "))
+        bottom += v
+    ax2.set_xticks(x, [("oracle*" if n == "oracle" else n) for n in blocks], fontsize=8)
+    ax2.set(ylabel="shortfall, kWh")
+    ax2.legend(fontsize=8)
+    ax2.set_title("shortfall against the requests (*: the oracle knows the real departures)", fontsize=9)
+    fig.savefig(path, dpi=100)

@@ -1,0 +1,91 @@
+"""`--sessions FILE` on the command line (docs/design.md §9.6): a generated file in both formats with malformed
+rows, through `simulate` and `evaluate`; bad input as one line and exit 2."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from services.cli import main
+from tests.model.test_sessions import BAD_CSV
+from tests.sessions_data import generate, write_csv, write_json
+
+
+def _run(argv: list[str]) -> int:
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    return int(info.value.code or 0)
+
+
+@pytest.fixture
+def files(tmp_path):
+    sessions = generate(days=3, stations=5)
+    return (write_csv(tmp_path / "s.csv.gz", sessions, BAD_CSV), write_json(tmp_path / "s.json", sessions),
+            len(sessions))
+
+
+def test_simulate_replays_both_formats_alike(tmp_path, files, capsys):
+    csv_path, json_path, n = files
+    summaries = []
+    for path in (csv_path, json_path):
+        out = tmp_path / path.name.replace(".", "_")
+        assert _run(["simulate", "--sessions", str(path), "--case", "pv", "--out", str(out)]) == 0
+        captured = capsys.readouterr()
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["days"] == 3 and summary["n_evs"] == 5  # the file's days and stations
+        with (out / "sessions.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        block = summary["sessions"]
+        assert block["sessions"] == len(rows) <= n and block == json.loads((out / "sessions.json").read_text())
+        assert sum(float(r["delivered_kwh"]) for r in rows) == pytest.approx(block["delivered_kwh"], rel=1e-5)
+        assert block["delivered_kwh"] <= block["requested_kwh"] + 1e-9
+        assert (out / "week.png").stat().st_size > 0
+        assert "real drivers" in captured.out
+        summaries.append(summary)
+    a, b = summaries
+    assert a["per_day"] == b["per_day"]
+    assert {k: v for k, v in a["sessions"].items() if k != "file"} == {
+        k: v for k, v in b["sessions"].items() if k != "file"}
+
+
+def test_skipped_rows_are_reported(tmp_path, files, capsys):
+    csv_path, _, _ = files
+    assert _run(["simulate", "--sessions", str(csv_path), "--days", "1", "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert f"{len(BAD_CSV)} skipped" in err and "line " in err and "departure is not after arrival" in err
+
+
+def test_bad_sessions_input_is_one_line(tmp_path, files, capsys):
+    csv_path, _, _ = files
+    empty = write_csv(tmp_path / "empty.csv", [], BAD_CSV[:1], gz=False)
+    cases = [
+        (["simulate", "--sessions", str(empty)], "no usable session"),
+        (["simulate", "--sessions", str(tmp_path / "nope.csv")], "cannot read sessions file"),
+        (["simulate", "--sessions", str(csv_path), "--evs", "4"], "--evs"),
+        (["simulate", "--start", "2020-05-04"], "--start"),
+        (["simulate", "--sessions", str(csv_path), "--start", "2021-01-01"], "no session"),
+    ]
+    for argv, match in cases:
+        assert _run([*argv, "--out", str(tmp_path / "x")]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert match in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_evaluate_on_a_replay_reports_real_drivers(tmp_path, files, capsys):
+    csv_path, _, _ = files
+    out = tmp_path / "ev"
+    assert _run(["evaluate", "--sessions", str(csv_path), "--case", "load", "--days", "2", "--no-on-off",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    drivers = data["drivers"]
+    assert {"oracle", "greedy", "mpc", "uncontrolled"} <= set(drivers)
+    # The oracle meets every stay that lasts to its declared departure (within reach), as every policy must, and
+    # its objective bounds them all (a target for early leavers would make it no bound).
+    assert drivers["oracle"]["controller_kwh"] == pytest.approx(0.0)
+    rewards = {r["name"]: r["horizon_reward"] for r in data["policies"]}
+    assert all(rewards["oracle"] >= v - 1e-6 for v in rewards.values())
+    md = (out / "results.md").read_text()
+    assert "oracle (real departures)" in md and "left early" in md
+    assert (out / "sessions_week.png").stat().st_size > 0 and not data["bound_violations"]
