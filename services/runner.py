@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import date
 from pathlib import Path
 
 from common.model.config import Case
@@ -42,6 +43,8 @@ class UpOptions:
     timeout_s: float | None = None  # whole-run limit (tests); None: no limit
     learn: tuple[str, int, int, float] | None = None  # --learn: (regressor, trees, iterations, gamma)
     stations: str = "sim"  # ocpp: the simulated stations as OCPP charge points of an ocpp-gateway (--stations ocpp)
+    sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
+    start: date | None = None  # --start: its first day
 
 
 class ServiceError(RuntimeError):
@@ -60,6 +63,10 @@ def _common(opts: UpOptions, endpoint: str) -> list[str]:
         args += ["--seed", str(opts.seed)]
     if opts.evs is not None:
         args += ["--evs", str(opts.evs)]
+    if opts.sessions is not None:
+        args += ["--sessions", str(opts.sessions)]
+    if opts.start is not None:
+        args += ["--start", opts.start.isoformat()]
     return args
 
 
@@ -81,6 +88,7 @@ def service_commands(opts: UpOptions, port: int) -> dict[str, list[str]]:
     sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), "--case", opts.case.value, *common]
     if opts.batch:
         sim.append("--batch")
+    sim += ["--sessions-out", str(opts.out)]  # a sessions replay: the stations own its truth, and write its figures
     agg = ["aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common]
     if opts.learn is not None:
         regressor, trees, iterations, gamma = opts.learn
@@ -213,6 +221,10 @@ def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> 
     opts.out.mkdir(parents=True, exist_ok=True)
     logs = opts.out / "logs"
     logs.mkdir(exist_ok=True)
+    from common.sim.sessions_files import SESSIONS_CSV, SESSIONS_JSON, attach_sessions_file
+
+    for name in (SESSIONS_CSV, SESSIONS_JSON):  # a previous run's real-driver figures are not this run's
+        (opts.out / name).unlink(missing_ok=True)
     procs: dict[str, subprocess.Popen] = {}
     files = []
     try:
@@ -229,6 +241,7 @@ def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> 
                 if code not in (None, 0) or (name == "router" and code is not None):
                     raise ServiceError(f"{name} exited with code {code}: {_tail(logs / f'{name}.log')}")
             if all(procs[n].poll() == 0 for n in services):
+                attach_sessions_file(opts.out)  # a sessions replay: its figures into the summary, as `simulate`'s
                 break
             if opts.timeout_s is not None and time.monotonic() - started > opts.timeout_s:
                 raise ServiceError(f"the run did not finish in {opts.timeout_s:g} s")

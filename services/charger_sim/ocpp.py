@@ -402,6 +402,7 @@ async def _run(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOp
             if reference is not None:
                 reference.undeclare()
             sub.undeclare()
+    st.write_sessions(opts.days, opts.sessions_out)
     stats["rejected"] = st.rejected.snapshot()
     stats["profiles"] = fleet.profiles
     stats["profiles_rejected"] = len(fleet.rejected_profiles)

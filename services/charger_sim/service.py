@@ -24,12 +24,14 @@ import queue
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from common.model.config import Case, Config
-from common.model.fleet import HOME, TO_WORK, Fleet
+from common.model.fleet import HOME, TO_WORK
+from common.model.sessions import SessionFleet, make_fleet
 from common.wire.bus import (
     BusConfig,
     Inbox,
@@ -77,6 +79,7 @@ class SimOptions:
     # The case whose purchased curve the simulated site publishes (load, ramp); None: the config's case, and
     # none for pv.
     reference_case: Case | None = None
+    sessions_out: Path | None = None  # a sessions replay: where its real-driver figures go (docs/design.md §9.6)
 
 
 class Stations:
@@ -84,7 +87,7 @@ class Stations:
 
     def __init__(self, config: Config) -> None:
         self.config = config
-        self.fleet = Fleet(config)
+        self.fleet = make_fleet(config)  # the commute or a sessions replay (fleet.source)
         self.n = self.fleet.n
         self.ids = ev_ids(self.n)
         self.index = {e: i for i, e in enumerate(self.ids)}
@@ -163,7 +166,7 @@ class Stations:
                 "v": 1, "seq": seq0 + i, "time": now, "ev_id": ev, "station_id": station[i] + ev, "plugged": p,
                 "departure": dep[i] if p else None, "energy_needed_kwh": needed[i], "energy_to_full_kwh": full[i],
                 "power_kw": power[i], "max_power_kw": pmax[i], "min_power_kw": pmin[i], "modulating": modulating[i],
-                "soc": soc[i] if p else None,
+                "soc": soc[i] if p and soc[i] == soc[i] else None,  # NaN: a station that cannot read it
             })
         return out
 
@@ -178,6 +181,13 @@ class Stations:
             kw = self.fleet.charge(on)
         self.fleet.tick()
         return kw
+
+    def write_sessions(self, days: int, out_dir: Path | None) -> None:
+        """A sessions replay: the real-driver figures of the run into `out_dir` (`sessions.csv`, `sessions.json`)."""
+        if out_dir is not None and isinstance(self.fleet, SessionFleet):
+            from common.sim.sessions_files import write_sessions_files
+
+            write_sessions_files(self.fleet, self.config, days, out_dir)
 
 
 class LastStatuses:
@@ -301,6 +311,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
             queryable.undeclare()
             for s in subs:
                 s.undeclare()
+    st.write_sessions(opts.days, opts.sessions_out)
     stats["rejected"] = st.rejected.snapshot()
     stats["accepted"] = inbox.accepted
     if latencies:

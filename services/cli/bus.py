@@ -13,12 +13,17 @@ import typer
 
 from services.cli.helpers import (
     ConfigOpt,
+    SessionsOpt,
+    StartOpt,
     UserError,
     check_out_dir,
     load_cli_config,
+    note_sessions,
     out,
     print_day_table,
+    print_drivers_table,
     progress,
+    replay_days,
 )
 
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
@@ -254,11 +259,15 @@ def register(app: typer.Typer) -> None:
         gateway_id: Annotated[str, typer.Option(help="--protocol ocpp: the gateway's bus id.")] = "ocpp",
         ocpp_exact: Annotated[bool, typer.Option(help="--protocol ocpp: add the evfleet customData (the simulator's "
                                                  "energies to the bit); off: OCPP's standard fields only.")] = True,
+        sessions_out: Annotated[Path | None, typer.Option(help="A sessions replay: write sessions.csv and "
+                                                          "sessions.json (the real-driver figures) here.")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """The simulated stations: publish every EV's status each step, apply the commands."""
@@ -266,10 +275,13 @@ def register(app: typer.Typer) -> None:
 
         if protocol not in ("zenoh", "ocpp"):
             raise UserError(f"--protocol: {protocol!r}: choose zenoh or ocpp")
-        cfg = load_cli_config(config, seed, case, evs)
+        cfg = load_cli_config(config, seed, case, evs, sessions, start)
+        if sessions_out is not None:
+            check_out_dir(sessions_out, "--sessions-out")
         bus = _bus(site, connect, mode)
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
-                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case)
+                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case,
+                          sessions_out=sessions_out)
         if protocol == "ocpp":
             from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
             from services.ocpp_gateway.service import parse_listen
@@ -302,12 +314,14 @@ def register(app: typer.Typer) -> None:
         site: SiteOpt = "demo",
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Publish PV every simulation step (answering the simulator's ticks)."""
         from services.pv_feed.service import PVOptions, run_pv_feed
 
-        cfg = load_cli_config(config, seed, None, evs)
+        cfg = load_cli_config(config, seed, None, evs, sessions, start)
         bus = _bus(site, connect, mode)
         opts = PVOptions(feed_id=feed_id, csv=csv)
         from services.pv_feed.service import PVFeed
@@ -372,6 +386,8 @@ def register(app: typer.Typer) -> None:
         site: SiteOpt = "demo",
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Keep the fleet view from statuses, act with a policy, command every plugged EV."""
@@ -380,7 +396,7 @@ def register(app: typer.Typer) -> None:
 
         if out_dir is not None:  # it writes there at the end of the run: refused now, not then
             check_out_dir(out_dir)
-        cfg = load_cli_config(config, seed, case, evs)
+        cfg = load_cli_config(config, seed, case, evs, sessions, start)
         bus = _bus(site, connect, mode)
         curve = load_curve(reference, cfg.time.calendar().zone) if reference is not None else None
         if curve is not None and case is Case.pv:
@@ -430,7 +446,8 @@ def register(app: typer.Typer) -> None:
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
         policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
-        days: Annotated[int, typer.Option(min=1, max=3650, help="Days to simulate.")] = 1,
+        days: Annotated[int | None, typer.Option(min=1, max=3650, help="Days to simulate (default 1; a sessions "
+                                                 "replay: the file's days from --start).")] = None,
         speed: Annotated[float, typer.Option(min=0, help="0: lockstep, as fast as possible; X: X× real time.")] = 0.0,
         out_dir: Annotated[Path, typer.Option("--out", help="Directory for summary.json, trace.csv, logs.")] = Path(
             "out/up"),
@@ -445,6 +462,8 @@ def register(app: typer.Typer) -> None:
         trees: TreesOpt = 50,
         iterations: IterOpt = 25,
         gamma: GammaOpt = 0.95,
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
@@ -454,7 +473,9 @@ def register(app: typer.Typer) -> None:
         check_out_dir(out_dir)
         if stations not in ("sim", "ocpp"):
             raise UserError(f"--stations: {stations!r}: choose sim or ocpp")
-        cfg = load_cli_config(config, seed, case, evs)
+        cfg = load_cli_config(config, seed, case, evs, sessions, start)
+        note_sessions(cfg)
+        days = replay_days(cfg, days, 1)
         if learn:
             from common.learn.fqi import REGRESSORS
 
@@ -471,12 +492,13 @@ def register(app: typer.Typer) -> None:
             _policy(policy, model, cfg, case)  # fail fast, before any process starts
         learner = (regressor, trees, iterations, gamma) if learn else None
         opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
-                         evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner)
+                         evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner,
+                         sessions=sessions, start=start.date() if start is not None else None)
         if stations == "ocpp":
             opts.stations = "ocpp"
         # The router's port is random unless --port: say how to watch this very run.
         typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
-        total = days * cfg.time.steps_per_day
+        total = cfg.time.calendar().day_start_step(days)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value} over the bus: simulated steps", total=total)
             # The bar follows the simulator's ticks on the run's own router; only when it is shown.
@@ -502,6 +524,10 @@ def register(app: typer.Typer) -> None:
         from common.sim.results import read_summary
 
         print_day_table(read_summary(opts.out / "summary.json"))
+        if cfg.fleet.source == "sessions":
+            import json
+
+            print_drivers_table({opts.policy or "fqi": json.loads((opts.out / "summary.json").read_text())["sessions"]})
         out.print(f"wrote {opts.out / 'summary.json'}, {opts.out / 'trace.csv'} (logs in {opts.out / 'logs'})")
 
     __import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile

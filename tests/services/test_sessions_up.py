@@ -1,0 +1,41 @@
+"""`evfleet up --sessions FILE --speed 0` equals `evfleet simulate --sessions FILE` byte for byte (docs/design.md
+§9.6): the replay through the simulated stations, with real early leavers, overstays and misses measured by the
+aggregator from the statuses."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from datetime import datetime
+
+import pytest
+
+from tests.sessions_data import LA, generate, write_csv, write_json
+
+pytestmark = pytest.mark.slow
+
+
+def _evfleet(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=240)
+
+
+@pytest.mark.parametrize("case, fmt", [("load", "csv"), ("pv", "json")])
+def test_up_equals_simulate_on_a_replay(case, fmt, tmp_path):
+    sessions = generate(start=datetime(2020, 5, 4, tzinfo=LA), days=2, stations=8, seed=11)
+    path = (write_csv(tmp_path / "s.csv.gz", sessions) if fmt == "csv"
+            else write_json(tmp_path / "s.json", sessions))
+    sim, up = tmp_path / "sim", tmp_path / "up"
+    args = ["--case", case, "--policy", "greedy", "--sessions", str(path), "--seed", "2"]
+    a = _evfleet("simulate", *args, "--out", str(sim))
+    assert a.returncode == 0, a.stderr + a.stdout
+    b = _evfleet("up", *args, "--speed", "0", "--out", str(up))
+    assert b.returncode == 0, b.stderr + b.stdout
+    assert "real drivers" in b.stdout
+    for name in ("trace.csv", "summary.json", "sessions.csv", "sessions.json"):
+        assert (up / name).read_text() == (sim / name).read_text(), name
+    summary = json.loads((up / "summary.json").read_text())
+    block = summary["sessions"]
+    # The run has what makes real drivers differ from the commute: early leavers and overstays.
+    assert block["drivers_left_early"] > 0 and block["overstays"] > 0 and block["sessions"] > 10
+    assert summary["total"]["departures"] == block["sessions"]
