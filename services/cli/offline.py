@@ -162,6 +162,8 @@ def register(app: typer.Typer) -> None:
                                                   "exploring uniformly (slow).")] = False,
         out_dir: Annotated[Path, typer.Option(
             "--out", help="Directory for model.npz, training_log.csv, the PNG.")] = Path("out/train"),
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Train a fitted-Q-iteration policy (the paper's Algorithm 1) and save it, its log and Fig. 4."""
@@ -173,8 +175,9 @@ def register(app: typer.Typer) -> None:
         opts = validated(TrainOptions, case=case, days=days, seed=seed, evs=evs, regressor=regressor, trees=trees,
                           iterations=iterations, gamma=gamma, out=out_dir)
         check_out_dir(opts.out)
-        cfg = load_cli_config(config, opts.seed, opts.case, opts.evs)
-        n_days = opts.days or DEFAULT_TRAIN_DAYS[opts.case]
+        cfg = load_cli_config(config, opts.seed, opts.case, opts.evs, sessions, start)
+        note_sessions(cfg)
+        n_days = replay_days(cfg, opts.days, DEFAULT_TRAIN_DAYS[opts.case])
         params = dict(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
                       n_iterations=opts.iterations, random_state=cfg.seed)
         learner = FittedQIteration.paper(**params) if exact_paper else FittedQIteration(**params)

@@ -89,3 +89,19 @@ def test_evaluate_on_a_replay_reports_real_drivers(tmp_path, files, capsys):
     md = (out / "results.md").read_text()
     assert "oracle (real departures)" in md and "left early" in md
     assert (out / "sessions_week.png").stat().st_size > 0 and not data["bound_violations"]
+
+
+def test_train_on_a_replay_and_evaluate_on_held_out_days(tmp_path, capsys):
+    sessions = generate(days=5, stations=4, seed=3)
+    path = write_json(tmp_path / "s.json", sessions)
+    model = tmp_path / "train"
+    assert _run(["train", "--sessions", str(path), "--case", "pv", "--start", "2020-05-04", "--days", "3",
+                 "--trees", "3", "--iterations", "2", "--out", str(model)]) == 0
+    log = (model / "training_log.csv").read_text().splitlines()
+    assert len(log) == 1 + 3
+    out = tmp_path / "ev"  # held out: the last two days of the file, after the warm-up day
+    assert _run(["evaluate", "--sessions", str(path), "--case", "pv", "--start", "2020-05-07", "--days", "1",
+                 "--model", str(model / "model.npz"), "--no-on-off", "--out", str(out)]) == 0
+    drivers = json.loads((out / "results.json").read_text())["drivers"]
+    assert {"fqi", "greedy", "mpc", "oracle"} <= set(drivers)
+    assert drivers["fqi"]["sessions"] == drivers["greedy"]["sessions"] > 0
