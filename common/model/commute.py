@@ -56,6 +56,11 @@ class DaySchedule:
     home_arrival: np.ndarray
     to_work_kwh: np.ndarray
     to_home_kwh: np.ndarray
+    work_declared: np.ndarray | None = None  # the work departure declared at plug-in; None: the real one
+
+    @property
+    def declared(self) -> np.ndarray:
+        return self.work_departure if self.work_declared is None else self.work_declared
 
 
 def draw_ev_params(config: Config) -> EVParams:
@@ -96,6 +101,13 @@ def draw_day(config: Config, params: EVParams, day: int) -> DaySchedule:
     work_dep = np.minimum(work_dep, on_grid(latest_work_dep - step / 2))
     work_dep = np.maximum(work_dep, work_arr + step)  # at least one step plugged at work
     home_arr = work_dep + trip
+    declared = None
+    if c.declared_error_mean_h or c.declared_error_sd_h:
+        # What the driver declares at plug-in: the real departure less the error (real − declared), on the grid,
+        # at least one step after the plug-in (stream daily, key 4).
+        noise = stream(seed, "daily", day, 4).standard_normal(n)
+        err = c.declared_error_mean_h * 60 + c.declared_error_sd_h * 60 * noise
+        declared = start + np.maximum(on_grid(work_dep - err), work_arr + step)
     return DaySchedule(
         day=day,
         home_departure=start + home_dep,
@@ -104,6 +116,7 @@ def draw_day(config: Config, params: EVParams, day: int) -> DaySchedule:
         home_arrival=start + home_arr,
         to_work_kwh=params.trip_kwh * _energy_factor(config, "daily", day, 2),
         to_home_kwh=params.trip_kwh * _energy_factor(config, "daily", day, 3),
+        work_declared=declared,
     )
 
 

@@ -319,6 +319,11 @@ class CommuteConfig(_Model):
     work_target_margin: float = Field(
         default=0.10, ge=0, le=1, description="Work target = SOC needed to get home + this margin."
     )
+    # Declared against real departures at work (docs/design.md §9.6; `evfleet calibrate --fit` fits them to
+    # recorded sessions). The paper's drivers leave exactly when they declared: 0 and 0.
+    declared_error_mean_h: float = Field(default=0.0, ge=-12, le=12, description="Mean of real − declared work "
+                                         "departure, hours (> 0: drivers stay longer than they declared).")
+    declared_error_sd_h: float = Field(default=0.0, ge=0, le=12, description="Its day-to-day spread per driver.")
 
     @field_validator("trip_min_range", "trip_kwh_range")
     @classmethod
@@ -493,6 +498,9 @@ class Config(_Model):
         for key in _FLEET_SOURCE_KEYS:  # the sessions source's keys, while at their defaults
             if data["fleet"][key] == _FLEET_SOURCE_DEFAULTS[key]:
                 del data["fleet"][key]
+        for key in ("declared_error_mean_h", "declared_error_sd_h"):
+            if data["commute"][key] == 0.0:
+                del data["commute"][key]
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

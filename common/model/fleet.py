@@ -107,7 +107,8 @@ class Fleet:
             return s
         wall = lambda a: cal.local_to_min(d, a - d * MINUTES_PER_DAY)  # noqa: E731
         return DaySchedule(d, wall(s.home_departure), wall(s.work_arrival), wall(s.work_departure),
-                           wall(s.home_arrival), s.to_work_kwh, s.to_home_kwh)
+                           wall(s.home_arrival), s.to_work_kwh, s.to_home_kwh,
+                           None if s.work_declared is None else wall(s.work_declared))
 
     @property
     def plugged(self) -> np.ndarray:
@@ -125,8 +126,10 @@ class Fleet:
             (s.work_departure == t) & (self.location == WORK)
         )
         short = np.where(leave, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
-        missed = leave & (short > ENERGY_EPS_KWH)
-        self.left_need_kwh[leave] = np.where(short[leave] > ENERGY_EPS_KWH, short[leave], 0.0)
+        lacked = leave & (short > ENERGY_EPS_KWH)
+        early = lacked & (t < self.departure)  # before the declared departure: the driver's (commute.declared_error)
+        missed = lacked & ~early
+        self.left_need_kwh[leave] = np.where(lacked[leave], short[leave], 0.0)
         self.location[leave & (self.location == HOME)] = TO_WORK
         self.location[leave & (self.location == WORK)] = TO_HOME
 
@@ -135,7 +138,7 @@ class Fleet:
         if at_work.any():
             self.soc[at_work] = np.maximum(0.0, self.soc[at_work] - s.to_work_kwh[at_work] / self.capacity)
             self.location[at_work] = WORK
-            self.departure[at_work] = s.work_departure[at_work]
+            self.departure[at_work] = s.declared[at_work]
             self.target[at_work] = self._work_target[at_work]
         if at_home.any():
             tomorrow = self._schedule(day + 1)
@@ -143,7 +146,8 @@ class Fleet:
             self.location[at_home] = HOME
             self.departure[at_home] = tomorrow.home_departure[at_home]
             self.target[at_home] = self.config.commute.home_target_soc
-        departed = Departures(int(leave.sum()), int(missed.sum()), float(short[missed].sum()))
+        departed = Departures(int(leave.sum()), int(missed.sum()), float(short[missed].sum()), int(early.sum()),
+                              float(short[early].sum()))
         return departed, at_work | at_home
 
     def report(self) -> Report:

@@ -22,9 +22,10 @@ import pandas as pd
 
 from common.control.registry import make_policy
 from common.model.bundled import CALTECH_SESSIONS
-from common.model.config import MINUTES_PER_DAY, Config
+from common.model.config import MINUTES_PER_DAY, Config, ConfigError, parse_config
 from common.model.fleet import HOME, TO_WORK, WORK, Departures, Fleet
 from common.model.pv import clear_sky_kw, make_pv_source
+from common.model.sessions import read_sessions
 from common.sim.simulator import FleetSim
 
 CALTECH_CSV = CALTECH_SESSIONS
@@ -106,15 +107,26 @@ def _rounded(obj: object) -> object:
 
 
 def caltech_sessions(path: Path | None = None) -> pd.DataFrame:
-    """The real workplace sessions (Caltech ACN, Feb–May 2020), times in local hours.
+    """Real workplace sessions (default: the bundled Caltech ACN file, Feb–May 2020), times in local hours.
 
-    Times in the file carry their UTC offset (PST −08:00, PDT −07:00); they are read as instants
-    and converted to America/Los_Angeles, so an hour is the driver's wall-clock hour on both
-    sides of the DST change. Adds `arrival_h`, `departure_h`, `estimated_departure_h` (clock
-    hours in [0, 24)), `duration_h`, `gap_h` (departure − estimated departure, hours: > 0 means
-    the driver stayed longer than declared) and `weekday`.
+    Read by `common.model.sessions.read_sessions` (either ACN format; rows it cannot use are skipped), in
+    order of arrival. Times in the file carry their UTC offset (PST −08:00, PDT −07:00); they are read as
+    instants and converted to America/Los_Angeles, so an hour is the driver's wall-clock hour on both sides
+    of the DST change. Adds `arrival_h`, `departure_h`, `estimated_departure_h` (clock hours in [0, 24)),
+    `duration_h`, `gap_h` (departure − declared departure, hours: > 0 means the driver stayed longer than
+    declared; NaN without a user input, `claimed` false) and `weekday`.
     """
-    df = pd.read_csv(path if path is not None else CALTECH_CSV)
+    f = read_sessions(path if path is not None else CALTECH_CSV)
+    recs = sorted(f.records, key=lambda r: r.arrival)
+    nat = pd.NaT
+    df = pd.DataFrame({
+        "arrival": [r.arrival for r in recs], "departure": [r.departure for r in recs],
+        "estimated_departure": [r.declared_departure if r.declared_departure is not None else nat for r in recs],
+        "requested_kwh": [np.nan if r.requested_kwh is None else r.requested_kwh for r in recs],
+        "delivered_kwh": [r.delivered_kwh for r in recs], "station_id": [r.station_id for r in recs],
+        "session_id": [r.session_id for r in recs],
+        "claimed": [r.declared_departure is not None for r in recs],
+    })
     for col in ("arrival", "departure", "estimated_departure"):
         df[col] = pd.to_datetime(df[col], utc=True).dt.tz_convert(CALTECH_TZ)
         t = df[col].dt
@@ -122,7 +134,6 @@ def caltech_sessions(path: Path | None = None) -> pd.DataFrame:
     df["duration_h"] = (df["departure"] - df["arrival"]).dt.total_seconds() / 3600
     df["gap_h"] = (df["departure"] - df["estimated_departure"]).dt.total_seconds() / 3600
     df["weekday"] = df["arrival"].dt.day_of_week < 5
-    df["claimed"] = df["claimed"].astype(bool)
     return df
 
 
@@ -332,4 +343,77 @@ def format_calibration(report: dict) -> str:
         f"before their declared time, {g['share_left_1h_early']:.0%} more than 1 h before. "
         "(In the model drivers leave exactly when declared.)",
     ]
+    return "\n".join(out) + "\n"
+
+
+# -- the commute fitted to recorded sessions (`evfleet calibrate --sessions FILE --fit`, docs/design.md §9.6) ----
+
+
+def commuters(df: pd.DataFrame) -> pd.DataFrame:
+    """The commuter-like weekday sessions the commute model represents (arrived before noon, stayed ≥ 4 h)."""
+    wk = df[df["weekday"]]
+    return wk[(wk["arrival_h"] < 12) & (wk["duration_h"] >= _COMMUTER_MIN_STAY_H)]
+
+
+def fit_commute(config: Config, path: Path | None = None) -> dict:
+    """Fit the commute's workplace times and a declared-vs-real departure error to a sessions file's commuters.
+
+    Arrival at work is the home departure plus the trip, so `home_departure_mean_h` is the mean arrival less
+    the mean trip (`commute.trip_min_range`), and the spread of the per-EV means is what the arrivals' spread
+    leaves after the day-to-day spread (`commute.daily_sd_h`, kept: the data name no drivers) and the trips'
+    (uniform); likewise for the work departure. The error is real − declared departure over the commuters that
+    declared one. The fitted values come back with the configuration's as `default`, and a `[commute]` TOML
+    snippet that `parse_config` accepts.
+    """
+    df = commuters(caltech_sessions(path))
+    if len(df) < 2:
+        raise ConfigError(f"{path}: fewer than 2 commuter sessions (weekday, arrived before noon, stayed ≥ "
+                          f"{_COMMUTER_MIN_STAY_H:g} h) to fit the commute to")
+    c = config.commute
+    lo, hi = (x / 60.0 for x in c.trip_min_range)
+    trip_mean, trip_var = (lo + hi) / 2, (hi - lo) ** 2 / 12
+    daily = c.daily_sd_h**2
+
+    def spread(var: float) -> float:
+        return float(np.sqrt(max(0.0, var - daily)))
+
+    arr, dep = df["arrival_h"], df["departure_h"]
+    gap = df["gap_h"].dropna()
+    fitted = {
+        "home_departure_mean_h": float(np.clip(arr.mean() - trip_mean, 0.0, 23.9)),
+        "home_departure_sd_h": spread(arr.var(ddof=0) - trip_var),
+        "work_departure_mean_h": float(np.clip(dep.mean(), 0.0, 23.9)),
+        "work_departure_sd_h": spread(dep.var(ddof=0)),
+        "declared_error_mean_h": float(gap.mean()) if len(gap) else 0.0,
+        "declared_error_sd_h": float(gap.std(ddof=0)) if len(gap) else 0.0,
+    }
+    fitted = {k: round(v, 3) for k, v in fitted.items()}
+    default = {k: getattr(c, k) for k in fitted}
+    snippet = "\n".join([
+        f"# `evfleet calibrate --sessions {path if path is not None else CALTECH_CSV} --fit`: the commute fitted to "
+        f"{len(df)} commuter sessions", "# (weekday, arrived before noon, stayed >= 4 h); the paper's defaults "
+        "stay the defaults without this file.", "[commute]", *(f"{k} = {v}" for k, v in fitted.items()), ""])
+    import tomllib
+
+    data = config.model_dump(mode="json")
+    data["commute"] |= tomllib.loads(snippet)["commute"]
+    fitted_config = parse_config(data)  # a fit the model cannot take is refused here, in one line
+    return {"sessions": str(path if path is not None else CALTECH_CSV), "commuter_sessions": len(df),
+            "declared_sessions": len(gap), "fitted": fitted, "default": default, "snippet": snippet,
+            "config": fitted_config}
+
+
+def format_fit(fit: dict, model: dict | None = None) -> str:
+    """The fit as a markdown table (parameter, the paper's default, fitted); with `model` (a calibration of the
+    fitted commute) the model's workplace hours beside the commuters'."""
+    rows = [f"| `commute.{k}` | {fit['default'][k]:g} | {v:g} |" for k, v in fit["fitted"].items()]
+    out = [f"Commute fitted to {fit['commuter_sessions']} commuter sessions of {fit['sessions']} "
+           f"({fit['declared_sessions']} with a declared departure).", "",
+           "| parameter | default (paper) | fitted |", "| --- | --- | --- |", *rows]
+    if model is not None:
+        m, c = model["work"]["model"], model["work"]["caltech"]["commuters"]
+        out += ["", "| hour (mean ± std) | fitted model | commuters |", "| --- | --- | --- |"]
+        for label, k in (("arrival at work", "arrival_h"), ("departure from work", "departure_h"),
+                         ("stay", "duration_h")):
+            out.append(f"| {label} | {m[k]['mean']:.2f} ± {m[k]['std']:.2f} | {c[k]['mean']:.2f} ± {c[k]['std']:.2f} |")
     return "\n".join(out) + "\n"

@@ -183,8 +183,13 @@ def build_horizon(config: Config, case: Case, days: int) -> Horizon:
     if np.any(start[first] != 0):
         raise ValueError("every EV must be plugged in at the epoch (it starts at home)")
     deadline = end < n_steps
-    if np.any(departure[ev[deadline], start[deadline]] != end[deadline] * step):
+    declared = departure[ev, start]
+    if not (config.commute.declared_error_mean_h or config.commute.declared_error_sd_h) and np.any(
+            declared[deadline] != end[deadline] * step):
         raise AssertionError("a stay's declared departure differs from when the EV left")
+    # A driver who leaves before the declared departure has no target (no policy guarantees one; docs/design.md
+    # §9.6): the oracle knows the real departure, and the bound stays a bound.
+    early = deadline & (end * step < declared)
 
     schedules = [draw_day(config, fleet.params, d) for d in range(days)]
     trip = np.zeros(ev.size)
@@ -207,7 +212,7 @@ def build_horizon(config: Config, case: Case, days: int) -> Horizon:
         dt_h=step / 60.0, capacity_kwh=fleet.capacity, power_kw=fleet.power,
         signal_kw=np.asarray(signal, dtype=np.float64), initial_kwh=initial,
         stay_ev=ev, stay_start=start, stay_end=end, stay_deadline=deadline,
-        stay_target_kwh=target[ev, start] * fleet.capacity, stay_trip_kwh=trip, stay_first=first,
+        stay_target_kwh=np.where(early, 0.0, target[ev, start] * fleet.capacity), stay_trip_kwh=trip, stay_first=first,
         ev_max_kw=fleet.max_power_kw.copy(), ev_modulating=fleet.modulating.copy(),
     )
 

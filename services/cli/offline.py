@@ -17,6 +17,7 @@ from services.cli.helpers import (
     StartOpt,
     UserError,
     check_out_dir,
+    err,
     load_cli_config,
     note_sessions,
     out,
@@ -129,21 +130,42 @@ def register(app: typer.Typer) -> None:
         out_dir: Annotated[Path, typer.Option("--out", help="Directory for calibration.json and .png.")] = Path(
             "out/calibration"
         ),
+        sessions: Annotated[Path | None, typer.Option(
+            "--sessions", help="Real sessions to compare with (ACN-Data CSV(.gz) or JSON; default: the bundled "
+                               "Caltech file).")] = None,
+        fit: Annotated[bool, typer.Option("--fit", help="Fit the commute's workplace times and a declared-vs-real "
+                                          "departure error to the sessions; write commute_fit.toml.")] = False,
         config: ConfigOpt = None,
     ) -> None:
-        """Measure the commute model (energy, plug-in shares, SOC drop, PV) against real Caltech sessions."""
+        """Measure the commute model (energy, plug-in shares, SOC drop, PV) against real sessions (Caltech ACN)."""
         from common.yardstick.calibration import calibrate as measure
-        from common.yardstick.calibration import format_calibration, plot_calibration
+        from common.yardstick.calibration import fit_commute, format_calibration, format_fit, plot_calibration
 
         check_out_dir(out_dir)
         cfg = load_cli_config(config)
+        if cfg.fleet.source == "sessions":
+            raise UserError("--config: calibrate measures the commute model; leave fleet.source at 'commute'")
+        if sessions is not None:
+            from common.model.sessions import load_sessions
+
+            err.print(load_sessions(sessions).report_line(), markup=False, highlight=False, soft_wrap=True)
         with progress() as bar:
             task = bar.add_task("calibrating: simulated days", total=days)
-            report = measure(cfg, days=days, on_day=lambda n: bar.update(task, completed=n))
+            report = measure(cfg, days=days, on_day=lambda n: bar.update(task, completed=n), caltech_path=sessions)
         (out_dir / "calibration.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
         plot_calibration(report, out_dir / "calibration.png")
         out.print(format_calibration(report), soft_wrap=True, markup=False, highlight=False)
-        out.print(f"wrote {out_dir / 'calibration.json'}, {out_dir / 'calibration.png'}")
+        written = [out_dir / "calibration.json", out_dir / "calibration.png"]
+        if fit:
+            result = fit_commute(cfg, sessions)
+            fitted = measure(result["config"], days=days, caltech_path=sessions)
+            (out_dir / "commute_fit.toml").write_text(result["snippet"], encoding="utf-8")
+            (out_dir / "fit.json").write_text(json.dumps(
+                {k: v for k, v in result.items() if k != "config"} | {"fitted_model_work": fitted["work"]["model"]},
+                indent=2, sort_keys=True) + "\n", encoding="utf-8")
+            out.print(format_fit(result, fitted), soft_wrap=True, markup=False, highlight=False)
+            written += [out_dir / "commute_fit.toml", out_dir / "fit.json"]
+        out.print(f"wrote {', '.join(str(p) for p in written)}")
 
 
     @app.command()

@@ -83,8 +83,12 @@ def test_needs_a_measured_day() -> None:
 def test_caltech_sessions() -> None:
     df = caltech_sessions()
     assert len(df) == 1269
-    for col in ("arrival_h", "departure_h", "estimated_departure_h"):
+    for col in ("arrival_h", "departure_h"):
         assert ((df[col] >= 0) & (df[col] < 24)).all()
+    # A session without a user input (claimed false) declared nothing: the file's estimate is the truth filled in.
+    est = df.loc[df["claimed"], "estimated_departure_h"]
+    assert ((est >= 0) & (est < 24)).all() and df.loc[~df["claimed"], "estimated_departure_h"].isna().all()
+    assert 0 < (~df["claimed"]).sum() < len(df)
     assert (df["duration_h"] > 0).all()
     wk = df[df["weekday"]]
     assert 0 < len(wk) < len(df)
@@ -105,11 +109,12 @@ def test_caltech_offsets_become_local_hours(tmp_path: Path) -> None:
         # 17:00 UTC in February is 09:00 PST.
         "2020-02-01 17:00:00+00:00,2020-02-01 12:00:00-08:00,10,5,CA-1,b,2020-02-01 12:00:00-08:00,False\n"
     )
-    df = caltech_sessions(csv)
+    df = caltech_sessions(csv)  # in order of arrival; b declared nothing (claimed false)
+    assert df["session_id"].tolist() == ["b", "a"]
     assert df["arrival_h"].tolist() == pytest.approx([9.0, 9.0])
-    assert df["departure_h"].tolist() == pytest.approx([17.5, 12.0])
-    assert df["gap_h"].tolist() == pytest.approx([0.5, 0.0])
-    assert df["weekday"].tolist() == [True, False]  # a Wednesday and a Saturday
+    assert df["departure_h"].tolist() == pytest.approx([12.0, 17.5])
+    assert np.isnan(df["gap_h"].iloc[0]) and df["gap_h"].iloc[1] == pytest.approx(0.5)
+    assert df["weekday"].tolist() == [False, True]  # a Saturday and a Wednesday
 
 
 def test_plot_and_format(report: dict, tmp_path: Path) -> None:
