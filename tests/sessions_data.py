@@ -53,7 +53,7 @@ def generate(start: datetime = datetime(2020, 5, 4, tzinfo=LA), days: int = 3, s
                 req = round(float(rng.uniform(3, 25)), 2)
                 out.append(Gen(f"s{d}-{s}-{k}", f"CA-{100 + s}", t, dep, req if claimed else None,
                                declared if claimed else None, round(min(req, float(rng.uniform(1, 20))), 3)))
-                t = dep + timedelta(minutes=int(rng.integers(10, 120)))
+                t = dep + timedelta(minutes=int(rng.integers(10, 120)) if s % 3 else 0)  # 0: back to back
     return out
 
 

@@ -24,7 +24,8 @@ delivered (`delivered_energy`) is kept for comparison only, never seen by a cont
 **The grid.** Every instant is rounded to the nearest simulation step of absolute time (the steps
 are real intervals, so daylight saving needs nothing more); a stay lasts at least one step, a
 declared departure is at least one step after the plug-in, and a session that would start before
-the previous one at its station has left starts when it leaves. One EV slot per station id
+the previous one at its station has left, or as it leaves, starts a step after it (so that the
+station is seen free between two cars, as the aggregator measures stays from statuses). One EV slot per station id
 (sorted), `fleet.n_evs` = the file's stations; the replay starts empty at the epoch, the local
 midnight of `fleet.sessions_start` (default: the file's first day), and takes the sessions that
 arrive from then on. `resolve_sessions` puts both into the configuration.
@@ -389,7 +390,9 @@ def _build_replay(config: Config) -> Replay:
         if arrive < 0:
             continue  # before the replay starts
         slot = slot_of[r.station_id]
-        arrive = max(arrive, last_dep.get(slot, arrive))
+        # A car that plugs in when the last one leaves is a new stay only if a status shows the station free between
+        # them: one step at least (a real swap takes time; the grid can round it away).
+        arrive = max(arrive, last_dep.get(slot, arrive - step) + step)
         depart = max(grid(r.departure), arrive + step)
         assumed = r.requested_kwh is None or r.declared_departure is None
         declared = (grid(r.declared_departure) if r.declared_departure is not None

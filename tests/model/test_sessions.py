@@ -4,6 +4,7 @@ and the real-driver figures."""
 from __future__ import annotations
 
 from datetime import datetime, timedelta
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -126,6 +127,11 @@ def test_replay_grid_defaults_and_daily_energy(tmp_path):
     assert r.n_sessions == len(sessions)
     assert np.all(r.arrive_min % 10 == 0) and np.all(r.depart_min > r.arrive_min)
     assert np.all(r.declared_min > r.arrive_min)
+    same = r.slot[1:] == r.slot[:-1]  # a station is free for a step at least between two cars
+    assert np.all(r.arrive_min[1:][same] >= r.depart_min[:-1][same] + 10)
+    back_to_back = [(a, b) for a, b in pairwise(sessions)
+                    if a.station == b.station and a.departure == b.arrival]
+    assert back_to_back  # the generated file has such pairs
     by_id = {g.session_id: g for g in sessions}
     for i, sid in enumerate(r.session_id):
         g = by_id[sid]

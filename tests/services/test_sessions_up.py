@@ -39,3 +39,19 @@ def test_up_equals_simulate_on_a_replay(case, fmt, tmp_path):
     # The run has what makes real drivers differ from the commute: early leavers and overstays.
     assert block["drivers_left_early"] > 0 and block["overstays"] > 0 and block["sessions"] > 10
     assert summary["total"]["departures"] == block["sessions"]
+
+
+def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
+    """On a fresh clone: the bundled ACN sessions through the services, a pre-lockdown weekday (71 sessions)."""
+    from common.model.bundled import CALTECH_SESSIONS
+
+    sim, up = tmp_path / "sim", tmp_path / "up"
+    args = ["--case", "load", "--policy", "greedy", "--sessions", str(CALTECH_SESSIONS), "--start", "2020-03-02",
+            "--days", "1"]
+    a = _evfleet("simulate", *args, "--out", str(sim))
+    assert a.returncode == 0, a.stderr + a.stdout
+    b = _evfleet("up", *args, "--speed", "0", "--out", str(up))
+    assert b.returncode == 0, b.stderr + b.stdout
+    for name in ("trace.csv", "summary.json", "sessions.csv"):
+        assert (up / name).read_text() == (sim / name).read_text(), name
+    assert json.loads((up / "summary.json").read_text())["sessions"]["sessions"] > 20
