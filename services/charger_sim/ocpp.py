@@ -243,7 +243,7 @@ class OcppFleet:
                     event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=where.seq_no,
                     transaction_info={"transaction_id": where.tx, "charging_state":
                                       "Charging" if f.power_kw[i] > 0 else "SuspendedEVSE"},
-                    meter_value=self._meter(i, where, ts, float(f.power_kw[i]), float(rep.soc[i])),
+                    meter_value=self._meter(i, where, ts, float(f.power_kw[i]), _soc(rep, i)),
                     custom_data=self._ext(rep, i))))
             self.at[i] = where
             if msgs:
@@ -259,10 +259,12 @@ class OcppFleet:
         cp.ev, cp.tx, cp.seq_no, cp.tx_profile = i, f"{cp.id}-{cp.tx_count}", 0, None
         dep = self.st.clock.epoch_s + float(rep.departure_min[i]) * 60.0
         need_wh = round(float(rep.energy_needed_kwh[i]) * 1000.0)
-        soc = float(rep.soc[i])
+        soc = _soc(rep, i)
         dc = {"ev_max_power": round(float(rep.max_power_kw[i]) * 1000.0), "energy_amount": need_wh,
               "ev_energy_capacity": round(float(np.broadcast_to(self.st.fleet.capacity, (self.st.n,))[i]) * 1000.0),
-              "state_of_charge": round(soc * 100.0), "ev_max_current": 100, "ev_max_voltage": 400}
+              "ev_max_current": 100, "ev_max_voltage": 400}
+        if soc is not None:  # a recorded session's battery is unknown (docs/design.md §9.6)
+            dc["state_of_charge"] = round(soc * 100.0)
         return [
             (cp, call.StatusNotification(timestamp=ts, connector_status="Occupied", evse_id=1, connector_id=1)),
             (cp, call.TransactionEvent(
@@ -315,6 +317,12 @@ class OcppFleet:
             if cp is not None:
                 cp.register_kwh += float(f.power_kw[i]) * dt_h
         f.tick()
+
+
+def _soc(rep, i: int) -> float | None:
+    """EV `i`'s SoC, or None where the fleet cannot tell (NaN)."""
+    v = float(rep.soc[i])
+    return v if v == v else None
 
 
 def run_ocpp_stations(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOptions,

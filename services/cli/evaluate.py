@@ -6,7 +6,7 @@ from typing import Annotated
 import typer
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.model.config import Case
+from common.model.config import Case, load_config
 from services.cli.helpers import (
     ConfigOpt,
     SessionsOpt,
@@ -142,6 +142,10 @@ def register(app: typer.Typer) -> None:
             dqn=dqn, paper=paper)
         if dqn and not dqn_mod.available():
             err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")
+        base = load_config(config)
+        if base.fleet.source == "sessions":
+            raise UserError("--config: reproduce runs the paper's commute fleet; evaluate a sessions replay with "
+                            "`evfleet evaluate --sessions FILE`")
         data = run_reproduce(settings, load_cli_config(config), out_dir, log=lambda m: err.print(m, markup=False))
         out.print(format_tables(data), markup=False, highlight=False, soft_wrap=True)
         out.print(f"wrote {out_dir / 'tables.md'}, {out_dir / 'tables.json'} and the figures")

@@ -66,6 +66,7 @@ def test_bad_sessions_input_is_one_line(tmp_path, files, capsys):
         (["simulate", "--sessions", str(csv_path), "--evs", "4"], "--evs"),
         (["simulate", "--start", "2020-05-04"], "--start"),
         (["simulate", "--sessions", str(csv_path), "--start", "2021-01-01"], "no session"),
+        (["simulate", "--sessions", str(csv_path), "--start", "May 4"], "--start"),
     ]
     for argv, match in cases:
         assert _run([*argv, "--out", str(tmp_path / "x")]) == 2, argv
@@ -105,3 +106,18 @@ def test_train_on_a_replay_and_evaluate_on_held_out_days(tmp_path, capsys):
     drivers = json.loads((out / "results.json").read_text())["drivers"]
     assert {"fqi", "greedy", "mpc", "oracle"} <= set(drivers)
     assert drivers["fqi"]["sessions"] == drivers["greedy"]["sessions"] > 0
+
+
+def test_config_file_source_and_commands_that_take_no_replay(tmp_path, files, capsys):
+    csv_path, _, _ = files
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(f'[fleet]\nsource = "sessions"\nsessions_file = "{csv_path}"\nsessions_start = "2020-05-05"\n')
+    out = tmp_path / "sim"
+    assert _run(["simulate", "--config", str(cfg), "--out", str(out)]) == 0  # the config file alone is enough
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["days"] == 2 and summary["config"]["time"]["epoch"].startswith("2020-05-05T00:00:00")
+    capsys.readouterr()
+    for argv in (["reproduce", "--quick"], ["calibrate", "--days", "2"]):
+        assert _run([*argv, "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "commute" in err and len(err.splitlines()) == 1

@@ -175,6 +175,11 @@ def test_fleet_takes_at_most_the_request_and_splits_shortfall(tmp_path):
     assert b["left_early_kwh"] == pytest.approx(10.0) and b["unreachable_kwh"] == pytest.approx(20.0)
     assert b["overstay_h_mean"] == pytest.approx(4.0) and b["delivered_share"] == pytest.approx(29 / 59)
     assert b["shortfall_kwh"] == pytest.approx(b["left_early_kwh"] + b["controller_kwh"] + b["unreachable_kwh"])
+    # A station's own power (fleet.station_power_kw): 10 kW at B reaches 20 of the 30 kWh asked.
+    fast = _config(cfg.fleet.sessions_file, station_power_kw={"B": 10.0})
+    fleet10 = SessionFleet(fast)
+    simulate(fast, make_policy("uncontrolled"), 1, "load", fleet=fleet10)
+    assert dict(zip(r.session_id, fleet10.delivered_kwh, strict=True))["unreach"] == pytest.approx(20.0)
     # `latest` charges only the critical: the 8 kWh stay is still met, the controller's share stays 0.
     fleet2 = SessionFleet(cfg)
     simulate(cfg, make_policy("latest"), 1, "load", fleet=fleet2)

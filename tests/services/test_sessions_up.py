@@ -20,8 +20,9 @@ def _evfleet(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=240)
 
 
-@pytest.mark.parametrize("case, fmt", [("load", "csv"), ("pv", "json")])
-def test_up_equals_simulate_on_a_replay(case, fmt, tmp_path):
+@pytest.mark.parametrize("case, fmt, stations", [("load", "csv", "sim"), ("pv", "json", "sim"),
+                                                  ("ramp", "csv", "ocpp")])
+def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
     sessions = generate(start=datetime(2020, 5, 4, tzinfo=LA), days=2, stations=8, seed=11)
     path = (write_csv(tmp_path / "s.csv.gz", sessions) if fmt == "csv"
             else write_json(tmp_path / "s.json", sessions))
@@ -29,7 +30,7 @@ def test_up_equals_simulate_on_a_replay(case, fmt, tmp_path):
     args = ["--case", case, "--policy", "greedy", "--sessions", str(path), "--seed", "2"]
     a = _evfleet("simulate", *args, "--out", str(sim))
     assert a.returncode == 0, a.stderr + a.stdout
-    b = _evfleet("up", *args, "--speed", "0", "--out", str(up))
+    b = _evfleet("up", *args, "--speed", "0", "--stations", stations, "--out", str(up))
     assert b.returncode == 0, b.stderr + b.stdout
     assert "real drivers" in b.stdout
     for name in ("trace.csv", "summary.json", "sessions.csv", "sessions.json"):
