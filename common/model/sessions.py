@@ -374,6 +374,9 @@ def _build_replay(config: Config) -> Replay:
     if f.n_evs != len(stations):
         raise ConfigError(f"fleet.n_evs is {f.n_evs} but {f.sessions_file} has {len(stations)} stations: "
                           "a sessions replay has one EV slot per station (resolve_sessions)")
+    unknown = sorted(set(f.station_power_kw) - set(stations))
+    if unknown:
+        raise ConfigError(f"fleet.station_power_kw: station {unknown[0]!r} is not in {f.sessions_file}")
     cal = config.time.calendar()
     step = config.time.sim_step_min
     epoch_s = cal.epoch_s
@@ -476,6 +479,8 @@ class SessionFleet:
 
     def advance_events(self) -> tuple[Departures, np.ndarray]:
         r, t = self.replay, self.now
+        if not r.n_sessions:  # a window with no session in it: nothing ever happens
+            return Departures(0, 0, 0.0), np.zeros(self.n, dtype=bool)
         cur = self.current
         leave = (cur >= 0) & (r.depart_min[np.maximum(cur, 0)] <= t)
         short = np.where(leave, self.remaining, 0.0)
@@ -487,9 +492,7 @@ class SessionFleet:
         cur[leave] = -1
         self.remaining[leave] = 0.0
         nxt = self.next
-        arrive = np.zeros(self.n, dtype=bool)
-        if r.n_sessions:
-            arrive = (nxt < r.end) & (r.arrive_min[np.minimum(nxt, r.n_sessions - 1)] <= t) & (cur < 0)
+        arrive = (nxt < r.end) & (r.arrive_min[np.minimum(nxt, r.n_sessions - 1)] <= t) & (cur < 0)
         if arrive.any():
             s = nxt[arrive]
             cur[arrive] = s

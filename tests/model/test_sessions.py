@@ -200,8 +200,13 @@ def test_bundled_caltech_replay_is_deterministic():
     assert a.days[0].departures > 30 and a.days[0].energy_kwh > 100
 
 
-def test_wrong_fleet_size_is_refused(tmp_path):
+def test_wrong_fleet_size_unknown_stations_and_empty_windows(tmp_path):
     _, csv_path, _ = _files(tmp_path)
     cfg = _config(csv_path).with_fleet_size(3)
     with pytest.raises(ConfigError, match="one EV slot per station"):
         SessionFleet(cfg)
+    with pytest.raises(ConfigError, match="station_power_kw: station 'CA-999' is not in"):
+        SessionFleet(_config(csv_path, station_power_kw={"CA-999": 7.0}))
+    late = _config(csv_path, sessions_start="2020-06-01")  # after the file: an empty replay, nothing happens
+    res = simulate(late, make_policy("greedy"), 1, "pv")
+    assert res.days[0].energy_kwh == 0 and res.days[0].departures == 0
