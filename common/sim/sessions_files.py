@@ -34,10 +34,16 @@ def sessions_block(fleet: SessionFleet, config: Config, days: int) -> dict:
     """The real-driver figures of the sessions that left within the run's `days` local days."""
     end = config.time.calendar().day_start_min(days)
     o = outcomes(fleet.replay, fleet.delivered_kwh, config.time.sim_step_min, 0.0, end)
-    block = drivers_summary(fleet.replay, o, config.time.sim_step_min)
+    step = config.time.sim_step_min
+    block = drivers_summary(fleet.replay, o, step)
     arrived = fleet.replay.arrive_min < end
     block["still_plugged"] = int(np.count_nonzero(arrived & (fleet.replay.depart_min >= end)))
     block["file"] = str(config.fleet.sessions_file)
+    cal = config.time.calendar()
+    block["per_day"] = [  # by the local day the drivers left on
+        {"day": d, **drivers_summary(fleet.replay, outcomes(fleet.replay, fleet.delivered_kwh, step,
+                                                            cal.day_start_min(d), cal.day_start_min(d + 1)), step)}
+        for d in range(days)]
     return block
 
 

@@ -15,10 +15,12 @@ commute's trips) does not exist for different cars.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from common.model.config import Case, Config, ConfigError
-from common.model.sessions import build_replay, drivers_summary, outcomes
+from common.model.sessions import SessionFleet, build_replay, drivers_summary, outcomes
 from common.sim.simulator import simulated_reference
 from common.yardstick.oracle import Horizon, OracleSolution, build_horizon
 
@@ -79,12 +81,11 @@ def oracle_drivers(solution: OracleSolution, config: Config, from_day: int) -> d
     return drivers_summary(r, o, step)
 
 
-def fleet_drivers(fleet: object, config: Config, from_day: int, to_day: int) -> dict:
+def fleet_drivers(fleet: SessionFleet, config: Config, from_day: int, to_day: int) -> dict:
     """The real-driver figures of a simulated run's sessions fleet over local days [from_day, to_day)."""
-    r = fleet.replay  # type: ignore[attr-defined]
+    r = fleet.replay
     cal, step = config.time.calendar(), config.time.sim_step_min
-    delivered = fleet.delivered_kwh  # type: ignore[attr-defined]
-    o = outcomes(r, delivered, step, cal.day_start_min(from_day), cal.day_start_min(to_day))
+    o = outcomes(r, fleet.delivered_kwh, step, cal.day_start_min(from_day), cal.day_start_min(to_day))
     return drivers_summary(r, o, step)
 
 
@@ -106,7 +107,7 @@ def drivers_markdown(rows: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_sessions_week(runs: dict, step_min: float, path: object, names: tuple[str, ...] = (
+def plot_sessions_week(runs: dict, step_min: float, path: Path, names: tuple[str, ...] = (
         "oracle", "mpc", "greedy", "fqi")) -> None:
     """The reported days of an evaluation: fleet power of the main policies against the signal (top) and each
     policy's shortfall split (bottom)."""

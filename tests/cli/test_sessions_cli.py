@@ -41,6 +41,11 @@ def test_simulate_replays_both_formats_alike(tmp_path, files, capsys):
         assert block["sessions"] == len(rows) <= n and block == json.loads((out / "sessions.json").read_text())
         assert sum(float(r["delivered_kwh"]) for r in rows) == pytest.approx(block["delivered_kwh"], rel=1e-5)
         assert block["delivered_kwh"] <= block["requested_kwh"] + 1e-9
+        per_day = block["per_day"]
+        assert [d["day"] for d in per_day] == [0, 1, 2]
+        for key in ("sessions", "left_early", "overstays"):
+            assert sum(d[key] for d in per_day) == block[key]
+        assert [d["sessions"] for d in per_day] == [x["departures"] for x in summary["per_day"]]
         assert (out / "week.png").stat().st_size > 0
         assert "real drivers" in captured.out
         summaries.append(summary)
