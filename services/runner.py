@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import date
 from pathlib import Path
 
 from common.model.config import Case
@@ -44,6 +45,8 @@ class UpOptions:
     stations: str = "sim"  # ocpp: the simulated stations as OCPP charge points of an ocpp-gateway (--stations ocpp)
     ack_timeout_s: float | None = None  # the stations' wait for an ack (None: charger-sim's, an hour with learn)
     start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
+    sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
+    start: date | None = None  # --start: its first day
 
 
 class ServiceError(RuntimeError):
@@ -64,6 +67,10 @@ def _common(opts: UpOptions, endpoints: list[str]) -> list[str]:
         args += ["--seed", str(opts.seed)]
     if opts.evs is not None:
         args += ["--evs", str(opts.evs)]
+    if opts.sessions is not None:
+        args += ["--sessions", str(opts.sessions)]
+    if opts.start is not None:
+        args += ["--start", opts.start.isoformat()]
     return args
 
 
@@ -100,6 +107,7 @@ def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]
     sim = ["charger-sim", "--days", str(opts.days), "--speed", repr(opts.speed), "--case", opts.case.value, *common]
     if opts.batch:
         sim.append("--batch")
+    sim += ["--sessions-out", str(opts.out)]  # a sessions replay: the stations own its truth, and write its figures
     agg = ["aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common]
     if opts.learn is not None:
         regressor, trees, iterations, gamma = opts.learn
@@ -233,8 +241,13 @@ def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> 
 
     port = opts.port or free_port()
     logs = opts.out / "logs"
+    from common.sim.sessions_files import SESSIONS_CSV, SESSIONS_JSON, attach_sessions_file
+
+    for name in (SESSIONS_CSV, SESSIONS_JSON):  # a previous run's real-driver figures are not this run's
+        (opts.out / name).unlink(missing_ok=True)
     run_processes({name: (cmd, logs / f"{name}.log") for name, cmd in service_commands(opts, port).items()},
                   routers={"router"}, timeout_s=opts.timeout_s, on_poll=on_poll)
+    attach_sessions_file(opts.out)  # a sessions replay: its figures into the summary, as `simulate`'s
 
 
 def run_processes(commands: dict[str, tuple[list[str], Path]], routers: set[str], timeout_s: float | None = None,

@@ -7,13 +7,16 @@ from typing import Annotated
 import typer
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.model.config import Case
+from common.model.config import Case, load_config
 from services.cli.helpers import (
     ConfigOpt,
+    SessionsOpt,
+    StartOpt,
     UserError,
     check_out_dir,
     err,
     load_cli_config,
+    note_sessions,
     out,
     progress,
     validated,
@@ -52,6 +55,8 @@ def register(app: typer.Typer) -> None:
         out_dir: Annotated[Path, typer.Option("--out", help="Directory for results.json, results.md, the PNGs.")] = (
             Path("out/evaluate")
         ),
+        sessions: SessionsOpt = None,
+        start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Every policy (oracles, fqi, dqn, greedy, uncontrolled, latest, random) on the same held-out days."""
@@ -64,7 +69,8 @@ def register(app: typer.Typer) -> None:
 
         opts = validated(EvaluateOptions, case=case, days=days, seed=seed, evs=evs, dqn_days=dqn_days, out=out_dir)
         check_out_dir(opts.out)
-        base = load_cli_config(config, None, opts.case, opts.evs)
+        base = load_cli_config(config, None, opts.case, opts.evs, sessions, start)
+        note_sessions(base)
         policies: dict[str, Policy] = {}
         train_seed: int | None = None
         qmodel = None
@@ -151,6 +157,10 @@ def register(app: typer.Typer) -> None:
         check_out_dir(out_dir)
         if dqn and not dqn_mod.available():
             err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")
+        base = load_config(config)
+        if base.fleet.source == "sessions":
+            raise UserError("--config: reproduce runs the paper's commute fleet; evaluate a sessions replay with "
+                            "`evfleet evaluate --sessions FILE`")
         data = run_reproduce(settings, load_cli_config(config), out_dir, log=lambda m: err.print(m, markup=False))
         out.print(format_tables(data), markup=False, highlight=False, soft_wrap=True)
         out.print(f"wrote {out_dir / 'tables.md'}, {out_dir / 'tables.json'} and the figures")
