@@ -22,6 +22,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.model.config import Case, Config, ConfigError, parse_config
+from common.wire.bus import SITE_PATTERN
 from services.files import read_table, validation_line
 from services.runner import UpOptions, local_endpoint, router_command, run_processes, site_commands
 
@@ -34,7 +35,7 @@ class SiteEntry(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="The site, its key space evfleet/<name>/….")
+    name: str = Field(pattern=SITE_PATTERN, description="The site, its key space evfleet/<name>/….")
     case: Case | None = None
     policy: str | None = Field(default=None, description="A baseline by name (or give `model`).")
     model: Path | None = Field(default=None, description="A trained model file (relative to the sites file).")

@@ -74,12 +74,12 @@ import typer
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.wire.bus import DEFAULT_PORT, ROOT
+from common.wire.bus import DEFAULT_PORT, ROOT, SITE_PATTERN
 from common.wire.messages import Id
 
 # A user name becomes a usrpwd name (no ':'), a key chunk (alive/station/<id>), a certificate CN
 # and a file name: the site's alphabet satisfies all four.
-NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+NAME_PATTERN = SITE_PATTERN  # user names and site names share the key-chunk alphabet
 UserId = Annotated[str, Field(pattern=NAME_PATTERN)]
 SERVICE_USERS = ("aggregator", "pv_feed", "monitor", "simulator")
 CA_DAYS = 3650

@@ -35,6 +35,9 @@ DEFAULT_PORT = 7447
 ROOT = "evfleet"
 
 
+# A site name: one key chunk of evfleet/<site>/… (also a user-name part in the secure profile).
+SITE_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+
 class BusConfig(BaseModel):
     """How a process joins the bus. Not part of the run's `Config` (its digest must not depend on ports).
 
@@ -48,7 +51,7 @@ class BusConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    site: str = Field(default="demo", pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="Deployment name in every key.")
+    site: str = Field(default="demo", pattern=SITE_PATTERN, description="Deployment name in every key.")
     mode: Literal["peer", "client", "router"] = "client"
     connect: tuple[str, ...] = Field(default=(f"tcp/127.0.0.1:{DEFAULT_PORT}",))
     listen: tuple[str, ...] = ()

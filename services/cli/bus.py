@@ -424,12 +424,13 @@ def register(app: typer.Typer) -> None:
         """Split one purchased curve across the sites every control step, from their telemetry's flexibility."""
         import re
 
+        from common.wire.bus import SITE_PATTERN
         from services.portfolio.service import PortfolioOptions, run_portfolio
         from services.reference_feed.curve import load_curve
 
         cfg = load_cli_config(config)
         names = [s.strip() for s in sites.split(",") if s.strip()]
-        bad = [n for n in names if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", n)]
+        bad = [n for n in names if not re.fullmatch(SITE_PATTERN, n)]
         if not names or bad or len(set(names)) != len(names):
             raise UserError(f"--sites: {', '.join(bad) or sites!r}: distinct site names (letters, digits, _.-)")
         weights = None
