@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import queue
+import re
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -21,7 +22,8 @@ from zoneinfo import ZoneInfo
 import zenoh
 from rich.console import Console
 
-from common.wire.bus import BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session
+from common.wire.bus import SITE_PATTERN, BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session
+from common.wire.guard import Rejections
 from common.wire.messages import (
     ChargeCommand,
     ChargeCommandBatch,
@@ -38,6 +40,39 @@ from common.wire.messages import (
 # stations may publish every second while telemetry comes every control step (20 min), far too long
 # a window for the caps; lockstep at speed 0 runs many steps a second, each its own window.
 WINDOW_S = 1.0
+ALL_SITES = "*"  # `--site '*'`: every site's telemetry, and the portfolio's total
+MAX_SITES = 1000  # `--site '*'`: sites followed at most; telemetry of one more is refused (`site_limit`)
+
+
+def site_of(key: str) -> str:
+    """The site of a key `evfleet/<site>/…`."""
+    return key.split("/", 2)[1]
+
+
+class SiteRejections(Rejections):
+    """A monitor's rejections by reason, and by site as well (the site of the key each came on; `--site '*'`).
+
+    A key of no site name, or of a site beyond the first `max_sites` counted, is counted by reason only."""
+
+    def __init__(self, max_sites: int = MAX_SITES) -> None:
+        super().__init__()
+        self.max_sites = max_sites
+        self.by_site: dict[str, dict[str, int]] = {}
+
+    def add(self, reason: str, n: int = 1, source: str = "", detail: str = "") -> None:
+        site = source.split("/", 2)[1] if source.count("/") >= 2 else ""
+        if re.fullmatch(SITE_PATTERN, site):
+            with self._lock:
+                counts = self.by_site.get(site)
+                if counts is None and len(self.by_site) < self.max_sites:
+                    counts = self.by_site[site] = {}
+                if counts is not None:
+                    counts[reason] = counts.get(reason, 0) + n
+        super().add(reason, n, source, detail)
+
+    def snapshot_by_site(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {site: dict(counts) for site, counts in self.by_site.items()}
 
 
 @dataclass(frozen=True)
@@ -66,13 +101,23 @@ class BusEvent:
 
 
 class MonitorFeed:
-    """A monitor's subscriptions on one site, as `BusEvent`s in arrival order (`get`)."""
+    """A monitor's subscriptions on one site, as `BusEvent`s in arrival order (`get`).
 
-    def __init__(self, session: zenoh.Session, site: str, watch: Watch = Watch(), name: str = "monitor") -> None:
+    `site` '*' (`ALL_SITES`) subscribes to every site's keys: a key whose site chunk is no site name
+    (`SITE_PATTERN`) is refused (`bad_site`), and so is the telemetry of a site beyond the first `max_sites`
+    heard from (`site_limit`), so that forged site names cannot grow a monitor without bound.
+    """
+
+    def __init__(self, session: zenoh.Session, site: str, watch: Watch = Watch(), name: str = "monitor",
+                 max_sites: int = MAX_SITES) -> None:
         self.keys = keys = Keys(site)
         self.session = session
         self.watch = watch
-        self.inbox = Inbox(name)
+        self.counts = SiteRejections(max_sites)
+        self.inbox = Inbox(name, rejected=self.counts)
+        self.all_sites = site == ALL_SITES
+        self.max_sites = max_sites
+        self.sites: set[str] = set()  # the sites an admitted message came from (`ALL_SITES`)
         self.q: queue.Queue[BusEvent] = queue.Queue()
         self._subs: list[zenoh.Subscriber] = []
         self._watches: list[LivelinessWatch] = []
@@ -99,6 +144,7 @@ class MonitorFeed:
 
         clock = tag in ("telemetry", "tick")
         guard = inbox.guard
+        all_sites, sites = self.all_sites, self.sites
 
         def on_sample(sample: zenoh.Sample) -> None:
             at = time.time()
@@ -107,9 +153,19 @@ class MonitorFeed:
             # keep the order between keys, so the tick of the same instant may come after the command.
             guard.now = max(at, self._site_clock)
             k = str(sample.key_expr)
+            if all_sites:
+                site = site_of(k)
+                if not re.fullmatch(SITE_PATTERN, site):
+                    inbox.reject("bad_site", k, f"{site[:80]!r} is not a site name ({SITE_PATTERN})")
+                    return
+                if site not in sites and len(sites) >= self.max_sites:
+                    inbox.reject("site_limit", k, f"already {len(sites)} sites followed")
+                    return
             msg = inbox.admit(k, sample.payload.to_bytes(), model)
             if msg is None:
                 return
+            if all_sites:
+                sites.add(site)
             if clock and msg.time > self._site_clock:
                 self._site_clock = msg.time
             q.put(BusEvent(tag, k, msg, at))
@@ -142,6 +198,11 @@ class MonitorFeed:
         """What this monitor refused, by reason (the aggregator's own counts come in its telemetry)."""
         return self.inbox.rejected.snapshot()
 
+    @property
+    def rejected_by_site(self) -> dict[str, dict[str, int]]:
+        """The same counts by the site of the key they came on (those of no site name: by reason only)."""
+        return self.counts.snapshot_by_site()
+
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
@@ -153,9 +214,6 @@ class MonitorFeed:
 def where(bus: BusConfig) -> str:
     """The endpoints a monitor connects to, as said in its messages."""
     return ", ".join(bus.connect) or "the --zenoh-config endpoints"
-
-
-ALL_SITES = "*"  # `--site '*'`: every site's telemetry, and the portfolio's total
 
 
 @contextlib.contextmanager
@@ -205,7 +263,7 @@ class PortfolioView:
         self.latest: dict[str, Telemetry] = {}
 
     def take(self, key: str, t: Telemetry) -> str:
-        site = key.split("/")[1]
+        site = site_of(key)
         self.latest[site] = t
         return site
 

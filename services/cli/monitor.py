@@ -49,7 +49,8 @@ def register(app: typer.Typer) -> None:
                                                       "without telemetry (default: wait forever); --web: "
                                                       "without a router only.")] = None,
         web: Annotated[bool, typer.Option("--web", help="Serve a live page (chart, EV table, counters, day "
-                                          "summaries) instead of printing lines.")] = False,
+                                          "summaries; with --site '*' every site's card and their total) "
+                                          "instead of printing lines.")] = False,
         listen: Annotated[str, typer.Option(help="--web: HOST:PORT to serve on (port 0: a free one). Off "
                                             "loopback it needs EVFLEET_MONITOR_TOKEN.")] = DEFAULT_LISTEN,
         quiet_after: Annotated[float | None, typer.Option(help="--web: seconds without telemetry before the page "
@@ -70,8 +71,6 @@ def register(app: typer.Typer) -> None:
         from services.monitor import ALL_SITES
 
         cfg = load_cli_config(config)
-        if site == ALL_SITES and web:
-            raise UserError("--site '*': the portfolio view is the terminal monitor's (not yet --web)")
         bus = _bus("portfolio" if site == ALL_SITES else site, connect, mode)
         if timeout is not None:  # zenoh's own wait for a router is bounded too
             bus = bus.model_copy(update={"connect_timeout_ms": max(1, round(timeout * 1000))})
@@ -112,17 +111,23 @@ def register(app: typer.Typer) -> None:
 
 
 def _run_web(cfg, bus, site: str, listen: str, quiet_after: float | None, wait_forever: bool) -> None:
+    from services.monitor import ALL_SITES
     from services.webmon.app import WebMonitor, serve
+    from services.webmon.portfolio import PortfolioState
     from services.webmon.state import MonitorState
 
     where, sock, token = _web_options(listen, quiet_after)
     port = sock.getsockname()[1]
-    web = WebMonitor(MonitorState(cfg, site, quiet_after_s=quiet_after), token=token, loopback_only=where.loopback)
+    portfolio = site == ALL_SITES
+    state = PortfolioState(cfg, quiet_after_s=quiet_after) if portfolio else \
+        MonitorState(cfg, site, quiet_after_s=quiet_after)
+    web = WebMonitor(state, token=token, loopback_only=where.loopback)
     access = " (token required: open it once with ?token=… or send Authorization: Bearer …)" if token else ""
-    typer.echo(f"monitor: serving {where.url(port)}{access}; read-only, site {site}", err=True)
+    what = "every site (the portfolio)" if portfolio else f"site {site}"
+    typer.echo(f"monitor: serving {where.url(port)}{access}; read-only, {what}", err=True)
 
     def log(message: str) -> None:
         typer.echo(f"monitor: {message}", err=True)
 
-    _service_errors(lambda: serve(web, sock, bus, log, wait_forever=wait_forever))
+    _service_errors(lambda: serve(web, sock, bus, log, wait_forever=wait_forever, site=site))
     typer.echo("monitor: stopped", err=True)

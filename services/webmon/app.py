@@ -42,8 +42,9 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from common.wire.bus import BusConfig, BusTimeoutError
-from services.monitor import Watch, open_feed, where
+from services.monitor import ALL_SITES, Watch, open_feed, where
 from services.webmon.page import STATIC, live_page
+from services.webmon.portfolio import PortfolioState
 from services.webmon.state import MonitorState
 
 TOKEN_ENV = "EVFLEET_MONITOR_TOKEN"
@@ -179,7 +180,8 @@ class Hub:
 class WebMonitor:
     """The state behind the page, its versioned delta stream, and the ASGI app that serves both."""
 
-    def __init__(self, state: MonitorState, token: str | None = None, loopback_only: bool = True) -> None:
+    def __init__(self, state: MonitorState | PortfolioState, token: str | None = None,
+                 loopback_only: bool = True) -> None:
         self.state = state
         self.token = token
         self.loopback_only = loopback_only
@@ -199,13 +201,15 @@ class WebMonitor:
         with self.lock:
             self.state.bus = text
 
-    def flush(self, monitor_rejected: dict[str, int] | None = None, force: bool = False) -> bool:
-        """Take a delta if anything changed and push it to every page; whether one went out."""
+    def flush(self, monitor_rejected: dict[str, int] | None = None, force: bool = False,
+              by_site: dict[str, dict[str, int]] | None = None) -> bool:
+        """Take a delta if anything changed and push it to every page; whether one went out. `monitor_rejected`
+        (and `by_site`): what the feed refused so far (`MonitorFeed.rejected`, `.rejected_by_site`)."""
         now = time.monotonic()
         with self.lock:
             st = self.state
             if monitor_rejected is not None:
-                st.monitor_rejected = monitor_rejected
+                st.take_rejected(monitor_rejected, by_site)
             if not (st.dirty or force):
                 return False
             evs = len(st.evs) <= BIG_FLEET or now - self._evs_flushed >= FLUSH_BIG_S
@@ -252,7 +256,7 @@ class WebMonitor:
                                  headers={"X-Accel-Buffering": "no"})
 
     async def _page(self, request: Request) -> Response:
-        return HTMLResponse(live_page())
+        return HTMLResponse(live_page(portfolio=isinstance(self.state, PortfolioState)))
 
     async def _snapshot(self, request: Request) -> Response:
         _, snap = self.snapshot()
@@ -340,17 +344,23 @@ async def _deny(scope: Scope, receive: Receive, send: Send, text: str) -> None:
 
 
 def run_feed(web: WebMonitor, bus: BusConfig, stop: threading.Event,
-             on_ready: Callable[[str], None] | None = None, wait_forever: bool = True) -> None:
-    """Fold the bus into `web` until `stop`; a bus error (or no router, when not `wait_forever`) sets `web.fatal`."""
+             on_ready: Callable[[str], None] | None = None, wait_forever: bool = True,
+             site: str | None = None) -> None:
+    """Fold the bus into `web` until `stop`; a bus error (or no router, when not `wait_forever`) sets `web.fatal`.
+
+    `site` (default `bus.site`) '*': every site's telemetry only (the portfolio page); otherwise all of the site's
+    keys."""
     attempt = bus.model_copy(update={"connect_timeout_ms": ROUTER_ATTEMPT_MS}) if wait_forever else bus
+    watch = Watch() if site == ALL_SITES else Watch.everything()
     said_waiting = False
     while not stop.is_set():
         web.set_bus(f"waiting for the router at {where(bus)}")
         try:
-            with open_feed(attempt, Watch.everything(), name="monitor") as feed:
+            with open_feed(attempt, watch, name="monitor", site=site) as feed:
                 web.set_bus(f"connected via {where(bus)}")
                 if on_ready is not None:
-                    on_ready(f"subscribed to {feed.keys.base}/** via {where(bus)}")
+                    what = feed.keys.telemetry if site == ALL_SITES else f"{feed.keys.base}/**"
+                    on_ready(f"subscribed to {what} via {where(bus)}")
                 _pump(web, feed, stop)
                 return
         except BusTimeoutError as exc:
@@ -380,13 +390,13 @@ def _pump(web: WebMonitor, feed, stop: threading.Event) -> None:
         now = time.monotonic()
         if now - last >= FLUSH_S:
             last = now
-            web.flush(feed.rejected)
+            web.flush(feed.rejected, by_site=feed.rejected_by_site)
 
 
 def serve(web: WebMonitor, sock: socket.socket, bus: BusConfig, log: Callable[[str], None],
-          wait_forever: bool = True) -> None:
-    """Serve the page on `sock` and feed it from `bus` until Ctrl-C / SIGTERM; a fatal bus error raises
-    `BusTimeoutError` (one line) once the server has stopped."""
+          wait_forever: bool = True, site: str | None = None) -> None:
+    """Serve the page on `sock` and feed it from `bus` (`site`: see `run_feed`) until Ctrl-C / SIGTERM; a fatal
+    bus error raises `BusTimeoutError` (one line) once the server has stopped."""
     import uvicorn
 
     class Server(uvicorn.Server):
@@ -400,7 +410,7 @@ def serve(web: WebMonitor, sock: socket.socket, bus: BusConfig, log: Callable[[s
 
     def feed() -> None:
         try:
-            run_feed(web, bus, stop, on_ready=log, wait_forever=wait_forever)
+            run_feed(web, bus, stop, on_ready=log, wait_forever=wait_forever, site=site)
         finally:
             if web.fatal is not None:
                 web.hub.close()

@@ -32,9 +32,11 @@ def _fill(style: str, data: str, script: str) -> str:
     return html.replace(STYLE_MARK, style).replace(DATA_MARK, data).replace(SCRIPT_MARK, script)
 
 
-def live_page() -> str:
-    """The page the web monitor serves: assets by relative URL (so it also works under a path prefix)."""
-    boot = '<script id="evfleet-boot" type="application/json">{"mode":"live","events":"events"}</script>'
+def live_page(portfolio: bool = False) -> str:
+    """The page the web monitor serves: assets by relative URL (so it also works under a path prefix); `portfolio`:
+    every site's card and their total (`--site '*'`) instead of one site's figures."""
+    mode = "portfolio" if portfolio else "live"
+    boot = f'<script id="evfleet-boot" type="application/json">{{"mode":"{mode}","events":"events"}}</script>'
     return _fill('<link rel="stylesheet" href="static/monitor.css">', boot,
                  '<script src="static/monitor.js"></script>')
 

@@ -185,7 +185,8 @@ class MonitorState:
         point = {"step": int(t.step), "minute": int(i * self.step_min), "fleet_kw": float(t.fleet_kw),
                  "signal_kw": _num(signal_kw) or 0.0, "n_min": int(t.n_min), "n_max": int(t.n_max),
                  "action": int(t.action), "forced": int(t.forced), "n_plugged": int(t.n_plugged),
-                 "n_charging": int(t.n_charging), "reward": float(t.reward), "time": float(t.time)}
+                 "n_charging": int(t.n_charging), "reward": float(t.reward), "time": float(t.time),
+                 "band_min_kw": _num(fields.get("band_min_kw")), "band_max_kw": _num(fields.get("band_max_kw"))}
         self._add_point(point)
         if abs(at - t.time) < LIVE_SKEW_S and self._max_tick is None:  # live: `time` is the decision's wall clock
             self.latency.append(max(0.0, at - t.time))
@@ -215,7 +216,7 @@ class MonitorState:
                 self._day_counts[k] += v
         self._cum = cur
 
-    def _spacing(self) -> int:
+    def spacing(self) -> int:
         """Steps between the day's telemetry: 1 in lockstep, a control step live."""
         steps = [p["step"] for p in self.points]
         gaps = [b - a for a, b in itertools.pairwise(steps) if b > a]
@@ -225,7 +226,7 @@ class MonitorState:
         pts = self.points
         cols = {k: np.array([p[k] for p in pts], dtype=float) for k in ("signal_kw", "fleet_kw", "reward", "forced")}
         case = Case.pv if self.signal == "pv" else Case.load
-        dt_h = self.step_min * self._spacing() / 60.0
+        dt_h = self.step_min * self.spacing() / 60.0
         c = self._day_counts
         return day_summary(case, int(self.chart_day or 0), cols, dt_h, int(c["deadline_misses"]),
                            int(c["departures"]), float(c["shortfall_kwh"]))
@@ -233,7 +234,7 @@ class MonitorState:
     def _close_day(self) -> None:
         if self.chart_day is None or not self.points:
             return
-        expected = self.calendar.steps_in_day(self.chart_day) // self._spacing()
+        expected = self.calendar.steps_in_day(self.chart_day) // self.spacing()
         row = summary_row(self._summary(), len(self.points), expected)
         self.days = [d for d in self.days if d["day"] != self.chart_day] + [row]
         self._closed.add(self.chart_day)
@@ -339,6 +340,10 @@ class MonitorState:
             self.latency.append(max(0.0, at - self._ticks[k]))
             self.latency_source = "tick → ack"
 
+    def take_rejected(self, total: dict[str, int], by_site: dict[str, dict[str, int]] | None = None) -> None:
+        """What this monitor refused, by reason (`MonitorFeed.rejected`; one site: `by_site` says no more)."""
+        self.monitor_rejected = dict(total)
+
     def on_presence(self, name: str, up: bool, station: bool, at: float) -> None:
         (self.stations if station else self.services)[name] = {"up": bool(up), "since": at}
 
@@ -396,7 +401,7 @@ class MonitorState:
         if not self.points:
             return None
         s = self._summary()
-        return summary_row(s, len(self.points), self.calendar.steps_in_day(s.day) // self._spacing())
+        return summary_row(s, len(self.points), self.calendar.steps_in_day(s.day) // self.spacing())
 
     def _meta(self) -> dict:
         return {"kind": "live", "site": self.site, "zone": self.zone, "step_min": self.step_min,

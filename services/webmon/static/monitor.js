@@ -74,6 +74,14 @@
     return 10 * p;
   }
 
+  // Each point holds until the next one (a step, or a control step live); the last for the usual gap.
+  function holds(points) {
+    const gaps = [];
+    for (let i = 1; i < points.length; i++) gaps.push(points[i].minute - points[i - 1].minute);
+    const usual = gaps.length ? gaps.slice().sort((a, b) => a - b)[Math.floor(gaps.length / 2)] : S.meta.step_min;
+    return (i) => (i + 1 < points.length ? points[i + 1].minute : points[i].minute + usual);
+  }
+
   function drawChart(points, dayMinutes) {
     const box = $("chart");
     while (box.firstChild) box.removeChild(box.firstChild);
@@ -122,11 +130,7 @@
       t.textContent = "band cut at the top: P·n_max reaches " + num(bandTop, 0) + " kW";
       box.appendChild(t);
     }
-    // Each point holds until the next one (a step, or a control step live); the last for the usual gap.
-    const gaps = [];
-    for (let i = 1; i < points.length; i++) gaps.push(points[i].minute - points[i - 1].minute);
-    const usual = gaps.length ? gaps.slice().sort((a, b) => a - b)[Math.floor(gaps.length / 2)] : S.meta.step_min;
-    const end = (i) => (i + 1 < points.length ? points[i + 1].minute : points[i].minute + usual);
+    const end = holds(points);
     const steps = (f) => {
       let d = "";
       points.forEach((p, i) => { d += (i ? " L" : "M") + X(p.minute) + "," + Y(f(p)) + " L" + X(end(i)) + "," + Y(f(p)); });
@@ -445,14 +449,20 @@
     schedule();
   }
 
-  function applyDelta(d) {
-    const c = d.chart;
-    if (c.day !== S.chart.day) {
-      if (c.from !== 0) return false; // a day we have not seen begin: ask for a fresh snapshot
-      S.chart = { day: c.day, points: [] };
+  // A delta's chart onto the one held: false when it cannot be (a day not seen begin, a gap): a fresh snapshot.
+  function mergeChart(held, c) {
+    if (c.day !== held.day) {
+      if (c.from !== 0) return null;
+      held = { day: c.day, points: [] };
     }
-    if (c.from > S.chart.points.length) return false; // a gap: a fresh snapshot
-    S.chart.points = S.chart.points.slice(0, c.from).concat(c.points);
+    if (c.from > held.points.length) return null;
+    return { day: held.day, points: held.points.slice(0, c.from).concat(c.points) };
+  }
+
+  function applyDelta(d) {
+    const chart = mergeChart(S.chart, d.chart);
+    if (!chart) return false;
+    S.chart = chart;
     if (d.signal) S.meta.signal = d.signal;
     S.latest = d.latest; S.today = d.today; S.counters = d.counters; S.status = d.status; S.statusAt = Date.now();
     if (d.days) S.days = d.days;
@@ -461,25 +471,303 @@
     return true;
   }
 
-  function connect(boot) {
+  // `on`: what a snapshot, a delta (false: ask for a fresh snapshot) and the status are applied with.
+  function connect(boot, on) {
     let source = null;
     const open = () => {
       source = new EventSource(boot.events);
-      source.addEventListener("snapshot", (e) => { S.lastEventAt = Date.now(); applySnapshot(JSON.parse(e.data)); });
+      source.addEventListener("snapshot", (e) => { S.lastEventAt = Date.now(); on.snapshot(JSON.parse(e.data)); });
       source.addEventListener("delta", (e) => {
         S.lastEventAt = Date.now();
-        if (!applyDelta(JSON.parse(e.data))) { source.close(); setTimeout(open, 100); }
+        if (!on.delta(JSON.parse(e.data))) { source.close(); setTimeout(open, 100); }
       });
       source.addEventListener("status", (e) => {
         S.lastEventAt = Date.now();
         S.status = JSON.parse(e.data);
         S.statusAt = Date.now();
-        renderStatus();
+        on.status();
       });
     };
     S.lastEventAt = Date.now();
     open();
-    setInterval(renderStatus, 1000);
+    setInterval(on.status, 1000);
+  }
+
+  // -- the portfolio page (`monitor --web --site '*'`): the total, and a card per site ------------------
+
+  const PF = { total: { day: null, points: [] }, counters: null, sites: new Map() };
+
+  // A step chart of `series` ([key, class] of the points; a null value leaves a gap) over a band [lo key, hi key].
+  function drawLines(box, points, series, band, opts) {
+    while (box.firstChild) box.removeChild(box.firstChild);
+    const vb = box.viewBox.baseVal, W = vb.width, H = vb.height;
+    const L = opts.axis ? 56 : 2, R = opts.axis ? 12 : 2, T = opts.axis ? 12 : 4, B = opts.axis ? 28 : 2;
+    let top = 1;
+    for (const p of points) {
+      for (const [k] of series) if (isNum(p[k])) top = Math.max(top, p[k]);
+      if (band && isNum(p[band[0]])) top = Math.max(top, p[band[0]]);
+    }
+    const ymax = niceMax(top * 1.2);
+    const X = (m) => L + (W - L - R) * Math.min(1, Math.max(0, m / 1440));
+    const Y = (kw) => T + (H - T - B) * (1 - Math.min(kw, ymax) / ymax);
+    if (opts.axis) {
+      const axis = svg("g", { class: "axis" });
+      for (let i = 0; i <= 4; i++) {
+        const kw = (ymax * i) / 4;
+        axis.appendChild(svg("line", { x1: L, x2: W - R, y1: Y(kw), y2: Y(kw), class: "grid-line" }));
+        const t = svg("text", { x: L - 6, y: Y(kw) + 4, "text-anchor": "end" });
+        t.textContent = num(kw, kw < 10 ? 1 : 0);
+        axis.appendChild(t);
+      }
+      for (let m = 0; m <= 1440; m += 180) {
+        const t = svg("text", { x: X(m), y: H - 8, "text-anchor": "middle" });
+        t.textContent = hhmm(m);
+        axis.appendChild(t);
+      }
+      box.appendChild(axis);
+    }
+    box.dataset.points = String(points.length);
+    box.dataset.ymax = String(ymax);
+    if (!points.length) {
+      if (opts.axis) {
+        const t = svg("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "empty" });
+        t.textContent = "waiting for telemetry…";
+        box.appendChild(t);
+      }
+      delete box.dataset.lastStep;
+      return;
+    }
+    box.dataset.lastStep = String(points[points.length - 1].step);
+    const end = holds(points);
+    if (band) {
+      let d = "";
+      points.forEach((p, i) => {
+        const lo = p[band[0]], hi = p[band[1]];
+        if (isNum(lo) && isNum(hi)) d += "M" + X(p.minute) + "," + Y(hi) + " H" + X(end(i)) + " V" + Y(lo) + " H" + X(p.minute) + " Z";
+      });
+      if (d) box.appendChild(svg("path", { d: d, class: "band" }));
+    }
+    for (const [k, cls] of series) {
+      let d = "", on = false;
+      points.forEach((p, i) => {
+        if (!isNum(p[k])) { on = false; return; }
+        d += (on ? " L" : " M") + X(p.minute) + "," + Y(p[k]) + " L" + X(end(i)) + "," + Y(p[k]);
+        on = true;
+      });
+      if (d) box.appendChild(svg("path", { d: d.trim(), class: cls, "data-series": k }));
+    }
+    if (!opts.hits) return;
+    const hits = svg("g", { class: "hits" });
+    points.forEach((p, i) => {
+      const attrs = { cx: (X(p.minute) + X(end(i))) / 2, cy: Y(p.fleet_kw), r: 4, class: "hit", "data-step": p.step,
+        "data-minute": p.minute, "data-sites": p.sites };
+      for (const [k] of series.concat(band ? [[band[0]], [band[1]]] : [])) attrs["data-" + k.replace(/_/g, "-")] = isNum(p[k]) ? p[k] : "";
+      const c = svg("circle", attrs);
+      c.addEventListener("mouseenter", () => opts.hits(c, p));
+      c.addEventListener("mouseleave", () => { $("p-tip").hidden = true; });
+      hits.appendChild(c);
+    });
+    box.appendChild(hits);
+  }
+
+  function showTotalTip(circle, p) {
+    const tip = $("p-tip");
+    tip.textContent = hhmm(p.minute) + "  step " + p.step + " · " + p.sites + (p.sites === 1 ? " site" : " sites") +
+      "\ntotal " + num(p.fleet_kw, 1) + " kW\nreferences " + num(p.reference_kw, 1) + " kW" +
+      (isNum(p.pv_kw) ? "\nPV " + num(p.pv_kw, 1) + " kW" : "") +
+      (isNum(p.band_min_kw) ? "\nband " + num(p.band_min_kw, 1) + " … " + num(p.band_max_kw, 1) + " kW" : "");
+    const card = tip.parentElement.getBoundingClientRect(), r = circle.getBoundingClientRect();
+    tip.style.left = Math.min(card.width - 200, r.left - card.left + 10) + "px";
+    tip.style.top = (r.top - card.top + 10) + "px";
+    tip.hidden = false;
+  }
+
+  function serverNow() {
+    const st = S.status;
+    return st ? st.now + (Date.now() - S.statusAt) / 1000 : Date.now() / 1000;
+  }
+
+  function siteCard(name) {
+    const box = $("sites");
+    for (const c of box.children) if (c.dataset.site === name) return c;
+    const card = el("div", { class: "site-card", "data-site": name, "data-stale": "false" });
+    const h = el("h3");
+    h.appendChild(el("span", { class: "name" }, name));
+    h.appendChild(el("span", { class: "badge rejected", "data-key": "rejected", hidden: "" }));
+    h.appendChild(el("span", { class: "badge", "data-key": "state" }, "live"));
+    card.appendChild(h);
+    const figures = el("div", { class: "figures" });
+    const line = (parts) => {
+      const div = el("div");
+      for (const [key, label] of parts) {
+        if (label) div.appendChild(document.createTextNode(label));
+        if (key) div.appendChild(el("span", { "data-key": key, "data-value": "" }, "—"));
+      }
+      figures.appendChild(div);
+    };
+    line([["fleet_kw", "fleet "], [null, " kW · "], ["signal_name", ""], ["signal_kw", " "], [null, " kW · error "],
+      ["error_kw", ""], [null, " kW"]]);
+    line([["h", "H "], [null, " · band "], ["band", ""], [null, " kW"]]);
+    line([["headroom_kw", "headroom "], [null, " kW of "], ["max_kw", ""], [null, " kW · misses "], ["deadline_misses", ""]]);
+    line([["seen", "last seen "], [null, " · "], ["telemetry", ""], [null, " telemetry"]]);
+    card.appendChild(figures);
+    card.appendChild(svg("svg", { class: "pchart", viewBox: "0 0 320 90", preserveAspectRatio: "none", role: "img",
+      "aria-label": name + " power", "data-points": "0" }));
+    const after = Array.from(box.children).find((c) => c.dataset.site && c.dataset.site > name);
+    box.insertBefore(card, after || null);
+    const empty = $("sites-empty");
+    if (empty) empty.remove();
+    return card;
+  }
+
+  function field(card, key, value, text) {
+    const e = card.querySelector('[data-key="' + key + '"]');
+    e.dataset.value = value === null || value === undefined ? "" : String(value);
+    e.textContent = text === undefined ? String(value) : text;
+  }
+
+  function renderSite(name) {
+    const s = PF.sites.get(name), card = siteCard(name), t = s.latest || {};
+    const pv = s.signal === "pv", sig = pv ? t.pv_kw : t.reference_kw;
+    field(card, "fleet_kw", t.fleet_kw, num(t.fleet_kw, 1));
+    field(card, "signal_name", pv ? "PV" : "ref", pv ? "PV" : "ref");
+    field(card, "signal_kw", sig, num(sig, 1));
+    const err = isNum(t.fleet_kw) && isNum(sig) && !pv ? t.fleet_kw - sig : null;
+    field(card, "error_kw", err, isNum(err) ? (err >= 0 ? "+" : "") + num(err, 1) : "—");
+    field(card, "h", isNum(t.n_min) ? t.n_min + "," + t.n_max : "", isNum(t.n_min) ? "[" + t.n_min + ", " + t.n_max + "]" : "—");
+    field(card, "band", isNum(t.band_min_kw) ? t.band_min_kw + "," + t.band_max_kw : "",
+      isNum(t.band_min_kw) && isNum(t.band_max_kw) ? num(t.band_min_kw, 1) + " … " + num(t.band_max_kw, 1) : "—");
+    field(card, "headroom_kw", t.headroom_kw, num(t.headroom_kw, 1));
+    field(card, "max_kw", t.max_kw, isNum(t.max_kw) ? num(t.max_kw, 1) : "no limit");
+    field(card, "deadline_misses", t.deadline_misses, isNum(t.deadline_misses) ? String(t.deadline_misses) : "—");
+    const c = s.counters || {};
+    field(card, "telemetry", c.telemetry, String(c.telemetry || 0));
+    const rej = Object.values(c.monitor_rejected || {}).reduce((a, b) => a + b, 0);
+    const badge = card.querySelector('[data-key="rejected"]');
+    badge.dataset.value = String(rej);
+    badge.textContent = rej + " rejected";
+    badge.hidden = !rej;
+    drawLines(card.querySelector("svg"), (s.chart && s.chart.points) || [], [["signal_kw", "signal"], ["fleet_kw", "fleet"]],
+      ["band_min_kw", "band_max_kw"], {});
+  }
+
+  // The stale markers and ages: they move with the clock, between the server's words too.
+  function renderSiteAges() {
+    const st = S.status || {}, sites = st.sites || {}, now = serverNow();
+    for (const card of $("sites").children) {
+      const name = card.dataset.site;
+      if (!name) continue;
+      const s = sites[name] || (PF.sites.get(name) || {}).status;
+      if (!s || s.last_telemetry_at === null || s.last_telemetry_at === undefined) continue;
+      const age = Math.max(0, now - s.last_telemetry_at), stale = age > s.quiet_after_s;
+      card.dataset.stale = String(stale);
+      const badge = card.querySelector('[data-key="state"]');
+      badge.className = "badge" + (stale ? " stale" : "");
+      badge.textContent = stale ? "stale · no data for " + Math.round(age) + " s" : "live";
+      field(card, "seen", s.last_telemetry_at, wallTime(s.last_telemetry_at) + " (" + Math.round(age) + " s ago)");
+    }
+  }
+
+  function renderPortfolio() {
+    const tot = (S.status && S.status.totals) || {};
+    setv("p-fleet", tot.fleet_kw, num(tot.fleet_kw, 1));
+    setv("p-ref", tot.reference_kw, num(tot.reference_kw, 1));
+    setv("p-error", tot.error_kw, isNum(tot.error_kw) ? (tot.error_kw >= 0 ? "+" : "") + num(tot.error_kw, 1) : "—");
+    $("p-pv-wrap").hidden = !isNum(tot.pv_kw);
+    setv("p-pv", tot.pv_kw, num(tot.pv_kw, 1));
+    setv("p-sites", PF.sites.size, String(PF.sites.size));
+    const counted = tot.counted || [], stale = tot.stale || [];
+    setv("p-live", counted.length, String(counted.length));
+    setv("p-stale", stale.length, String(stale.length));
+    setv("p-stale-names", stale.join(","), stale.length ? "stale: " + stale.slice(0, 8).join(", ") +
+      (stale.length > 8 ? ", …" : "") + " (not in the total now)" : "no site stale");
+    setv("p-headroom", tot.headroom_kw, num(tot.headroom_kw, 1));
+    setv("p-maxkw", tot.max_kw, num(tot.max_kw, 1));
+    setv("p-limited", tot.limited, isNum(tot.limited) ? String(tot.limited) : "—");
+    setv("p-misses", tot.deadline_misses, isNum(tot.deadline_misses) ? String(tot.deadline_misses) : "—");
+    setv("p-count", PF.sites.size, PF.sites.size ? "(" + PF.sites.size + ")" : "");
+    renderSiteAges();
+  }
+
+  function renderPortfolioData() {
+    const c = PF.counters || {};
+    setv("p-telemetry", c.telemetry || 0, String(c.telemetry || 0));
+    const mine = c.monitor_rejected || {};
+    setv("p-rejected", Object.values(mine).reduce((a, b) => a + b, 0), String(Object.values(mine).reduce((a, b) => a + b, 0)));
+    const body = $("p-rejected-table");
+    body.replaceChildren();
+    const bySite = c.rejected_by_site || {};
+    let attributed = {};
+    for (const site of Object.keys(bySite).sort()) {
+      for (const r of Object.keys(bySite[site]).sort()) {
+        const tr = el("tr", { "data-site": site, "data-reason": r });
+        tr.appendChild(el("td", {}, site));
+        tr.appendChild(el("td", {}, r));
+        tr.appendChild(el("td", { "data-value": bySite[site][r] }, String(bySite[site][r])));
+        body.appendChild(tr);
+        attributed[r] = (attributed[r] || 0) + bySite[site][r];
+      }
+    }
+    for (const r of Object.keys(mine).sort()) { // keys of no site name (`bad_site`, …): by reason only
+      const n = mine[r] - (attributed[r] || 0);
+      if (n <= 0) continue;
+      const tr = el("tr", { "data-site": "", "data-reason": r });
+      tr.appendChild(el("td", { class: "muted" }, "(no site)"));
+      tr.appendChild(el("td", {}, r));
+      tr.appendChild(el("td", { "data-value": n }, String(n)));
+      body.appendChild(tr);
+    }
+    if (!body.children.length) {
+      const tr = el("tr");
+      tr.appendChild(el("td", { colspan: "3", class: "muted" }, "none"));
+      body.appendChild(tr);
+    }
+    $("p-legend-pv").hidden = !PF.total.points.some((p) => isNum(p.pv_kw));
+    setv("p-day", PF.total.day, PF.total.day === null || PF.total.day === undefined ? "" : "day " + PF.total.day);
+    drawLines($("p-chart"), PF.total.points, [["reference_kw", "signal"], ["pv_kw", "pv"], ["fleet_kw", "fleet"]],
+      ["band_min_kw", "band_max_kw"], { axis: true, hits: showTotalTip });
+    renderPortfolio();
+  }
+
+  function portfolioStatus() {
+    renderStatus();
+    renderPortfolio();
+  }
+
+  function applyPortfolioSnapshot(s) {
+    S.meta = { site: s.site, zone: s.zone, step_min: s.step_min };
+    siteFormat = null;
+    PF.total = s.total; PF.counters = s.counters;
+    S.status = s.status; S.statusAt = Date.now();
+    PF.sites = new Map(Object.entries(s.sites));
+    for (const c of Array.from($("sites").children)) if (c.dataset.site && !PF.sites.has(c.dataset.site)) c.remove();
+    for (const name of PF.sites.keys()) renderSite(name);
+    renderStatus();
+    renderPortfolioData();
+  }
+
+  function applyPortfolioDelta(d) {
+    for (const [name, part] of Object.entries(d.sites)) {
+      const held = PF.sites.get(name) || { chart: { day: null, points: [] } };
+      const chart = mergeChart(held.chart, part.chart);
+      if (!chart) return false;
+      PF.sites.set(name, Object.assign({}, held, part, { chart: chart }));
+    }
+    PF.total = d.total; PF.counters = d.counters;
+    S.status = d.status; S.statusAt = Date.now();
+    for (const name of Object.keys(d.sites)) renderSite(name);
+    renderStatus();
+    renderPortfolioData();
+    return true;
+  }
+
+  function portfolio(boot) {
+    document.body.dataset.mode = "portfolio";
+    document.title = "evfleet portfolio monitor";
+    $("title-kind").textContent = "portfolio monitor";
+    $("site").textContent = "every site (evfleet/*/telemetry)";
+    $("footer-note").textContent = "every site's telemetry as the bus carries it; nothing is sent back";
+    connect(boot, { snapshot: applyPortfolioSnapshot, delta: applyPortfolioDelta, status: portfolioStatus });
   }
 
   // -- report: a finished run ----------------------------------------------------------------------
@@ -538,7 +826,9 @@
     $("ev-show").addEventListener("change", renderEVs);
     const data = $("evfleet-data");
     if (data) { report(JSON.parse(data.textContent)); return; }
+    const boot = JSON.parse($("evfleet-boot").textContent);
+    if (boot.mode === "portfolio") { portfolio(boot); return; }
     $("footer-note").textContent = "figures as the bus carries them; nothing is sent back";
-    connect(JSON.parse($("evfleet-boot").textContent));
+    connect(boot, { snapshot: applySnapshot, delta: applyDelta, status: renderStatus });
   });
 })();
