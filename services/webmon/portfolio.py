@@ -153,9 +153,11 @@ class PortfolioState:
         counted = [name for name, s in status.items() if not s["quiet"] and self.sites[name].latest is not None]
         latest = [self.sites[name].latest or {} for name in counted]
         fleet = _add([t.get("fleet_kw") for t in latest])
-        ref = _add([t.get("reference_kw") for t in latest])
+        tracking = [t for t in latest if t.get("reference_kw") is not None]  # a PV site has no reference to miss
+        ref = _add([t["reference_kw"] for t in tracking])
+        error = _add([t["fleet_kw"] - t["reference_kw"] for t in tracking])
         return {"fleet_kw": fleet, "reference_kw": ref, "pv_kw": _add([t.get("pv_kw") for t in latest]),
-                "error_kw": None if fleet is None or ref is None else fleet - ref,
+                "error_kw": error, "tracking": len(tracking),
                 "headroom_kw": _add([t.get("headroom_kw") for t in latest]),
                 "max_kw": _add([t.get("max_kw") for t in latest]),
                 "limited": sum(1 for t in latest if t.get("max_kw") is not None),

@@ -28,8 +28,9 @@ from pathlib import Path
 
 import pytest
 
-from common.wire.bus import BusConfig, Keys, free_port, open_session
-from common.wire.messages import EVStatus, Telemetry, decode
+from common.wire.bus import BusConfig, Keys, free_port, open_session, router_config
+from common.wire.messages import EVStatus, Telemetry, decode, encode
+from tests.webmon.conftest import telemetry
 
 pytestmark = pytest.mark.slow
 
@@ -250,6 +251,126 @@ def test_the_live_page_follows_a_run_in_two_browsers_and_goes_quiet_when_it_ends
             _stop(mon)
     text = mon_log.read_text()
     assert "Traceback" not in text, text
+
+
+def _wait_for_log(log: Path, proc: subprocess.Popen, text: str, timeout_s: float = 30) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text():
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.1)
+
+
+def _cards(page) -> dict[str, dict[str, str]]:
+    """Each site card's figures (`data-value`), its stale marker and its chart's last step."""
+    return page.eval_on_selector_all("#sites .site-card", """cs => Object.fromEntries(cs.map(c => [c.dataset.site,
+        Object.assign(Object.fromEntries(Array.from(c.querySelectorAll('[data-key]')).map(e => [e.dataset.key,
+        e.dataset.value])), {stale: c.dataset.stale, last_step: c.querySelector('svg').dataset.lastStep})]))""")
+
+
+def test_the_portfolio_page_shows_every_site_and_their_total(tmp_path) -> None:
+    """`monitor --web --site '*'` on a router where three sites publish telemetry (two tracking a reference, one
+    PV; one under a power limit): a card per site as its telemetry arrives, the total against the sum of the
+    references; a site that stops is marked stale and left out of the total now; a refused message is counted
+    on its site's card."""
+    sites = {"north": dict(reference=25.0, band_min_kw=5.0, band_max_kw=30.0),
+             "south": dict(reference=10.0, max_kw=50.0, band_min_kw=0.0, band_max_kw=40.0),
+             "east": dict(pv=8.0, reference=None)}
+    fleet = {"north": 20.0, "south": 12.0, "east": 6.0}
+    sent: dict[str, dict[int, Telemetry]] = {s: {} for s in sites}
+
+    def publish(pub, site: str, k: int) -> None:
+        kw = fleet[site] + k
+        extra = dict(sites[site])
+        if "max_kw" in extra:
+            extra["headroom_kw"] = extra["max_kw"] - kw
+        t = telemetry(k, kw, pv=extra.pop("pv", None), **extra)
+        sent[site][k] = t
+        pub.put(Keys(site).telemetry, encode(t))
+
+    with chromium() as browser:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        mon_log = tmp_path / "monitor.log"
+        with open_session(router_config(endpoint)), open_session(BusConfig(site="x", connect=(endpoint,))) as pub:
+            mon = subprocess.Popen([sys.executable, "-m", "services", "monitor", "--web", "--site", "*", "--listen",
+                                    "127.0.0.1:0", "--connect", endpoint, "--quiet-after", str(QUIET_S)],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=mon_log.open("w"))
+            try:
+                url = _wait_for_url(mon_log, mon)
+                _wait_for_log(mon_log, mon, "subscribed to evfleet/*/telemetry")
+                page = browser.new_context(viewport={"width": 1400, "height": 1000}).new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(url)
+                page.wait_for_selector("#conn[data-state=waiting]", timeout=20_000)
+                assert page.eval_on_selector_all("#sites .site-card", "cs => cs.length") == 0
+                time.sleep(0.3)  # the monitor's subscription reaches the router
+
+                # -- every site reports: a card each, the total at every step ----------------------------
+                for k in range(6):
+                    for site in sites:
+                        publish(pub, site, k)
+                    time.sleep(0.2)
+                page.wait_for_function("() => document.querySelectorAll('#sites .site-card svg[data-last-step=\"5\"]')"
+                                       ".length === 3 && document.getElementById('p-chart').dataset.lastStep === '5'",
+                                       timeout=20_000)
+                cards = _cards(page)
+                assert list(cards) == sorted(sites)  # by name, whatever the order they came in
+                for site, card in cards.items():
+                    t = sent[site][5]
+                    assert float(card["fleet_kw"]) == t.fleet_kw and card["stale"] == "false"
+                    assert float(card["signal_kw"]) == (t.pv_kw if t.pv_kw is not None else t.reference_kw)
+                    assert card["h"] == f"{t.n_min},{t.n_max}" and int(card["telemetry"]) == 6
+                assert float(cards["south"]["headroom_kw"]) == 50.0 - 17.0 and float(cards["south"]["max_kw"]) == 50.0
+                assert cards["east"]["headroom_kw"] == ""  # no limit: unknown, not 0
+                chart = page.eval_on_selector_all("#p-chart circle[data-step]", """cs => cs.map(c => ({step:
+                    +c.dataset.step, fleet: +c.dataset.fleetKw, ref: +c.dataset.referenceKw, pv: +c.dataset.pvKw,
+                    sites: +c.dataset.sites}))""")
+                assert [p["step"] for p in chart] == list(range(6))
+                for p in chart:
+                    k = p["step"]
+                    assert p["sites"] == 3
+                    assert p["fleet"] == pytest.approx(sum(sent[s][k].fleet_kw for s in sites))
+                    assert p["ref"] == pytest.approx(25.0 + 10.0) and p["pv"] == pytest.approx(8.0)
+                tiles = _tiles_p(page)
+                assert float(tiles["p-fleet"]) == pytest.approx(sum(sent[s][5].fleet_kw for s in sites))
+                assert float(tiles["p-ref"]) == pytest.approx(35.0) and int(tiles["p-sites"]) == 3
+                # the error is the sites' on a reference (east, a PV site, has none to miss)
+                assert float(tiles["p-error"]) == pytest.approx(sent["north"][5].fleet_kw + sent["south"][5].fleet_kw
+                                                                - 35.0) and tiles["p-tracking"] == "2"
+                assert page.get_attribute("#conn", "data-state") == "live"
+
+                # -- east goes quiet, south sends garbage: east is stale, south's card counts it ----------
+                pub.put(Keys("south").telemetry, b"\x93garbage")
+                k = 6
+                deadline = time.monotonic() + QUIET_S + 2.5
+                while time.monotonic() < deadline:
+                    publish(pub, "north", k)
+                    publish(pub, "south", k)
+                    k += 1
+                    time.sleep(0.4)
+                page.wait_for_selector(".site-card[data-site=east][data-stale=true]", timeout=15_000)
+                cards, tiles = _cards(page), _tiles_p(page)
+                assert cards["north"]["stale"] == cards["south"]["stale"] == "false"
+                assert cards["south"]["rejected"] == "1" and cards["north"]["rejected"] == "0"
+                assert (tiles["p-stale"], tiles["p-stale-names"], tiles["p-live"]) == ("1", "east", "2")
+                last = k - 1
+                assert float(tiles["p-fleet"]) == pytest.approx(sent["north"][last].fleet_kw
+                                                                + sent["south"][last].fleet_kw)
+                assert page.eval_on_selector_all("#p-rejected-table tr[data-site=south][data-reason=not_msgpack] td",
+                                                 "cs => cs[2].dataset.value") == "1"
+                assert page.get_attribute("#conn", "data-state") == "live"  # two sites still report
+                shot = tmp_path / "portfolio.png"
+                page.screenshot(path=str(shot), full_page=True)
+                assert shot.stat().st_size > 20_000
+                assert errors == []
+            finally:
+                _stop(mon)
+    text = mon_log.read_text()
+    assert "Traceback" not in text, text
+
+
+def _tiles_p(page) -> dict[str, str]:
+    return page.eval_on_selector_all("[id^=p-]", "es => Object.fromEntries(es.map(e => [e.id, e.dataset.value]))")
 
 
 def test_the_report_draws_the_run_offline(tmp_path) -> None:

@@ -111,3 +111,20 @@ def test_report_is_one_self_contained_file_with_the_runs_figures(tmp_path, cli, 
     # Default: next to the run.
     r = cli("report", run_dir)
     assert r.code == 0 and (run_dir / "report.html").is_file()
+
+
+def test_web_with_every_site_serves_the_portfolio_page(cli, monkeypatch) -> None:
+    from services.webmon.portfolio import PortfolioState
+
+    seen: dict = {}
+
+    def fake_serve(web, sock, bus, log, wait_forever=True, site=None):
+        seen.update(state=web.state, site=site, bus_site=bus.site, loopback=web.loopback_only)
+        sock.close()
+
+    monkeypatch.setattr("services.webmon.app.serve", fake_serve)
+    r = cli("monitor", "--web", "--site", "*", "--listen", "127.0.0.1:0", "--quiet-after", "4")
+    assert r.code == 0, r
+    assert isinstance(seen["state"], PortfolioState) and seen["state"].quiet_after_s == 4.0
+    assert (seen["site"], seen["bus_site"], seen["loopback"]) == ("*", "portfolio", True)
+    assert "every site (the portfolio)" in r.err

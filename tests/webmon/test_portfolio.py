@@ -59,6 +59,17 @@ def test_the_sites_add_up_to_the_total_at_every_step_and_now() -> None:
     assert (last["fleet_kw"], last["reference_kw"], last["sites"], last["band_max_kw"]) == (38.0, 35.0, 2, None)
 
 
+def test_a_pv_site_adds_its_power_to_the_total_and_its_pv_apart_never_to_the_references() -> None:
+    st = portfolio()
+    st.apply(tel("north", 0, 20.0, 25.0, at=1000.0))
+    st.apply(BusEvent("telemetry", Keys("east").telemetry, telemetry(0, 6.0, pv=8.0), 1000.0))
+    (p,) = st.total_chart()["points"]
+    assert (p["fleet_kw"], p["reference_kw"], p["pv_kw"]) == (26.0, 25.0, 8.0)
+    tot = st.status(now=1000.5)["totals"]
+    assert (tot["fleet_kw"], tot["reference_kw"], tot["pv_kw"], tot["error_kw"], tot["tracking"]) == (
+        26.0, 25.0, 8.0, -5.0, 1)
+
+
 def test_a_site_that_goes_quiet_is_stale_and_left_out_of_the_total_now() -> None:
     st = portfolio(quiet_after_s=5.0)
     assert st.status(now=1.0)["waiting"] and not st.status(now=1.0)["quiet"]
@@ -100,8 +111,8 @@ def test_deltas_carry_the_sites_that_changed_and_the_whole_total() -> None:
     st.apply(tel("north", 1, 21.0, 25.0, at=1001.0))
     d = st.take_delta(now=1001.0)
     assert list(d["sites"]) == ["north"]
-    assert d["sites"]["north"]["chart"]["from"] == 1 and [p["fleet_kw"] for p in d["sites"]["north"]["chart"]["points"]] \
-        == [21.0]
+    chart = d["sites"]["north"]["chart"]
+    assert chart["from"] == 1 and [p["fleet_kw"] for p in chart["points"]] == [21.0]
     assert [p["fleet_kw"] for p in d["total"]["points"]] == [32.0, 21.0]
 
 

@@ -597,18 +597,23 @@
     h.appendChild(el("span", { class: "badge", "data-key": "state" }, "live"));
     card.appendChild(h);
     const figures = el("div", { class: "figures" });
-    const line = (parts) => {
-      const div = el("div");
+    const line = (parts, into) => {
+      const box = into || el("div");
       for (const [key, label] of parts) {
-        if (label) div.appendChild(document.createTextNode(label));
-        if (key) div.appendChild(el("span", { "data-key": key, "data-value": "" }, "—"));
+        if (label) box.appendChild(document.createTextNode(label));
+        if (key) box.appendChild(el("span", { "data-key": key, "data-value": "" }, "—"));
       }
-      figures.appendChild(div);
+      if (!into) figures.appendChild(box);
+      return box;
     };
-    line([["fleet_kw", "fleet "], [null, " kW · "], ["signal_name", ""], ["signal_kw", " "], [null, " kW · error "],
-      ["error_kw", ""], [null, " kW"]]);
-    line([["h", "H "], [null, " · band "], ["band", ""], [null, " kW"]]);
-    line([["headroom_kw", "headroom "], [null, " kW of "], ["max_kw", ""], [null, " kW · misses "], ["deadline_misses", ""]]);
+    line([["fleet_kw", "fleet "], [null, " kW · "], ["signal_name", ""], ["signal_kw", " "], [null, " kW"],
+      ["error_kw", " · error "]]);
+    line([["h", "H "], ["band", " · band "]]);
+    const limit = line([]);
+    line([["headroom_kw", "headroom "], [null, " kW under its limit of "], ["max_kw", ""], [null, " kW"]],
+      limit.appendChild(el("span", { class: "limited" })));
+    limit.appendChild(el("span", { class: "unlimited" }, "no power limit"));
+    line([["deadline_misses", " · misses "]], limit);
     line([["seen", "last seen "], [null, " · "], ["telemetry", ""], [null, " telemetry"]]);
     card.appendChild(figures);
     card.appendChild(svg("svg", { class: "pchart", viewBox: "0 0 320 90", preserveAspectRatio: "none", role: "img",
@@ -633,12 +638,14 @@
     field(card, "signal_name", pv ? "PV" : "ref", pv ? "PV" : "ref");
     field(card, "signal_kw", sig, num(sig, 1));
     const err = isNum(t.fleet_kw) && isNum(sig) && !pv ? t.fleet_kw - sig : null;
-    field(card, "error_kw", err, isNum(err) ? (err >= 0 ? "+" : "") + num(err, 1) : "—");
+    field(card, "error_kw", err, isNum(err) ? (err >= 0 ? "+" : "") + num(err, 1) + " kW" : "—");
     field(card, "h", isNum(t.n_min) ? t.n_min + "," + t.n_max : "", isNum(t.n_min) ? "[" + t.n_min + ", " + t.n_max + "]" : "—");
     field(card, "band", isNum(t.band_min_kw) ? t.band_min_kw + "," + t.band_max_kw : "",
-      isNum(t.band_min_kw) && isNum(t.band_max_kw) ? num(t.band_min_kw, 1) + " … " + num(t.band_max_kw, 1) : "—");
+      isNum(t.band_min_kw) && isNum(t.band_max_kw) ? num(t.band_min_kw, 1) + " … " + num(t.band_max_kw, 1) + " kW" : "—");
     field(card, "headroom_kw", t.headroom_kw, num(t.headroom_kw, 1));
-    field(card, "max_kw", t.max_kw, isNum(t.max_kw) ? num(t.max_kw, 1) : "no limit");
+    field(card, "max_kw", t.max_kw, num(t.max_kw, 1));
+    card.querySelector(".limited").hidden = !isNum(t.max_kw);
+    card.querySelector(".unlimited").hidden = isNum(t.max_kw);
     field(card, "deadline_misses", t.deadline_misses, isNum(t.deadline_misses) ? String(t.deadline_misses) : "—");
     const c = s.counters || {};
     field(card, "telemetry", c.telemetry, String(c.telemetry || 0));
@@ -673,6 +680,7 @@
     setv("p-fleet", tot.fleet_kw, num(tot.fleet_kw, 1));
     setv("p-ref", tot.reference_kw, num(tot.reference_kw, 1));
     setv("p-error", tot.error_kw, isNum(tot.error_kw) ? (tot.error_kw >= 0 ? "+" : "") + num(tot.error_kw, 1) : "—");
+    setv("p-tracking", tot.tracking, isNum(tot.tracking) ? String(tot.tracking) : "—");
     $("p-pv-wrap").hidden = !isNum(tot.pv_kw);
     setv("p-pv", tot.pv_kw, num(tot.pv_kw, 1));
     setv("p-sites", PF.sites.size, String(PF.sites.size));
