@@ -10,9 +10,11 @@ state are exactly what its own page (`--site NAME`) would show. On top it adds t
   `band_min_kw … band_max_kw` (when every site counted carries one). A site's point holds until its next
   one, its last for the site's usual spacing (one step in lockstep, a control step live), as the page's
   own chart draws it; `sites` says how many were counted at the step;
-- the total now: the sites' latest telemetry added up — fleet and reference kW, headroom under their
-  limits and the limits (`headroom_kw`, `max_kw`, of the sites whose telemetry carries them), deadline
-  misses — leaving out a stale site (quiet past its threshold), which is listed as such.
+- the total now (`status()["totals"]`, sent every second: a site going stale sends nothing to say so):
+  the sites' latest telemetry added up — fleet kW, the references of the sites on one and their error
+  (a PV site has none to miss), PV, headroom under their limits and the limits (`headroom_kw`, `max_kw`,
+  of the sites whose telemetry carries them), deadline misses — leaving out a stale site (quiet past
+  its threshold), which is listed as such.
 
 Only telemetry is subscribed (the feed's `Watch()`): no EV table, presence or latency. What the feed
 refused is counted by reason and by site (`services.monitor.SiteRejections`); a site's own counts go
