@@ -1,12 +1,12 @@
 """`evfleet monitor --web`: the live page, served by uvicorn, fed from the bus, pushed to every open page.
 
-Threads: zenoh's callbacks queue what arrives (`services.monitor.MonitorFeed`); one feed thread folds
-it into the `MonitorState` under a lock and, at most every `FLUSH_S`, takes a delta and hands it to
-the event loop (`Hub`), which queues it for every connected page. A page that connects gets a full
-snapshot first, then only the deltas taken after it (each carries a version), so a second page that
-opens later shows the same figures as the first. A page too slow to keep up is dropped and its
-browser reconnects for a fresh snapshot. Every second without a delta a page gets the status alone
-(the quiet state needs no data to be shown).
+Threads: zenoh's callbacks queue what arrives (`services.monitor.MonitorFeed`); one feed thread folds it
+into the `MonitorState` (or `PortfolioState`, `--site '*'`) under a lock and, at most every `FLUSH_S`,
+takes a delta and hands it to the event loop (`Hub`), which queues it for every connected page. A page
+that connects gets a full snapshot first, then only the deltas taken after it (each carries a version),
+so a second page that opens later shows the same figures as the first. A page too slow to keep up is
+dropped and its browser reconnects for a fresh snapshot. Every second without a delta a page gets the
+status alone (the quiet state needs no data to be shown).
 
 Read-only: the app has no route that changes anything, and the monitor never publishes on the bus.
 
