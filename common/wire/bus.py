@@ -20,16 +20,19 @@ import queue
 import re
 import socket
 import sys
+import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
-from common.wire.messages import Message, MessageError, decode, encode
+from common.wire.messages import EVStatus, Message, MessageError, decode, encode, status_rows, unpack_maps
 
 DEFAULT_PORT = 7447
 ROOT = "evfleet"
@@ -303,8 +306,6 @@ class Stream:
 
     def wait_matching(self, timeout_s: float) -> bool:
         """Block until a matching subscriber is known, at most `timeout_s`; whether one is."""
-        import time
-
         deadline = time.monotonic() + timeout_s
         while not self.matching:
             if time.monotonic() >= deadline:
@@ -349,14 +350,26 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
 # -- receiving -----------------------------------------------------------------------------
 
 
-class Inbox:
-    """Samples of several subscriptions, admitted and decoded, in one unbounded queue (zenoh never blocks on us).
+# Per-EV streams (a status or a command per EV and step) are not handed to Python one sample at a time on
+# zenoh's callback thread: each sample would take the GIL from the loop and wake it (profiled at 10,000 EVs:
+# 37–86 µs a status that way, 15 µs drained from a channel by the loop itself; benchmarks/bench_bus.py --per-ev).
+# They wait in a zenoh FIFO channel, outside Python, until the loop drains it. The channel is bounded so that a
+# flood cannot take the memory; when it is full zenoh holds the sender back (reliable, BLOCK), nothing is lost.
+BULK_CAPACITY = 1 << 20  # samples: 100 steps of a 10,000-EV site's statuses
+BULK_POLL_S = 0.002  # how long the loop's wait on the other subscriptions lasts before it looks at the channels
+ROWS = "_rows"  # the tag suffix of a `StatusRows` item: `status` → `status_rows`
 
-    Every sample passes `common.wire.guard` (flood cap per source, decode, per-source `seq` order)
-    in zenoh's thread; a rejected one is counted by reason in `rejected` and logged at a bounded
-    rate, never raised into zenoh's thread. `rejected` may be shared with the loop's own checks
-    (the aggregator's telemetry carries one count for all): the inbox gives it its log, so what
-    the loop rejects is logged the same way.
+
+class Inbox:
+    """Samples of several subscriptions, admitted and decoded, handed out in one order (`get`).
+
+    Every sample passes `common.wire.guard` (flood cap per source, decode, per-source `seq` order);
+    a rejected one is counted by reason in `rejected` and logged at a bounded rate, never raised
+    into zenoh's thread. Low-rate subscriptions (ticks, PV, references, batches) are admitted in
+    zenoh's thread into an unbounded queue (zenoh never blocks on us); the per-EV streams
+    (`subscribe(..., bulk=True)`) are drained from zenoh channels by the loop itself, in `get`.
+    `rejected` may be shared with the loop's own checks (the aggregator's telemetry carries one
+    count for all): the inbox gives it its log, so what the loop rejects is logged the same way.
     """
 
     def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
@@ -381,6 +394,8 @@ class Inbox:
         self.accepted = 0
         self.name = name
         self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
+        self._bulk: list[tuple[zenoh.Subscriber, type[Message] | tuple[type[Message], ...], str]] = []
+        self._ready: deque[tuple[str, str, Message]] = deque()  # drained from the channels, admitted
 
     def reject(self, reason: str, source: str, detail: str) -> None:
         """Count and log one rejected sample (a reply of a recovery query too)."""
@@ -389,23 +404,54 @@ class Inbox:
     def admit(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
         """The decoded message, or None when rejected (counted and logged)."""
         if not self.guard.count(key):
-            # Counted and logged without decoding: a flood must stay cheap.
-            self.reject("flood", key, f"more than {self.guard.raw_limit} samples in one step")
+            self._reject_raw_flood(key)
             return None
+        return self._admit_counted(key, data, model)
+
+    def _reject_raw_flood(self, key: str) -> None:
+        # Counted and logged without decoding: a flood must stay cheap.
+        self.reject("flood", key, f"more than {self.guard.raw_limit} samples in one step")
+
+    def _admit_counted(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
         try:
             msg = decode(data, model)
         except MessageError as exc:
             self.reject(exc.reason, key, str(exc))
             return None
-        reason = self.guard.order(key, msg.seq, msg.time)
-        if reason is not None:
-            self.reject(reason, key, f"seq {msg.seq} at time {msg.time:.0f}")
-            return None
-        if not self.guard.count_valid(key):
-            self.reject("flood", key, f"more than {self.guard.flood_limit} messages in one step")
+        if not self._in_order(key, msg.seq, msg.time):
             return None
         self.accepted += 1
         return msg
+
+    def _in_order(self, key: str, seq: int, t: float) -> bool:
+        """The order check and the flood cap of one decoded message; a rejection is counted and logged."""
+        reason = self.guard.order(key, seq, t)
+        if reason is not None:
+            self.reject(reason, key, f"seq {seq} at time {t:.0f}")
+            return False
+        if not self.guard.count_valid(key):
+            self.reject("flood", key, f"more than {self.guard.flood_limit} messages in one step")
+            return False
+        return True
+
+    def admit_rows(self, keys: list[str], datas: list[bytes], tag: str) -> None:
+        """Per-EV statuses received together, admitted as `StatusRows` (one item `<tag>_rows` in `_ready`) when
+        all of them pass `status_rows`; otherwise one by one, as `admit` does (the same counts either way)."""
+        counted = [self.guard.count(k) for k in keys]
+        raws = unpack_maps(datas) if all(counted) else None
+        rows = status_rows(keys, raws) if raws is not None else None
+        if rows is None:
+            for key, data, ok in zip(keys, datas, counted, strict=True):
+                if not ok:
+                    self._reject_raw_flood(key)
+                elif (msg := self._admit_counted(key, data, EVStatus)) is not None:
+                    self._ready.append((tag, key, msg))
+            return
+        ok = [self._in_order(k, q, t) for k, q, t in zip(keys, rows.seq, rows.time.tolist(), strict=True)]
+        n = sum(ok)
+        self.accepted += n
+        if n:
+            self._ready.append((tag + ROWS, "", rows if n == len(ok) else rows.take(np.array(ok))))
 
     def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
         admit, put = self.admit, self.q.put
@@ -418,9 +464,59 @@ class Inbox:
 
         return on_sample
 
+    def add_channel(self, sub: zenoh.Subscriber, model: type[Message] | tuple[type[Message], ...], tag: str) -> None:
+        """A subscription declared with a zenoh channel handler, drained in `get` (`subscribe(..., bulk=True)`)."""
+        self._bulk.append((sub, model, tag))
+
+    def _drain(self) -> bool:
+        """Admit everything waiting in the channels into `_ready`; whether anything was there.
+
+        Per-EV statuses come out as `StatusRows` (tag `<tag>_rows`, key "") when there are several and all
+        are valid; anything else as one item per message."""
+        admit, ready, got = self.admit, self._ready.append, False
+        for sub, model, tag in self._bulk:
+            recv = sub.try_recv
+            samples = []
+            while (sample := recv()) is not None:
+                samples.append(sample)
+            if not samples:
+                continue
+            got = True
+            if model is EVStatus and len(samples) > 1:
+                self.admit_rows([str(x.key_expr) for x in samples], [x.payload.to_bytes() for x in samples], tag)
+                continue
+            for sample in samples:
+                key = str(sample.key_expr)
+                msg = admit(key, sample.payload.to_bytes(), model)
+                if msg is not None:
+                    ready((tag, key, msg))
+        return got
+
     def get(self, timeout: float | None = None) -> tuple[str, str, Message]:
-        """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds."""
-        return self.q.get(timeout=timeout)
+        """The next (tag, key, message); raises `queue.Empty` after `timeout` seconds.
+
+        What the channels hold goes first (the per-EV messages of a step come before its tick or
+        ack, as they were sent)."""
+        if not self._bulk:
+            return self.q.get(timeout=timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if self._ready or self._drain():
+                if self._ready:
+                    return self._ready.popleft()
+                continue  # drained, all rejected
+            wait = BULK_POLL_S if deadline is None else min(BULK_POLL_S, deadline - time.monotonic())
+            try:
+                return self.q.get(timeout=max(0.0, wait))
+            except queue.Empty:
+                if deadline is not None and time.monotonic() >= deadline and not self._drain() and not self._ready:
+                    raise
+
+    def get_nowait(self) -> tuple[str, str, Message]:
+        """The next (tag, key, message) already received; raises `queue.Empty` when there is none."""
+        if self._bulk and (self._ready or self._drain()) and self._ready:
+            return self._ready.popleft()
+        return self.q.get_nowait()
 
     def on_simulator(self, name: str, up: bool, at: float) -> None:
         """A `LivelinessWatch` callback (sim mode): when the simulator's token comes back after it was gone, its
@@ -443,8 +539,14 @@ class Inbox:
 
 
 def subscribe(session: zenoh.Session, key: str, inbox: Inbox, model: type[Message] | tuple[type[Message], ...],
-              tag: str) -> zenoh.Subscriber:
-    return session.declare_subscriber(key, inbox.handler(model, tag))
+              tag: str, bulk: bool = False) -> zenoh.Subscriber:
+    """Deliver `key`'s samples, admitted as `model`, to `inbox` under `tag`. `bulk`: a per-EV stream (thousands
+    of samples a step), kept in a zenoh channel until the inbox's loop drains it (see `BULK_CAPACITY`)."""
+    if not bulk:
+        return session.declare_subscriber(key, inbox.handler(model, tag))
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(BULK_CAPACITY))
+    inbox.add_channel(sub, model, tag)
+    return sub
 
 
 class BusTimeoutError(TimeoutError):
@@ -461,8 +563,6 @@ def wait_alive(session: zenoh.Session, keys: Keys, services: list[str], timeout_
 
     missing = set(services)
     with session.liveliness().declare_subscriber(f"{keys.base}/alive/*", on_token, history=True):
-        import time
-
         deadline = time.monotonic() + timeout_s
         while missing:
             left = deadline - time.monotonic()
@@ -484,8 +584,6 @@ class LivelinessWatch:
     def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] | None = None,
                  on_change: Callable[[str, bool, float], None] | None = None) -> None:
         import threading
-        import time
-
         self._clock = clock or time.monotonic
         self._on_change = on_change  # (name, up, when): for a tracker of its own (presence's grace)
         self._lock = threading.Lock()

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
@@ -537,6 +538,119 @@ class ChargeCommandColumns(Message):
         if name == "forced":
             return _column(self.forced, np.uint8, n, name).astype(bool)
         return _column(getattr(self, name), F64, n, name)
+
+
+@dataclass(frozen=True)
+class StatusRows:
+    """Per-EV `EVStatus` messages that arrived together, checked as columns (`status_rows`); null is NaN.
+
+    Not a wire message: how a receiver holds a step's worth of per-EV statuses without a model
+    object each (10,000 EVs publish one each per step). Row i is the status of `ev_id[i]`, received
+    on `keys[i]`.
+    """
+
+    keys: list[str]
+    ev_id: list[str]
+    station_id: list[str]
+    seq: list[int]
+    time: np.ndarray
+    plugged: np.ndarray
+    departure: np.ndarray
+    energy_needed_kwh: np.ndarray
+    energy_to_full_kwh: np.ndarray
+    power_kw: np.ndarray
+    max_power_kw: np.ndarray
+    min_power_kw: np.ndarray
+    modulating: np.ndarray
+    soc: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ev_id)
+
+    def take(self, mask: np.ndarray) -> StatusRows:
+        """The rows where `mask` holds."""
+        idx = np.flatnonzero(mask).tolist()
+        return StatusRows(**{f.name: ([v[i] for i in idx] if isinstance(v := getattr(self, f.name), list) else v[mask])
+                             for f in fields(StatusRows)})
+
+
+_STATUS_KEYS = frozenset(EVStatus.model_fields)  # every field present: the fast path (a simulator, most gateways)
+_NUM = {int, float}
+_NULLABLE_NUM = {int, float, type(None)}
+
+
+def _num_column(rows: list[dict], name: str, high: float, nullable: bool = False) -> np.ndarray | None:
+    """A number column as float64 (null: NaN) when every value passes `EVStatus`'s strict check, else None."""
+    col = [r[name] for r in rows]
+    types = set(map(type, col))  # bool is its own type: True is no number here, as in the strict model
+    if not types <= (_NULLABLE_NUM if nullable else _NUM):
+        return None
+    null = None
+    if type(None) in types:
+        null = np.fromiter((x is None for x in col), dtype=bool, count=len(col))
+        col = [0.0 if x is None else x for x in col]
+    try:
+        a = np.array(col, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64: out of range anyway, the model names it
+        return None
+    if not bool(np.all((a >= 0) & (a <= high))):  # NaN and ±inf fail too
+        return None
+    if null is not None:
+        a[null] = np.nan
+    return a
+
+
+def _flag_column(rows: list[dict], name: str) -> np.ndarray | None:
+    col = [r[name] for r in rows]
+    return np.array(col, dtype=bool) if set(map(type, col)) == {bool} else None
+
+
+def _id_column(rows: list[dict], name: str) -> list[str] | None:
+    col = [r[name] for r in rows]
+    return col if set(map(type, col)) == {str} and all(map(_ID_RE.fullmatch, col)) else None
+
+
+def status_rows(keys: list[str], rows: list[Any]) -> StatusRows | None:
+    """Decoded msgpack maps of per-EV statuses as columns, when every one of them is a valid `EVStatus` with
+    every field present; None otherwise (the caller then decodes them one by one, which names what is wrong).
+
+    The checks are `EVStatus`'s, strict as `decode`'s (tests/wire/test_status_rows.py holds the two
+    equal on generated maps): this path only accepts, it never explains.
+    """
+    if not rows or not all(type(r) is dict and r.keys() == _STATUS_KEYS for r in rows):
+        return None
+    if not all(type(r["v"]) is int and r["v"] == SCHEMA_VERSION for r in rows):
+        return None
+    seq = [r["seq"] for r in rows]
+    if set(map(type, seq)) != {int} or min(seq) < 0 or max(seq) > INT64_MAX:
+        return None
+    ev_id, station_id = _id_column(rows, "ev_id"), _id_column(rows, "station_id")
+    plugged, modulating = _flag_column(rows, "plugged"), _flag_column(rows, "modulating")
+    if ev_id is None or station_id is None or plugged is None or modulating is None:
+        return None
+    nums = {}
+    for name, high, nullable in (("time", MAX_TIME_S, False), ("departure", MAX_TIME_S, True),
+                                 ("energy_needed_kwh", MAX_EV_KWH, False), ("energy_to_full_kwh", MAX_EV_KWH, True),
+                                 ("power_kw", MAX_EV_KW, False), ("max_power_kw", MAX_EV_KW, False),
+                                 ("min_power_kw", MAX_EV_KW, False), ("soc", 1.0, True)):
+        a = _num_column(rows, name, high, nullable)
+        if a is None:
+            return None
+        nums[name] = a
+    if bool(np.any(nums["min_power_kw"] > nums["max_power_kw"])):
+        return None
+    if bool(np.any(plugged & (nums["energy_needed_kwh"] > nums["energy_to_full_kwh"] + ENERGY_TOL_KWH))):
+        return None  # NaN (not known): no check, as in the model
+    return StatusRows(keys=keys, ev_id=ev_id, station_id=station_id, seq=seq, plugged=plugged, modulating=modulating,
+                      **nums)
+
+
+def unpack_maps(payloads: list[bytes]) -> list[Any] | None:
+    """msgpack objects of many payloads, or None when any of them is not msgpack (each is then decoded alone)."""
+    try:
+        return [msgpack.unpackb(d, raw=False, strict_map_key=True) for d in payloads]
+    except Exception:  # msgpack raises several unrelated types on garbage
+        return None
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (

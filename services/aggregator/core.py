@@ -38,6 +38,7 @@ from common.wire.messages import (
     EVStatusColumns,
     PVSample,
     ReferenceSchedule,
+    StatusRows,
     Telemetry,
     Tick,
     f64_bytes,
@@ -118,6 +119,7 @@ class AggregatorCore:
         self.col_names: list[str] = []
         self._col_slots: dict[str, tuple[list[str], np.ndarray]] = {}  # gateway → (its last id list, slots)
         self._pending: dict[int, EVStatus] = {}
+        self._pending_rows: list[tuple[np.ndarray, StatusRows]] = []  # applied before `_pending` (later ones win)
         self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
@@ -163,6 +165,24 @@ class AggregatorCore:
         self.col_gw[slot] = -1
         self._pending[slot] = msg  # the latest status of the step wins
 
+    def on_status_rows(self, rows: StatusRows) -> None:
+        """Per-EV statuses drained together (`common.wire.bus.Inbox`): `on_status` of each row, folded at the
+        tick as columns. A later row of the same EV wins, as a later message does."""
+        get = self.slot_of.get
+        new = [e for e in dict.fromkeys(rows.ev_id) if get(e) is None]
+        if new:
+            self._new_slots(new)
+        slot_of = self.slot_of
+        idx = np.fromiter((slot_of[e] for e in rows.ev_id), dtype=np.int64, count=len(rows))
+        gateway, source, pending = self.gateway, self.source, self._pending
+        for s, station in zip(idx.tolist(), rows.station_id, strict=True):
+            gateway[s] = None
+            source[s] = station
+            if pending:
+                pending.pop(s, None)  # an earlier message of the same EV this step: this row wins
+        self.col_gw[idx] = -1
+        self._pending_rows.append((idx, rows))
+
     def on_status_columns(self, msg: EVStatusColumns) -> None:
         """A columnar batch: slots resolved once per id list (a gateway sends the same list every step)."""
         gw = msg.gateway_id
@@ -197,6 +217,8 @@ class AggregatorCore:
             return 0
         for s in slots.tolist():
             self._pending.pop(s, None)
+        self._pending_rows = [(idx[keep], rows.take(keep)) for idx, rows in self._pending_rows
+                              if (keep := ~np.isin(idx, slots)).any()]
         self._pending_cols = [(idx, m) for idx, m in self._pending_cols if m.gateway_id not in source_ids]
         n = int(np.count_nonzero(self.view.plugged[slots]))
         self.view.plugged[slots] = False
@@ -270,6 +292,7 @@ class AggregatorCore:
     def _apply_pending(self, keep_power: bool = False) -> None:
         if not keep_power:  # lockstep: an EV that does not report this step draws nothing
             self.power[:] = 0.0
+        self._apply_pending_rows()
         self._apply_pending_statuses()
         if self._ranks_stale:
             self._rank_ids()
@@ -280,6 +303,27 @@ class AggregatorCore:
                        msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
                        msg.column("soc"))
         self._pending_cols = []
+
+    def _apply_pending_rows(self) -> None:
+        if not self._pending_rows:
+            return
+        batches, self._pending_rows = self._pending_rows, []
+        idx = np.concatenate([i for i, _ in batches])
+        cols = {name: np.concatenate([getattr(r, name) for _, r in batches]) for name in (
+            "time", "plugged", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
+            "min_power_kw", "modulating", "soc")}
+        # The latest row of each EV (unique over the reversed order keeps the last occurrence), unless a message
+        # of its own came after it (still in `_pending`: an earlier one was dropped as the row came).
+        _, first = np.unique(idx[::-1], return_index=True)
+        last = np.sort(idx.size - 1 - first)
+        if self._pending:
+            last = last[~np.isin(idx[last], np.fromiter(self._pending, dtype=np.int64, count=len(self._pending)))]
+        if last.size < idx.size:
+            idx = idx[last]
+            cols = {k: v[last] for k, v in cols.items()}
+        self._take(idx, cols["time"], cols["plugged"], cols["departure"], cols["energy_needed_kwh"],
+                   cols["energy_to_full_kwh"], cols["power_kw"], cols["max_power_kw"], cols["min_power_kw"],
+                   cols["modulating"], cols["soc"])
 
     def _apply_pending_statuses(self) -> None:
         if not self._pending:

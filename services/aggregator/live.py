@@ -38,6 +38,7 @@ from services.aggregator.core import AggregatorCore
 from services.aggregator.presence import Presence, PresenceState
 from services.aggregator.service import (
     SERVICE,
+    STATUS_TAGS,
     Outbound,
     _publish,
     query_references,
@@ -135,7 +136,7 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                     except queue.Empty:
                         continue
                     _take(core, opts, tag, key, msg)
-                    if _drain(core, opts, inbox) or tag in ("status", "batch"):
+                    if _drain(core, opts, inbox) or tag in STATUS_TAGS:
                         _publish(session, keys, core.admit_live(now(), validity_s), pubs)  # plugged in just now
                 if stop.is_set():
                     break
@@ -203,7 +204,7 @@ class _PresenceLog:
 
 
 def _take(core: AggregatorCore, opts: LiveOptions, tag: str, key: str, msg) -> None:
-    if tag in ("status", "batch"):
+    if tag in STATUS_TAGS:
         take_statuses(core, tag, key, msg)
     elif tag == "pv":
         take_pv(core, opts.feed_id, key, msg, live=True)
@@ -216,8 +217,8 @@ def _drain(core: AggregatorCore, opts: LiveOptions, inbox: Inbox) -> bool:
     statuses = False
     while True:
         try:
-            tag, key, msg = inbox.q.get_nowait()
+            tag, key, msg = inbox.get_nowait()
         except queue.Empty:
             return statuses
         _take(core, opts, tag, key, msg)
-        statuses |= tag in ("status", "batch")
+        statuses |= tag in STATUS_TAGS

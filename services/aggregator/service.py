@@ -6,16 +6,19 @@ import json
 import queue
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from common.control.policy import Policy
 from common.model.config import Case, Config
 from common.sim.records import DaySummary, SimResult
 from common.wire.bus import (
+    ROWS,
     BusConfig,
     BusTimeoutError,
     Inbox,
@@ -36,6 +39,7 @@ from common.wire.messages import (
     MessageError,
     PVSample,
     ReferenceSchedule,
+    StatusRows,
     Tick,
     decode,
     pack,
@@ -59,24 +63,44 @@ class AggregatorOptions:
     reference: Curve | None = None  # the purchased curve from a file (`--reference`), beside the bus's
 
 
-def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> int:
-    """Apply one station message (a status or a gateway batch); 1 if it counts as a status message.
+STATUS_TAGS = ("status", "status" + ROWS, "batch")  # what `take_statuses` takes
+
+
+def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> dict[float, int]:
+    """Apply one station message (a status, per-EV statuses drained together, or a gateway batch); the status
+    messages it counts for, by the instant they describe (the lockstep waits for the tick's count).
 
     A status published under another EV's key is rejected and not counted (lockstep and live alike).
     """
+    if tag == "status" + ROWS:
+        return take_status_rows(core, msg)  # type: ignore[arg-type]
     if tag == "status":
         if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined]
             # Counted and logged (the inbox's log): the ACL lets a station use any of its own keys,
             # so only the message says which EV it speaks for.
             core.rejected.add("key_mismatch", source=key, detail=f"a status of {msg.ev_id}")  # type: ignore[attr-defined]
-            return 0
+            return {}
         core.on_status(msg)  # type: ignore[arg-type]
     elif isinstance(msg, EVStatusColumns):
         core.on_status_columns(msg)
     else:
         for s in msg.statuses:  # type: ignore[attr-defined]
             core.on_status(s, msg.gateway_id)  # type: ignore[attr-defined]
-    return 1
+    return {msg.time: 1}  # type: ignore[attr-defined]
+
+
+def take_status_rows(core: AggregatorCore, rows: StatusRows) -> dict[float, int]:
+    """`take_statuses` of per-EV statuses as rows: a row under another EV's key is rejected, the rest applied."""
+    mismatch = [ev_id_of(k) != e for k, e in zip(rows.keys, rows.ev_id, strict=True)]
+    if any(mismatch):
+        for k, e, bad in zip(rows.keys, rows.ev_id, mismatch, strict=True):
+            if bad:
+                core.rejected.add("key_mismatch", source=k, detail=f"a status of {e}")
+        rows = rows.take(~np.array(mismatch))
+        if not len(rows):
+            return {}
+    core.on_status_rows(rows)
+    return Counter(rows.time.tolist())
 
 
 def take_reference(core: AggregatorCore, msg: ReferenceSchedule) -> None:
@@ -108,7 +132,7 @@ def query_references(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
 def subscriptions(session: zenoh.Session, keys: Keys, inbox: Inbox, case: Case) -> list[zenoh.Subscriber]:
     """What an aggregator listens to, lockstep and live: statuses, PV, the purchased curve (tracking cases)."""
     subs = [
-        subscribe(session, keys.all_status, inbox, EVStatus, "status"),
+        subscribe(session, keys.all_status, inbox, EVStatus, "status", bulk=True),
         subscribe(session, keys.all_gateway_status, inbox, (EVStatusBatch, EVStatusColumns), "batch"),
         subscribe(session, keys.all_pv, inbox, PVSample, "pv"),
     ]
@@ -217,9 +241,9 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                                 f"aggregator: no message from the simulator in {timeout:g} s") from None
                         continue  # the stations are up: a slow pace (--speed below 1), not a lost peer
                 timeout = opts.step_timeout_s
-                if tag in ("status", "batch"):
-                    if take_statuses(core, tag, key, msg):
-                        got[msg.time] = got.get(msg.time, 0) + 1
+                if tag in STATUS_TAGS:
+                    for t, n in take_statuses(core, tag, key, msg).items():
+                        got[t] = got.get(t, 0) + n
                 elif tag == "pv":
                     take_pv(core, opts.feed_id, key, msg, live=False)
                 elif tag == "reference":
@@ -311,7 +335,7 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
                 continue
             if (at is not None and msg.time != at) or inbox.guard.order(key, msg.seq, msg.time) is not None:
                 continue  # another instant, or already received on the subscription
-            added += take_statuses(core, tag, key, msg)
+            added += sum(take_statuses(core, tag, key, msg).values())
     return added
 
 

@@ -222,7 +222,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
              "deadline_misses": 0, "shortfall_kwh": 0.0}
     with open_session(bus) as session:
         subs = [
-            subscribe(session, keys.all_cmd, inbox, ChargeCommand, "cmd"),
+            subscribe(session, keys.all_cmd, inbox, ChargeCommand, "cmd", bulk=True),
             subscribe(session, keys.gateway_cmd(opts.gateway_id), inbox, (ChargeCommandBatch, ChargeCommandColumns),
                       "batch"),
             subscribe(session, keys.ack, inbox, Tick, "ack"),
@@ -368,7 +368,7 @@ def _drain(inbox: Inbox, st: Stations) -> None:
     """Apply the commands already queued (acks are dropped: their step is over)."""
     while True:
         try:
-            tag, key, msg = inbox.q.get_nowait()
+            tag, key, msg = inbox.get_nowait()
         except queue.Empty:
             return
         if tag != "ack":

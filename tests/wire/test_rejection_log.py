@@ -45,7 +45,7 @@ def _core_and_log() -> tuple[AggregatorCore, list[str], Clock]:
 
 def test_the_aggregators_own_rejections_are_logged_with_their_source():
     core, lines, _ = _core_and_log()
-    assert take_statuses(core, "status", f"{B}/ev/ev-1/status", _status("ev-2", 0)) == 0
+    assert take_statuses(core, "status", f"{B}/ev/ev-1/status", _status("ev-2", 0)) == {}
     take_pv(core, "site", f"{B}/pv/roof", PVSample(seq=0, time=0.0, feed_id="roof", power_kw=1.0, interval_s=600.0),
             live=True)
     assert core.rejected.snapshot() == {"key_mismatch": 1, "unknown_feed": 1}
@@ -54,7 +54,7 @@ def test_the_aggregators_own_rejections_are_logged_with_their_source():
     assert "ev-2" in lines[0]
     assert lines[1].startswith(f"aggregator: rejected 1 message(s) (unknown_feed); latest on {B}/pv/roof: ")
     # A status on its own key is no rejection, and no line (the control of the checks above).
-    assert take_statuses(core, "status", f"{B}/ev/ev-2/status", _status("ev-2", 1)) == 1
+    assert take_statuses(core, "status", f"{B}/ev/ev-2/status", _status("ev-2", 1)) == {600.0: 1}
     assert len(lines) == 2 and core.rejected.snapshot() == {"key_mismatch": 1, "unknown_feed": 1}
 
 
