@@ -3,11 +3,13 @@
 `evfleet portfolio --sites a,b,c --curve FILE` reads every listed site's telemetry (`evfleet/<site>/telemetry`):
 its band for the control step in force (`band_min_kw`, `band_max_kw`: its `n_min` and `n_max` EVs at their max,
 within its power limit) and the energy its plugged EVs still need (the state's `need_kwh`). Each time a site's
-telemetry shows a new control step, the portfolio's kW of the next one is split (`common.control.portfolio`) and
-each site's share is published as a `ReferenceSchedule` on that site's own reference key, which its aggregator
-follows as it would any reference feed; beyond the next control step every site holds its fixed share of the
-curve (published a local day ahead, as a reference feed does). The split is made from the telemetry the sites
-have sent, so it is one control step behind what they see when they decide (measured: benchmarks/bench_portfolio.py).
+telemetry shows a new control step, the portfolio's kW of the next one is split (`common.control.portfolio`:
+each site's fixed share leaning towards the energy it still needs, within its band; out of reach, every site's
+least or most scaled to the curve) and each site's share is published as a `ReferenceSchedule` on that site's own
+reference key, which its aggregator follows as it would any reference feed; beyond the next control step every
+site holds its fixed share of the curve (published a local day ahead, as a reference feed does). The split is made
+from the telemetry the sites have sent, so it is one control step behind what they see when they decide
+(measured: benchmarks/bench_portfolio.py).
 A malformed or forged telemetry message is rejected and counted (the inbox's guard); the service keeps running.
 """
 

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.control.portfolio import fixed_shares, split_kw
+from common.control.portfolio import NEED_WEIGHT, fixed_shares, need_shares, split_kw
 from common.model.config import Config
 from common.wire.bus import BusConfig, Keys, free_port, open_session, router_config
 from common.wire.messages import ReferenceSchedule, Telemetry, decode, encode
@@ -24,14 +24,26 @@ CONTROL_S = 1200.0
 
 
 def test_shares_inside_their_bands_are_kept():
-    out = split_kw(30.0, np.array([0.0, 0.0]), np.array([40.0, 40.0]), np.array([5.0, 50.0]), np.array([0.5, 0.5]))
+    out = split_kw(30.0, np.array([0.0, 0.0]), np.array([40.0, 40.0]), np.array([5.0, 50.0]), np.array([0.5, 0.5]),
+                   need_weight=0.0)
     assert out.tolist() == [15.0, 15.0]
+
+
+def test_shares_lean_towards_the_sites_that_still_need_more():
+    # Equal fixed shares; site 1 needs 9 times what site 0 needs: 30% of the way to 10% / 90%.
+    shares = need_shares(np.array([0.5, 0.5]), np.array([5.0, 45.0]), 0.3)
+    assert shares == pytest.approx([0.38, 0.62]) and shares.sum() == pytest.approx(1.0)
+    out = split_kw(50.0, np.zeros(2), np.full(2, 40.0), np.array([5.0, 45.0]), np.array([0.5, 0.5]), need_weight=0.3)
+    assert out == pytest.approx([19.0, 31.0])
+    # Needs in the proportion of the shares, or nobody needing anything: the fixed shares.
+    assert need_shares(np.array([0.25, 0.75]), np.array([2.0, 6.0])) == pytest.approx([0.25, 0.75])
+    assert need_shares(np.array([0.25, 0.75]), np.zeros(2)).tolist() == [0.25, 0.75]
 
 
 def test_what_one_site_cannot_take_goes_to_those_that_still_need_it():
     # Site 0 can take 5 kW of its 20; site 1 and 2 have room, site 2 needs three times what site 1 needs.
     out = split_kw(60.0, np.zeros(3), np.array([5.0, 100.0, 100.0]), np.array([0.0, 10.0, 30.0]),
-                   np.array([1, 1, 1]) / 3)
+                   np.array([1, 1, 1]) / 3, need_weight=0.0)
     assert out.sum() == pytest.approx(60.0)
     assert out[0] == 5.0 and out[2] - 20.0 == pytest.approx(3 * (out[1] - 20.0))
 
@@ -41,23 +53,33 @@ def test_a_site_that_must_take_more_leaves_less_to_the_others():
     assert out[0] == 25.0 and out.sum() == pytest.approx(30.0) and out[1] == pytest.approx(2.5)
 
 
-def test_a_curve_out_of_reach_gives_every_site_its_least_or_its_most():
+def test_a_curve_out_of_reach_asks_each_site_for_its_least_or_most_scaled_to_the_curve():
+    # Below the least together: no site is asked for more than its part of the curve (each takes its least anyway,
+    # and one whose band has shrunk since the telemetry takes no more than the curve has room for).
     lo, hi = np.array([10.0, 5.0]), np.array([20.0, 8.0])
-    assert split_kw(1.0, lo, hi, np.ones(2), np.full(2, 0.5)).tolist() == [10.0, 5.0]
-    assert split_kw(100.0, lo, hi, np.ones(2), np.full(2, 0.5)).tolist() == [20.0, 8.0]
+    assert split_kw(3.0, lo, hi, np.ones(2), np.full(2, 0.5)) == pytest.approx([2.0, 1.0])
+    assert split_kw(0.0, lo, hi, np.ones(2), np.full(2, 0.5)).tolist() == [0.0, 0.0]
+    assert split_kw(56.0, lo, hi, np.ones(2), np.full(2, 0.5)) == pytest.approx([40.0, 16.0])
+    # Nobody can charge: the curve by the shares.
+    assert split_kw(6.0, np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.5, 0.5])).tolist() == [3.0, 3.0]
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(st.lists(st.tuples(st.floats(0, 50), st.floats(0, 50), st.floats(0, 100), st.floats(0.01, 1)), min_size=1,
-                max_size=6), st.floats(0, 400))
-def test_the_split_stays_in_every_band_and_sums_to_what_fits(rows, total):
+                max_size=6), st.floats(0, 400), st.sampled_from([0.0, NEED_WEIGHT, 1.0]))
+def test_the_split_sums_to_the_curve_and_stays_in_every_band_when_it_can(rows, total, weight):
     lo = np.array([min(a, b) for a, b, _, _ in rows])
     hi = np.array([max(a, b) for a, b, _, _ in rows])
     need = np.array([r[2] for r in rows])
     shares = fixed_shares(np.array([r[3] for r in rows]))
-    out = split_kw(total, lo, hi, need, shares)
-    assert np.all(out >= lo - 1e-9) and np.all(out <= hi + 1e-9)
-    assert out.sum() == pytest.approx(min(max(total, lo.sum()), hi.sum()), abs=1e-6)
+    out = split_kw(total, lo, hi, need, shares, need_weight=weight)
+    assert np.all(out >= -1e-9) and out.sum() == pytest.approx(total, abs=1e-6)
+    if lo.sum() <= total <= hi.sum():
+        assert np.all(out >= lo - 1e-9) and np.all(out <= hi + 1e-9)
+    elif total < lo.sum():
+        assert np.all(out <= lo + 1e-9)
+    else:
+        assert np.all(out >= hi - 1e-9)
 
 
 def _telemetry(seq: int, time_s: float, lo: float, hi: float, need: float) -> Telemetry:
@@ -79,8 +101,9 @@ def test_the_core_publishes_shares_a_day_ahead_and_each_next_steps_split(curve):
     base = [s for s in out["a"] if s[1] != CONTROL_S]
     assert base and base[0][2][0] == pytest.approx(20.0)  # a third of 60 kW
     assert next(s for s in out["b"] if s[1] != CONTROL_S)[2][0] == pytest.approx(40.0)
-    # Only a is heard from: the next step's split is among a alone, for its own share (20 kW; it can take 10).
-    assert [s for s in out["a"] if s[1] == CONTROL_S] == [(EPOCH + CONTROL_S, CONTROL_S, [10.0])]
+    # Only a is heard from: the next step's split is among a alone, for its own share (20 kW: beyond its 10, so it
+    # is asked for all of it — out of reach, the references still sum to the curve).
+    assert [s for s in out["a"] if s[1] == CONTROL_S] == [(EPOCH + CONTROL_S, CONTROL_S, [20.0])]
     assert "b" not in core.split(1)
     core.on_telemetry("b", _telemetry(1, EPOCH + 120, 0.0, 100.0, 8.0))  # same control step: no new split
     out = core.on_telemetry("a", _telemetry(2, EPOCH + CONTROL_S + 60, 0.0, 10.0, 4.0))
