@@ -32,7 +32,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
-from common.wire.messages import EVStatus, Message, MessageError, decode, encode, status_rows, unpack_maps
+from common.wire.messages import ROW_DECODERS, Message, MessageError, Rows, decode, encode, unpack_maps
 
 DEFAULT_PORT = 7447
 ROOT = "evfleet"
@@ -258,6 +258,18 @@ class Keys:
         return f"{self.base}/alive/station/*"
 
 
+def rows_on_own_keys(rows: Rows, rejected: Rejections, what: str) -> Rows:
+    """The rows published under their own EV's key (`ev_id_of`); the others counted as `key_mismatch`
+    (`what`: "a status of", "a command for")."""
+    mismatch = [ev_id_of(k) != e for k, e in zip(rows.keys, rows.ev_id, strict=True)]  # type: ignore[attr-defined]
+    if not any(mismatch):
+        return rows
+    for k, e, bad in zip(rows.keys, rows.ev_id, mismatch, strict=True):  # type: ignore[attr-defined]
+        if bad:
+            rejected.add("key_mismatch", source=k, detail=f"{what} {e}")
+    return rows.take(~np.array(mismatch))
+
+
 def ev_id_of(key: str) -> str:
     """The `<ev_id>` chunk of `…/ev/<ev_id>/status` or `…/cmd/<ev_id>`."""
     parts = key.split("/")
@@ -434,17 +446,17 @@ class Inbox:
             return False
         return True
 
-    def admit_rows(self, keys: list[str], datas: list[bytes], tag: str) -> None:
-        """Per-EV statuses received together, admitted as `StatusRows` (one item `<tag>_rows` in `_ready`) when
-        all of them pass `status_rows`; otherwise one by one, as `admit` does (the same counts either way)."""
+    def admit_rows(self, keys: list[str], datas: list[bytes], tag: str, model: type[Message]) -> None:
+        """Per-EV messages received together, admitted as `Rows` (one item `<tag>_rows` in `_ready`) when all of
+        them pass `ROW_DECODERS[model]`; otherwise one by one, as `admit` does (the same counts either way)."""
         counted = [self.guard.count(k) for k in keys]
         raws = unpack_maps(datas) if all(counted) else None
-        rows = status_rows(keys, raws) if raws is not None else None
+        rows = ROW_DECODERS[model](keys, raws) if raws is not None else None
         if rows is None:
             for key, data, ok in zip(keys, datas, counted, strict=True):
                 if not ok:
                     self._reject_raw_flood(key)
-                elif (msg := self._admit_counted(key, data, EVStatus)) is not None:
+                elif (msg := self._admit_counted(key, data, model)) is not None:
                     self._ready.append((tag, key, msg))
             return
         ok = [self._in_order(k, q, t) for k, q, t in zip(keys, rows.seq, rows.time.tolist(), strict=True)]
@@ -482,8 +494,9 @@ class Inbox:
             if not samples:
                 continue
             got = True
-            if model is EVStatus and len(samples) > 1:
-                self.admit_rows([str(x.key_expr) for x in samples], [x.payload.to_bytes() for x in samples], tag)
+            if len(samples) > 1 and model in ROW_DECODERS:
+                self.admit_rows([str(x.key_expr) for x in samples], [x.payload.to_bytes() for x in samples], tag,
+                                model)  # type: ignore[arg-type]
                 continue
             for sample in samples:
                 key = str(sample.key_expr)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
@@ -541,19 +542,33 @@ class ChargeCommandColumns(Message):
 
 
 @dataclass(frozen=True)
-class StatusRows:
-    """Per-EV `EVStatus` messages that arrived together, checked as columns (`status_rows`); null is NaN.
+class Rows:
+    """Per-EV messages of one type that arrived together, checked as columns (`ROW_DECODERS`); null is NaN.
 
-    Not a wire message: how a receiver holds a step's worth of per-EV statuses without a model
-    object each (10,000 EVs publish one each per step). Row i is the status of `ev_id[i]`, received
-    on `keys[i]`.
+    Not a wire message: how a receiver holds a step's worth of per-EV statuses or commands without a
+    model object each (10,000 EVs send one each per step). Row i arrived on `keys[i]`.
     """
 
     keys: list[str]
-    ev_id: list[str]
-    station_id: list[str]
     seq: list[int]
     time: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def take(self, mask: np.ndarray) -> Rows:
+        """The rows where `mask` holds."""
+        idx = np.flatnonzero(mask).tolist()
+        return type(self)(**{f.name: ([v[i] for i in idx] if isinstance(v := getattr(self, f.name), list)
+                                      else v[mask]) for f in fields(self)})
+
+
+@dataclass(frozen=True)
+class StatusRows(Rows):
+    """`EVStatus` messages as rows (`status_rows`)."""
+
+    ev_id: list[str]
+    station_id: list[str]
     plugged: np.ndarray
     departure: np.ndarray
     energy_needed_kwh: np.ndarray
@@ -564,17 +579,19 @@ class StatusRows:
     modulating: np.ndarray
     soc: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.ev_id)
 
-    def take(self, mask: np.ndarray) -> StatusRows:
-        """The rows where `mask` holds."""
-        idx = np.flatnonzero(mask).tolist()
-        return StatusRows(**{f.name: ([v[i] for i in idx] if isinstance(v := getattr(self, f.name), list) else v[mask])
-                             for f in fields(StatusRows)})
+@dataclass(frozen=True)
+class CommandRows(Rows):
+    """`ChargeCommand` messages as rows (`command_rows`)."""
+
+    ev_id: list[str]
+    power_kw: np.ndarray
+    forced: np.ndarray
+    valid_until: np.ndarray
 
 
 _STATUS_KEYS = frozenset(EVStatus.model_fields)  # every field present: the fast path (a simulator, most gateways)
+_COMMAND_KEYS = frozenset(ChargeCommand.model_fields)
 _NUM = {int, float}
 _NULLABLE_NUM = {int, float, type(None)}
 
@@ -617,12 +634,8 @@ def status_rows(keys: list[str], rows: list[Any]) -> StatusRows | None:
     The checks are `EVStatus`'s, strict as `decode`'s (tests/wire/test_status_rows.py holds the two
     equal on generated maps): this path only accepts, it never explains.
     """
-    if not rows or not all(type(r) is dict and r.keys() == _STATUS_KEYS for r in rows):
-        return None
-    if not all(type(r["v"]) is int and r["v"] == SCHEMA_VERSION for r in rows):
-        return None
-    seq = [r["seq"] for r in rows]
-    if set(map(type, seq)) != {int} or min(seq) < 0 or max(seq) > INT64_MAX:
+    seq = _common_columns(rows, _STATUS_KEYS)
+    if seq is None:
         return None
     ev_id, station_id = _id_column(rows, "ev_id"), _id_column(rows, "station_id")
     plugged, modulating = _flag_column(rows, "plugged"), _flag_column(rows, "modulating")
@@ -645,6 +658,33 @@ def status_rows(keys: list[str], rows: list[Any]) -> StatusRows | None:
                       **nums)
 
 
+def _common_columns(rows: list[Any], keys: frozenset[str]) -> list[int] | None:
+    """The `seq` column when every row is a map of exactly `keys` with a valid `v` and `seq`, else None."""
+    if not rows or not all(type(r) is dict and r.keys() == keys for r in rows):
+        return None
+    if not all(type(r["v"]) is int and r["v"] == SCHEMA_VERSION for r in rows):
+        return None
+    seq = [r["seq"] for r in rows]
+    if set(map(type, seq)) != {int} or min(seq) < 0 or max(seq) > INT64_MAX:
+        return None
+    return seq
+
+
+def command_rows(keys: list[str], rows: list[Any]) -> CommandRows | None:
+    """`status_rows` for `ChargeCommand`: the rows as columns when every one is a valid command with every field
+    present, else None (tests/wire/test_status_rows.py holds it to the model)."""
+    seq = _common_columns(rows, _COMMAND_KEYS)
+    if seq is None:
+        return None
+    ev_id, forced = _id_column(rows, "ev_id"), _flag_column(rows, "forced")
+    t = _num_column(rows, "time", MAX_TIME_S)
+    kw = _num_column(rows, "power_kw", MAX_EV_KW)
+    until = _num_column(rows, "valid_until", MAX_TIME_S)
+    if ev_id is None or forced is None or t is None or kw is None or until is None or bool(np.any(until < t)):
+        return None
+    return CommandRows(keys=keys, seq=seq, time=t, ev_id=ev_id, power_kw=kw, forced=forced, valid_until=until)
+
+
 def unpack_maps(payloads: list[bytes]) -> list[Any] | None:
     """msgpack objects of many payloads, or None when any of them is not msgpack (each is then decoded alone)."""
     try:
@@ -652,6 +692,11 @@ def unpack_maps(payloads: list[bytes]) -> list[Any] | None:
     except Exception:  # msgpack raises several unrelated types on garbage
         return None
 
+
+# The per-EV messages a receiver may take many at a time as rows (common.wire.bus.Inbox).
+ROW_DECODERS: dict[type[Message], Callable[[list[str], list[Any]], Rows | None]] = {
+    EVStatus: status_rows, ChargeCommand: command_rows,
+}
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch, EVStatusColumns,

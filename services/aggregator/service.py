@@ -11,7 +11,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from common.control.policy import Policy
@@ -30,6 +29,7 @@ from common.wire.bus import (
     open_session,
     publisher,
     put,
+    rows_on_own_keys,
     subscribe,
 )
 from common.wire.messages import (
@@ -91,15 +91,10 @@ def take_statuses(core: AggregatorCore, tag: str, key: str, msg: object) -> dict
 
 def take_status_rows(core: AggregatorCore, rows: StatusRows) -> dict[float, int]:
     """`take_statuses` of per-EV statuses as rows: a row under another EV's key is rejected, the rest applied."""
-    mismatch = [ev_id_of(k) != e for k, e in zip(rows.keys, rows.ev_id, strict=True)]
-    if any(mismatch):
-        for k, e, bad in zip(rows.keys, rows.ev_id, mismatch, strict=True):
-            if bad:
-                core.rejected.add("key_mismatch", source=k, detail=f"a status of {e}")
-        rows = rows.take(~np.array(mismatch))
-        if not len(rows):
-            return {}
-    core.on_status_rows(rows)
+    rows = rows_on_own_keys(rows, core.rejected, "a status of")
+    if not len(rows):
+        return {}
+    core.on_status_rows(rows)  # type: ignore[arg-type]
     return Counter(rows.time.tolist())
 
 

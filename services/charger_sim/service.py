@@ -33,6 +33,7 @@ from common.model.config import Case, Config
 from common.model.fleet import HOME, TO_WORK
 from common.model.sessions import SessionFleet, make_fleet
 from common.wire.bus import (
+    ROWS,
     BusConfig,
     Inbox,
     Keys,
@@ -41,6 +42,7 @@ from common.wire.bus import (
     open_session,
     publisher,
     put,
+    rows_on_own_keys,
     subscribe,
     wait_alive,
 )
@@ -49,6 +51,7 @@ from common.wire.messages import (
     ChargeCommand,
     ChargeCommandBatch,
     ChargeCommandColumns,
+    CommandRows,
     Tick,
     f64_bytes,
     pack,
@@ -111,6 +114,22 @@ class Stations:
         self.cmd_kw[i] = cmd.power_kw
         self.cmd_until[i] = cmd.valid_until
         return True
+
+    def apply_rows(self, rows: CommandRows) -> None:
+        """Per-EV commands drained together: `apply` of each row, vectorised (a later row of an EV wins)."""
+        get = self.index.get
+        idx = np.array([get(e, -1) for e in rows.ev_id], dtype=np.int64)
+        known = idx >= 0
+        if not known.all():
+            for i in np.flatnonzero(~known).tolist():
+                self.rejected.add("unknown_ev", source=rows.keys[i], detail=f"a command for {rows.ev_id[i]}")
+        sel = np.flatnonzero(known)
+        _, first = np.unique(idx[sel][::-1], return_index=True)  # the last row of each EV
+        sel = sel[sel.size - 1 - first]
+        i, kw = idx[sel], rows.power_kw[sel]
+        self.cmd_on[i] = kw > 0
+        self.cmd_kw[i] = kw
+        self.cmd_until[i] = rows.valid_until[sel]
 
     def apply_columns(self, msg: ChargeCommandColumns, source: str = "") -> int:
         """A columnar command batch, vectorised; returns how many commands it carried."""
@@ -350,7 +369,12 @@ def _await_ack(inbox: Inbox, st: Stations, agg: LivelinessWatch, k: int, timeout
 
 
 def _apply(st: Stations, tag: str, key: str, msg: object) -> int:
-    """Apply a command message (per EV or a gateway batch); how many commands it counts for the ack."""
+    """Apply a command message (per EV, per-EV ones drained together, or a gateway batch); how many commands it
+    counts for the ack."""
+    if tag == "cmd" + ROWS:
+        rows = rows_on_own_keys(msg, st.rejected, "a command for")  # type: ignore[arg-type]
+        st.apply_rows(rows)  # type: ignore[arg-type]
+        return len(rows)
     if tag == "cmd":
         if ev_id_of(key) != msg.ev_id:  # type: ignore[attr-defined] - a command on another EV's key: forged
             st.rejected.add("key_mismatch", source=key, detail=f"a command for {msg.ev_id}")  # type: ignore[attr-defined]

@@ -13,8 +13,19 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from common.wire.bus import ROWS, Inbox
-from common.wire.messages import EVStatus, MessageError, StatusRows, decode, encode, pack, status_rows
-from tests.wire.test_codec_fuzz import FUZZ, _scalars, ev_statuses
+from common.wire.messages import (
+    ChargeCommand,
+    CommandRows,
+    EVStatus,
+    MessageError,
+    StatusRows,
+    command_rows,
+    decode,
+    encode,
+    pack,
+    status_rows,
+)
+from tests.wire.test_codec_fuzz import FUZZ, _scalars, charge_commands, ev_statuses
 
 FIELDS = list(EVStatus.model_fields)
 NUMS = ["time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
@@ -22,9 +33,9 @@ NUMS = ["time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_k
 B = "evfleet/t"
 
 
-def _model(raw: dict) -> EVStatus | None:
+def _model(raw: dict, model: type = EVStatus) -> EVStatus | None:
     try:
-        return decode(msgpack.packb(raw, use_bin_type=True), EVStatus)
+        return decode(msgpack.packb(raw, use_bin_type=True), model)
     except MessageError:
         return None
 
@@ -126,7 +137,7 @@ def _one_by_one(items: list[tuple[str, bytes]]) -> tuple[Inbox, list[tuple[str, 
 def _together(items: list[tuple[str, bytes]]) -> tuple[Inbox, list[tuple[str, dict]], int]:
     """Admitted as one drain; (inbox, (key, fields) in order, how many came as rows)."""
     inbox = Inbox("t", step_s=600.0)
-    inbox.admit_rows([k for k, _ in items], [d for _, d in items], "status")
+    inbox.admit_rows([k for k, _ in items], [d for _, d in items], "status", EVStatus)
     out, n_rows = [], 0
     for tag, key, msg in inbox._ready:
         if tag == "status" + ROWS:
@@ -153,9 +164,9 @@ def _check_same(items: list[tuple[str, bytes]]) -> int:
 def test_a_clean_step_comes_as_rows_and_duplicates_replays_and_the_future_are_counted_alike() -> None:
     items = [(f"{B}/ev/ev-{i}/status", pack(_status(f"ev-{i}", 10 + i))) for i in range(5)]
     assert _check_same(items) == 5
-    replay = items + [items[1], (items[2][0], pack(_status("ev-2", 5)))]  # a duplicate, an older seq
+    replay = [*items, items[1], (items[2][0], pack(_status("ev-2", 5)))]  # a duplicate, an older seq
     assert _check_same(replay) == 5
-    future = items + [(f"{B}/ev/ev-9/status", pack(_status("ev-9", 1, t=600.0 + 86400)))]
+    future = [*items, (f"{B}/ev/ev-9/status", pack(_status("ev-9", 1, t=600.0 + 86400)))]
     _check_same(future)
 
 
@@ -177,8 +188,8 @@ def test_a_flood_is_counted_alike() -> None:
 
 
 def _core():
-    from common.model.config import Case, Config
     from common.control.registry import make_policy
+    from common.model.config import Case, Config
     from services.aggregator.core import AggregatorCore
 
     return AggregatorCore(Config(seed=1).with_fleet_size(8), Case.load, make_policy("greedy"))
@@ -233,3 +244,49 @@ def test_a_dead_stations_pending_rows_are_dropped() -> None:
     core.drop_sources({"wb-ev-1"})
     core._apply_pending()
     assert core.view.plugged[core.slot_of["ev-2"]] and not core.view.plugged[core.slot_of["ev-1"]]
+
+
+# -- commands: the same for `ChargeCommand` and the stations -------------------------------------------------------
+
+CMD_FIELDS = list(ChargeCommand.model_fields)
+
+
+def _cmd_row(rows: CommandRows, i: int) -> dict[str, Any]:
+    return {"ev_id": rows.ev_id[i], "seq": rows.seq[i], "time": float(rows.time[i]),
+            "power_kw": float(rows.power_kw[i]), "forced": bool(rows.forced[i]),
+            "valid_until": float(rows.valid_until[i])}
+
+
+@FUZZ
+@given(msg=charge_commands(), data=st.data())
+def test_a_command_with_a_field_set_to_anything_is_a_row_exactly_where_the_model_accepts_it(
+        msg: ChargeCommand, data: st.DataObject) -> None:
+    raw = msgpack.unpackb(encode(msg))
+    if data.draw(st.booleans()):
+        name = data.draw(st.sampled_from(CMD_FIELDS))
+        raw[name] = data.draw(_scalars | st.floats(min_value=-1, max_value=2) | st.integers(-3, 3))
+    rows = command_rows([""], [raw])
+    model = _model(raw, ChargeCommand)
+    assert (rows is None) == (model is None), raw
+    if rows is not None:
+        assert _cmd_row(rows, 0) == {k: getattr(model, k) for k in _cmd_row(rows, 0)}
+
+
+def test_stations_apply_command_rows_as_they_apply_the_messages() -> None:
+    from common.model.config import Config
+    from services.charger_sim.service import Stations, _apply
+
+    one, rows = Stations(Config(seed=1).with_fleet_size(4)), Stations(Config(seed=1).with_fleet_size(4))
+    a, b, c = one.ids[:3]
+    cmds = [{"v": 1, "seq": i, "time": 600.0, "ev_id": ev, "power_kw": kw, "forced": False, "valid_until": 1800.0}
+            for i, (ev, kw) in enumerate([(a, 7.0), (b, 0.0), (a, 0.0), ("ev-x", 3.0), (c, 11.0)])]
+    keys = [f"{B}/ev/{c['ev_id']}/cmd" for c in cmds]
+    keys[4] = f"{B}/ev/{b}/cmd"  # c's command under b's key: forged
+    n_one = sum(_apply(one, "cmd", k, ChargeCommand(**c)) for k, c in zip(keys, cmds, strict=True))
+    batch = command_rows(keys, cmds)
+    assert batch is not None
+    assert _apply(rows, "cmd" + ROWS, "", batch) == n_one == 4
+    for name in ("cmd_on", "cmd_kw", "cmd_until"):
+        assert (getattr(one, name) == getattr(rows, name)).all(), name
+    assert one.rejected.snapshot() == rows.rejected.snapshot() == {"key_mismatch": 1, "unknown_ev": 1}
+    assert not rows.cmd_on[rows.index[a]]  # its later command (0 kW) won
