@@ -363,8 +363,9 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
 
 
 # Per-EV streams (a status or a command per EV and step) are not handed to Python one sample at a time on
-# zenoh's callback thread: each sample would take the GIL from the loop and wake it (profiled at 10,000 EVs:
-# 37–86 µs a status that way, 15 µs drained from a channel by the loop itself; benchmarks/bench_bus.py --per-ev).
+# zenoh's callback thread: each sample would take the GIL from the loop and wake it. Measured on 10,000 statuses
+# (benchmarks/bench_inbox.py, 2 cores, idle): 20–22 µs of CPU a status that way, 11–12 drained from a channel by
+# the loop, 8.5–9 with a drain's statuses checked as columns (`StatusRows`); under a busy loop the gap is wider.
 # They wait in a zenoh FIFO channel, outside Python, until the loop drains it. The channel is bounded so that a
 # flood cannot take the memory; when it is full zenoh holds the sender back (reliable, BLOCK), nothing is lost.
 BULK_CAPACITY = 1 << 20  # samples: 100 steps of a 10,000-EV site's statuses
@@ -386,9 +387,10 @@ class Inbox:
 
     def __init__(self, name: str = "evfleet", rejected: Rejections | None = None,
                  guard: SourceGuard | None = None, log: RateLimitedLog | None = None,
-                 step_s: float | None = None, skew_s: float | None = None) -> None:
+                 step_s: float | None = None, skew_s: float | None = None, rows: bool = True) -> None:
         """`skew_s`: the tolerated clock skew (`Config.clock_skew_s`); `step_s` (sim mode): messages are
-        stamped a step ahead of the last tick served."""
+        stamped a step ahead of the last tick served; `rows`: per-EV messages drained together come as `Rows`
+        (False: one by one, as a benchmark's baseline)."""
         # SimpleQueue (C): a site of per-EV gateways puts ~25,000 samples through here per control step, and
         # queue.Queue's lock and condition cost more than the decode itself (profiled: 3.5 µs a put and get).
         self.q: queue.SimpleQueue = queue.SimpleQueue()
@@ -408,6 +410,7 @@ class Inbox:
         self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
         self._bulk: list[tuple[zenoh.Subscriber, type[Message] | tuple[type[Message], ...], str]] = []
         self._ready: deque[tuple[str, str, Message]] = deque()  # drained from the channels, admitted
+        self.rows = rows
 
     def reject(self, reason: str, source: str, detail: str) -> None:
         """Count and log one rejected sample (a reply of a recovery query too)."""
@@ -494,7 +497,7 @@ class Inbox:
             if not samples:
                 continue
             got = True
-            if len(samples) > 1 and model in ROW_DECODERS:
+            if self.rows and len(samples) > 1 and model in ROW_DECODERS:
                 self.admit_rows([str(x.key_expr) for x in samples], [x.payload.to_bytes() for x in samples], tag,
                                 model)  # type: ignore[arg-type]
                 continue

@@ -1,0 +1,116 @@
+"""Receiving one message per EV (issue 16 part 7): 10,000 `EVStatus` samples through a router into an `Inbox`,
+three ways, in one run.
+
+    python benchmarks/bench_inbox.py [--evs 10000] [--repeat 3]
+
+A router and a publisher run as processes; the publisher puts `--evs` per-EV statuses (a simulated station's
+field maps) once per round, and this process takes them into an `Inbox` as the aggregator's loop does, until it
+has them all:
+
+- callback: zenoh hands each sample to Python on its callback thread, admitted there (decode, order, flood) and
+  queued for the loop — the path before this round;
+- channel: the samples wait in a zenoh FIFO channel until the loop drains it and admits them one by one;
+- channel + rows: drained the same way, and a round's statuses checked together as columns (`StatusRows`).
+
+Prints per mode: the wall time from the first sample got to the last (p50 over rounds), the process CPU time per
+status, and both as a ratio to the callback path (ratios of one run on one machine: the figures to compare).
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import resource
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+
+from common.wire.bus import BusConfig, Inbox, free_port, open_session, subscribe
+from common.wire.messages import EVStatus
+
+KEY = "evfleet/bench/ev/*/status"
+
+PUBLISHER = textwrap.dedent("""
+    import sys, time
+    from common.wire.bus import BusConfig, Keys, open_session, put
+    from common.wire.messages import pack
+    ep, n, rounds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    keys = Keys("bench")
+    with open_session(BusConfig(site="bench", connect=(ep,))) as z:
+        for r in range(rounds):
+            sys.stdin.readline()  # the receiver is ready for a round
+            t = 600.0 * (r + 1)
+            for i in range(n):
+                ev = f"ev-{i:05d}"
+                put(z, keys.status(ev), pack({
+                    "v": 1, "seq": r * n + i, "time": t, "ev_id": ev, "station_id": "home-" + ev, "plugged": True,
+                    "departure": t + 3600.0, "energy_needed_kwh": 10.0, "energy_to_full_kwh": 30.0, "power_kw": 3.7,
+                    "max_power_kw": 3.7, "min_power_kw": 0.0, "modulating": False, "soc": 0.5}))
+        time.sleep(1.0)
+""")
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def run(ep: str, mode: str, n: int, rounds: int) -> tuple[float, float]:
+    """(p50 wall s from first to last sample, CPU µs per status) of one mode."""
+    pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, ep, str(n), str(rounds)], stdin=subprocess.PIPE,
+                           text=True)
+    walls, cpus = [], []
+    try:
+        with open_session(BusConfig(site="bench", connect=(ep,))) as z:
+            inbox = Inbox("bench", rows=mode == "channel + rows")
+            sub = subscribe(z, KEY, inbox, EVStatus, "status", bulk=mode != "callback")
+            time.sleep(0.5)  # the subscription reaches the router
+            for _ in range(rounds):
+                inbox.new_window()
+                pub.stdin.write("go\n")  # type: ignore[union-attr]
+                pub.stdin.flush()  # type: ignore[union-attr]
+                got, t0, c0 = 0, None, 0.0
+                while got < n:
+                    try:
+                        tag, _, msg = inbox.get(timeout=30.0)
+                    except queue.Empty:
+                        raise SystemExit(f"{mode}: {got} of {n} statuses in 30 s") from None
+                    if t0 is None:
+                        t0, c0 = time.perf_counter(), _cpu()
+                    got += len(msg) if tag.endswith("_rows") else 1  # type: ignore[arg-type]
+                walls.append(time.perf_counter() - t0)
+                cpus.append((_cpu() - c0) / n * 1e6)
+            sub.undeclare()
+    finally:
+        pub.wait(timeout=60)
+    return float(np.median(walls)), float(np.median(cpus))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--evs", type=int, default=10_000)
+    ap.add_argument("--repeat", type=int, default=3, help="rounds per mode")
+    args = ap.parse_args()
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "services", "router", "--listen", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.5)
+        print(f"{args.evs:,} per-EV statuses a round, {args.repeat} rounds per mode")
+        print(f"{'mode':<16} {'wall p50 s':>10} {'CPU µs/status':>14} {'wall ×':>7} {'CPU ×':>6}")
+        base = None
+        for mode in ("callback", "channel", "channel + rows"):
+            wall, cpu = run(ep, mode, args.evs, args.repeat)
+            base = base or (wall, cpu)
+            print(f"{mode:<16} {wall:>10.3f} {cpu:>14.1f} {wall / base[0]:>7.2f} {cpu / base[1]:>6.2f}")
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+if __name__ == "__main__":
+    main()
