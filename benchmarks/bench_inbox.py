@@ -14,11 +14,14 @@ has them all:
 
 Prints per mode: the wall time from the first sample got to the last (p50 over rounds), the process CPU time per
 status, and both as a ratio to the callback path (ratios of one run on one machine: the figures to compare).
+Then the CPU an idle loop spends looking at two empty channels (a site whose gateways send columnar batches),
+looking every 2 ms always against backing off once they have been quiet for `BULK_QUIET_S`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import queue
 import resource
 import subprocess
@@ -28,6 +31,7 @@ import time
 
 import numpy as np
 
+from common.wire import bus
 from common.wire.bus import BusConfig, Inbox, free_port, open_session, subscribe
 from common.wire.messages import EVStatus
 
@@ -89,10 +93,28 @@ def run(ep: str, mode: str, n: int, rounds: int) -> tuple[float, float]:
     return float(np.median(walls)), float(np.median(cpus))
 
 
+def idle(ep: str, seconds: float) -> float:
+    """% of a core an inbox's loop uses waiting on two empty per-EV channels for `seconds`."""
+    with open_session(BusConfig(site="bench", connect=(ep,))) as z:
+        inbox = Inbox("bench")
+        subs = [subscribe(z, KEY, inbox, EVStatus, "status", bulk=True),
+                subscribe(z, KEY.replace("status", "command"), inbox, EVStatus, "command", bulk=True)]
+        time.sleep(0.5)
+        c0, t0 = _cpu(), time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            with contextlib.suppress(queue.Empty):
+                inbox.get(timeout=1.0)
+        used = 100.0 * (_cpu() - c0) / (time.monotonic() - t0)
+        for sub in subs:
+            sub.undeclare()
+    return used
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--evs", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3, help="rounds per mode")
+    ap.add_argument("--idle-s", type=float, default=10.0, help="seconds of each idle measurement")
     args = ap.parse_args()
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -107,6 +129,14 @@ def main() -> None:
             wall, cpu = run(ep, mode, args.evs, args.repeat)
             base = base or (wall, cpu)
             print(f"{mode:<16} {wall:>10.3f} {cpu:>14.1f} {wall / base[0]:>7.2f} {cpu / base[1]:>6.2f}")
+        idle_poll = bus.BULK_POLL_IDLE_S
+        bus.BULK_POLL_IDLE_S = bus.BULK_POLL_S  # every 2 ms even when quiet, as before the back-off
+        always = idle(ep, args.idle_s)
+        bus.BULK_POLL_IDLE_S = idle_poll
+        backoff = idle(ep, args.idle_s)
+        print(f"\nidle loop, two empty channels, {args.idle_s:.0f} s: looking every {bus.BULK_POLL_S * 1e3:.0f} ms "
+              f"{always:.2f} % of a core, every {idle_poll * 1e3:.0f} ms once quiet for {bus.BULK_QUIET_S:.0f} s "
+              f"{backoff:.2f} % ({backoff / always:.2f}×)")
     finally:
         router.terminate()
         router.wait(timeout=10)

@@ -369,7 +369,13 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
 # They wait in a zenoh FIFO channel, outside Python, until the loop drains it. The channel is bounded so that a
 # flood cannot take the memory; when it is full zenoh holds the sender back (reliable, BLOCK), nothing is lost.
 BULK_CAPACITY = 1 << 20  # samples: 100 steps of a 10,000-EV site's statuses
-BULK_POLL_S = 0.002  # how long the loop's wait on the other subscriptions lasts before it looks at the channels
+# How long the loop's wait on the other subscriptions lasts before it looks at the channels: 2 ms while they
+# carry traffic, 50 ms once they have been quiet for a second, so that idle channels (a site of columnar gateways)
+# do not wake every service 500 times a second: an idle inbox's loop used 2.4–2.9 % of a core, 0.4 % so, and
+# bench_mesh --batch (10 sites, 20 such loops) went from portfolio p50 0.35–0.46 s to 0.28–0.30 s in paired runs.
+BULK_POLL_S = 0.002
+BULK_POLL_IDLE_S = 0.05
+BULK_QUIET_S = 1.0
 ROWS = "_rows"  # the tag suffix of a `StatusRows` item: `status` → `status_rows`
 
 
@@ -410,6 +416,7 @@ class Inbox:
         self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
         self._bulk: list[tuple[zenoh.Subscriber, type[Message] | tuple[type[Message], ...], str]] = []
         self._ready: deque[tuple[str, str, Message]] = deque()  # drained from the channels, admitted
+        self._traffic_at = -BULK_QUIET_S  # monotonic time the channels last had something
         self.rows = rows
 
     def reject(self, reason: str, source: str, detail: str) -> None:
@@ -497,6 +504,7 @@ class Inbox:
             if not samples:
                 continue
             got = True
+            self._traffic_at = time.monotonic()
             if self.rows and len(samples) > 1 and model in ROW_DECODERS:
                 self.admit_rows([str(x.key_expr) for x in samples], [x.payload.to_bytes() for x in samples], tag,
                                 model)  # type: ignore[arg-type]
@@ -521,7 +529,10 @@ class Inbox:
                 if self._ready:
                     return self._ready.popleft()
                 continue  # drained, all rejected
-            wait = BULK_POLL_S if deadline is None else min(BULK_POLL_S, deadline - time.monotonic())
+            now = time.monotonic()
+            wait = BULK_POLL_S if now - self._traffic_at < BULK_QUIET_S else BULK_POLL_IDLE_S
+            if deadline is not None:
+                wait = min(wait, deadline - now)
             try:
                 return self.q.get(timeout=max(0.0, wait))
             except queue.Empty:
