@@ -355,6 +355,8 @@ class Streams:
 
 def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
     """Publish one message reliably (BLOCK) through the router: the per-EV statuses and commands."""
+    # Not a declared publisher per EV key: cheaper per put, but zenoh's declaration cost grows with the publishers
+    # already declared (benchmarks/bench_put.py: 10,000 take 8-10 s, the last thousand 16-25x the first).
     data = encode(payload) if isinstance(payload, Message) else payload
     session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
 
