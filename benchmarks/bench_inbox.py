@@ -12,7 +12,8 @@ has them all:
 - channel: the samples wait in a zenoh FIFO channel until the loop drains it and admits them one by one;
 - channel + rows: drained the same way, and a round's statuses checked together as columns (`StatusRows`).
 
-Prints per mode: the wall time from the first sample got to the last (p50 over rounds), the process CPU time per
+Prints per mode: the wall time from asking for a round to its last status got (p50 over rounds; the publisher's
+sending is in it, the same for every mode), the process CPU time over the same span per
 status, and both as a ratio to the callback path (ratios of one run on one machine: the figures to compare).
 Then the CPU an idle loop spends looking at two empty channels (a site whose gateways send columnar batches),
 looking every 2 ms always against backing off once they have been quiet for `BULK_QUIET_S`.
@@ -34,6 +35,7 @@ import numpy as np
 from common.wire import bus
 from common.wire.bus import BusConfig, Inbox, free_port, open_session, subscribe
 from common.wire.messages import EVStatus
+from services.runner import router_command
 
 KEY = "evfleet/bench/ev/*/status"
 
@@ -63,7 +65,7 @@ def _cpu() -> float:
 
 
 def run(ep: str, mode: str, n: int, rounds: int) -> tuple[float, float]:
-    """(p50 wall s from first to last sample, CPU µs per status) of one mode."""
+    """(p50 wall s from asking for a round to its last status, CPU µs per status) of one mode."""
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, ep, str(n), str(rounds)], stdin=subprocess.PIPE,
                            text=True)
     walls, cpus = [], []
@@ -74,16 +76,16 @@ def run(ep: str, mode: str, n: int, rounds: int) -> tuple[float, float]:
             time.sleep(0.5)  # the subscription reaches the router
             for _ in range(rounds):
                 inbox.new_window()
+                # From the request on, not from the first status got: a drain admits thousands at once, and
+                # timing from its return would leave the first drain's work out.
+                got, t0, c0 = 0, time.perf_counter(), _cpu()
                 pub.stdin.write("go\n")  # type: ignore[union-attr]
                 pub.stdin.flush()  # type: ignore[union-attr]
-                got, t0, c0 = 0, None, 0.0
                 while got < n:
                     try:
                         tag, _, msg = inbox.get(timeout=30.0)
                     except queue.Empty:
                         raise SystemExit(f"{mode}: {got} of {n} statuses in 30 s") from None
-                    if t0 is None:
-                        t0, c0 = time.perf_counter(), _cpu()
                     got += len(msg) if tag.endswith("_rows") else 1  # type: ignore[arg-type]
                 walls.append(time.perf_counter() - t0)
                 cpus.append((_cpu() - c0) / n * 1e6)
@@ -118,7 +120,7 @@ def main() -> None:
     args = ap.parse_args()
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "services", "router", "--listen", ep],
+    router = subprocess.Popen(router_command(ep),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.5)

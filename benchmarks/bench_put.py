@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import subprocess
-import sys
 import threading
 import time
 
@@ -22,6 +21,7 @@ import numpy as np
 import zenoh
 
 from common.wire.bus import BusConfig, free_port, open_session, put
+from services.runner import router_command
 
 KEY = "evfleet/bench/ev/{}/command"
 PAYLOAD = b"\x87" + b"x" * 119  # a command's size; the subscriber does not decode it
@@ -47,7 +47,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="rounds per way")
     args = ap.parse_args()
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services", "router", "--listen", ep],
+    router = subprocess.Popen(router_command(ep),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.5)

@@ -366,8 +366,8 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
 
 # Per-EV streams (a status or a command per EV and step) are not handed to Python one sample at a time on
 # zenoh's callback thread: each sample would take the GIL from the loop and wake it. Measured on 10,000 statuses
-# (benchmarks/bench_inbox.py, 2 cores, idle): 20–22 µs of CPU a status that way, 11–12 drained from a channel by
-# the loop, 8.5–9 with a drain's statuses checked as columns (`StatusRows`); under a busy loop the gap is wider.
+# (benchmarks/bench_inbox.py, 2 cores): 32–41 µs of CPU a status that way, 19–20 drained from a channel by the
+# loop, 15–17 with a drain's statuses checked as columns (`StatusRows`), 0.42–0.47x; under a busy loop the gap is wider.
 # They wait in a zenoh FIFO channel, outside Python, until the loop drains it. The channel is bounded so that a
 # flood cannot take the memory; when it is full zenoh holds the sender back (reliable, BLOCK), nothing is lost.
 BULK_CAPACITY = 1 << 20  # samples: 100 steps of a 10,000-EV site's statuses
