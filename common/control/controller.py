@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.control.beliefs import DRIVER_FEATURES, DepartureBeliefs
 from common.control.dispatch import commanded_kw, dispatch
 from common.control.observation import FleetView
 from common.control.policy import Decision
@@ -51,11 +52,14 @@ class Commands:
 class Controller:
     """State building, dispatch and the mid-step arrival rule, from observations only."""
 
-    def __init__(self, config: Config, case: Case, n_slots: int, reference: ReferenceCurve | None = None) -> None:
+    def __init__(self, config: Config, case: Case, n_slots: int, reference: ReferenceCurve | None = None,
+                 beliefs: DepartureBeliefs | None = None) -> None:
         """`reference` is the purchased curve as received (tracking cases; it fills in as schedules come,
-        and a step it does not know is followed at 0 kW)."""
+        and a step it does not know is followed at 0 kW). `beliefs`: a driver model's departures to plan
+        with (docs/design.md §9.7); None: the declared ones. With it the state carries `DRIVER_FEATURES` too."""
         self.config, self.case = config, case
-        self.features = all_feature_names(case)
+        self.beliefs = beliefs
+        self.features = all_feature_names(case) + (DRIVER_FEATURES if beliefs is not None else ())
         self.step_min = config.time.sim_step_min
         self.spc = config.time.steps_per_control
         self.spd = config.time.steps_per_day
@@ -103,6 +107,10 @@ class Controller:
         due now: the departure is taken as the end of this control step, so the EV is critical while it
         needs energy and is expected to draw until the next decision (docs/design.md §9.2)."""
         v = self.view
+        if self.beliefs is not None:  # plan with the departure the site believes, never later than declared
+            self.beliefs.refresh(v)
+            idx, planned = self.beliefs.planned(v, now_min)
+            v.departure_min[idx] = planned
         late = v.plugged & v.known & (v.departure_min <= now_min)
         if late.any():
             v.departure_min[late] = now_min + self.config.time.control_step_min
@@ -128,6 +136,8 @@ class Controller:
             extra = tracking_ahead(today, self.step_h, due_kwh(self.view, sets, self.step_min,
                                                                block_steps(today) * self.step_min))
         state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min)])
+        if self.beliefs is not None:
+            state = np.concatenate([state, self.beliefs.leaving_kwh(self.view, now_min)])
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).
         self.view.target_kw = float(np.mean(signal))
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,

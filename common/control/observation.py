@@ -20,10 +20,16 @@ class FleetView:
     `min_power_kw` and `modulating` describe each EV's station (docs/design.md §9.3). `target_kw`
     is not a report: it is the fleet power the decision in force aims at (its signal over the
     control step), set by the controller, which a modulating marginal EV fills up to (dispatch).
+
+    Stays: `declared_min` is the departure last reported (the driver's declaration, the promise);
+    `departure_min` is the one dispatch plans with — the same, unless the controller believes an earlier
+    one (`common.control.beliefs`). `stay_no` counts each slot's stays (a slot that was not plugged and
+    now is begins one); `arrived_min` (when the reports are timed), `first_need_kwh`, `station_id` and
+    `driver_id` are what was known at the stay's plug-in.
     """
 
     ARRAYS = ("known", "plugged", "departure_min", "energy_needed_kwh", "energy_to_full_kwh", "max_power_kw",
-              "min_power_kw", "modulating")
+              "min_power_kw", "modulating", "declared_min", "arrived_min", "first_need_kwh", "stay_no")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -37,18 +43,29 @@ class FleetView:
         self.modulating = np.zeros(n, dtype=bool)
         self.tie_rank = np.arange(n)
         self.target_kw: float | None = None
+        self.declared_min = np.zeros(n)
+        self.arrived_min = np.full(n, np.nan)
+        self.first_need_kwh = np.zeros(n)
+        self.stay_no = np.zeros(n, dtype=np.int64)
+        self.station_id: list[str | None] = [None] * n
+        self.driver_id: list[str | None] = [None] * n
 
-    def apply(self, report: Report, idx: np.ndarray | None = None) -> None:
-        """Apply the reports of the EVs at `idx` (all when None); `report` arrays match `idx`.
+    def apply(self, report: Report, idx: np.ndarray | None = None, at_min: float | np.ndarray | None = None) -> None:
+        """Apply the reports of the EVs at `idx` (all when None); `report` arrays match `idx`; `at_min`: when they
+        were reported (simulated minutes; None: not timed, so a stay's plug-in time stays unknown).
 
         Energies and departure of an unplugged EV are kept as last reported.
         """
         ids = np.arange(self.n) if idx is None else np.asarray(idx)
         p = np.asarray(report.plugged, dtype=bool)
+        began = p & ~(self.plugged[ids] & self.known[ids])
         self.known[ids] = True
         self.plugged[ids] = p
         live = ids[p]
         self.departure_min[live] = report.departure_min[p]
+        self.declared_min[live] = report.departure_min[p]
+        if began.any():
+            self._begin(ids, began, report, at_min)
         self.energy_needed_kwh[live] = report.energy_needed_kwh[p]
         self.energy_to_full_kwh[live] = report.energy_to_full_kwh[p]
         self.max_power_kw[live] = report.max_power_kw[p]
@@ -57,10 +74,25 @@ class FleetView:
         if report.modulating is not None:
             self.modulating[live] = report.modulating[p]
 
+    def _begin(self, ids: np.ndarray, began: np.ndarray, report: Report, at_min: float | np.ndarray | None) -> None:
+        """Stays that began with these reports: what is known of them at plug-in."""
+        new = ids[began]
+        self.stay_no[new] += 1
+        self.arrived_min[new] = np.nan if at_min is None else np.broadcast_to(at_min, began.shape)[began]
+        self.first_need_kwh[new] = report.energy_needed_kwh[began]
+        for name in ("station_id", "driver_id"):
+            given = getattr(report, name)
+            if given is not None:
+                column = getattr(self, name)
+                for i, j in zip(new.tolist(), np.flatnonzero(began).tolist(), strict=True):
+                    column[i] = given[j]
+
     def grown(self, n: int) -> FleetView:
         """A view of `n` slots holding this one's EVs in its first slots (a service that meets new EVs)."""
         new = FleetView(n)
         for name in self.ARRAYS:
             getattr(new, name)[: self.n] = getattr(self, name)
+        new.station_id[: self.n] = self.station_id
+        new.driver_id[: self.n] = self.driver_id
         new.target_kw = self.target_kw
         return new

@@ -76,15 +76,7 @@ class FlatForest:
         """Global leaf index of every row in every tree, shape (rows, trees)."""
         # Trees compare float32 features with float64 thresholds, as scikit-learn does.
         x = np.asarray(x, dtype=np.float32).astype(np.float64)
-        rows = np.arange(x.shape[0])[:, None]
-        node = np.broadcast_to(self.roots, (x.shape[0], self.n_trees)).copy()
-        while True:
-            f = self.feature[node]
-            inner = f >= 0
-            if not inner.any():
-                return node
-            go_left = x[rows, np.where(inner, f, 0)] <= self.threshold[node]
-            node = np.where(inner, np.where(go_left, self.left[node], self.right[node]), node)
+        return walk(x, self.roots, self.feature, self.threshold, self.left, self.right)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         return self.value[self.apply(x)].mean(axis=1)
@@ -101,3 +93,22 @@ class FlatForest:
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(str(self.n_features).encode())
         return h.hexdigest()
+
+
+def walk(x: np.ndarray, roots: np.ndarray, feature: np.ndarray, threshold: np.ndarray, left: np.ndarray,
+         right: np.ndarray, missing_left: np.ndarray | None = None) -> np.ndarray:
+    """The leaf (global node index) every row of `x` reaches in every tree rooted at `roots`, shape (rows, trees):
+    left where `x[feature] <= threshold`. A NaN goes where `missing_left` says (scikit-learn's gradient boosting
+    learns it per split); without it, right (a comparison with NaN is false)."""
+    rows = np.arange(x.shape[0])[:, None]
+    node = np.broadcast_to(roots, (x.shape[0], roots.size)).copy()
+    while True:
+        f = feature[node]
+        inner = f >= 0
+        if not inner.any():
+            return node
+        v = x[rows, np.where(inner, f, 0)]
+        go_left = v <= threshold[node]
+        if missing_left is not None:
+            go_left = np.where(np.isnan(v), missing_left[node], go_left)
+        node = np.where(inner, np.where(go_left, left[node], right[node]), node)

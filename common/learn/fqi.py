@@ -37,6 +37,7 @@ import numpy as np
 from scipy import sparse
 from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
+from common.control.beliefs import DRIVER_FEATURES
 from common.control.policy import Decision, Policy, PolicyStream
 from common.control.state import all_feature_names, feature_names
 from common.learn.experience import Experience
@@ -159,6 +160,8 @@ class FittedQIteration:
         default (`common.learn.qfunction.DEFAULT_MARGIN`).
     features: the state features Q reads: "evfleet" (the paper's state and the foresight features),
         "paper" (the paper's state) or a tuple of names.
+    driver_features: also read the driver model's inputs (`DRIVER_FEATURES`: the energy likely to leave within
+        the next hours): a learner trained on a site with a driver model (docs/design.md §9.7).
     explore, explore_width: how the acting policy explores while training: "incumbent" (the current
         Q's action ± up to `explore_width` EVs) or "uniform" over H_t (the paper's).
     epsilon_start, epsilon_floor, epsilon_decay: ε_d = max(floor, start − decay·d).
@@ -175,7 +178,7 @@ class FittedQIteration:
                  features: str | tuple[str, ...] = "evfleet",
                  explore: str = "incumbent", explore_width: int = 2, epsilon_start: float = 1.0,
                  epsilon_floor: float = 0.05, epsilon_decay: float = 0.025, random_state: int = 0,
-                 n_jobs: int = -1) -> None:
+                 n_jobs: int = -1, driver_features: bool = False) -> None:
         self.regressor = regressor
         self.n_estimators = n_estimators
         self.gamma = gamma
@@ -199,6 +202,7 @@ class FittedQIteration:
         self.epsilon_decay = epsilon_decay
         self.random_state = random_state
         self.n_jobs = n_jobs
+        self.driver_features = driver_features
         self.forest_: FlatForest | None = None
         self.n_fits_ = 0
         self._model: ExtraTreesRegressor | RandomForestRegressor | None = None
@@ -221,6 +225,8 @@ class FittedQIteration:
 
     def get_params(self) -> dict:
         params = {k: getattr(self, k) for k in self._PARAMS}
+        if self.driver_features:  # recorded only when set: models trained without it keep their metadata
+            params["driver_features"] = True
         if isinstance(params["features"], tuple):
             params["features"] = list(params["features"])
         return params
@@ -232,14 +238,15 @@ class FittedQIteration:
 
     def feature_names(self, case: Case) -> tuple[str, ...]:
         """The state features this learner reads in `case`."""
+        extra = DRIVER_FEATURES if self.driver_features else ()
         if self.features == "evfleet":
-            return all_feature_names(case)
+            return all_feature_names(case) + extra
         if self.features == "paper":
-            return feature_names(case)
+            return feature_names(case) + extra
         if isinstance(self.features, str):
             raise ValueError(f"unknown feature set {self.features!r}; 'evfleet', 'paper' or a tuple of names")
         names = tuple(self.features)
-        unknown = [n for n in names if n not in all_feature_names(case)]
+        unknown = [n for n in names if n not in all_feature_names(case) + DRIVER_FEATURES]
         if unknown:
             raise ValueError(f"unknown features {unknown} for the {Case(case).value} case")
         return names

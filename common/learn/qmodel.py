@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.control.beliefs import DRIVER_FEATURES
 from common.control.state import all_feature_names
 from common.learn.forest import ARRAY_NAMES, FlatForest, ForestFormatError
 from common.learn.qfunction import QFunction, margin_for, post_columns
@@ -90,6 +91,11 @@ class QModel:
         return cls(frozen, case, tuple(features), config.digest(), learner.get_params(),  # type: ignore[attr-defined]
                    trained_days, _versions())
 
+    @property
+    def reads_drivers(self) -> bool:
+        """Whether the model reads the driver model's inputs: it needs a driver model to act (§9.7)."""
+        return any(f in DRIVER_FEATURES for f in self.features)
+
     def q_function(self) -> QFunction:
         """The Q-function and how to read it (the learner's mode is in its recorded parameters)."""
         window = self.learner.get("action_window")
@@ -151,7 +157,7 @@ class QModel:
             raise ModelError(f"{path}: corrupt model (feature count does not match)")
         if case is not None and model_case is not case:
             raise ModelError(f"{path}: the model was trained for the {model_case.value} case, not {case.value}")
-        unknown = [f for f in model_features if f not in all_feature_names(model_case)]
+        unknown = [f for f in model_features if f not in all_feature_names(model_case) + DRIVER_FEATURES]
         if unknown:
             raise ModelError(f"{path}: the model reads state features {unknown} this evfleet does not compute")
         if features is not None and tuple(features) != model_features:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.control.beliefs import StayPredictor
 from common.control.policy import Decision
 from common.learn.experience import Experience, Observed
 from common.learn.fqi import FitReport, FittedQIteration, FQIPolicy
@@ -97,11 +98,15 @@ class OnlineTrainer:
 
 
 def train(config: Config, case: Case, days: int, learner: FittedQIteration,
-          snapshot_days: tuple[int, ...] = (), on_day: Callable[[DayLog], None] | None = None) -> TrainResult:
-    """Train for `days` days; the returned model is Q after the last day's fit."""
+          snapshot_days: tuple[int, ...] = (), on_day: Callable[[DayLog], None] | None = None,
+          drivers: StayPredictor | None = None) -> TrainResult:
+    """Train for `days` days; the returned model is Q after the last day's fit. With `drivers` the controller
+    plans with the departures they predict, and the learner must read their inputs (`driver_features`)."""
     if days < 1:
         raise ValueError("days must be at least 1")
-    sim = FleetSim(config, case)
+    if (drivers is not None) != bool(learner.driver_features):
+        raise ValueError("a learner reads the driver model's inputs (driver_features) exactly when it trains with one")
+    sim = FleetSim(config, case, drivers=drivers)
     trainer = OnlineTrainer(config, sim.case, learner)
     exp = trainer.experience
     decision = sim.reset()

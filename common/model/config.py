@@ -151,6 +151,10 @@ class Calendar:
             start = self._starts[d] = round((local.timestamp() - self.epoch_s) / 60.0)
         return start
 
+    def date_of(self, d: int) -> date:
+        """The local calendar date of day `d`."""
+        return self._date + timedelta(days=int(d))
+
     def day_minutes(self, d: int) -> int:
         """Length of local day `d` in minutes (1440, or 1380 / 1500 across a one-hour switch)."""
         return self.day_start_min(d + 1) - self.day_start_min(d)
@@ -277,6 +281,12 @@ class FleetConfig(_Model):
                                                "its id; a station not listed charges at `charge_power_kw`.")
     sessions_default_kwh: float = Field(default=10.0, gt=0, le=1e4, description="Sessions: the request of a "
                                         "session without a user input (its departure: `site.default_stay_h`).")
+    sessions_reference: Literal["day_ahead", "declared"] = Field(
+        default="day_ahead", description="Sessions: the load and ramp curves. 'day_ahead': bought the day before "
+        "from the site's earlier days (docs/design.md §9.7); 'declared': each day's own declared requests on the "
+        "case's shape (what no operator knows the day before).")
+    sessions_history_days: int = Field(default=28, ge=1, le=366, description="Sessions: the day-ahead curve and "
+                                       "the PV plant read the site's days within this many days before.")
 
     @model_validator(mode="after")
     def _shares(self) -> FleetConfig:
@@ -476,6 +486,19 @@ class PVConfig(_Model):
         return self.plant_kwp if self.plant_kwp is not None else self.kwp_per_ev * n_evs
 
 
+class DriversConfig(_Model):
+    """The driver model and how control uses it (docs/design.md §9.7)."""
+
+    quantile: float = Field(default=0.3, gt=0, lt=1, description="Dispatch plans with this quantile of a stay's "
+                            "predicted length given it lasted until now (never later than declared).")
+    max_iter: int = Field(default=100, ge=1, le=10_000, description="Boosting iterations per quantile.")
+    learning_rate: float = Field(default=0.1, gt=0, le=1)
+    max_depth: int = Field(default=4, ge=1, le=32)
+    min_samples_leaf: int = Field(default=20, ge=1)
+    folds: int = Field(default=4, ge=2, le=52, description="Training on a replay: its days' stays are predicted "
+                       "by models fitted without them (this many blocks of days), as a site's would be.")
+
+
 class Config(_Model):
     """Everything a run depends on. `seed` drives every random stream (fleet, days, weather)."""
 
@@ -488,6 +511,7 @@ class Config(_Model):
     ramp: RampCaseConfig = Field(default_factory=RampCaseConfig)
     pv: PVConfig = Field(default_factory=PVConfig)
     site: SiteConfig = Field(default_factory=SiteConfig)
+    drivers: DriversConfig = Field(default_factory=DriversConfig)
 
     def clock_skew_s(self) -> float:
         """The tolerated clock skew of a message's stamp (`site.clock_skew_s`, default two control steps)."""
@@ -514,6 +538,8 @@ class Config(_Model):
         data = self.model_dump(mode="json")
         if self.site == SiteConfig():
             del data["site"]
+        if self.drivers == DriversConfig():
+            del data["drivers"]
         if not self.fleet.chargers:
             del data["fleet"]["chargers"]
         for key in _FLEET_SOURCE_KEYS:  # the sessions source's keys, while at their defaults
@@ -526,7 +552,8 @@ class Config(_Model):
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-_FLEET_SOURCE_KEYS = ("source", "sessions_file", "sessions_start", "station_power_kw", "sessions_default_kwh")
+_FLEET_SOURCE_KEYS = ("source", "sessions_file", "sessions_start", "station_power_kw", "sessions_default_kwh",
+                      "sessions_reference", "sessions_history_days")
 _FLEET_SOURCE_DEFAULTS = {k: v for k, v in FleetConfig().model_dump(mode="json").items() if k in _FLEET_SOURCE_KEYS}
 
 

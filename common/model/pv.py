@@ -433,3 +433,23 @@ def make_pv_source(config: Config) -> PVSource:
     if config.pv.source == "tmy":
         return _TMYSource(config)
     raise ValueError(f"unknown PV source {config.pv.source!r}")  # unreachable under Config validation
+
+
+def expected_daily_kwh_per_kwp(config: Config, days: range) -> float:
+    """The mean daily energy of one kWp of the configured plant over local days `days` (from 0), expected:
+    clear sky × the weather chain's long-run clear-sky index (`model`, its stationary mix of classes), or the
+    typical year's own days (`tmy`). What sizing a plant to a demand reads (common/model/dayahead.py)."""
+    if not days:
+        return 0.0
+    pv = config.pv
+    step_h = config.time.sim_step_min / 60.0
+    one_kwp = config.pv.model_copy(update={"plant_kwp": 1.0})
+    cfg = config.model_copy(update={"pv": one_kwp})
+    if pv.source == "tmy":
+        source = make_pv_source(cfg)
+        return float(np.mean([source.day(d).kw.sum() * step_h for d in days]))
+    p = np.asarray(pv.transitions, dtype=np.float64)
+    w, v = np.linalg.eig(p.T)
+    pi = np.abs(np.real(v[:, int(np.argmin(np.abs(w - 1.0)))]))
+    index = float(pi @ np.asarray(pv.class_clear_sky_index) / pi.sum())
+    return float(np.mean([clear_sky_kw(cfg, d).sum() * step_h for d in days])) * index

@@ -24,7 +24,9 @@ class Report:
     lacked when it left (0 when it reached its target), so that a departure's shortfall is
     measured from the report that shows it gone. `soc` is informative only (NaN where a station
     cannot read it); the state never uses it. `min_power_kw` and `modulating` describe the
-    station (None: 0 kW and on/off, the paper's chargers).
+    station (None: 0 kW and on/off, the paper's chargers). `station_id` and `driver_id` name the
+    station and the driver (an id token) where known, per EV (None: not reported); the driver model
+    reads them at plug-in (docs/design.md §9.7).
     """
 
     plugged: np.ndarray
@@ -35,3 +37,5 @@ class Report:
     soc: np.ndarray
     min_power_kw: np.ndarray | None = None
     modulating: np.ndarray | None = None
+    station_id: list[str] | None = None
+    driver_id: list[str | None] | None = None

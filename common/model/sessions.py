@@ -49,10 +49,12 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationErro
 
 from common.model.config import Config, ConfigError, parse_config
 from common.model.fleet import WORK, Departures, Fleet
+from common.model.history import SessionTable
 from common.model.report import ENERGY_EPS_KWH, Report
 
 CSV_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "delivered_energy (kWh)", "station_id",
                "session_id", "estimated_departure", "claimed")
+USER_COLUMNS = ("user_id", "userID")  # optional: the driver's id, where the data has one (ACN-Data's `userID`)
 _REQUIRED_CSV = ("arrival", "departure", "delivered_energy (kWh)", "station_id", "session_id")
 _MAX_KWH = 1e4
 _SHOWN_PROBLEMS = 10
@@ -84,6 +86,12 @@ class SessionRecord(BaseModel):
     delivered_kwh: float = Field(ge=0, le=_MAX_KWH, allow_inf_nan=False)
     requested_kwh: float | None = Field(default=None, gt=0, le=_MAX_KWH, allow_inf_nan=False)
     declared_departure: AwareDatetime | None = None
+    user_id: str | None = Field(default=None, min_length=1, max_length=256)
+
+    @field_validator("user_id", mode="before")
+    @classmethod
+    def _id_text(cls, v: object) -> object:
+        return str(v) if isinstance(v, int) and not isinstance(v, bool) else v
 
     @field_validator("arrival", "departure", "declared_departure", mode="before")
     @classmethod
@@ -153,7 +161,8 @@ def _csv_record(row: dict[str, str]) -> dict:
         raise ValueError(f"claimed: not true or false: {claimed!r}")
     user_input = claimed is None or claimed.lower() in ("true", "1")
     out: dict = {"session_id": cell("session_id"), "station_id": cell("station_id"), "arrival": cell("arrival"),
-                 "departure": cell("departure"), "delivered_kwh": cell("delivered_energy (kWh)")}
+                 "departure": cell("departure"), "delivered_kwh": cell("delivered_energy (kWh)"),
+                 "user_id": next((v for c in USER_COLUMNS if (v := cell(c)) is not None), None)}
     if user_input:  # an unclaimed session's request and declared departure are the truth filled in: not read
         out["requested_kwh"] = cell("requested_energy (kWh)")
         out["declared_departure"] = cell("estimated_departure")
@@ -165,7 +174,7 @@ def _json_record(item: object) -> dict:
         raise ValueError("not an object")
     out: dict = {"session_id": item.get("sessionID"), "station_id": item.get("stationID"),
                  "arrival": item.get("connectionTime"), "departure": item.get("disconnectTime"),
-                 "delivered_kwh": item.get("kWhDelivered")}
+                 "delivered_kwh": item.get("kWhDelivered"), "user_id": item.get("userID")}
     inputs = item.get("userInputs")
     if inputs is not None and not isinstance(inputs, list):
         raise ValueError("userInputs: not a list")
@@ -299,7 +308,15 @@ def resolve_sessions(config: Config) -> Config:
     data["fleet"]["n_evs"] = len(sessions.stations)
     data["fleet"]["sessions_start"] = start.isoformat()
     data["time"]["epoch"] = epoch.isoformat()
-    return parse_config(data)
+    resolved = parse_config(data)
+    if config.pv.plant_kwp is None:  # the plant sized to the site's demand (docs/design.md §9.7)
+        from common.model.dayahead import site_plant_kwp
+
+        history = build_replay(resolved).history
+        assert history is not None
+        data["pv"]["plant_kwp"] = site_plant_kwp(resolved, history)
+        resolved = parse_config(data)
+    return resolved
 
 
 @dataclass(frozen=True)
@@ -323,7 +340,8 @@ class Replay:
     """The sessions of a configuration on the simulation grid: one entry per session, sorted by slot and time.
 
     Minutes are simulated minutes from the epoch; `declared_min` is what the aggregator is told,
-    `depart_min` when the EV really leaves.
+    `depart_min` when the EV really leaves. `history` is every session of the file (those before the
+    epoch too), for what a site knows of its past: the day-ahead curve, the PV plant, the driver model.
     """
 
     stations: list[str]
@@ -339,6 +357,8 @@ class Replay:
     params: ReplayParams
     first: np.ndarray = field(repr=False)  # per slot: index of its first session
     end: np.ndarray = field(repr=False)  # per slot: one past its last
+    user_id: list[str | None] = field(default_factory=list, repr=False)  # per session: the driver, where known
+    history: SessionTable | None = field(default=None, repr=False)
 
     @property
     def n_sessions(self) -> int:
@@ -382,44 +402,62 @@ def _build_replay(config: Config) -> Replay:
     epoch_s = cal.epoch_s
     slot_of = {s: i for i, s in enumerate(stations)}
     default_stay = config.site.default_stay_h * 60.0
+    max_kw = np.array([f.station_power_kw.get(s, f.charge_power_kw) for s in stations], dtype=np.float64)
 
     def grid(t: datetime) -> int:
         return math.floor((t.timestamp() - epoch_s) / 60.0 / step + 0.5) * step
 
     rows: list[tuple] = []
+    past: list[tuple] = []  # (record index, history row) of the sessions before the epoch
     last_dep: dict[int, int] = {}
-    for r in sessions.records:  # sorted by station, then arrival
+    for j, r in enumerate(sessions.records):  # sorted by station, then arrival
         arrive = grid(r.arrival)
-        if arrive < 0:
-            continue  # before the replay starts
         slot = slot_of[r.station_id]
+        assumed = r.requested_kwh is None or r.declared_departure is None
+        request = r.requested_kwh if r.requested_kwh is not None else f.sessions_default_kwh
+        if arrive < 0:  # before the replay starts: history only
+            depart = max(grid(r.departure), arrive + step)
+            declared = (grid(r.declared_departure) if r.declared_departure is not None
+                        else arrive + round(default_stay / step) * step)
+            past.append((j, (slot, arrive, depart, max(declared, arrive + step), request, r.delivered_kwh, assumed)))
+            continue
         # A car that plugs in when the last one leaves is a new stay only if a status shows the station free between
         # them: one step at least (a real swap takes time; the grid can round it away).
         arrive = max(arrive, last_dep.get(slot, arrive - step) + step)
         depart = max(grid(r.departure), arrive + step)
-        assumed = r.requested_kwh is None or r.declared_departure is None
         declared = (grid(r.declared_departure) if r.declared_departure is not None
                     else arrive + round(default_stay / step) * step)
         declared = max(declared, arrive + step)
-        request = r.requested_kwh if r.requested_kwh is not None else f.sessions_default_kwh
         last_dep[slot] = depart
-        rows.append((slot, arrive, depart, declared, request, r.delivered_kwh, assumed, r.session_id))
+        rows.append((slot, arrive, depart, declared, request, r.delivered_kwh, assumed, r.session_id, j))
     n = len(stations)
-    cols = list(zip(*rows, strict=True)) if rows else [()] * 8
+    cols = list(zip(*rows, strict=True)) if rows else [()] * 9
     slot = np.asarray(cols[0], dtype=np.int64)
     arrive_min = np.asarray(cols[1], dtype=np.int64)
     request = np.asarray(cols[4], dtype=np.float64)
     first = np.searchsorted(slot, np.arange(n), side="left")
     end = np.searchsorted(slot, np.arange(n), side="right")
-    max_kw = np.array([f.station_power_kw.get(s, f.charge_power_kw) for s in stations], dtype=np.float64)
     n_days = cal.day_of_min(float(arrive_min.max())) + 1 if arrive_min.size else 0
     day = np.array([cal.day_of_min(float(m)) for m in arrive_min], dtype=np.int64)
     daily = np.bincount(day, weights=request, minlength=n_days) if n_days else np.zeros(0)
+    records = sessions.records
+    both = [(j, (sl, a, dep, dec, req, got, asm)) for sl, a, dep, dec, req, got, asm, _, j in rows] + past
+    both.sort(key=lambda x: x[0])  # file order: by station, then arrival
+    hist = list(zip(*[h for _, h in both], strict=True)) if both else [()] * 7
+    history = SessionTable(
+        station_id=[records[j].station_id for j, _ in both], user_id=[records[j].user_id for j, _ in both],
+        slot=np.asarray(hist[0], dtype=np.int64), arrive_min=np.asarray(hist[1], dtype=np.int64),
+        depart_min=np.asarray(hist[2], dtype=np.int64), declared_min=np.asarray(hist[3], dtype=np.int64),
+        request_kwh=np.asarray(hist[4], dtype=np.float64), assumed=np.asarray(hist[6], dtype=bool),
+        max_kw=max_kw[np.asarray(hist[0], dtype=np.int64)], real_delivered_kwh=np.asarray(hist[5], dtype=np.float64),
+        replayed=np.asarray(hist[1], dtype=np.int64) >= 0,
+    )
     return Replay(
         stations=stations, session_id=list(cols[7]), slot=slot, arrive_min=arrive_min,
         depart_min=np.asarray(cols[2], dtype=np.int64), declared_min=np.asarray(cols[3], dtype=np.int64),
         request_kwh=request, real_delivered_kwh=np.asarray(cols[5], dtype=np.float64),
         assumed=np.asarray(cols[6], dtype=bool), max_kw=max_kw, params=ReplayParams(n, daily), first=first, end=end,
+        user_id=[records[j].user_id for j in cols[8]], history=history,
     )
 
 
@@ -508,9 +546,14 @@ class SessionFleet:
         left = np.where(plugged, self.remaining, 0.0)
         left[left < ENERGY_EPS_KWH] = 0.0
         needed = np.where(plugged, left, self.left_need_kwh)
+        users = self.replay.user_id
+        drivers = None
+        if any(u is not None for u in users):  # the file names its drivers (ACN's userID)
+            drivers = [users[c] if c >= 0 else None for c in self.current.tolist()]
         return Report(plugged=plugged, departure_min=self.departure.astype(np.float64), energy_needed_kwh=needed,
                       energy_to_full_kwh=left.copy(), max_power_kw=self.replay.max_kw, soc=self.soc,
-                      min_power_kw=self.min_power_kw, modulating=self.modulating)
+                      min_power_kw=self.min_power_kw, modulating=self.modulating, station_id=self.replay.stations,
+                      driver_id=drivers)
 
     def charge(self, on: np.ndarray, limit_kw: np.ndarray | None = None) -> float:
         """One simulation step for the plugged EVs in `on`, at their station's power, up to what they requested."""

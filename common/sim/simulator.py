@@ -19,10 +19,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from common.control.beliefs import DepartureBeliefs, StayPredictor
 from common.control.controller import Commands, Controller
 from common.control.policy import Decision, Policy
 from common.control.reference import ReferenceCurve, daily_schedule
 from common.control.state import feature_names
+from common.model import dayahead
 from common.model.commute import draw_ev_params
 from common.model.config import Case, Config
 from common.model.fleet import Fleet
@@ -36,10 +38,15 @@ def simulated_daily_kwh(config: Config) -> float:
 
     It comes from the commute model's hidden trip draws, which only the simulator side may read;
     the aggregator is handed the number (or, at a real site, the purchased curve itself). A sessions replay's
-    is the mean of its days' declared requests (each day's reference carries that day's own, §9.6).
+    is the mean energy of its days' references: bought the day before from the site's earlier days (§9.7), or
+    with `fleet.sessions_reference = "declared"` each day's own declared requests (§9.6).
     """
     if config.fleet.source == "sessions":
-        return build_replay(config).params.expected_daily_kwh
+        replay = build_replay(config)
+        if config.fleet.sessions_reference == "day_ahead":
+            assert replay.history is not None
+            return dayahead.expected_daily_kwh(config, replay.history, replay.params.daily_kwh.size)
+        return replay.params.expected_daily_kwh
     return draw_ev_params(config).expected_daily_kwh
 
 
@@ -54,10 +61,18 @@ def simulated_reference(config: Config, case: Case, first_day: int, days: int,
     schedule (start epoch s, step s, kW per step): the case's reference (docs/design.md §5.2) carrying the
     simulated fleet's `E`, on the site's wall clock. What the simulator side publishes on the bus
     (`evfleet/<site>/reference`) and hands the in-process controller, through the same `ReferenceCurve`."""
-    if config.fleet.source == "sessions":  # each day carries its own declared requests (docs/design.md §9.6)
-        params = build_replay(config).params
-        parts = [daily_schedule(config.time.calendar(), reference_kw(config, Case(case), params.day_kwh(d)),
-                                config.time.sim_step_min, d, 1) for d in range(first_day, first_day + days)]
+    if config.fleet.source == "sessions":  # bought the day before (§9.7), or each day's declared requests (§9.6)
+        cal, step = config.time.calendar(), config.time.sim_step_min
+        replay = build_replay(config)
+        if config.fleet.sessions_reference == "day_ahead":
+            assert replay.history is not None
+            profiles = [dayahead.case_profile(config, replay.history, Case(case), d)
+                        for d in range(first_day, first_day + days)]
+        else:
+            params = replay.params
+            profiles = [reference_kw(config, Case(case), params.day_kwh(d)) for d in range(first_day, first_day + days)]
+        parts = [daily_schedule(cal, p, step, d, 1) for d, p in zip(range(first_day, first_day + days), profiles,
+                                                                     strict=True)]
         return parts[0][0], parts[0][1], np.concatenate([p[2] for p in parts])
     e = simulated_daily_kwh(config) if expected_daily_kwh is None else expected_daily_kwh
     return daily_schedule(config.time.calendar(), reference_kw(config, Case(case), e), config.time.sim_step_min,
@@ -67,10 +82,13 @@ def simulated_reference(config: Config, case: Case, first_day: int, days: int,
 class FleetSim:
     """One fleet, one case, simulated step by step under any policy."""
 
-    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | SessionFleet | None = None) -> None:
+    def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | SessionFleet | None = None,
+                 drivers: StayPredictor | None = None) -> None:
         """`fleet` replaces the default `make_fleet(config)`: the commute's `Fleet` or a sessions replay
-        (`fleet.source`), or an instrumented one."""
+        (`fleet.source`), or an instrumented one. `drivers`: a driver model the controller plans departures with
+        (`config.drivers.quantile`, docs/design.md §9.7); None: the declared departures."""
         self.config = config
+        self.drivers = drivers
         self.case = Case(case) if case is not None else config.case
         self.features = feature_names(self.case)
         t = config.time
@@ -78,7 +96,9 @@ class FleetSim:
         self.dt_h = self.step_min / 60.0
         self.fleet = fleet if fleet is not None else make_fleet(config)
         self.calendar = config.time.calendar()
-        self.expected_daily_kwh = self.fleet.params.expected_daily_kwh  # == simulated_daily_kwh(config)
+        # == simulated_daily_kwh(config); a replay's is its references' (the day-ahead curves, §9.7)
+        self.expected_daily_kwh = (simulated_daily_kwh(config) if isinstance(self.fleet, SessionFleet)
+                                   else self.fleet.params.expected_daily_kwh)
         # The day's purchased curve on the wall clock (the truth the rewards use), and what the controller is given.
         self.reference = (
             None if self.case is Case.pv else reference_kw(config, self.case, self.expected_daily_kwh)
@@ -114,7 +134,10 @@ class FleetSim:
         self.fleet.reset()
         if self.reference is not None:
             self.curve = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
-        self.control = Controller(self.config, self.case, self.fleet.n, self.curve)
+        beliefs = None
+        if self.drivers is not None:
+            beliefs = DepartureBeliefs(self.drivers, self.config.drivers.quantile, self.calendar, self.fleet.n)
+        self.control = Controller(self.config, self.case, self.fleet.n, self.curve, beliefs)
         self.view = self.control.view
         self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end,
                                    self.records.limited)
@@ -155,7 +178,7 @@ class FleetSim:
         """Apply the departures and arrivals due now and refresh the observation."""
         departed, _ = self.fleet.advance_events()
         self.records.departed(departed.count, departed.misses, departed.shortfall_kwh)
-        self.view.apply(self.fleet.report())
+        self.view.apply(self.fleet.report(), at_min=self.fleet.now)
 
     def _charge_step(self, commands: Commands, d: Decision, action: int) -> float:
         k = self._k
@@ -206,12 +229,12 @@ def control_steps(config: Config, days: int) -> int:
 
 def simulate(config: Config, policy: Policy, days: int, case: Case | None = None,
              on_day_end: Callable[[DaySummary], None] | None = None,
-             fleet: Fleet | SessionFleet | None = None) -> SimResult:
+             fleet: Fleet | SessionFleet | None = None, drivers: StayPredictor | None = None) -> SimResult:
     """Run `days` whole days of `case` under `policy`; the per-step trace and per-day summaries. `fleet` (default
-    `make_fleet(config)`) is left as the run left it (a sessions replay's deliveries, say)."""
+    `make_fleet(config)`) is left as the run left it (a sessions replay's deliveries, say); `drivers` as FleetSim's."""
     if days < 1:
         raise ValueError("days must be at least 1")
-    sim = FleetSim(config, case, fleet)
+    sim = FleetSim(config, case, fleet, drivers)
     policy.reset(config, sim.case)
     decision = sim.reset()
     sim.on_day_end = on_day_end

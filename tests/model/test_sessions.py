@@ -144,10 +144,13 @@ def test_replay_grid_defaults_and_daily_energy(tmp_path):
     assert r.max_kw[r.stations.index("CA-101")] == 11.0 and r.max_kw[0] == cfg.fleet.charge_power_kw
     day0 = sum(g.requested if g.requested is not None else 7.0 for g in sessions if g.arrival.day == 4)
     assert r.params.day_kwh(0) == pytest.approx(day0)
-    _, _, ref = simulated_reference(cfg, "load", 0, 2)
-    assert ref[:144].sum() / 6 == pytest.approx(day0)  # each day's reference carries that day's requests
+    # With `sessions_reference = "declared"` each day's reference carries that day's requests (no operator's curve).
+    declared = _config(csv_path, sessions_default_kwh=7.0, station_power_kw={"CA-101": 11.0},
+                       sessions_reference="declared")
+    _, _, ref = simulated_reference(declared, "load", 0, 2)
+    assert ref[:144].sum() / 6 == pytest.approx(day0)
     assert ref[144:].sum() / 6 == pytest.approx(r.params.day_kwh(1))
-    assert simulated_daily_kwh(cfg) == pytest.approx(r.params.daily_kwh.mean())
+    assert simulated_daily_kwh(declared) == pytest.approx(r.params.daily_kwh.mean())
 
 
 def test_fleet_takes_at_most_the_request_and_splits_shortfall(tmp_path):
