@@ -33,9 +33,12 @@ import numpy as np
 from common.control.observation import FleetView
 from common.model.config import Calendar
 
-# The learner's inputs from the driver model (docs/design.md §4.1, §9.7).
+# The learner's inputs from the driver model (docs/design.md §4.1, §9.7): the energy likely to leave within the
+# next hours, and the energy drivers are expected to bring in the next hours and until midnight.
 LEAVING_HOURS: tuple[float, ...] = (1.0, 2.0, 4.0)
-DRIVER_FEATURES: tuple[str, ...] = tuple(f"leaving_{h:g}h_kwh" for h in LEAVING_HOURS)
+ARRIVING_HOURS: tuple[float, ...] = (2.0,)
+DRIVER_FEATURES: tuple[str, ...] = (tuple(f"leaving_{h:g}h_kwh" for h in LEAVING_HOURS)
+                                    + tuple(f"arriving_{h:g}h_kwh" for h in ARRIVING_HOURS) + ("arriving_rest_kwh",))
 
 
 @dataclass(frozen=True)
@@ -68,13 +71,26 @@ def stay_facts(calendar: Calendar, arrival_min: np.ndarray, declared_min: np.nda
 
 
 class StayPredictor(Protocol):
-    """A driver model as control reads it: quantiles of each stay's real length."""
+    """A driver model as control reads it: quantiles of each stay's real length, and when drivers arrive."""
 
     levels: tuple[float, ...]
 
     def stay_quantiles(self, facts: StayFacts) -> np.ndarray:
         """(stays, levels) hours of stay at `levels`, non-decreasing along each row."""
         ...
+
+    def arrivals_kwh(self) -> np.ndarray:
+        """(2, 24): the energy drivers ask for when they plug in, by local hour, on a weekday (row 0) and a
+        weekend day (row 1), kWh per hour on average."""
+        ...
+
+
+def arriving_kwh(profile: np.ndarray, weekend: bool, from_h: float, to_h: float) -> float:
+    """The energy of an hourly profile (`StayPredictor.arrivals_kwh`) between two wall-clock hours of a day."""
+    row = np.asarray(profile, dtype=np.float64)[1 if weekend else 0]
+    lo, hi = np.arange(24.0), np.arange(1.0, 25.0)
+    overlap = np.clip(np.minimum(hi, min(to_h, 24.0)) - np.maximum(lo, from_h), 0.0, 1.0)
+    return float((row * overlap).sum())
 
 
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
@@ -91,10 +107,13 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
 class DepartureBeliefs:
     """Per EV slot of a view, the predicted stay of the EV plugged there and the departure dispatch plans with."""
 
-    def __init__(self, predictor: StayPredictor, quantile: float, calendar: Calendar, n: int) -> None:
-        if not 0.0 < quantile < 1.0:
-            raise ValueError(f"the planning quantile must be in (0, 1), not {quantile}")
+    def __init__(self, predictor: StayPredictor, quantile: float, calendar: Calendar, n: int,
+                 priority_quantile: float | None = None) -> None:
+        for q in (quantile, priority_quantile):
+            if q is not None and not 0.0 < q < 1.0:
+                raise ValueError(f"a planning quantile must be in (0, 1), not {q}")
         self.predictor, self.quantile, self.calendar = predictor, float(quantile), calendar
+        self.priority_quantile = None if priority_quantile is None else float(priority_quantile)
         levels = np.asarray(predictor.levels, dtype=np.float64)
         if levels.ndim != 1 or levels.size < 2 or np.any(np.diff(levels) <= 0) or levels[0] <= 0 or levels[-1] >= 1:
             raise ValueError("a driver model's levels must increase strictly inside (0, 1)")
@@ -132,19 +151,29 @@ class DepartureBeliefs:
         self.hours[new] = np.column_stack([low, q, high])
         self.stay_no[new] = view.stay_no[new]
 
-    def planned(self, view: FleetView, now_min: float) -> tuple[np.ndarray, np.ndarray]:
-        """(slots with a belief, their planned departures in simulated minutes): the `quantile` of the stay's
-        length given it lasted until now, within [now, declared]."""
+    def planned(self, view: FleetView, now_min: float, quantile: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(slots with a belief, their planned departures in simulated minutes): the `quantile` (default the
+        planning one) of the stay's length given it lasted until now, within [now, declared]."""
         idx = np.flatnonzero(self._known(view))
         if idx.size == 0:
             return idx, np.zeros(0)
+        q = self.quantile if quantile is None else quantile
         elapsed = (now_min - view.arrived_min[idx]) / 60.0
         hours = self.hours[idx]
         f_now = _interp_rows(elapsed, hours, np.broadcast_to(self.levels, hours.shape))
-        tau = f_now + self.quantile * (1.0 - f_now)
+        tau = f_now + q * (1.0 - f_now)
         length = _interp_rows(tau, np.broadcast_to(self.levels, hours.shape), hours)
         planned = np.clip(view.arrived_min[idx] + 60.0 * length, now_min, view.declared_min[idx])
         return idx, planned
+
+    def features(self, view: FleetView, now_min: float) -> list[float]:
+        """The `DRIVER_FEATURES` at `now_min`: the leaving energies, then the arriving ones."""
+        cal = self.calendar
+        hour = cal.minute_of_day(now_min) / 60.0
+        weekend = cal.date_of(cal.day_of_min(now_min)).weekday() >= 5
+        profile = self.predictor.arrivals_kwh()
+        arriving = [arriving_kwh(profile, weekend, hour, hour + h) for h in ARRIVING_HOURS]
+        return self.leaving_kwh(view, now_min) + arriving + [arriving_kwh(profile, weekend, hour, 24.0)]
 
     def leaving_kwh(self, view: FleetView, now_min: float, within_h: tuple[float, ...] = LEAVING_HOURS) -> list[float]:
         """For each of `within_h`: Σ over plugged EVs of the energy each still needs × the chance it leaves within

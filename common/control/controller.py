@@ -107,14 +107,21 @@ class Controller:
         due now: the departure is taken as the end of this control step, so the EV is critical while it
         needs energy and is expected to draw until the next decision (docs/design.md §9.2)."""
         v = self.view
+        rank = None
         if self.beliefs is not None:  # plan with the departure the site believes, never later than declared
             self.beliefs.refresh(v)
             idx, planned = self.beliefs.planned(v, now_min)
             v.departure_min[idx] = planned
+            if self.beliefs.priority_quantile is not None:  # and rank by another quantile of the same belief
+                idx, ranked = self.beliefs.planned(v, now_min, self.beliefs.priority_quantile)
+                rank = v.departure_min.copy()
+                rank[idx] = ranked
         late = v.plugged & v.known & (v.departure_min <= now_min)
         if late.any():
             v.departure_min[late] = now_min + self.config.time.control_step_min
-        return fleet_sets(v, now_min, self.config)
+            if rank is not None:
+                rank[late] = np.minimum(rank[late], v.departure_min[late])
+        return fleet_sets(v, now_min, self.config, rank)
 
     def decide(self, now_min: int) -> Decision:
         """The decision context at a control step: state, feasible bounds, signal ahead."""
@@ -137,7 +144,7 @@ class Controller:
                                                                block_steps(today) * self.step_min))
         state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min)])
         if self.beliefs is not None:
-            state = np.concatenate([state, self.beliefs.leaving_kwh(self.view, now_min)])
+            state = np.concatenate([state, self.beliefs.features(self.view, now_min)])
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).
         self.view.target_kw = float(np.mean(signal))
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,

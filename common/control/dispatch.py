@@ -28,9 +28,9 @@ def feasible_actions(n_min: int, n_max: int) -> np.ndarray:
 
 
 def priority_order(sets: FleetSets, view: FleetView) -> np.ndarray:
-    """Slots of V, most urgent first: critical before the rest, then laxity, then id."""
+    """Slots of V, most urgent first: critical before the rest, then laxity (`FleetSets.rank`), then id."""
     idx = np.flatnonzero(sets.can_charge)
-    order = np.lexsort((view.tie_rank[idx], sets.laxity_min[idx], ~sets.critical[idx]))
+    order = np.lexsort((view.tie_rank[idx], sets.rank[idx], ~sets.critical[idx]))
     return idx[order]
 
 

@@ -69,6 +69,12 @@ class FleetSets:
     limit_kw: float | None = None  # the site's power limit; None: none
     n_fit: int | None = None  # EVs of the priority order that fit under it
     capped: np.ndarray | None = None  # critical EVs the limit keeps from charging
+    rank_laxity_min: np.ndarray | None = None  # the laxity the priority order ranks by (None: `laxity_min`)
+
+    @property
+    def rank(self) -> np.ndarray:
+        """The laxity the priority order ranks the non-critical EVs by: a driver model's own (§9.7), or t_a − t_r."""
+        return self.laxity_min if self.rank_laxity_min is None else self.rank_laxity_min
 
     @property
     def n_min(self) -> int:
@@ -85,21 +91,26 @@ class FleetSets:
         return 0 if self.capped is None else int(np.count_nonzero(self.capped))
 
 
-def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
+def fleet_sets(view: FleetView, now_min: int, config: Config,
+               rank_departure_min: np.ndarray | None = None) -> FleetSets:
+    """The sets at `now_min`. `rank_departure_min`: the departures the priority order ranks by where they are not
+    the planned ones (a driver model's, docs/design.md §9.7); None: the view's."""
     step, control = config.time.sim_step_min, config.time.control_step_min
     plugged = view.plugged & view.known
     t_a = np.where(plugged, view.departure_min - now_min, 0.0)
     t_r = np.where(plugged, whole_steps_min(view.energy_needed_kwh, view.max_power_kw, step), 0.0)
     laxity = t_a - t_r
+    rank = None if rank_departure_min is None else np.where(plugged, rank_departure_min - now_min, 0.0) - t_r
     can = plugged & (view.energy_to_full_kwh > 0) & (view.max_power_kw > 0)
     critical = can & (view.energy_needed_kwh > 0) & (laxity <= control)
     limit = config.site.max_kw
     if limit is None:
-        return FleetSets(now_min, can, critical, t_a, t_r, laxity)
+        return FleetSets(now_min, can, critical, t_a, t_r, laxity, rank_laxity_min=rank)
     # The site limit: the priority order (dispatch's: U first, then laxity, then id) at max power fills it;
     # the first EV that no longer fits ends every action. A modulating marginal EV fits at its minimum.
     idx = np.flatnonzero(can)
-    order = idx[np.lexsort((view.tie_rank[idx], laxity[idx], ~critical[idx]))]
+    by = laxity if rank is None else rank
+    order = idx[np.lexsort((view.tie_rank[idx], by[idx], ~critical[idx]))]
     full = view.max_power_kw[order]
     least = np.where(view.modulating[order] & ~critical[order], view.min_power_kw[order], full)
     before = np.concatenate([[0.0], np.cumsum(full)[:-1]])
@@ -107,7 +118,7 @@ def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
     fit = int(over[0]) if over.size else int(order.size)
     capped = np.zeros(view.n, dtype=bool)
     capped[order[fit:]] = critical[order[fit:]]
-    return FleetSets(now_min, can, critical, t_a, t_r, laxity, float(limit), fit, capped)
+    return FleetSets(now_min, can, critical, t_a, t_r, laxity, float(limit), fit, capped, rank)
 
 
 def fill_under(power_kw: np.ndarray, headroom_kw: float) -> np.ndarray:

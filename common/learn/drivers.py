@@ -173,11 +173,11 @@ class DriverModel:
         self._set(_concat(trees), np.concatenate(missing), np.asarray(group, dtype=np.int64),
                   np.asarray(baseline, dtype=np.float64),
                   {k: v.prior() for k, v in by_station.items()}, {k: v.prior() for k, v in by_driver.items()},
-                  int(idx.size))
+                  int(idx.size), arrival_profile(table, calendar, idx))
         return self
 
     def _set(self, forest: FlatForest, missing: np.ndarray, group: np.ndarray, baseline: np.ndarray,
-             stations: dict, drivers: dict, n_train: int) -> None:
+             stations: dict, drivers: dict, n_train: int, arrivals: np.ndarray) -> None:
         n_groups = len(self.targets) * len(self.levels)
         if missing.size != forest.value.size or group.size != forest.n_trees or baseline.size != n_groups:
             raise ForestFormatError("driver-model arrays differ in length")
@@ -188,6 +188,10 @@ class DriverModel:
         self.stations_: dict[str, Prior | None] = stations
         self.drivers_: dict[str, Prior | None] = drivers
         self.n_train_ = n_train
+        arrivals = np.asarray(arrivals, dtype=np.float64)
+        if arrivals.shape != (2, 24) or not np.all(np.isfinite(arrivals)):
+            raise ForestFormatError("the arrival profile is not 2 × 24 finite values")
+        self.arrivals_ = arrivals
         self._starts = np.flatnonzero(np.concatenate([[True], np.diff(group) != 0]))
 
     # -- predicting -----------------------------------------------------------------------------
@@ -220,6 +224,11 @@ class DriverModel:
             out[t] = np.sort(raw + self.baseline_[None, i * m:(i + 1) * m], axis=1)
         return out
 
+    def arrivals_kwh(self) -> np.ndarray:
+        """(2, 24) kWh asked for per local hour on a weekday and a weekend day (`StayPredictor`)."""
+        self._check_fitted()
+        return self.arrivals_
+
     def stay_quantiles(self, facts: StayFacts) -> np.ndarray:
         """(stays, levels) hours of stay (what `DepartureBeliefs` reads)."""
         return np.maximum(self.quantiles(facts, ("stay_h",))["stay_h"], 0.0)
@@ -236,6 +245,7 @@ class DriverModel:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, "params": self.get_params(),
                 "features": list(FEATURES), "n_features": self.forest_.n_features,
                 "n_train": self.n_train_, "stations": table(self.stations_), "drivers": table(self.drivers_),
+                "arrivals_kwh": self.arrivals_.round(12).tolist(),
                 "arrays_sha256": self._digest()}
 
     def _arrays(self) -> dict[str, np.ndarray]:
@@ -296,7 +306,7 @@ class DriverModel:
 
             model._set(forest, arrays["missing_left"], arrays["group"].astype(np.int64),
                        arrays["baseline"].astype(np.float64), table(meta["stations"]), table(meta["drivers"]),
-                       int(meta["n_train"]))
+                       int(meta["n_train"]), np.asarray(meta["arrivals_kwh"], dtype=np.float64))
         except (ForestFormatError, KeyError, ValueError, TypeError, IndexError) as exc:
             raise DriverModelError(f"{path}: corrupt driver model ({exc})") from None
         if model._digest() != meta.get("arrays_sha256"):
@@ -336,6 +346,21 @@ def _concat(forests: list[FlatForest]) -> FlatForest:
                       np.concatenate([f.value for f in forests]),
                       np.concatenate([f.roots + o for f, o in zip(forests, offsets, strict=True)]),
                       forests[0].n_features)
+
+
+def arrival_profile(table: SessionTable, calendar: Calendar, idx: np.ndarray) -> np.ndarray:
+    """(2, 24): the mean energy the stays `idx` asked for when they plugged in, per local hour, over the weekdays
+    (row 0) and weekend days (row 1) from the first stay's day to the last's (days without a stay count)."""
+    out = np.zeros((2, 24))
+    if idx.size == 0:
+        return out
+    days = np.array([calendar.day_of_min(float(m)) for m in table.arrive_min[idx]], dtype=np.int64)
+    hours = np.array([int(calendar.minute_of_day(float(m)) // 60) % 24 for m in table.arrive_min[idx]])
+    kind = np.array([calendar.date_of(int(d)).weekday() >= 5 for d in days], dtype=np.int64)
+    np.add.at(out, (kind, hours), table.request_kwh[idx])
+    span = range(int(days.min()), int(days.max()) + 1)
+    n = np.bincount([int(calendar.date_of(d).weekday() >= 5) for d in span], minlength=2).astype(np.float64)
+    return np.divide(out, np.maximum(n, 1.0)[:, None])
 
 
 def _facts(table: SessionTable, calendar: Calendar, idx: np.ndarray) -> StayFacts:
@@ -419,6 +444,11 @@ class CrossFitted:
         if all(m is None for m in self.models):
             raise ValueError("too few stays to fit a driver model on this replay")
         self.levels = next(m for m in self.models if m is not None).levels
+        window = np.flatnonzero(table.depart_min <= until)
+        self._arrivals = arrival_profile(table, cal, window)
+
+    def arrivals_kwh(self) -> np.ndarray:
+        return self._arrivals
 
     def stay_quantiles(self, facts: StayFacts) -> np.ndarray:
         fold = np.clip(np.searchsorted(self.edges, facts.arrival_min, side="right") - 1, 0, len(self.models) - 1)

@@ -490,7 +490,10 @@ class DriversConfig(_Model):
     """The driver model and how control uses it (docs/design.md §9.7)."""
 
     quantile: float = Field(default=0.3, gt=0, lt=1, description="Dispatch plans with this quantile of a stay's "
-                            "predicted length given it lasted until now (never later than declared).")
+                            "predicted length given it lasted until now (never later than declared): the "
+                            "critical set and the laxities.")
+    priority_quantile: float | None = Field(default=None, gt=0, lt=1, description="The quantile the priority "
+                                            "order ranks the EVs that are not critical by; None: `quantile`.")
     max_iter: int = Field(default=100, ge=1, le=10_000, description="Boosting iterations per quantile.")
     learning_rate: float = Field(default=0.1, gt=0, le=1)
     max_depth: int = Field(default=4, ge=1, le=32)

@@ -136,7 +136,8 @@ class FleetSim:
             self.curve = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
         beliefs = None
         if self.drivers is not None:
-            beliefs = DepartureBeliefs(self.drivers, self.config.drivers.quantile, self.calendar, self.fleet.n)
+            d = self.config.drivers
+            beliefs = DepartureBeliefs(self.drivers, d.quantile, self.calendar, self.fleet.n, d.priority_quantile)
         self.control = Controller(self.config, self.case, self.fleet.n, self.curve, beliefs)
         self.view = self.control.view
         self.records = RunRecorder(self.case, self.steps_per_day, self.step_min, self.records.on_day_end,

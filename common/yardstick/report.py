@@ -85,7 +85,13 @@ def format_markdown(ev: CaseEvaluation) -> str:
                       "left early = the driver left before the declared departure; controller = a stay within "
                       "reach at full power left short; unreachable = requested beyond the station over the whole "
                       "stay). The oracle knows the real departures; every other policy sees only the declared "
-                      "ones.", "", drivers_markdown(ev.drivers())]
+                      "ones, and `+drivers` plans with a driver model's departures too (never later than "
+                      "declared). Gap closed: the share of the left-early shortfall between greedy and charging at "
+                      "once that the policy closes.", "", drivers_markdown(ev.drivers())]
+    if ev.driver_calibration is not None:
+        from common.yardstick.sessions import calibration_markdown
+
+        lines += ["", calibration_markdown(ev.driver_calibration)]
     return "\n".join(lines) + "\n"
 
 

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.control.beliefs import StayPredictor
 from common.control.policy import Policy
 from common.control.registry import make_policy
 from common.model.config import Case, Config
@@ -52,6 +53,8 @@ from common.yardstick.sessions import fleet_drivers, horizon_for, oracle_drivers
 WARMUP_DAYS = 1
 EVAL_SEED_OFFSET = 1000
 BASELINES: tuple[str, ...] = ("mpc", "greedy", "uncontrolled", "latest", "random")
+DRIVER_BASELINES: tuple[str, ...] = ("mpc", "greedy")  # the baselines that also run with a driver model (§9.7)
+WITH_DRIVERS = "+drivers"  # the suffix of a policy planning with a driver model's departures
 ORACLE_ERROR_FLOOR_KW2 = 1e-3  # per day: below this the oracle's squared error is solver noise (no ratio)
 
 
@@ -80,10 +83,11 @@ class PolicyRun:
 
 
 def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str | None = None,
-               record_soc: bool = True) -> PolicyRun:
-    """Run `policy` for WARMUP_DAYS + `days` days in a `FleetSim`, reading per-EV SOC every control step."""
+               record_soc: bool = True, drivers: StayPredictor | None = None) -> PolicyRun:
+    """Run `policy` for WARMUP_DAYS + `days` days in a `FleetSim`, reading per-EV SOC every control step; with
+    `drivers` it plans with the departures they predict (docs/design.md §9.7)."""
     case = Case(case)
-    sim = FleetSim(config, case)
+    sim = FleetSim(config, case, drivers=drivers)
     policy.reset(config, case)
     decision = sim.reset()
     warmup = control_steps(config, WARMUP_DAYS)
@@ -214,6 +218,7 @@ class CaseEvaluation:
     bound_violations: list[str] = field(default_factory=list)
     beats_oracle_on_reported_days: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    driver_calibration: dict | None = None  # the driver model on the reported days' stays (§9.7)
 
     def row(self, name: str) -> PolicyRow:
         return next(r for r in self.rows if r.name == name)
@@ -231,6 +236,7 @@ class CaseEvaluation:
             "bound_violations": self.bound_violations,
             "beats_oracle_on_reported_days": self.beats_oracle_on_reported_days, "notes": self.notes,
             **({"drivers": self.drivers()} if self.drivers() else {}),
+            **({"driver_model": self.driver_calibration} if self.driver_calibration is not None else {}),
         }
 
     def drivers(self) -> dict[str, dict]:
@@ -241,8 +247,14 @@ class CaseEvaluation:
 def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str, Policy] | None = None,
                       baselines: tuple[str, ...] = BASELINES, on_off: bool = True,
                       record_soc: bool = True,
-                      on_progress: Callable[[str, int, int], None] | None = None) -> CaseEvaluation:
+                      on_progress: Callable[[str, int, int], None] | None = None,
+                      drivers: StayPredictor | None = None, driver_policies: dict[str, Policy] | None = None,
+                      driver_baselines: tuple[str, ...] = DRIVER_BASELINES) -> CaseEvaluation:
     """Both oracles, `policies` (name → policy: fqi, dqn, …) and the baselines on the same days.
+
+    With a driver model (`drivers`, docs/design.md §9.7) the `driver_policies` (name → policy, e.g.
+    `fqi+drivers`) and each of `driver_baselines` among the baselines (as `NAME+drivers`) run with it too, on
+    the same days, beside the policies that plan with the declared departures.
 
     `on_progress(label, done, total)` (a progress bar) is called before each oracle solve and
     policy run, `label` naming it, and once more when all `total` are done (label "done").
@@ -251,7 +263,9 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         raise ValueError("days must be at least 1")
     case = Case(case)
     policies = policies or {}
-    total = 1 + (1 if on_off else 0) + len(policies) + len(baselines)
+    driver_policies = driver_policies or {} if drivers is not None else {}
+    paired = [b for b in baselines if b in driver_baselines] if drivers is not None else []
+    total = 1 + (1 if on_off else 0) + len(policies) + len(baselines) + len(driver_policies) + len(paired)
     done = 0
 
     def starting(label: str) -> None:
@@ -275,9 +289,15 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         gap = float(cont.objective - sol.objective)
         runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
     timing: dict[str, float] = {}
-    for name, pol in [*policies.items(), *((b, make_policy(b)) for b in baselines)]:
+    contenders: list[tuple[str, Policy, StayPredictor | None]] = [
+        *((n, p, drivers) for n, p in driver_policies.items()), *((n, p, None) for n, p in policies.items())]
+    for b in baselines:
+        if b in paired:
+            contenders.append((f"{b}{WITH_DRIVERS}", make_policy(b), drivers))
+        contenders.append((b, make_policy(b), None))
+    for name, pol, drv in contenders:
         starting(name)
-        runs[name] = run_policy(config, case, pol, days, name, record_soc)
+        runs[name] = run_policy(config, case, pol, days, name, record_soc, drv)
         solve = getattr(pol, "solve_seconds", None)
         if solve:
             timing[name] = 1000.0 * float(np.median(solve))

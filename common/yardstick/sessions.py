@@ -89,10 +89,23 @@ def fleet_drivers(fleet: SessionFleet, config: Config, from_day: int, to_day: in
     return drivers_summary(r, o, step)
 
 
+def left_early_gap(rows: dict[str, dict]) -> dict[str, float]:
+    """Per policy, the share of the left-early shortfall between greedy (declared departures) and charging at once
+    (`uncontrolled`, the floor: nobody gives an early leaver more) that it closes: 0 is greedy's, 1 charging at
+    once's (docs/design.md §9.7). Empty without both rows or without a gap."""
+    if "greedy" not in rows or "uncontrolled" not in rows:
+        return {}
+    g, u = rows["greedy"]["left_early_kwh"], rows["uncontrolled"]["left_early_kwh"]
+    if g - u <= 1e-9:
+        return {}
+    return {n: (g - b["left_early_kwh"]) / (g - u) for n, b in rows.items()}
+
+
 def drivers_markdown(rows: dict[str, dict]) -> str:
     """The real-driver table of an evaluation (policy → block), markdown."""
+    gap = left_early_gap(rows)
     head = ["policy", "sessions", "delivered / requested kWh", "served", "shortfall: left early kWh (n)",
-            "controller kWh (n)", "unreachable kWh (n)", "overstays", "forced EV-steps / day"]
+            "gap closed", "controller kWh (n)", "unreachable kWh (n)", "overstays", "forced EV-steps / day"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for name, b in rows.items():
         share = "—" if b["delivered_share"] is None else f"{b['delivered_share']:.1%}"
@@ -101,6 +114,7 @@ def drivers_markdown(rows: dict[str, dict]) -> str:
         lines.append(f"| {label} | {b['sessions']} ({b['assumed']} assumed) | "
                      f"{b['delivered_kwh']:,.1f} / {b['requested_kwh']:,.1f} ({share}) | {b['served']} | "
                      f"{b['left_early_kwh']:,.1f} ({b['left_early']}) | "
+                     f"{'—' if name not in gap else f'{gap[name]:.0%}'} | "
                      f"{b['controller_kwh']:,.1f} ({b['controller']}) | "
                      f"{b['unreachable_kwh']:,.1f} ({b['unreachable']}) | {b['overstays']} | "
                      f"{'—' if forced is None else f'{forced:,.1f}'} |")
@@ -135,3 +149,43 @@ def plot_sessions_week(runs: dict, step_min: float, path: Path, names: tuple[str
     ax2.legend(fontsize=8)
     ax2.set_title("shortfall against the requests (*: the oracle knows the real departures)", fontsize=9)
     fig.savefig(path, dpi=100)
+
+
+def driver_calibration(config: Config, model: object, from_day: int, to_day: int) -> dict:
+    """The driver model's calibration on the stays that arrived in local days [from_day, to_day) and left (it
+    was fitted before them): pinball loss against the declared departures and requests, coverage per level."""
+    from common.learn.drivers import calibration
+
+    table = build_replay(config).history
+    assert table is not None
+    cal = config.time.calendar()
+    rows = np.flatnonzero((table.arrive_min >= cal.day_start_min(from_day))
+                          & (table.arrive_min < cal.day_start_min(to_day)))
+    return calibration(model, table, cal, rows)  # type: ignore[arg-type]
+
+
+def calibration_markdown(c: dict) -> str:
+    """The driver model's calibration as markdown: per target, pinball loss against the declared rule, coverage."""
+    names = {"stay_h": "real stay (h)", "energy_kwh": "energy really taken (kWh)"}
+    lines = [f"Driver model: fitted on {c['fitted_on']} stays before the reported days, checked on the {c['stays']} "
+             "stays that arrived in them. Pinball loss (lower is better) against the rule 'the declared departure "
+             "(request) is the truth'; coverage: the share of stays at or below each predicted quantile (a "
+             "calibrated level τ covers τ).", ""]
+    targets = [t for t in names if t in c]
+    head = ["quantile"] + [f"{names[t]}: pinball · declared · coverage" for t in targets]
+    lines += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for i, level in enumerate(c["levels"]):
+        cells = [f"{level:.0%}"]
+        for t in targets:
+            p = c[t]["per_level"][i]
+            cov = "—" if p["coverage"] is None else f"{p['coverage']:.0%}"
+            cells.append(f"{p['pinball']:.3f} · {p['pinball_declared']:.3f} · {cov}")
+        lines.append("| " + " | ".join(cells) + " |")
+    skill = "; ".join(f"{names[t]}: mean pinball {c[t]['pinball']:.3f} against {c[t]['pinball_declared']:.3f} "
+                      f"declared ({_pct(c[t]['skill'])} better), coverage off by {_pct(c[t]['coverage_error'])} "
+                      "on average" for t in targets)
+    return "\n".join(lines) + "\n\n" + skill + ".\n"
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{x:.0%}"

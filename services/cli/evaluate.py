@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.model.config import Case, load_config
 from services.cli.helpers import (
     ConfigOpt,
+    DriversOpt,
     SessionsOpt,
     StartOpt,
     UserError,
@@ -19,6 +20,7 @@ from services.cli.helpers import (
     note_sessions,
     out,
     progress,
+    resolve_drivers,
     validated,
 )
 
@@ -57,6 +59,7 @@ def register(app: typer.Typer) -> None:
         ),
         sessions: SessionsOpt = None,
         start: StartOpt = None,
+        drivers: DriversOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Every policy (oracles, fqi, dqn, greedy, uncontrolled, latest, random) on the same held-out days."""
@@ -65,20 +68,27 @@ def register(app: typer.Typer) -> None:
         from common.learn.fqi import FQIPolicy
         from common.learn.qmodel import QModel
         from common.yardstick.report import format_markdown, write_evaluation
-        from common.yardstick.run import EVAL_SEED_OFFSET, evaluate_policies
+        from common.yardstick.run import EVAL_SEED_OFFSET, WITH_DRIVERS, evaluate_policies
 
         opts = validated(EvaluateOptions, case=case, days=days, seed=seed, evs=evs, dqn_days=dqn_days, out=out_dir)
         check_out_dir(opts.out)
         base = load_cli_config(config, None, opts.case, opts.evs, sessions, start)
         note_sessions(base)
         policies: dict[str, Policy] = {}
+        driver_policies: dict[str, Policy] = {}
         train_seed: int | None = None
         qmodel = None
         if model is not None:
             qmodel = QModel.load(model, case=opts.case)
             rs = qmodel.learner.get("random_state")
             train_seed = int(rs) if isinstance(rs, int) else None
-            policies["fqi"] = FQIPolicy(qmodel.q_function(), epsilon=0.0)
+            if qmodel.reads_drivers:
+                driver_policies[f"fqi{WITH_DRIVERS}"] = FQIPolicy(qmodel.q_function(), epsilon=0.0)
+                declared = Path(model).parent / "declared" / Path(model).name  # what `train --sessions` writes
+                if declared.is_file():
+                    policies["fqi"] = FQIPolicy(QModel.load(declared, case=opts.case).q_function(), epsilon=0.0)
+            else:
+                policies["fqi"] = FQIPolicy(qmodel.q_function(), epsilon=0.0)
         origin = train_seed if train_seed is not None else base.seed
         eval_seed = opts.seed if opts.seed is not None else origin + EVAL_SEED_OFFSET
         cfg = base.with_overrides(seed=eval_seed)
@@ -88,6 +98,7 @@ def register(app: typer.Typer) -> None:
         if train_seed is not None and train_seed == eval_seed:
             err.print(f"warning: evaluation seed {eval_seed} equals the model's training seed: the days may not be "
                       "held out")
+        driver_model = resolve_drivers(drivers, cfg, model, needed=qmodel is not None and qmodel.reads_drivers)
         if (dqn is not None or opts.dqn_days) and not dqn_mod.available():
             raise UserError(f"--dqn/--dqn-days: {dqn_mod.INSTALL_HINT}")
         if dqn is not None:
@@ -116,9 +127,15 @@ def register(app: typer.Typer) -> None:
             from common.yardstick.oracle import OracleError
 
             try:
-                ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off, on_progress=on_progress)
+                ev = evaluate_policies(cfg, opts.case, opts.days, policies, on_off=on_off, on_progress=on_progress,
+                                       drivers=driver_model, driver_policies=driver_policies)
             except OracleError as exc:  # e.g. targets a site's power limit cannot meet: said, not a traceback
                 raise UserError(f"the oracle: {exc}") from None
+        if driver_model is not None and cfg.fleet.source == "sessions":
+            from common.yardstick.run import WARMUP_DAYS
+            from common.yardstick.sessions import driver_calibration
+
+            ev.driver_calibration = driver_calibration(cfg, driver_model, WARMUP_DAYS, WARMUP_DAYS + opts.days)
         if train_seed is not None:
             ev.notes.append(f"fqi model {model} (trained {qmodel.trained_days} days, seed {train_seed})")
         paths = write_evaluation(ev, opts.out)

@@ -187,3 +187,44 @@ def print_drivers_table(blocks: dict[str, dict], title: str = "real drivers") ->
     for name, block in blocks.items():
         table.add_row(name, *drivers_cells(block))
     out.print(table)
+
+
+DriversOpt = Annotated[str | None, typer.Option(
+    "--drivers", help="The driver model dispatch plans departures with (docs/design.md §9.7): 'fit' (fit it on the "
+                      "replay's stays that left before its first day), 'none', or a drivers.npz from `evfleet "
+                      "train --sessions`; default: fit for a sessions replay, none otherwise (a model that reads "
+                      "it: the drivers.npz beside it).")]
+DRIVERS_FILE = "drivers.npz"
+
+
+def resolve_drivers(option: str | None, cfg: Config, model: Path | None = None, needed: bool = False):
+    """The driver model `--drivers` asks for (None: none), checked: `fit` needs a sessions replay with enough
+    history, a file must be a driver model, a model that reads its inputs (`needed`) must get one."""
+    from common.learn.drivers import DriverModel, fit_site_model
+
+    sessions = cfg.fleet.source == "sessions"
+    if option is None:
+        beside = None if model is None else Path(model).parent / DRIVERS_FILE
+        option = "fit" if sessions else (str(beside) if needed and beside is not None and beside.is_file() else "none")
+    if option == "none":
+        if needed:
+            raise UserError("--drivers: the model reads a driver model's inputs (it was trained with one): give "
+                            "--drivers fit or a drivers.npz")
+        return None
+    if option == "fit":
+        if not sessions:
+            raise UserError("--drivers fit: only a sessions replay (--sessions FILE) has a history to fit on; give "
+                            "a drivers.npz")
+        from common.model.sessions import build_replay
+
+        history = build_replay(cfg).history
+        assert history is not None
+        drivers = fit_site_model(cfg, history, 0.0)
+        if drivers is None:
+            if needed:
+                raise UserError(f"--drivers fit: too few stays of {cfg.fleet.sessions_file} left before "
+                                f"{cfg.fleet.sessions_start} to fit a driver model the model needs; start later "
+                                "or give a drivers.npz")
+            err.print(f"note: no driver model: too few stays left before {cfg.fleet.sessions_start}")
+        return drivers
+    return DriverModel.load(option)

@@ -12,7 +12,9 @@ from rich.table import Table
 
 from common.model.config import Case, ConfigError
 from services.cli.helpers import (
+    DRIVERS_FILE,
     ConfigOpt,
+    DriversOpt,
     SessionsOpt,
     StartOpt,
     UserError,
@@ -25,8 +27,17 @@ from services.cli.helpers import (
     print_drivers_table,
     progress,
     replay_days,
+    resolve_drivers,
     validated,
 )
+
+
+def model_reads_drivers(policy: object) -> bool:
+    """Whether a policy's Q-function reads the driver model's inputs (it was trained with one)."""
+    from common.control.beliefs import DRIVER_FEATURES
+
+    q = getattr(policy, "q", None)
+    return any(f in DRIVER_FEATURES for f in getattr(q, "features", ()))
 
 
 class SimulateOptions(BaseModel):
@@ -84,6 +95,7 @@ def register(app: typer.Typer) -> None:
         ),
         sessions: SessionsOpt = None,
         start: StartOpt = None,
+        drivers: DriversOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Simulate DAYS days of a case under a policy, in process; write the results to --out."""
@@ -106,10 +118,13 @@ def register(app: typer.Typer) -> None:
             if isinstance(exc, ConfigError):
                 raise
             raise UserError(f"--policy: {exc}") from None
+        reads = model_reads_drivers(pol)  # baselines plan with the declared departures unless --drivers says
+        driver_model = resolve_drivers(drivers if drivers is not None or reads else "none", cfg, model, needed=reads)
         fleet = make_fleet(cfg)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value}/{opts.policy}", total=opts.days)
-            result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task), fleet=fleet)
+            result = run(cfg, pol, opts.days, opts.case, on_day_end=lambda _d: bar.advance(task), fleet=fleet,
+                         drivers=driver_model)
         write_summary(result, cfg, opts.out / "summary.json")
         write_trace(result, opts.out / "trace.csv")
         plot_last_day(result, opts.out / "power_last_day.png")
@@ -186,9 +201,14 @@ def register(app: typer.Typer) -> None:
             "--out", help="Directory for model.npz, training_log.csv, the PNG.")] = Path("out/train"),
         sessions: SessionsOpt = None,
         start: StartOpt = None,
+        drivers: Annotated[bool | None, typer.Option(
+            "--drivers/--no-drivers", help="A sessions replay (default on): also fit the site's driver model "
+            "(drivers.npz) and train the learner planning with it (model.npz), beside the one planning with the "
+            "declared departures (declared/model.npz).")] = None,
         config: ConfigOpt = None,
     ) -> None:
         """Train a fitted-Q-iteration policy (the paper's Algorithm 1) and save it, its log and Fig. 4."""
+        from common.learn.drivers import CrossFitted, fit_site_model
         from common.learn.fqi import FittedQIteration
         from common.learn.training import train as run_training
         from common.learn.training import write_training_outputs
@@ -202,19 +222,54 @@ def register(app: typer.Typer) -> None:
         n_days = replay_days(cfg, opts.days, DEFAULT_TRAIN_DAYS[opts.case])
         params = dict(regressor=opts.regressor, n_estimators=opts.trees, gamma=opts.gamma,
                       n_iterations=opts.iterations, random_state=cfg.seed)
-        learner = FittedQIteration.paper(**params) if exact_paper else FittedQIteration(**params)
-        with progress() as bar:
-            task = bar.add_task(f"training {opts.case.value}", total=n_days)
+        sessions_run = cfg.fleet.source == "sessions"
+        if drivers and not sessions_run:
+            raise UserError("--drivers: only a sessions replay (--sessions FILE) has drivers to learn from")
+        with_drivers = sessions_run if drivers is None else drivers
+        predictor = site_model = None
+        if with_drivers:
+            from common.model.sessions import build_replay
 
-            def on_day(entry: object) -> None:
-                c = getattr(entry, "convergence", None)
-                conv = "—" if c is None else f"{c:.1e}"
-                bar.update(task, advance=1, description=(
-                    f"training {opts.case.value}: day {entry.day} reward {entry.reward:,.0f} "  # type: ignore[attr-defined]
-                    f"ε {entry.epsilon:.2f} C {conv}"))  # type: ignore[attr-defined]
+            history = build_replay(cfg).history
+            assert history is not None
+            with progress() as bar:
+                bar.add_task("fitting the driver model", total=None)
+                try:
+                    predictor = CrossFitted(cfg, history, n_days)
+                    site_model = fit_site_model(cfg, history, float(cfg.time.calendar().day_start_min(n_days)))
+                    if site_model is None:
+                        raise ValueError("too few stays to fit a driver model on this replay")
+                except ValueError as exc:
+                    if drivers:  # asked for: refused; by default the learner plans with the declared departures
+                        raise UserError(f"--drivers: {exc} (train with --no-drivers)") from None
+                    err.print(f"note: no driver model: {exc}; training on the declared departures only")
+                    predictor = None
 
-            result = run_training(cfg, opts.case, n_days, learner, snapshot_days=(0, 36), on_day=on_day)
-        paths = write_training_outputs(result, opts.out)
+        def learn(drivers_in: object, label: str) -> object:
+            learner = (FittedQIteration.paper(**params) if exact_paper
+                       else FittedQIteration(**params, driver_features=drivers_in is not None))
+            with progress() as bar:
+                task = bar.add_task(f"training {opts.case.value}{label}", total=n_days)
+
+                def on_day(entry: object) -> None:
+                    c = getattr(entry, "convergence", None)
+                    conv = "—" if c is None else f"{c:.1e}"
+                    bar.update(task, advance=1, description=(
+                        f"training {opts.case.value}{label}: day {entry.day} "  # type: ignore[attr-defined]
+                        f"reward {entry.reward:,.0f} ε {entry.epsilon:.2f} C {conv}"))  # type: ignore[attr-defined]
+
+                return run_training(cfg, opts.case, n_days, learner, snapshot_days=(0, 36), on_day=on_day,
+                                    drivers=drivers_in)  # type: ignore[arg-type]
+
+        if exact_paper and with_drivers:
+            raise UserError("--exact-paper: the paper's learner reads the paper's state only; add --no-drivers")
+        result = learn(predictor, " with the driver model" if predictor is not None else "")
+        paths = write_training_outputs(result, opts.out)  # type: ignore[arg-type]
+        if predictor is not None:
+            assert site_model is not None
+            paths.append(site_model.save(opts.out / DRIVERS_FILE))
+            declared = learn(None, " on declared departures")
+            paths += write_training_outputs(declared, opts.out / "declared")  # type: ignore[arg-type]
         kind = f"the paper's FQI ({opts.regressor})" if exact_paper else f"evfleet's FQI ({opts.regressor})"
         table = Table(title=f"training {opts.case.value}: {n_days} days, {kind}")
         for c in ("day", "ε", "reward", "PV util", "forced", "misses", "C_d^K", "fit s"):
