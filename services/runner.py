@@ -47,6 +47,7 @@ class UpOptions:
     start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
     sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
     start: date | None = None  # --start: its first day
+    drivers: str | None = None  # --drivers: the aggregator's driver model (fit, none, or a drivers.npz)
 
 
 class ServiceError(RuntimeError):
@@ -109,6 +110,8 @@ def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]
         sim.append("--batch")
     sim += ["--sessions-out", str(opts.out)]  # a sessions replay: the stations own its truth, and write its figures
     agg = ["aggregator", "--case", opts.case.value, *choice, "--out", str(opts.out), *common]
+    if opts.drivers is not None:
+        agg += ["--drivers", opts.drivers]
     if opts.learn is not None:
         regressor, trees, iterations, gamma = opts.learn
         # Lockstep (--speed 0): a day's first decision waits for the refit, so the simulator waits

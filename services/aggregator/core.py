@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.control.beliefs import DepartureBeliefs, StayPredictor
 from common.control.controller import Commands, Controller
 from common.control.dispatch import band_kw
 from common.control.observation import FleetView
@@ -94,9 +95,10 @@ class AggregatorCore:
     """Fleet view from statuses, state, policy, dispatch and the run's records."""
 
     def __init__(self, config: Config, case: Case, policy: Policy, expected_daily_kwh: float | None = None,
-                 n_slots: int | None = None) -> None:
+                 n_slots: int | None = None, drivers: StayPredictor | None = None) -> None:
         """`expected_daily_kwh` only labels the run's summary (sim mode: the simulated fleet's `E`, handed in by
-        the simulator's side); control follows the purchased curve received (`on_reference`)."""
+        the simulator's side); control follows the purchased curve received (`on_reference`). `drivers`: a driver
+        model dispatch plans departures with (docs/design.md §9.7), as in process."""
         self.config, self.case, self.policy = config, Case(case), policy
         policy.reset(config, self.case)
         self.expected_daily_kwh = expected_daily_kwh
@@ -105,7 +107,11 @@ class AggregatorCore:
         self.calendar = t.calendar()
         self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.reference = None if self.case is Case.pv else ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
-        self.control = Controller(config, self.case, n, self.reference)
+        beliefs = None
+        if drivers is not None:
+            d = config.drivers
+            beliefs = DepartureBeliefs(drivers, d.quantile, self.calendar, n, d.priority_quantile)
+        self.control = Controller(config, self.case, n, self.reference, beliefs)
         self.stays = Stays(config, n)
         self.dt_h = self.step_min / 60.0
         self.validity_min = t.control_step_min + self.step_min / 2  # a little more than a control step
@@ -301,7 +307,7 @@ class AggregatorCore:
             self._take(idx, np.full(n, msg.time), msg.column("plugged"), msg.column("departure"),
                        msg.column("energy_needed_kwh"), msg.column("energy_to_full_kwh"), msg.column("power_kw"),
                        msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
-                       msg.column("soc"))
+                       msg.column("soc"), msg.station_id)
         self._pending_cols = []
 
     def _apply_pending_rows(self) -> None:
@@ -312,6 +318,7 @@ class AggregatorCore:
         cols = {name: np.concatenate([getattr(r, name) for _, r in batches]) for name in (
             "time", "plugged", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
             "min_power_kw", "modulating", "soc")}
+        stations = [s for _, r in batches for s in r.station_id]
         # The latest row of each EV (unique over the reversed order keeps the last occurrence), unless a message
         # of its own came after it (still in `_pending`: an earlier one was dropped as the row came).
         _, first = np.unique(idx[::-1], return_index=True)
@@ -321,9 +328,10 @@ class AggregatorCore:
         if last.size < idx.size:
             idx = idx[last]
             cols = {k: v[last] for k, v in cols.items()}
+            stations = [stations[i] for i in last.tolist()]
         self._take(idx, cols["time"], cols["plugged"], cols["departure"], cols["energy_needed_kwh"],
                    cols["energy_to_full_kwh"], cols["power_kw"], cols["max_power_kw"], cols["min_power_kw"],
-                   cols["modulating"], cols["soc"])
+                   cols["modulating"], cols["soc"], stations)
 
     def _apply_pending_statuses(self) -> None:
         if not self._pending:
@@ -342,26 +350,27 @@ class AggregatorCore:
             np.array([m.min_power_kw for m in msgs], dtype=np.float64),
             np.array([m.modulating for m in msgs], dtype=bool),
             np.array([nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
+            [m.station_id for m in msgs],
         )
 
     def _take(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
               needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
-              modulating: np.ndarray, soc: np.ndarray) -> None:
+              modulating: np.ndarray, soc: np.ndarray, station: list[str] | None = None) -> None:
         """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied."""
         if self._ranks_stale:
             self._rank_ids()
         epoch = self.clock.epoch_s
         view = self.view
         was = view.plugged[idx] & view.known[idx]
+        at_min = (time_s - epoch) / 60.0
         departure, to_full, ended = self.stays.observe(
-            idx, view.tie_rank[idx], was, (time_s - epoch) / 60.0, plugged, (departure_s - epoch) / 60.0, needed,
-            to_full)
+            idx, view.tie_rank[idx], was, at_min, plugged, (departure_s - epoch) / 60.0, needed, to_full)
         self._ended[0] += ended.departures
         self._ended[1] += ended.deadline_misses
         self._ended[2] += ended.shortfall_kwh
         view.apply(Report(plugged=plugged, departure_min=departure, energy_needed_kwh=needed,
                           energy_to_full_kwh=to_full, max_power_kw=max_kw, soc=soc, min_power_kw=min_kw,
-                          modulating=modulating), idx)
+                          modulating=modulating, station_id=station), idx, at_min)
         self.power[idx] = power
 
     # -- the tick -------------------------------------------------------------------------------

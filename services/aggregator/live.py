@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from common.control.beliefs import StayPredictor
 from common.control.policy import Policy
 from common.model.config import Case, Config
 from common.wire.bus import BusConfig, Inbox, Keys, open_session
@@ -74,12 +75,13 @@ class LiveOptions:
     reference: Curve | None = None  # the purchased curve from a file (beside, or instead of, the bus's)
     validity_s: float | None = None  # commands' validity in the clock's seconds (default: 1.25 periods)
     query_timeout_s: float = 2.0  # how long the start-up and rejoin queries wait for replies
+    drivers: StayPredictor | None = None  # a driver model to plan departures with (docs/design.md §9.7)
 
 
 def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: LiveOptions,
              now: Callable[[], float] = time.time, on_step: Callable[[AggregatorCore], None] | None = None) -> int:
     """Control on the wall clock until stopped (Ctrl-C, `opts.stop`, `opts.max_steps`); return the steps run."""
-    core = AggregatorCore(config, case, policy)
+    core = AggregatorCore(config, case, policy, drivers=opts.drivers)
     core.flags.update(opts.flags)
     control_s = config.time.control_step_min * 60.0
     period = opts.period_s or control_s

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from common.control.beliefs import StayPredictor
 from common.control.policy import Policy
 from common.model.config import Case, Config
 from common.sim.records import DaySummary, SimResult
@@ -61,6 +62,7 @@ class AggregatorOptions:
     # The simulated fleet's `E` for the summary (sim mode; handed in by the simulator's side, never controlled on).
     expected_daily_kwh: float | None = None
     reference: Curve | None = None  # the purchased curve from a file (`--reference`), beside the bus's
+    drivers: StayPredictor | None = None  # a driver model to plan departures with (docs/design.md §9.7)
 
 
 STATUS_TAGS = ("status", "status" + ROWS, "batch")  # what `take_statuses` takes
@@ -194,7 +196,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
     Started while a run is going on (a restart), it joins at the next tick: the statuses of that step
     it missed come from the stations' queryable (`recover_statuses`).
     """
-    core = AggregatorCore(config, case, policy, opts.expected_daily_kwh)
+    core = AggregatorCore(config, case, policy, opts.expected_daily_kwh, drivers=opts.drivers)
     core.records.on_day_end = on_day_end
     core.flags.update(opts.flags)
     feeder = CurveFeeder(opts.reference, config.time.calendar()) if opts.reference is not None else None

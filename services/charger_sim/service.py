@@ -102,6 +102,8 @@ class Stations:
         self._cmd_ids: tuple[list[str], np.ndarray] | None = None
         self._home_ids = np.array(["home-" + e for e in self.ids], dtype=object)
         self._work_ids = np.array(["work-" + e for e in self.ids], dtype=object)
+        if isinstance(self.fleet, SessionFleet):  # a replay's stations are the file's: their ids are what they report
+            self._home_ids = self._work_ids = np.array(self.fleet.replay.stations, dtype=object)
         self._station_ids: tuple[np.ndarray, list[str]] | None = None
 
     def apply(self, cmd: ChargeCommand, source: str = "") -> bool:
@@ -174,7 +176,7 @@ class Stations:
         now = self.clock.epoch(f.now)
         plugged = rep.plugged.tolist()
         dep = (self.clock.epoch_s + rep.departure_min * 60.0).tolist()
-        station = np.where((f.location == HOME) | (f.location == TO_WORK), "home-", "work-").tolist()
+        station = np.where((f.location == HOME) | (f.location == TO_WORK), self._home_ids, self._work_ids).tolist()
         needed, full = rep.energy_needed_kwh.tolist(), rep.energy_to_full_kwh.tolist()
         power, pmax, soc = f.power_kw.tolist(), rep.max_power_kw.tolist(), rep.soc.tolist()
         pmin, modulating = rep.min_power_kw.tolist(), rep.modulating.tolist()
@@ -182,7 +184,7 @@ class Stations:
         for i, ev in enumerate(self.ids):
             p = plugged[i]
             out.append({
-                "v": 1, "seq": seq0 + i, "time": now, "ev_id": ev, "station_id": station[i] + ev, "plugged": p,
+                "v": 1, "seq": seq0 + i, "time": now, "ev_id": ev, "station_id": station[i], "plugged": p,
                 "departure": dep[i] if p else None, "energy_needed_kwh": needed[i], "energy_to_full_kwh": full[i],
                 "power_kw": power[i], "max_power_kw": pmax[i], "min_power_kw": pmin[i], "modulating": modulating[i],
                 "soc": soc[i] if p and soc[i] == soc[i] else None,  # NaN: a station that cannot read it

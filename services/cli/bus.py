@@ -13,6 +13,7 @@ import typer
 
 from services.cli.helpers import (
     ConfigOpt,
+    DriversOpt,
     SessionsOpt,
     StartOpt,
     UserError,
@@ -24,6 +25,7 @@ from services.cli.helpers import (
     print_drivers_table,
     progress,
     replay_days,
+    resolve_drivers,
 )
 
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
@@ -140,6 +142,16 @@ def _policy(policy: str | None, model: Path | None, config, case):
         raise UserError(f"--model: {exc}") from None
     except ValueError as exc:
         raise UserError(f"--policy: {exc}") from None
+
+
+def _drivers_for(option: str | None, policy: object, config, model: Path | None):
+    """The driver model a service plans with: `--drivers`, else the one a model that reads it needs (the
+    drivers.npz beside it; a sessions replay fits its own), else none: baselines plan with declared departures."""
+    from services.cli.offline import model_reads_drivers
+
+    reads = model_reads_drivers(policy)
+    return resolve_drivers(option if option is not None or reads else "none", config, model, needed=reads,
+                           targets=("stay_h",))  # control reads the stays alone
 
 
 def _service_policy(policy: str | None, model: Path | None, config, case):
@@ -487,6 +499,7 @@ def register(app: typer.Typer) -> None:
         mode: ModeOpt = "client",
         sessions: SessionsOpt = None,
         start: StartOpt = None,
+        drivers: DriversOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Keep the fleet view from statuses, act with a policy, command every plugged EV."""
@@ -508,7 +521,7 @@ def register(app: typer.Typer) -> None:
             # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
             pol, flags = _service_policy(policy, model, cfg, case)
             opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
-                               reference=curve)
+                               reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
             n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
             typer.echo(f"aggregator: {n} control steps (live)", err=True)
             return
@@ -525,7 +538,7 @@ def register(app: typer.Typer) -> None:
         # Sim mode: the summary names the simulated fleet's expected energy, a figure of the simulator's side; the
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
-                                     reference=curve)
+                                     reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
         try:
             result = _service_errors(lambda: run_aggregator(
                 cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
@@ -573,6 +586,7 @@ def register(app: typer.Typer) -> None:
                                                         "failover; docs/services.md).")] = None,
         sessions: SessionsOpt = None,
         start: StartOpt = None,
+        drivers: DriversOpt = None,
         config: ConfigOpt = None,
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
@@ -605,11 +619,15 @@ def register(app: typer.Typer) -> None:
                                 "choose another --out")
             policy = "random"
         else:
-            _policy(policy, model, cfg, case)  # fail fast, before any process starts
+            # Fail fast, before any process starts: the policy, and the driver model it plans with (fitted here
+            # once and handed to the aggregator as a file, so that it starts at once).
+            fitted = _drivers_for(drivers, _policy(policy, model, cfg, case), cfg, model)
+            if fitted is not None and (drivers is None or drivers == "fit"):
+                drivers = str(fitted.save(out_dir / "drivers.npz"))
         learner = (regressor, trees, iterations, gamma) if learn else None
         opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
                          evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner,
-                         sessions=sessions, start=start.date() if start is not None else None)
+                         sessions=sessions, start=start.date() if start is not None else None, drivers=drivers)
         if stations == "ocpp":
             opts.stations = "ocpp"
         # The router's port is random unless --port: say how to watch this very run.

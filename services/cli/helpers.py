@@ -197,9 +197,11 @@ DriversOpt = Annotated[str | None, typer.Option(
 DRIVERS_FILE = "drivers.npz"
 
 
-def resolve_drivers(option: str | None, cfg: Config, model: Path | None = None, needed: bool = False):
+def resolve_drivers(option: str | None, cfg: Config, model: Path | None = None, needed: bool = False,
+                    targets: tuple[str, ...] | None = None):
     """The driver model `--drivers` asks for (None: none), checked: `fit` needs a sessions replay with enough
-    history, a file must be a driver model, a model that reads its inputs (`needed`) must get one."""
+    history, a file must be a driver model, a model that reads its inputs (`needed`) must get one. `targets`:
+    what a fitted one predicts (default both: its calibration reports the energy too)."""
     from common.learn.drivers import DriverModel, fit_site_model
 
     sessions = cfg.fleet.source == "sessions"
@@ -219,7 +221,7 @@ def resolve_drivers(option: str | None, cfg: Config, model: Path | None = None, 
 
         history = build_replay(cfg).history
         assert history is not None
-        drivers = fit_site_model(cfg, history, 0.0)
+        drivers = fit_site_model(cfg, history, 0.0, *((targets,) if targets else ()))
         if drivers is None:
             if needed:
                 raise UserError(f"--drivers fit: too few stays of {cfg.fleet.sessions_file} left before "
