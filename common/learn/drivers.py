@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from common.control.beliefs import StayFacts, stay_facts
 from common.learn.forest import FlatForest, ForestFormatError, walk
@@ -45,7 +46,7 @@ LEVELS: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 
 TARGETS: tuple[str, ...] = ("stay_h", "energy_kwh")
 FEATURES: tuple[str, ...] = ("arrival_h", "weekday", "declared_h", "request_kwh", "station_stay_h",
                              "station_ratio", "station_n", "driver_stay_h", "driver_ratio", "driver_n")
-_ARRAYS = ("feature", "threshold", "left", "right", "value", "roots", "missing_left", "group", "baseline")
+_ARRAYS = ("feature", "threshold", "left", "right", "value", "roots", "missing_left", "group", "baseline", "arrivals")
 
 
 class DriverModelError(ConfigError):
@@ -136,24 +137,8 @@ class DriverModel:
         if idx.size < 2 * self.min_samples_leaf:
             raise ValueError(f"a driver model needs at least {2 * self.min_samples_leaf} stays, not {idx.size}")
         idx = idx[np.argsort(table.arrive_min[idx], kind="stable")]
-        facts = _facts(table, calendar, idx)
+        x, used, by_station, by_driver = _design(table, calendar, idx)
         stay_h = (table.depart_min[idx] - table.arrive_min[idx]) / 60.0
-        ratio = _ratio(stay_h, facts.declared_h)
-        by_station: dict[str, _Running] = {}
-        by_driver: dict[str, _Running] = {}
-        st_prior: list[Prior | None] = []
-        dr_prior: list[Prior | None] = []
-        for i in range(idx.size):  # what was known of its station and driver when each stay plugged in
-            s, d = facts.station[i], facts.driver[i]
-            st_prior.append(by_station[s].prior() if s in by_station else None)
-            dr_prior.append(by_driver[d].prior() if d is not None and d in by_driver else None)
-            by_station.setdefault(s, _Running()).add(float(stay_h[i]), float(ratio[i]))  # type: ignore[arg-type]
-            if d is not None:
-                by_driver.setdefault(d, _Running()).add(float(stay_h[i]), float(ratio[i]))
-        x = _matrix(facts, st_prior, dr_prior)
-        # A column without two distinct values (no driver ids in the file, one station) says nothing, and
-        # scikit-learn's binning refuses it: the trees are grown on the others.
-        used = np.flatnonzero([np.unique(c[~np.isnan(c)]).size > 1 for c in x.T])
         targets = {"stay_h": stay_h, "energy_kwh": table.real_delivered_kwh[idx]}
         trees: list[FlatForest] = []
         missing: list[np.ndarray] = []
@@ -164,7 +149,10 @@ class DriverModel:
                 loss="quantile", quantile=level, max_iter=self.max_iter, learning_rate=self.learning_rate,
                 max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf, early_stopping=False,
                 random_state=self.random_state)
-            est.fit(x[:, used], targets[name])
+            # One OpenMP thread: a site's few thousand stays are too few to share out, and on a busy machine
+            # OpenMP's spinning threads made the fit 20–30 times slower (measured: 49–72 s against 2–4 s).
+            with threadpool_limits(limits=1, user_api="openmp"):
+                est.fit(x[:, used], targets[name])
             forest, miss = _flatten(est, used, x.shape[1])
             trees.append(forest)
             missing.append(miss)
@@ -210,8 +198,7 @@ class DriverModel:
         m = len(self.levels)
         if facts.n == 0:
             return {t: np.zeros((0, m)) for t in targets}
-        x = _matrix(facts, [self.stations_.get(s) if s is not None else None for s in facts.station],
-                    [self.drivers_.get(d) if d is not None else None for d in facts.driver])
+        x = prediction_design(self, facts)
         f = self.forest_
         out = {}
         for t in targets:  # only the trees of the targets asked for (control reads the stay alone)
@@ -245,12 +232,11 @@ class DriverModel:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, "params": self.get_params(),
                 "features": list(FEATURES), "n_features": self.forest_.n_features,
                 "n_train": self.n_train_, "stations": table(self.stations_), "drivers": table(self.drivers_),
-                "arrivals_kwh": self.arrivals_.round(12).tolist(),
                 "arrays_sha256": self._digest()}
 
     def _arrays(self) -> dict[str, np.ndarray]:
         return {**self.forest_.arrays(), "missing_left": self.missing_left_, "group": self.group_,
-                "baseline": self.baseline_}
+                "baseline": self.baseline_, "arrivals": self.arrivals_}
 
     def _digest(self) -> str:
         import hashlib
@@ -306,7 +292,7 @@ class DriverModel:
 
             model._set(forest, arrays["missing_left"], arrays["group"].astype(np.int64),
                        arrays["baseline"].astype(np.float64), table(meta["stations"]), table(meta["drivers"]),
-                       int(meta["n_train"]), np.asarray(meta["arrivals_kwh"], dtype=np.float64))
+                       int(meta["n_train"]), arrays["arrivals"])
         except (ForestFormatError, KeyError, ValueError, TypeError, IndexError) as exc:
             raise DriverModelError(f"{path}: corrupt driver model ({exc})") from None
         if model._digest() != meta.get("arrays_sha256"):
@@ -361,6 +347,42 @@ def arrival_profile(table: SessionTable, calendar: Calendar, idx: np.ndarray) ->
     span = range(int(days.min()), int(days.max()) + 1)
     n = np.bincount([int(calendar.date_of(d).weekday() >= 5) for d in span], minlength=2).astype(np.float64)
     return np.divide(out, np.maximum(n, 1.0)[:, None])
+
+
+def _design(table: SessionTable, calendar: Calendar, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """The inputs of the stays `idx` (in arrival order) as training rows: each row's station and driver priors from
+    the stays before it alone; the columns with something to learn from; the running tables at the end."""
+    facts = _facts(table, calendar, idx)
+    stay_h = (table.depart_min[idx] - table.arrive_min[idx]) / 60.0
+    ratio = _ratio(stay_h, facts.declared_h)
+    by_station: dict[str, _Running] = {}
+    by_driver: dict[str, _Running] = {}
+    st_prior: list[Prior | None] = []
+    dr_prior: list[Prior | None] = []
+    for i in range(idx.size):  # what was known of its station and driver when each stay plugged in
+        s, d = facts.station[i], facts.driver[i]
+        st_prior.append(by_station[s].prior() if s in by_station else None)
+        dr_prior.append(by_driver[d].prior() if d is not None and d in by_driver else None)
+        by_station.setdefault(s, _Running()).add(float(stay_h[i]), float(ratio[i]))  # type: ignore[arg-type]
+        if d is not None:
+            by_driver.setdefault(d, _Running()).add(float(stay_h[i]), float(ratio[i]))
+    x = _matrix(facts, st_prior, dr_prior)
+    # A column without two distinct values (no driver ids in the file, one station) says nothing, and
+    # scikit-learn's binning refuses it: the trees are grown on the others.
+    used = np.flatnonzero([np.unique(c[~np.isnan(c)]).size > 1 for c in x.T])
+    return x, used, by_station, by_driver
+
+
+def training_design(table: SessionTable, calendar: Calendar, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, the columns grown on) of the stays `idx`, in that (arrival) order, as `DriverModel.fit` sees them."""
+    x, used, _, _ = _design(table, calendar, np.asarray(idx, dtype=np.int64))
+    return x, used
+
+
+def prediction_design(model: DriverModel, facts: StayFacts) -> np.ndarray:
+    """The inputs of stays plugging in now, with the station and driver tables of a fitted model."""
+    return _matrix(facts, [model.stations_.get(s) if s is not None else None for s in facts.station],
+                   [model.drivers_.get(d) if d is not None else None for d in facts.driver])
 
 
 def _facts(table: SessionTable, calendar: Calendar, idx: np.ndarray) -> StayFacts:

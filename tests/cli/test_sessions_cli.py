@@ -126,3 +126,46 @@ def test_config_file_source_and_commands_that_take_no_replay(tmp_path, files, ca
         assert _run([*argv, "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
         err = capsys.readouterr().err.strip()
         assert "commute" in err and len(err.splitlines()) == 1
+
+
+def test_train_and_evaluate_with_the_driver_model_by_default(tmp_path, capsys):
+    """`train --sessions` fits the site's driver model and trains the learner with it beside one on declared
+    departures; `evaluate --sessions` shows every policy with and without it, and its calibration (§9.7)."""
+    from tests.drivers_data import habits
+
+    path = write_csv(tmp_path / "h.csv.gz", habits(days=21))
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[drivers]\nmax_iter = 20\nfolds = 2\n")
+    model = tmp_path / "train"
+    assert _run(["train", "--sessions", str(path), "--case", "load", "--start", "2020-05-04", "--days", "10",
+                 "--trees", "3", "--iterations", "2", "--config", str(cfg), "--out", str(model)]) == 0
+    assert (model / "drivers.npz").is_file() and (model / "declared" / "model.npz").is_file()
+    meta = json.loads(str(__import__("numpy").load(model / "model.npz")["meta"]))
+    assert meta["learner"].get("driver_features") and "leaving_1h_kwh" in meta["features"]
+    out = tmp_path / "ev"
+    assert _run(["evaluate", "--sessions", str(path), "--case", "load", "--start", "2020-05-17", "--days", "5",
+                 "--model", str(model / "model.npz"), "--no-on-off", "--config", str(cfg), "--out", str(out)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert {"fqi", "fqi+drivers", "greedy", "greedy+drivers", "mpc", "mpc+drivers", "uncontrolled"} <= set(
+        data["drivers"])
+    cal = data["driver_model"]
+    assert cal["stays"] > 0 and cal["stay_h"]["pinball"] < cal["stay_h"]["pinball_declared"]
+    md = (out / "results.md").read_text()
+    assert "gap closed" in md and "Driver model: fitted on" in md
+    drivers = data["drivers"]
+    assert drivers["greedy+drivers"]["left_early_kwh"] < drivers["greedy"]["left_early_kwh"]
+    capsys.readouterr()
+    # Without a driver model: only the declared rows; a model that reads one cannot run without it.
+    out2 = tmp_path / "ev2"
+    assert _run(["evaluate", "--sessions", str(path), "--case", "load", "--start", "2020-05-17", "--days", "2",
+                 "--drivers", "none", "--no-on-off", "--config", str(cfg), "--out", str(out2)]) == 0
+    assert "greedy+drivers" not in json.loads((out2 / "results.json").read_text())["drivers"]
+    for argv, match in (
+            (["evaluate", "--sessions", str(path), "--start", "2020-05-17", "--days", "2", "--model",
+              str(model / "model.npz"), "--drivers", "none"], "reads a driver model"),
+            (["evaluate", "--days", "1", "--drivers", "fit"], "only a sessions replay"),
+            (["simulate", "--sessions", str(path), "--drivers", str(tmp_path / "nope.npz")], "does not exist")):
+        assert _run([*argv, "--out", str(tmp_path / "x")]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        errors = [line for line in err.splitlines() if "error" in line]  # after the file's one-line report
+        assert len(errors) == 1 and match in errors[0] and "Traceback" not in err, err

@@ -56,3 +56,26 @@ def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
     for name in ("trace.csv", "summary.json", "sessions.csv"):
         assert (up / name).read_text() == (sim / name).read_text(), name
     assert json.loads((up / "summary.json").read_text())["sessions"]["sessions"] > 20
+
+
+def test_up_equals_simulate_with_the_driver_model(tmp_path):
+    """The aggregator plans with the same driver model as the simulator (`up` fits it once and hands it over)."""
+    from tests.drivers_data import habits
+    from tests.sessions_data import write_csv
+
+    path = write_csv(tmp_path / "h.csv.gz", habits(days=16))
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[drivers]\nmax_iter = 20\n")
+    sim, up, plain = tmp_path / "sim", tmp_path / "up", tmp_path / "plain"
+    args = ["--case", "load", "--policy", "greedy", "--sessions", str(path), "--start", "2020-05-18", "--days", "2",
+            "--config", str(cfg)]
+    a = _evfleet("simulate", *args, "--drivers", "fit", "--out", str(sim))
+    assert a.returncode == 0, a.stderr + a.stdout
+    b = _evfleet("up", *args, "--drivers", "fit", "--speed", "0", "--out", str(up))
+    assert b.returncode == 0, b.stderr + b.stdout
+    for name in ("trace.csv", "summary.json", "sessions.csv"):
+        assert (up / name).read_text() == (sim / name).read_text(), name
+    assert (up / "drivers.npz").is_file()
+    c = _evfleet("simulate", *args, "--out", str(plain))
+    assert c.returncode == 0, c.stderr + c.stdout
+    assert (plain / "trace.csv").read_text() != (sim / "trace.csv").read_text()  # it did plan otherwise
