@@ -98,8 +98,9 @@ def test_the_plant_is_sized_to_the_site_at_the_paper_ratio(tmp_path):
 def test_a_stay_still_plugged_at_midnight_is_not_known_yet(tmp_path):
     sessions = habits(days=21)
     evening = START + timedelta(days=15, hours=20)  # Tuesday 2020-05-19 20:00 (day 1) until Wednesday 10:00
-    overnight = sessions + [sessions[0].__class__("night", "CA-999", evening, evening + timedelta(hours=14), 30.0,
-                                                  evening + timedelta(hours=14), 30.0)]
+    night = sessions[0].__class__("night", "CA-999", evening, evening + timedelta(hours=14), 30.0,
+                                  evening + timedelta(hours=14), 30.0)
+    overnight = [*sessions, night]
     cfg = _cfg(tmp_path, overnight)
     table = build_replay(cfg).history
     base = _cfg(tmp_path, sessions, "base.csv.gz")
