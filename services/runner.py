@@ -47,6 +47,9 @@ class UpOptions:
     start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
     sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
     start: date | None = None  # --start: its first day
+    # The purchased curve: "sim" (the simulator publishes the case's), a curve file (the aggregator's --reference),
+    # or "openadr" (a lab VTN sends the case's curve to an openadr-ven, which publishes it; docs/openadr.md).
+    reference: str = "sim"
 
 
 class ServiceError(RuntimeError):
@@ -126,9 +129,41 @@ def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]
         "pv_feed": _cmd("pv-feed", *common),
         "charger_sim": _cmd(*sim),
     }
+    if opts.reference != "sim":
+        commands = _with_reference(commands, opts, common, sim, agg)
     if opts.stations == "ocpp":
         commands = _with_ocpp(commands, opts, endpoints, sim)
     return commands
+
+
+# What `up` starts besides the site's services that runs until stopped, as the router does.
+LONG_RUNNING = ("router", "openadr_vtn", "openadr_ven")
+
+
+def _with_reference(commands: dict[str, list[str]], opts: UpOptions, common: list[str], sim: list[str],
+                    agg: list[str]) -> dict[str, list[str]]:
+    """`--reference FILE|openadr`: the simulator publishes no curve; the aggregator reads the file, or a lab VTN
+    sends the case's curve to a VEN that publishes it, and the stations wait for the VEN to be enrolled."""
+    from common.wire.bus import free_port
+
+    sim = [*sim, "--no-reference"]
+    out: dict[str, list[str]] = {}
+    if opts.reference == "openadr":
+        port = free_port()
+        vtn = ["openadr-vtn", "--listen", f"127.0.0.1:{port}", "--case", opts.case.value, "--days", str(opts.days),
+               "--ven-name", opts.site, "--reports-out", str(opts.out / "logs" / "openadr_vtn_reports.json")]
+        for flag in ("--config", "--seed", "--evs", "--sessions", "--start"):
+            if flag in common:
+                vtn += [flag, common[common.index(flag) + 1]]
+        out["openadr_vtn"] = _cmd(*vtn)
+        out["openadr_ven"] = _cmd("openadr-ven", "--vtn-url", f"http://127.0.0.1:{port}/OpenADR2/Simple/2.0b",
+                                  "--ven-name", opts.site, "--sim-clock",
+                                  "--stats", str(opts.out / "logs" / "openadr_ven_stats.json"), *common)
+        sim += ["--wait-for", "aggregator,pv_feed,openadr_ven"]
+    else:
+        agg = [*agg, "--reference", opts.reference]
+    out |= {"aggregator": _cmd(*agg), "pv_feed": commands["pv_feed"], "charger_sim": _cmd(*sim)}
+    return {**out, **{k: v for k, v in commands.items() if k not in out}}
 
 
 def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[str],
@@ -246,7 +281,7 @@ def run_services(opts: UpOptions, on_poll: Callable[[], None] | None = None) -> 
     for name in (SESSIONS_CSV, SESSIONS_JSON):  # a previous run's real-driver figures are not this run's
         (opts.out / name).unlink(missing_ok=True)
     run_processes({name: (cmd, logs / f"{name}.log") for name, cmd in service_commands(opts, port).items()},
-                  routers={"router"}, timeout_s=opts.timeout_s, on_poll=on_poll)
+                  routers=set(LONG_RUNNING), timeout_s=opts.timeout_s, on_poll=on_poll)
     attach_sessions_file(opts.out)  # a sessions replay: its figures into the summary, as `simulate`'s
 
 

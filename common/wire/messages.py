@@ -36,7 +36,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 from pydantic_core import PydanticCustomError
 
 SCHEMA_VERSION = 1
@@ -52,6 +52,7 @@ MAX_TIME_S = 1e11  # epoch seconds, about year 5138
 MAX_EV_KW = 1e4  # one EV: 10 MW (megawatt charging peaks at 3.75 MW)
 MAX_EV_KWH = 1e4  # one EV: 10 MWh (the largest truck packs hold about 1 MWh)
 MAX_SITE_KW = 1e9  # one PV feed: 1 TW
+MAX_PRICE = 1e6  # currency per kWh: beyond any market cap (negative prices are real)
 MAX_BATCH = 1_000_000  # EVs in one batch: the CLI's fleet limit (`--evs`), as the simulator sends one batch
 MAX_ENTRIES = 1_000  # entries of a telemetry map (a handful of features, reasons, flags)
 MAX_TEXT = 4_096  # characters of a telemetry string (a policy name may carry a model path)
@@ -337,13 +338,26 @@ class ReferenceSchedule(Message):
     step_s: float = Field(gt=0, le=86_400, description="Length of each value's interval, seconds.")
     values_kw: list[Annotated[float, Field(ge=0, le=MAX_SITE_KW, allow_inf_nan=False)]] = Field(
         min_length=1, max_length=MAX_BATCH, description="kW bought over each interval.")
+    # Optional, and left off the wire when unset (a feed that sends neither sends the bytes it always did).
+    price: list[Annotated[float, Field(ge=-MAX_PRICE, le=MAX_PRICE, allow_inf_nan=False)] | None] | None = Field(
+        default=None, max_length=MAX_BATCH, description="The energy price over each interval (currency per kWh; "
+        "null: none known), as a utility sent it (OpenADR ELECTRICITY_PRICE; docs/openadr.md).")
+    flag: Text | None = Field(default=None, description="A degraded condition of the feed in force (e.g. its "
+                              "utility unreachable: the curve is the last accepted one); the aggregator shows it "
+                              "in its telemetry flags as `reference_feed` until a schedule without one arrives.")
 
     @model_validator(mode="after")
     def _check_end(self) -> ReferenceSchedule:
         end = self.start + len(self.values_kw) * self.step_s
         if end > MAX_TIME_S:
             raise _error("out_of_range", f"the schedule ends at {end:g}, beyond {MAX_TIME_S:g}")
+        if self.price is not None and len(self.price) != len(self.values_kw):
+            raise _error("inconsistent", f"{len(self.price)} prices for {len(self.values_kw)} values")
         return self
+
+    @model_serializer(mode="wrap")
+    def _omit_unset(self, handler: Callable[[ReferenceSchedule], dict[str, Any]]) -> dict[str, Any]:
+        return {k: v for k, v in handler(self).items() if v is not None or k not in ("price", "flag")}
 
 
 class EVStatusBatch(Message):

@@ -105,6 +105,7 @@ class AggregatorCore:
         self.calendar = t.calendar()
         self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.reference = None if self.case is Case.pv else ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
+        self.price: ReferenceCurve | None = None  # the energy price a feed sent (currency/kWh), if any
         self.control = Controller(config, self.case, n, self.reference)
         self.stays = Stays(config, n)
         self.dt_h = self.step_min / 60.0
@@ -232,6 +233,14 @@ class AggregatorCore:
         """A purchased schedule (tracking cases): it replaces the curve where it covers it."""
         if self.reference is not None:
             self.reference.put(msg.start, msg.step_s, msg.values_kw)
+        if msg.flag is not None:  # the feed's own degraded condition (docs/openadr.md), until it says otherwise
+            self.flags["reference_feed"] = msg.flag
+        else:
+            self.flags.pop("reference_feed", None)
+        if msg.price is not None:  # carried for the controllers that use it (none does yet): kept on the same grid
+            if self.price is None:
+                self.price = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
+            self.price.put(msg.start, msg.step_s, [np.nan if p is None else p for p in msg.price])
 
     def reference_missing(self, k: int, n: int) -> bool:
         """Whether the curve lacks any of steps k … k+n−1 (always False in the PV case)."""

@@ -55,6 +55,7 @@ evaluate.register(app)
 bus.register(app)
 monitor.register(app)
 __import__("services.cli.ocpp", fromlist=["register"]).register(app)  # evfleet ocpp-gateway
+__import__("services.cli.openadr", fromlist=["register"]).register(app)  # evfleet openadr-ven, openadr-vtn
 
 
 def main(argv: list[str] | None = None) -> None:

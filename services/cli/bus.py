@@ -229,6 +229,20 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
               f"{base.out}/<site>/logs, the routers' in {base.out}/logs)")
 
 
+def _up_reference(opts, reference: str, cfg) -> None:
+    """`up --reference FILE|openadr`: checked before any process starts (one-line errors)."""
+    from common.model.config import Case
+    from services.reference_feed.curve import load_curve
+
+    if opts.case is Case.pv:
+        raise UserError("--reference: the pv case follows PV, not a purchased curve")
+    if reference != "openadr":
+        path = Path(reference)
+        load_curve(path, cfg.time.calendar().zone)  # ConfigError: one line naming the file
+        reference = str(path.resolve())
+    opts.reference = reference
+
+
 def register(app: typer.Typer) -> None:
     """Add the service commands to `app`."""
     from common.model.config import Case
@@ -317,6 +331,9 @@ def register(app: typer.Typer) -> None:
                                                  "energies to the bit); off: OCPP's standard fields only.")] = True,
         sessions_out: Annotated[Path | None, typer.Option(help="A sessions replay: write sessions.csv and "
                                                           "sessions.json (the real-driver figures) here.")] = None,
+        reference: Annotated[bool, typer.Option("--reference/--no-reference", help="Publish the simulated case's "
+                                                "purchased curve (off: another feed does, e.g. an openadr-ven).")]
+        = True,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -337,8 +354,8 @@ def register(app: typer.Typer) -> None:
         bus = _bus(site, connect, mode)
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
                           start_timeout_s=start_timeout,
-                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case,
-                          sessions_out=sessions_out)
+                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()),
+                          reference_case=case if reference else Case.pv, sessions_out=sessions_out)
         if protocol == "ocpp":
             from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
             from services.ocpp_gateway.service import parse_listen
@@ -571,6 +588,10 @@ def register(app: typer.Typer) -> None:
         sites_file: Annotated[Path | None, typer.Option("--sites-file", help="--sites: a TOML or JSON file listing "
                                                         "the sites (name, case, policy, evs, seed, settings, router, "
                                                         "failover; docs/services.md).")] = None,
+        reference: Annotated[str, typer.Option("--reference", help="The purchased curve: sim (the simulator "
+                                               "publishes the case's), a curve FILE (the aggregator's --reference), "
+                                               "or openadr (a lab VTN sends the case's curve to an openadr-ven; "
+                                               "docs/openadr.md).")] = "sim",
         sessions: SessionsOpt = None,
         start: StartOpt = None,
         config: ConfigOpt = None,
@@ -612,6 +633,8 @@ def register(app: typer.Typer) -> None:
                          sessions=sessions, start=start.date() if start is not None else None)
         if stations == "ocpp":
             opts.stations = "ocpp"
+        if reference != "sim":
+            _up_reference(opts, reference, cfg)
         # The router's port is random unless --port: say how to watch this very run.
         typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
         total = cfg.time.calendar().day_start_step(days)

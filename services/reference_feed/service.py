@@ -42,12 +42,16 @@ class ReferencePublisher:
         self._seq = 0
         self.published = 0
 
-    def publish(self, start_s: float, step_s: float, values_kw: list[float] | np.ndarray, now_s: float) -> None:
-        """One schedule, stamped `now_s`; schedules that ended before `now_s` are no longer served."""
+    def publish(self, start_s: float, step_s: float, values_kw: list[float] | np.ndarray, now_s: float,
+                price: list[float | None] | None = None, flag: str | None = None) -> None:
+        """One schedule, stamped `now_s`; schedules that ended before `now_s` are no longer served.
+
+        `price` (per value, None where unknown) and `flag` (the feed's degraded condition) are optional
+        (`ReferenceSchedule`; the OpenADR VEN sends them)."""
         self._seq += 1
         values = [float(v) for v in values_kw]
         payload = encode(ReferenceSchedule(seq=self._seq, time=now_s, start=start_s, step_s=step_s,
-                                           values_kw=values))
+                                           values_kw=values, price=price, flag=flag))
         end = start_s + len(values) * step_s
         with self._lock:
             self._held = [(e, p) for e, p in self._held if e > now_s] + [(end, payload)]
