@@ -27,12 +27,13 @@ from services.openadr_ven.core import VenCore
 class Ven(OpenADRClient):
     """An OpenADR 2.0b VEN whose events go to `core` and whose faults are counted in `core.counts`."""
 
-    def __init__(self, core: VenCore, now: Callable[[], float], log: Callable[[str], None], **kwargs) -> None:
+    def __init__(self, core: VenCore, now: Callable[[], float], log: Callable[[str], None],
+                 wall: Callable[[], float] = time.time, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.core, self.now, self.log = core, now, log
+        self.core, self.now, self.log, self.wall = core, now, log, wall  # now: the site's clock (maybe simulated)
         self.last_ok: float | None = None  # monotonic time of the last valid answer from the VTN
         self.last_error: str | None = None
-        self.clock_offset_s: float | None = None  # the VTN's HTTP Date less our wall clock, at the last answer
+        self.clock_offset_s: float | None = None  # the VTN's HTTP Date less our wall clock (`wall`), at the last answer
         self.has_reading: Callable[[], bool] = lambda: True  # a report with no reading is not sent (nothing to say)
 
     def _fault(self, reason: str, detail: str) -> None:
@@ -55,7 +56,7 @@ class Ven(OpenADRClient):
         except (TimeoutError, aiohttp.ClientError, OSError) as exc:
             self._fault("vtn_unreachable", f"{type(exc).__name__}: {exc}".rstrip(": "))
             return None, {}
-        wall = time.time()
+        wall = self.wall()
         if date:
             with contextlib.suppress(TypeError, ValueError):
                 self.clock_offset_s = email.utils.parsedate_to_datetime(date).timestamp() - wall

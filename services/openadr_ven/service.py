@@ -124,7 +124,8 @@ def run_openadr_ven(config: Config, bus: BusConfig, opts: VenOptions, now: Calla
         try:
             async def main() -> None:
                 nonlocal token
-                ven = Ven(core, clock, say, ven_name=opts.ven_name, vtn_url=opts.vtn_url, ven_id=ven_cfg.ven_id,
+                ven = Ven(core, clock, say, wall=now, ven_name=opts.ven_name, vtn_url=opts.vtn_url,
+                          ven_id=ven_cfg.ven_id,
                           cert=str(sec.cert) if sec.cert else None, key=str(sec.key) if sec.key else None,
                           passphrase=sec.passphrase(), ca_file=str(sec.ca_file) if sec.ca_file else None,
                           vtn_fingerprint=sec.vtn_fingerprint, show_fingerprint=False,
@@ -164,7 +165,8 @@ def run_openadr_ven(config: Config, bus: BusConfig, opts: VenOptions, now: Calla
                             lost = False
                             say("the VTN answers again")
                             core.set_flag("vtn", None, t)
-                        _clock_skew(ven, core, ven_cfg, t, say)
+                        if not opts.sim_clock:  # a simulated day's clock is not the VTN's to compare
+                            _clock_skew(ven, core, ven_cfg, t, say)
                         core.forget(t)
                 finally:
                     if ven.client_session is not None:

@@ -42,6 +42,7 @@ class LabVtn:
     tls: dict = field(default_factory=dict)  # OpenADRServer's http_cert, http_key, http_ca_file, cert, key
     ven_fingerprints: dict[str, str] = field(default_factory=dict)  # venID → its certificate's fingerprint
     on_enrol: Callable[[str], None] | None = None
+    middlewares: tuple = ()  # aiohttp middlewares (a test's faults on the wire)
     reports: dict[str, list[tuple[datetime, float]]] = field(default_factory=dict)
     opts: dict[str, str] = field(default_factory=dict)  # event id → the VEN's last opt
     registered: list[str] = field(default_factory=list)
@@ -51,6 +52,7 @@ class LabVtn:
         self.server = OpenADRServer(vtn_id=self.vtn_id, http_host=self.host, http_port=self.port,
                                     requested_poll_freq=timedelta(seconds=self.poll_s), show_fingerprint=False,
                                     **self.tls, **extra)
+        self.server.app.middlewares.extend(self.middlewares)
         # Our own event queue (openleadr's "external" polling): openleadr's internal one dates the events' status
         # from the wall clock and drops the "completed" ones, which a simulated day's all are.
         self.events: dict[str, list[objects.Event]] = {}
