@@ -19,10 +19,14 @@ is declaring subscribers on S, which may be wider than what it receives; "watch"
 subscriber):
 
 - aggregator: put B/cmd/**, B/gateway/*/cmd, B/telemetry, B/clock/ack; token B/alive/aggregator;
-  receive and subscribe B/ev/*/status, B/gateway/*/status, B/pv/*, B/clock; watch B/alive/**; query
-  B/ev/*/status, B/gateway/*/status (a restarted aggregator's recovery) and get the replies.
+  receive and subscribe B/ev/*/status, B/gateway/*/status, B/pv/*, B/clock, B/reference; watch
+  B/alive/**; query B/ev/*/status, B/gateway/*/status (a restarted aggregator's recovery) and
+  B/reference (the curve in force, from a feed's queryable) and get the replies.
 - pv_feed: put B/pv/*; token B/alive/pv_feed; receive B/clock (it answers the simulator's ticks).
 - monitor: receive B/telemetry; nothing else.
+- openadr_ven (only with --openadr; `evfleet openadr-ven`): put B/reference; token B/alive/openadr_ven;
+  answer queries on B/reference (the curve in force); receive B/telemetry (its reports of the fleet's
+  power), and B/clock with --simulator (`--sim-clock`).
 - simulator (only with --simulator; charger-sim in sim mode): put B/ev/*/status, B/gateway/*/status,
   B/clock; tokens B/alive/charger_sim, B/alive/station/*; receive B/cmd/*, B/gateway/*/cmd,
   B/clock/ack; watch B/alive/**; answer queries (queryable, replies) on B/ev/*/status, B/gateway/*/status.
@@ -39,7 +43,7 @@ zenoh's ACL (1.10.2) filters by message type and flow at the router: `ingress` i
 to the router, `egress` what the router forwards to it, and a message passes when a rule's key
 expression *includes* the message's. A rule carries one list of flows for all its messages, so "in"
 and "out" are separate rules (one rule with both flows would let a subscriber publish too). Besides
-the data, two things must be let out to the right users (`learns`, `queried`; docs/security.md):
+the data, declarations and queries must be let out to the right users (`learns`, `queried`; docs/security.md):
 
 - a declared publisher (`declare_publisher`) asks the router which subscribers match it and, once
   answered, sends only while it knows of one; the answer is the subscribers' own declarations
@@ -48,6 +52,8 @@ the data, two things must be let out to the right users (`learns`, `queried`; do
   and so does a plain `put` on the same key from that session. So each sender may hear of the
   subscriptions of the users that receive what it sends, in the shapes those users may declare
   (declarations: key expressions, never a payload);
+- a declared querier, likewise, sends only while it knows of a matching queryable: each asker may hear
+  of the queryables it may ask (`declare_queryable` egress on its `ask` keys);
 - a query reaches a queryable only if the queryable's user may receive the query's key expression
   (`query` egress): the aggregator asks `B/ev/*/status`, so each station is let the queries on
   `B/ev/*/status` out — they reach only the queryables it may declare, on its own keys, and only
@@ -81,7 +87,7 @@ from common.wire.messages import Id
 # and a file name: the site's alphabet satisfies all four.
 NAME_PATTERN = SITE_PATTERN  # user names and site names share the key-chunk alphabet
 UserId = Annotated[str, Field(pattern=NAME_PATTERN)]
-SERVICE_USERS = ("aggregator", "pv_feed", "monitor", "simulator")
+SERVICE_USERS = ("aggregator", "pv_feed", "monitor", "simulator", "openadr_ven")
 CA_DAYS = 3650
 LEAF_DAYS = 825  # the longest validity browsers accept for a server certificate; rotate before
 
@@ -202,14 +208,15 @@ class Role:
     answer: tuple[str, ...] = ()  # may declare a queryable here and reply on these keys
 
 
-def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
+def roles(site: str, stations: StationsFile, simulator: bool, openadr: bool = False) -> list[Role]:
     """Every user of the profile, least privilege first: a station only for its own EVs."""
     b = f"{ROOT}/{site}"
     # Anyone who hears only from the aggregator (or the simulator, which speaks for every EV anyway)
     # may subscribe with any wildcard of its site: the senders that must hear of such a subscription
     # see the whole site already, and what it receives is still filtered per key on the way out.
     anywhere = (f"{b}/**",)
-    agg_in = (f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/pv/*", f"{b}/clock")
+    # The purchased curve comes from whichever feed the site runs (openadr_ven; others have no user yet).
+    agg_in = (f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/pv/*", f"{b}/clock", f"{b}/reference")
     out = [
         # The aggregator's subscriptions are what stations must hear of (`learns`): exactly what it
         # receives, so a station never hears of the site's other subscriptions.
@@ -217,13 +224,20 @@ def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
              put=(f"{b}/cmd/**", f"{b}/gateway/*/cmd", f"{b}/telemetry", f"{b}/clock/ack"),
              tokens=(f"{b}/alive/aggregator",), receive=agg_in, subscribe=agg_in,
              watch=(f"{b}/alive/**",),
-             # A restarted aggregator asks the stations' queryables for the statuses it missed.
-             ask=(f"{b}/ev/*/status", f"{b}/gateway/*/status")),
+             # A restarted aggregator asks the stations' queryables for the statuses it missed, and the
+             # reference feed's for the curve in force.
+             ask=(f"{b}/ev/*/status", f"{b}/gateway/*/status", f"{b}/reference")),
         # pv_feed answers the simulator's ticks (sim mode), so it receives the clock.
         Role("pv_feed", "pv_feed", put=(f"{b}/pv/*",), tokens=(f"{b}/alive/pv_feed",), receive=(f"{b}/clock",),
              subscribe=anywhere),
         Role("monitor", "monitor", receive=(f"{b}/telemetry",), subscribe=anywhere),
     ]
+    if openadr:
+        # The VEN decides what the site buys: only in profiles that ask for it. It reports the fleet's
+        # power from the aggregator's telemetry and, in a simulated run, follows the simulator's clock.
+        out.append(Role("openadr_ven", "openadr_ven", put=(f"{b}/reference",), tokens=(f"{b}/alive/openadr_ven",),
+                        receive=(f"{b}/telemetry", *((f"{b}/clock",) if simulator else ())), subscribe=anywhere,
+                        answer=(f"{b}/reference",)))
     if simulator:
         # charger_sim in sim mode is every station at once and drives the clock: it can speak for
         # every EV, so it is only in profiles that ask for it (`evfleet up`-like runs, docker sim).
@@ -253,13 +267,14 @@ def roles(site: str, stations: StationsFile, simulator: bool) -> list[Role]:
     return [replace(r, site=site) for r in out]
 
 
-def profile_roles(sites: list[tuple[str, StationsFile]], simulator: bool) -> list[Role]:
+def profile_roles(sites: list[tuple[str, StationsFile]], simulator: bool, openadr: bool = False) -> list[Role]:
     """Every user of a profile for one site or several. Several sites share one router (or a mesh of routers
     with this same config) and each role keeps to its own site's keys; their users are named `<site>.<role>`
     (one site keeps the plain names)."""
     if len(sites) == 1:
-        return roles(sites[0][0], sites[0][1], simulator)
-    return [replace(r, user=f"{site}.{r.user}") for site, table in sites for r in roles(site, table, simulator)]
+        return roles(sites[0][0], sites[0][1], simulator, openadr)
+    return [replace(r, user=f"{site}.{r.user}") for site, table in sites
+            for r in roles(site, table, simulator, openadr)]
 
 
 def _meets(a: str, b: str) -> bool:
@@ -339,6 +354,9 @@ def access_control(all_roles: list[Role], bind_certificates: bool) -> dict:
         if r.ask:
             mine.append(_rule(f"{r.user}/ask", "ingress", ["query"], r.ask))
             mine.append(_rule(f"{r.user}/ask-receive", "egress", ["reply"], r.ask))
+            # A declared querier (`declare_querier`) sends only while it knows of a queryable: it must hear
+            # of the queryables it may ask (their declarations: key expressions, no payload).
+            mine.append(_rule(f"{r.user}/ask-learn", "egress", ["declare_queryable"], r.ask))
         if r.answer:
             mine.append(_rule(f"{r.user}/answer", "ingress", ["declare_queryable", "reply"], r.answer))
             if asked := queried(r, all_roles):
@@ -431,6 +449,7 @@ class ProfileOptions:
     tls: bool = False
     mtls: bool = False
     simulator: bool = False
+    openadr: bool = False  # the openadr_ven user (`evfleet openadr-ven`)
     listen: list[str] = field(default_factory=list)
     connect: str | None = None
     hostnames: list[str] = field(default_factory=lambda: ["localhost", "127.0.0.1", "router"])
@@ -513,7 +532,7 @@ def write_profile(opts: ProfileOptions) -> Profile:
     listen, connect, mount = _check_options(opts)
     openssl = _openssl_path() if opts.tls else ""
     out = opts.out
-    all_roles = profile_roles(opts.sites, opts.simulator)
+    all_roles = profile_roles(opts.sites, opts.simulator, opts.openadr)
     names = ", ".join(repr(site) for site, _ in opts.sites)
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("router", "env", "clients"):
@@ -651,6 +670,8 @@ def register(app: typer.Typer) -> None:
         simulator: Annotated[bool, typer.Option("--simulator", help="Add the `simulator` user for charger-sim in "
                                                 "sim mode (it may speak for every EV and drives the clock).")]
         = False,
+        openadr: Annotated[bool, typer.Option("--openadr", help="Add the `openadr_ven` user for `evfleet openadr-ven` "
+                                              "(it publishes the site's purchased curve; docs/openadr.md).")] = False,
         listen: Annotated[list[str] | None, typer.Option(help="Router endpoint (repeatable); default "
                                                          "tcp/0.0.0.0:7447, tls/0.0.0.0:7447 with --tls.")] = None,
         connect: Annotated[str | None, typer.Option(help="Endpoint the services connect to, written into the env "
@@ -685,7 +706,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--out: {out_dir} already holds a profile; --force regenerates every password "
                             "(and certificate; the CA in ca/ is kept)")
         opts = ProfileOptions(site=site[0], out=out_dir, stations=tables[0], tls=tls or mtls, mtls=mtls,
-                              simulator=simulator, listen=list(listen or []), connect=connect,
+                              simulator=simulator, openadr=openadr, listen=list(listen or []), connect=connect,
                               hostnames=list(hostname or ["localhost", "127.0.0.1", "router"]), mount=mount,
                               more_sites=list(zip(site[1:], tables[1:], strict=True)))
         try:

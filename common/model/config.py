@@ -29,6 +29,8 @@ from pydantic import (
     model_validator,
 )
 
+from common.model.openadr import OpenADRConfig
+
 MINUTES_PER_DAY = 1440
 
 
@@ -488,6 +490,16 @@ class Config(_Model):
     ramp: RampCaseConfig = Field(default_factory=RampCaseConfig)
     pv: PVConfig = Field(default_factory=PVConfig)
     site: SiteConfig = Field(default_factory=SiteConfig)
+    openadr: OpenADRConfig = Field(default_factory=OpenADRConfig,
+                                   description="`evfleet openadr-ven`'s settings (docs/openadr.md).")
+
+    @model_serializer(mode="wrap")
+    def _without_default_openadr(self, handler: SerializerFunctionWrapHandler) -> object:
+        # A configuration without a VEN dumps as it did before the section existed (the same summary.json).
+        data = handler(self)
+        if isinstance(data, dict) and self.openadr == OpenADRConfig():
+            data.pop("openadr", None)
+        return data
 
     def clock_skew_s(self) -> float:
         """The tolerated clock skew of a message's stamp (`site.clock_skew_s`, default two control steps)."""
@@ -509,9 +521,10 @@ class Config(_Model):
         """A short stable hash of the effective configuration (for models and results).
 
         Sections added later leave it unchanged while at their defaults, so configurations (and the
-        models trained on them) keep the digest they had.
+        models trained on them) keep the digest they had; `openadr` (the VEN's) is never in it.
         """
         data = self.model_dump(mode="json")
+        data.pop("openadr", None)  # the VEN's settings: nothing a model or a run's physics depends on
         if self.site == SiteConfig():
             del data["site"]
         if not self.fleet.chargers:

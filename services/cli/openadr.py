@@ -29,9 +29,6 @@ def register(app: typer.Typer) -> None:
                                              "endpoint, e.g. https://vtn.example/OpenADR2/Simple/2.0b.")],
         ven_name: Annotated[str, typer.Option("--ven-name", envvar="EVFLEET_VEN_NAME", help="Our venName at the "
                                               "VTN (the programme's enrolment).")],
-        ven_config: Annotated[Path | None, typer.Option("--ven-config", envvar="EVFLEET_VEN_CONFIG", help="The "
-                                                        "VEN's file (TOML or JSON): security, signal mapping, opt "
-                                                        "rule, base curve (docs/openadr.md).")] = None,
         sim_clock: Annotated[bool, typer.Option("--sim-clock", help="Follow the simulator's ticks as the clock "
                                                 "(`evfleet up --reference openadr`).")] = False,
         stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the VEN's counters here (JSON) when "
@@ -45,10 +42,11 @@ def register(app: typer.Typer) -> None:
         start: StartOpt = None,
         config: ConfigOpt = None,
     ) -> None:
-        """Be the site's OpenADR VEN: the VTN's events become the curve on evfleet/<site>/reference."""
+        """Be the site's OpenADR VEN: the VTN's events become the curve on evfleet/<site>/reference.
+
+        Its settings are the `[openadr]` section of --config (docs/openadr.md)."""
         import json
 
-        from services.openadr_ven.config import load_ven_config
         from services.openadr_ven.service import VenOptions, run_openadr_ven
         from services.reference_feed.curve import load_curve
 
@@ -56,20 +54,22 @@ def register(app: typer.Typer) -> None:
         if not ven_name.strip():
             raise UserError("--ven-name: empty")
         cfg = load_cli_config(config, seed, None, evs, sessions, start)
-        try:
-            ven = load_ven_config(ven_config)
-        except ValueError as exc:
-            raise UserError(f"--ven-config: {exc}") from None
+        ven = cfg.openadr
+        # The files are checked here, not when the common config is read: other services never open them.
+        if (bad := ven.security.unreadable()) is not None:
+            raise UserError(f"--config: openadr.security.{bad}")
         if ven.base_curve is not None:
-            load_curve(ven.base_curve, cfg.time.calendar().zone)  # a bad file fails here, before joining the bus
+            try:  # a bad file fails here, before joining the bus
+                load_curve(ven.base_curve, cfg.time.calendar().zone)
+            except ValueError as exc:
+                raise UserError(f"--config: openadr.base_curve: {exc}") from None
         if ven.security.cert is not None and not vtn_url.startswith("https://"):
             raise UserError("--vtn-url: a VEN with a certificate talks TLS: an https:// URL")
         bus = _bus(site, connect, mode)
         stats: dict = {}
 
         def body() -> None:
-            stats.update(run_openadr_ven(cfg, bus, VenOptions(vtn_url=vtn_url, ven_name=ven_name, ven=ven,
-                                                              sim_clock=sim_clock)))
+            stats.update(run_openadr_ven(cfg, bus, VenOptions(vtn_url=vtn_url, ven_name=ven_name, sim_clock=sim_clock)))
 
         try:
             _service_errors(body)

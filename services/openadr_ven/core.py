@@ -184,18 +184,29 @@ class VenCore:
         """A degraded condition begins (text) or ends (None): the curve in force is republished carrying it."""
         if self.flags.get(what) == text:
             return
+        self._put_flag(what, text)
+        self._publish_in_force(now_s)
+
+    def _put_flag(self, what: str, text: str | None) -> None:
         if text is None:
             self.flags.pop(what, None)
         else:
             self.flags[what] = text
+
+    def _publish_in_force(self, now_s: float) -> None:
         k0 = self.book.step_of(now_s)
         k1 = self.book.step_after(self.published_until_s) if math.isfinite(self.published_until_s) else k0
         self.publish_steps(k0, k1, now_s, zero_unknown=False)
 
-    def set_shift(self, shift_s: float, now_s: float) -> None:
-        """A new offset of the VTN's clock: every event held is read again on the site's clock, republished."""
+    def set_shift(self, shift_s: float, now_s: float, flag: str | None = None) -> None:
+        """A new offset of the VTN's clock: every event held is read again on the site's clock, republished.
+
+        `flag` is the `clock` condition that goes with the offset (None: none): set before anything is
+        republished, so that no schedule carries one offset's curve with another offset's text."""
         if shift_s == self.shift_s:
             return
+        flagged = self.flags.get("clock") != flag
+        self._put_flag("clock", flag)
         old = [(h.event.start_s, h.event.end_s) for h in self.held.values() if h.event is not None]
         self.shift_s = shift_s
         raws = [h.raw for h in self.held.values()]
@@ -206,6 +217,8 @@ class VenCore:
         for raw in raws:
             self._one(raw, now_s, spans)
         self._republish(spans, now_s)
+        if flagged:
+            self._publish_in_force(now_s)  # the new text on the steps no event covers too
 
     def forget(self, now_s: float) -> None:
         """Drop the events over for a day (history)."""

@@ -28,10 +28,10 @@ from openleadr import enums, objects
 
 from common.control.reference import ReferenceCurve
 from common.model.config import Config
+from common.model.openadr import OpenADRConfig
 from common.wire.bus import BusConfig, Keys, open_session
 from common.wire.messages import MessageError, Telemetry, Tick, decode
 from services.openadr_ven.client import Ven
-from services.openadr_ven.config import VenConfig
 from services.openadr_ven.core import VenCore
 from services.openadr_ven.signals import EventBook, OptRule
 from services.reference_feed.curve import CurveFeeder, load_curve
@@ -45,14 +45,14 @@ logging.getLogger("openleadr").setLevel(logging.WARNING)  # openleadr logs every
 class VenOptions:
     vtn_url: str
     ven_name: str
-    ven: VenConfig
     sim_clock: bool = False  # the simulator's ticks are the clock (`evfleet up --reference openadr`)
     check_s: float = 1.0  # how often the VTN's reachability, the clock and the base curve's days are looked at
     stop: threading.Event | None = None
 
 
-def opt_rule(config: Config, ven: VenConfig) -> OptRule:
-    """The opt rule's figures: the VEN file's, else the site's limit (or its stations' maxima) and its fleet's E."""
+def opt_rule(config: Config) -> OptRule:
+    """The opt rule's figures: `[openadr]`'s, else the site's limit (or its stations' maxima) and its fleet's E."""
+    ven = config.openadr
     capacity = ven.capacity_kw or config.site.max_kw
     if capacity is None:
         from common.model.fleet import draw_chargers
@@ -91,7 +91,7 @@ def run_openadr_ven(config: Config, bus: BusConfig, opts: VenOptions, now: Calla
     say = log or (lambda line: print(f"{SERVICE}: {line}", file=sys.stderr, flush=True))
     calendar = config.time.calendar()
     step_s = config.time.sim_step_min * 60.0
-    ven_cfg = opts.ven
+    ven_cfg = config.openadr
     stop = opts.stop or threading.Event()
     keys = Keys(bus.site)
     book = EventBook(calendar.epoch_s, step_s, simple_levels=dict(ven_cfg.simple_levels),
@@ -113,7 +113,7 @@ def run_openadr_ven(config: Config, bus: BusConfig, opts: VenOptions, now: Calla
             pub.publish(start, step, values, now_s=clock(), price=price, flag=flag)
             stats["published"] += 1
 
-        core = VenCore(book, opt_rule(config, ven_cfg), publish, say, default_unit=ven_cfg.default_unit)
+        core = VenCore(book, opt_rule(config), publish, say, default_unit=ven_cfg.default_unit)
         tick.counts = core.counts
         telemetry = _Latest(Telemetry, core.counts, "bad_telemetry")
         subs = [session.declare_subscriber(keys.telemetry, telemetry)]
@@ -194,7 +194,7 @@ def run_openadr_ven(config: Config, bus: BusConfig, opts: VenOptions, now: Calla
     return {**stats, **dict(core.counts)}
 
 
-async def _enrol(ven: Ven, cfg: VenConfig, stop: threading.Event, say: Callable[[str], None],
+async def _enrol(ven: Ven, cfg: OpenADRConfig, stop: threading.Event, say: Callable[[str], None],
                  meanwhile: Callable[[], None]) -> bool:
     """Register with the VTN, retrying with a doubling wait while it cannot; then reports and the first sync.
 
@@ -226,7 +226,7 @@ async def _enrol(ven: Ven, cfg: VenConfig, stop: threading.Event, say: Callable[
     return True
 
 
-def _add_report(ven: Ven, cfg: VenConfig, site: str, telemetry: _Latest, core: VenCore, stale_s: float) -> None:
+def _add_report(ven: Ven, cfg: OpenADRConfig, site: str, telemetry: _Latest, core: VenCore, stale_s: float) -> None:
     """Offer TELEMETRY_USAGE: the fleet's power (kW) from the aggregator's telemetry, at the VTN's interval."""
 
     def reading() -> list[tuple[datetime, float]]:
@@ -245,7 +245,7 @@ def _add_report(ven: Ven, cfg: VenConfig, site: str, telemetry: _Latest, core: V
                                                       max_period=timedelta(seconds=cfg.report_max_s)))
 
 
-def _clock_skew(ven: Ven, core: VenCore, cfg: VenConfig, now_s: float, say: Callable[[str], None]) -> None:
+def _clock_skew(ven: Ven, core: VenCore, cfg: OpenADRConfig, now_s: float, say: Callable[[str], None]) -> None:
     """Beyond the tolerance, the VTN's times are moved onto our clock by the offset (whole seconds), flagged."""
     off = ven.clock_offset_s
     if off is None:
@@ -259,6 +259,5 @@ def _clock_skew(ven: Ven, core: VenCore, cfg: VenConfig, now_s: float, say: Call
             "onto ours")
     else:
         say("the VTN's clock agrees with ours again")
-    core.set_shift(applied, now_s)
-    core.set_flag("clock", f"the VTN's clock is {applied:+.0f} s from ours: its event times moved onto ours"
-                  if applied else None, now_s)
+    core.set_shift(applied, now_s, f"the VTN's clock is {applied:+.0f} s from ours: its event times moved onto ours"
+                   if applied else None)

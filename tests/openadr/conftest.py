@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 import pytest
 
 from common.model.config import Config
+from common.model.openadr import OpenADRConfig
 from common.wire.bus import BusConfig, Keys, free_port, open_session, router_config
 from common.wire.messages import ReferenceSchedule, decode
-from services.openadr_ven.config import VenConfig
 from services.openadr_ven.service import VenOptions, run_openadr_ven
 from services.openadr_ven.vtn import LabVtn, VtnThread
 
@@ -33,13 +33,15 @@ class Ven:
     stop: threading.Event = field(default_factory=threading.Event)
     thread: threading.Thread | None = None
 
-    def start(self, url: str, cfg: VenConfig, now: Callable[[], float] = time.time, config: Config | None = None,
+    def start(self, url: str, cfg: OpenADRConfig, now: Callable[[], float] = time.time, config: Config | None = None,
               name: str = SITE) -> Ven:
+        """Run the VEN of `config` (default: the defaults) with `cfg` as its `[openadr]` section."""
         self.result.clear()
+        config = (config or Config()).model_copy(update={"openadr": cfg})
 
         def body() -> None:
-            self.result.update(run_openadr_ven(config or Config(), self.bus, VenOptions(
-                vtn_url=url, ven_name=name, ven=cfg, check_s=0.1, stop=self.stop), now=now, log=self.lines.append))
+            self.result.update(run_openadr_ven(config, self.bus, VenOptions(
+                vtn_url=url, ven_name=name, check_s=0.1, stop=self.stop), now=now, log=self.lines.append))
 
         self.thread = threading.Thread(target=body, daemon=True)
         self.thread.start()

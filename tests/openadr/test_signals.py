@@ -230,3 +230,19 @@ def test_a_clock_offset_moves_the_events_onto_our_clock_and_a_flag_rides_on_the_
     assert sink.got[-1] == (T0 + STEP, STEP, [10.0, 20.0], None, "vtn: unreachable")
     core.set_flag("vtn", None, T0 + STEP)
     assert sink.got[-1][4] is None
+
+
+def test_a_new_clock_offset_is_published_with_its_own_flag_never_with_the_previous_ones():
+    # The VTN's clock read 2 s differently (the Date header's jitter at the threshold): the curve moves and its
+    # flag's text with it, in every schedule sent (a schedule with -1200's curve and -600's text misleads).
+    base = ReferenceCurve(CAL.epoch_s, STEP)
+    base.put(T0, STEP, [3.0] * 6)
+    core, sink, _ = _core(base)
+    core.on_distribute([event([10.0, 20.0])], T0)
+    core.set_shift(-600.0, T0, "at -600")
+    n = len(sink.got)
+    core.set_shift(-1200.0, T0, "at -1200")
+    assert sink.got[n:] and {g[4] for g in sink.got[n:]} == {"clock: at -1200"}
+    assert sink.got[-1] == (T0, STEP, [3.0, 3.0, 10.0, 20.0], None, "clock: at -1200")  # the base steps too
+    core.set_shift(0.0, T0, None)
+    assert sink.got[-1][4] is None and sink.got[-1][2][:2] == [10.0, 20.0]

@@ -18,10 +18,10 @@ from aiohttp import web
 
 from common.control.registry import make_policy
 from common.model.config import Case, Config
+from common.model.openadr import OpenADRConfig, OpenADRSecurity
 from common.wire.bus import Keys, open_session
 from common.wire.messages import EVStatus, Telemetry, decode, encode
 from services.aggregator.live import LiveOptions, run_live
-from services.openadr_ven.config import Security, VenConfig
 from services.openadr_ven.vtn import curve_intervals
 from tests.openadr.conftest import SITE, STEP, grid_now, lab_vtn
 
@@ -54,7 +54,7 @@ def test_an_event_is_followed_live_reported_and_a_modify_cancel_and_lost_vtn_tak
                         power_kw=3.5, max_power_kw=7.0)))
 
         threading.Thread(target=stations, daemon=True).start()
-        ven.start(vt.vtn.url, VenConfig(base_curve=base, vtn_timeout_s=2.0, retry_s=0.2))
+        ven.start(vt.vtn.url, OpenADRConfig(base_curve=base, vtn_timeout_s=2.0, retry_s=0.2))
         t0 = grid_now()
         eid = vt.call(vt.vtn.send, SITE, curve_intervals(t0, STEP, [12.5] * 6))
 
@@ -95,7 +95,7 @@ def test_a_vtn_down_at_start_gives_no_schedule_until_it_is_up_then_the_event_arr
     from common.wire.bus import free_port
 
     port = free_port()
-    ven.start(f"http://127.0.0.1:{port}/OpenADR2/Simple/2.0b", VenConfig(retry_s=0.2, retry_max_s=0.4))
+    ven.start(f"http://127.0.0.1:{port}/OpenADR2/Simple/2.0b", OpenADRConfig(retry_s=0.2, retry_max_s=0.4))
     time.sleep(1.5)
     assert ven.refs == []  # nothing to publish: the aggregator's own fallback (0 kW, flagged `reference`)
     with lab_vtn(port=port, poll_s=1) as vt:
@@ -119,7 +119,7 @@ def test_malformed_past_broken_and_overlapping_events_each_handled_logged_and_co
 
     with lab_vtn(poll_s=1, middlewares=(garbled,)) as vt:
         t0 = grid_now()
-        ven.start(vt.vtn.url, VenConfig(retry_s=0.2))
+        ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2))
         ven.wait(lambda: any("enrolled" in line for line in ven.lines), what="enrolment")
         garble["polls"] = 2
         ven.wait(lambda: garble["polls"] == 0, what="two garbled polls")
@@ -145,7 +145,7 @@ def test_a_skewed_clock_moves_the_events_onto_ours_flagged(bus, ven):
         t0 = grid_now()
         vt.call(vt.vtn.send, SITE, curve_intervals(t0 + 2 * STEP, STEP, [4.0]))
         # Our clock 15 min ahead of the VTN's (its HTTP Date): its t0 + 2 steps is our t0 + 2 steps + 900 s.
-        ven.start(vt.vtn.url, VenConfig(retry_s=0.2, max_clock_skew_s=30), now=lambda: time.time() + 900)
+        ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2, max_clock_skew_s=30), now=lambda: time.time() + 900)
         ven.wait(lambda: any(m.flag and "clock" in m.flag for _, m in ven.refs), what="the clock flag")
         moved = [m for _, m in ven.refs if m.flag and "clock" in m.flag][-1]
         offset = float(re.search(r"clock is ([-+]\d+) s from ours", moved.flag)[1])
@@ -169,34 +169,37 @@ def test_tls_with_signed_messages_and_the_vtns_fingerprint(bus, ven, tmp_path):
     ven_fp = certificate_fingerprint((tmp_path / "ven.pem").read_text())
     tls = {"http_cert": str(tmp_path / "vtn.pem"), "http_key": str(tmp_path / "vtn.key"),
            "http_ca_file": str(ca[0]), "cert": str(tmp_path / "vtn.pem"), "key": str(tmp_path / "vtn.key")}
-    sec = Security(cert=tmp_path / "ven.pem", key=tmp_path / "ven.key", ca_file=ca[0], vtn_fingerprint=vtn_fp)
+    sec = OpenADRSecurity(cert=tmp_path / "ven.pem", key=tmp_path / "ven.key", ca_file=ca[0], vtn_fingerprint=vtn_fp)
     with lab_vtn(poll_s=1, tls=tls, ven_fingerprints={SITE: ven_fp}) as vt:
         assert vt.vtn.url.startswith("https://")
         vt.call(vt.vtn.send, SITE, curve_intervals(grid_now(), STEP, [6.0]))
-        ven.start(vt.vtn.url, VenConfig(retry_s=0.2, security=sec))
+        ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2, security=sec))
         ven.wait(lambda: any(m.values_kw == [6.0] for _, m in ven.refs), what="the event over TLS, signed")
         ven.finish()
-        wrong = Security(cert=tmp_path / "ven.pem", key=tmp_path / "ven.key", ca_file=ca[0],
+        wrong = OpenADRSecurity(cert=tmp_path / "ven.pem", key=tmp_path / "ven.key", ca_file=ca[0],
                          vtn_fingerprint="00:11:22:33:44:55:66:77:88:99")
         ven.stop.clear()
         ven.lines.clear()
-        ven.start(vt.vtn.url, VenConfig(retry_s=0.2, security=wrong))
+        ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2, security=wrong))
         ven.wait(lambda: any("fingerprint" in line for line in ven.lines), what="the foreign fingerprint refused")
     counts = ven.finish()
     assert counts["fingerprint"] >= 1 and "opt_in" not in counts
 
 
-def test_the_cli_ven_stops_cleanly_on_sigterm_and_writes_its_counters(bus, tmp_path):
+def test_the_cli_ven_reads_openadr_from_config_stops_cleanly_on_sigterm_writes_counters(bus, tmp_path):
+    config = tmp_path / "site.toml"  # the common config: the fleet's section and the VEN's side by side
+    config.write_text('[fleet]\nn_evs = 4\n\n[openadr]\nopt = "never"\nretry_s = 0.2\n')
     with lab_vtn(poll_s=1) as vt:
         vt.call(vt.vtn.send, SITE, curve_intervals(grid_now(), STEP, [2.0]))
         stats = tmp_path / "stats.json"
         p = subprocess.Popen([sys.executable, "-m", "services", "openadr-ven", "--vtn-url", vt.vtn.url, "--ven-name",
-                              SITE, "--site", SITE, "--connect", bus.connect[0], "--stats", str(stats)],
-                             stderr=subprocess.PIPE, text=True)
+                              SITE, "--site", SITE, "--connect", bus.connect[0], "--config", str(config),
+                              "--stats", str(stats)], stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 30
-        while "optIn" not in vt.vtn.opts.values() and time.monotonic() < deadline:
+        while not vt.vtn.opts and time.monotonic() < deadline:
             time.sleep(0.1)
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=15)
     assert p.returncode == 0, err
-    assert json.loads(stats.read_text())["opt_in"] == 1 and "stopped" in err
+    assert list(vt.vtn.opts.values()) == ["optOut"]  # `[openadr] opt = "never"` was read from --config
+    assert json.loads(stats.read_text())["opt_out"] == 1 and "stopped" in err

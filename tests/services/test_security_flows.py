@@ -29,7 +29,7 @@ import zenoh
 from common.wire.bus import BusConfig, Stream, free_port, open_session, publisher, router_config
 from tests.services.test_security import B, client, generate, profile_router
 
-USERS = ("aggregator", "monitor", "pv_feed", "simulator", "wb-1", "wb-2", "gw-1")
+USERS = ("aggregator", "monitor", "pv_feed", "simulator", "openadr_ven", "wb-1", "wb-2", "gw-1")
 
 
 @dataclass
@@ -62,7 +62,7 @@ def bus(request, tmp_path_factory) -> Iterator[Bus]:
     variant = request.param
     port = free_port()
     flags = {"open": (), "plain": (), "tls": ("--tls",), "mtls": ("--mtls",)}[variant]
-    profile = generate(tmp_path_factory.mktemp(variant), port, "--simulator", *flags)
+    profile = generate(tmp_path_factory.mktemp(variant), port, "--simulator", "--openadr", *flags)
     if variant == "open":
         ep = f"tcp/127.0.0.1:{port}"
         b = Bus(variant, profile, {"EVFLEET_CONNECT": ep, "drop": ("EVFLEET_USER", "EVFLEET_PASSWORD")})
@@ -155,6 +155,13 @@ FLOWS = [
          strays=(("simulator", f"{B}/ev/ev-1/status", "aggregator"),)),
     Flow("ack", "aggregator", f"{B}/clock/ack", "simulator", f"{B}/**", "pv_feed",
          strays=(("aggregator", f"{B}/telemetry", "monitor"),)),
+    # The purchased curve: the VEN's reaches the aggregator, a PV feed's forgery does not (the aggregator may
+    # subscribe only with the keys it receives: its second subscription is the same key in another session).
+    Flow("reference", "openadr_ven", f"{B}/reference", "aggregator", f"{B}/reference", "pv_feed"),
+    Flow("ven-telemetry", "aggregator", f"{B}/telemetry", "openadr_ven", f"{B}/**", "wb-1",
+         strays=(("wb-1", f"{B}/ev/ev-1/status", "aggregator"), ("aggregator", f"{B}/cmd/ev-1", "wb-1"))),
+    Flow("ven-tick", "simulator", f"{B}/clock", "openadr_ven", f"{B}/**", "monitor",
+         strays=(("simulator", f"{B}/ev/ev-1/status", "aggregator"),)),
 ]
 
 
@@ -243,6 +250,19 @@ def _drain(q: queue.Queue) -> list:
             return out
 
 
+QUERIER_HEARS_S = 0.2  # more than the router takes to answer a new querier's interest (0.05 s sufficed, 40 of 40)
+
+
+def until_matching(querier: zenoh.Querier, timeout: float) -> None:
+    """Give a declared querier the time to hear of its queryables: once the router has answered it, it sends only
+    while it knows of one (the `ask-learn` rule); sent at once, it would go out before that answer and prove less.
+    Its matching status counts only queryables complete for its key (never true for a wildcard): so at most
+    `QUERIER_HEARS_S`."""
+    deadline = time.monotonic() + min(timeout, QUERIER_HEARS_S)
+    while not querier.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("style", ["get", "querier"])
 def test_station_queryables_answer_the_aggregator_for_their_own_evs_only(bus: Bus, style: str):
     # A restarted aggregator asks the stations for the statuses it missed
@@ -270,6 +290,7 @@ def test_station_queryables_answer_the_aggregator_for_their_own_evs_only(bus: Bu
         else:
             querier = s.declare_querier(selector, timeout=timeout, consolidation=every)
             try:
+                until_matching(querier, timeout)
                 replies = list(querier.get())
             finally:
                 querier.undeclare()
@@ -289,6 +310,38 @@ def test_station_queryables_answer_the_aggregator_for_their_own_evs_only(bus: Bu
         exact = ask("aggregator", st1)
         assert wild == sorted([(st1, b"wb-1"), (st2, b"wb-2"), *(forged if bus.open else [])])  # positive
         assert exact == sorted([(st1, b"wb-1"), *([(st1, b"wb-2 for ev-1")] if bus.open else [])])
+    finally:
+        for q in queryables:
+            q.undeclare()
+
+
+@pytest.mark.parametrize("style", ["get", "querier"])
+def test_the_vens_queryable_answers_the_aggregator_with_the_curve_and_no_one_else_can(bus: Bus, style: str):
+    # A late or restarted aggregator asks for the curve in force (services.aggregator.service.query_references):
+    # the VEN answers, a PV feed's queryable on the same key is refused, and a monitor may not ask.
+    ref = f"{B}/reference"
+    queryables = [bus["openadr_ven"].declare_queryable(ref, lambda q: q.reply(ref, b"ven")),
+                  bus["pv_feed"].declare_queryable(ref, lambda q: q.reply(ref, b"forged"))]
+
+    def ask(user: str, timeout: float = 1.0) -> list[bytes]:
+        every = zenoh.ConsolidationMode.NONE
+        if style == "get":
+            replies = list(bus[user].get(ref, timeout=timeout, consolidation=every))
+        else:
+            querier = bus[user].declare_querier(ref, timeout=timeout, consolidation=every)
+            try:
+                until_matching(querier, timeout)
+                replies = list(querier.get())
+            finally:
+                querier.undeclare()
+        return sorted(r.ok.payload.to_bytes() for r in replies if r.ok is not None)
+
+    try:
+        deadline = time.monotonic() + 5
+        while b"ven" not in ask("aggregator") and time.monotonic() < deadline:
+            time.sleep(0.05)  # until the queryables have reached the router
+        assert ask("monitor", 0.5) == ([b"forged", b"ven"] if bus.open else [])  # negative first
+        assert ask("aggregator") == ([b"forged", b"ven"] if bus.open else [b"ven"])  # positive
     finally:
         for q in queryables:
             q.undeclare()

@@ -1,8 +1,10 @@
-"""The VEN's own file (`evfleet openadr-ven --ven-config F`, TOML or JSON): pydantic at the boundary.
+"""The `[openadr]` section of the common configuration: what `evfleet openadr-ven` does with a VTN's events.
 
-Everything has a default, so a file only says what differs; an unknown key or a bad value exits 2 with
-one line naming it. The site, its calendar and fleet come from the common `--config` and the bus
-settings from the same options and environment as every service (docs/openadr.md).
+Every key has a default, so a config file says only what differs; at its defaults the section is left
+out of the configuration's dump, and it is never part of its digest (`Config.digest`): a VEN's settings
+change nothing a model was trained on. The certificate files are checked where they are used (the
+VEN's start, `OpenADRSecurity.unreadable`), not when the file is read: every service reads the same
+configuration, most of them on hosts without the VEN's key.
 """
 
 from __future__ import annotations
@@ -10,18 +12,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-from services.files import read_table, validation_line
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 FINGERPRINT = r"^([0-9A-F]{2}:){9}[0-9A-F]{2}$"  # OpenADR's: the last 10 bytes of the certificate's SHA-256
+SIMPLE_LEVELS = (0, 1, 2, 3)
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Security(_Model):
+class OpenADRSecurity(_Model):
     """OpenADR 2.0b's: TLS with a client certificate, XML signatures, the VTN's certificate fingerprint.
 
     Production needs all three (`cert`, `key`, `vtn_fingerprint`, an `https://` VTN URL); a lab may run
@@ -38,16 +39,25 @@ class Security(_Model):
     check_hostname: bool = Field(default=True, description="Check the VTN's name against its TLS certificate.")
 
     @model_validator(mode="after")
-    def _pairs(self) -> Security:
+    def _pairs(self) -> OpenADRSecurity:
         if (self.cert is None) != (self.key is None):
             raise ValueError("cert and key go together")
         if self.cert is not None and self.ca_file is None:
             raise ValueError("cert needs ca_file (the CA the VTN's TLS certificate is checked against)")
+        return self
+
+    def unreadable(self) -> str | None:
+        """The first file named here that cannot be read, as `name: path: why`; None when all can."""
         for name in ("cert", "key", "passphrase_file", "ca_file"):
             path = getattr(self, name)
-            if path is not None and not Path(path).is_file():
-                raise ValueError(f"{name}: {path} is not a readable file")
-        return self
+            if path is None:
+                continue
+            try:
+                with Path(path).open("rb") as f:
+                    f.read(1)
+            except OSError as exc:
+                return f"{name}: {path}: {exc.strerror or exc}"
+        return None
 
     def passphrase(self) -> str | None:
         if self.passphrase_file is None:
@@ -55,7 +65,11 @@ class Security(_Model):
         return Path(self.passphrase_file).read_text(encoding="utf-8").splitlines()[0]
 
 
-class VenConfig(_Model):
+def _default_simple_levels() -> dict[int, float]:
+    return {0: 1.0, 1: 0.5, 2: 0.25, 3: 0.0}
+
+
+class OpenADRConfig(_Model):
     """What the VEN does with the VTN's events, and what it tells it (docs/openadr.md)."""
 
     ven_id: str | None = Field(default=None, max_length=256, description="Our venID, if the utility assigned "
@@ -63,7 +77,7 @@ class VenConfig(_Model):
     base_curve: Path | None = Field(default=None, description="The curve without any event (CSV or JSON as "
                                     "`reference-feed --file`): published as the site's purchase, events on top; "
                                     "what a cancelled event's intervals return to. None: 0 kW outside events.")
-    simple_levels: dict[int, float] = Field(default_factory=lambda: {0: 1.0, 1: 0.5, 2: 0.25, 3: 0.0},
+    simple_levels: dict[int, float] = Field(default_factory=_default_simple_levels,
                                             description="SIMPLE level → multiplier of the base curve; a level "
                                             "not listed is an opt-out ({}: opt out of every SIMPLE event).")
     opt: Literal["auto", "always", "never"] = Field(default="auto", description="auto: the opt rule "
@@ -84,26 +98,13 @@ class VenConfig(_Model):
     retry_max_s: float = Field(default=60.0, gt=0, le=86_400, description="The longest wait between attempts.")
     report_min_s: float = Field(default=1.0, gt=0, le=86_400, description="The shortest report interval offered.")
     report_max_s: float = Field(default=3600.0, gt=0, le=86_400, description="The longest report interval offered.")
-    security: Security = Field(default_factory=Security)
+    security: OpenADRSecurity = Field(default_factory=OpenADRSecurity)
 
     @model_validator(mode="after")
-    def _order(self) -> VenConfig:
+    def _order(self) -> OpenADRConfig:
         if self.report_min_s > self.report_max_s:
             raise ValueError("report_min_s must not exceed report_max_s")
         if any(not 0 <= v <= 10 for v in self.simple_levels.values()) or any(
-                k not in (0, 1, 2, 3) for k in self.simple_levels):
+                k not in SIMPLE_LEVELS for k in self.simple_levels):
             raise ValueError("simple_levels: levels 0–3, multipliers 0 … 10")
         return self
-
-
-def load_ven_config(path: Path | None) -> VenConfig:
-    """The VEN's file (None: the defaults); ValueError with one line naming what is wrong."""
-    if path is None:
-        return VenConfig()
-    data = read_table(path)
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a table of settings")
-    try:
-        return VenConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ValueError(validation_line(path, exc)) from None
