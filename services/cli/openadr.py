@@ -44,7 +44,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Be the site's OpenADR VEN: the VTN's events become the curve on evfleet/<site>/reference.
 
-        Its settings are the `[openadr]` section of --config (docs/openadr.md)."""
+        Its settings are the `openadr` section of --config (docs/openadr.md)."""
         import json
 
         from services.openadr_ven.service import VenOptions, run_openadr_ven
