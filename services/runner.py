@@ -42,7 +42,8 @@ class UpOptions:
     site: str = "up"
     timeout_s: float | None = None  # whole-run limit (tests); None: no limit
     learn: tuple[str, int, int, float] | None = None  # --learn: (regressor, trees, iterations, gamma)
-    stations: str = "sim"  # ocpp: the simulated stations as OCPP charge points of an ocpp-gateway (--stations ocpp)
+    stations: str = "sim"  # ocpp / ocpp16: the simulated stations as OCPP 2.0.1 / 1.6 charge points of an ocpp-gateway
+    misfits: tuple[int, int, int] = (0, 0, 0)  # OCPP stations: --a-only, --not-following, --not-drawing
     ack_timeout_s: float | None = None  # the stations' wait for an ack (None: charger-sim's, an hour with learn)
     start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
     sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
@@ -126,14 +127,15 @@ def site_commands(opts: UpOptions, endpoints: list[str]) -> dict[str, list[str]]
         "pv_feed": _cmd("pv-feed", *common),
         "charger_sim": _cmd(*sim),
     }
-    if opts.stations == "ocpp":
+    if opts.stations in ("ocpp", "ocpp16"):
         commands = _with_ocpp(commands, opts, endpoints, sim)
     return commands
 
 
 def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[str],
                sim: list[str]) -> dict[str, list[str]]:
-    """`--stations ocpp`: an OCPP gateway in lockstep before the simulator, whose stations then speak OCPP to it."""
+    """`--stations ocpp|ocpp16`: an OCPP gateway in lockstep before the simulator, whose stations then speak OCPP
+    (2.0.1 or 1.6J) to it."""
     import json
 
     from common.wire.bus import free_port
@@ -146,7 +148,10 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[
     gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
                    *[a for e in endpoints for a in ("--connect", e)],
                    "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))
-    sim = [*sim, "--protocol", "ocpp", "--gateway", ws]
+    sim = [*sim, "--protocol", opts.stations, "--gateway", ws]
+    for flag, n in zip(("--a-only", "--not-following", "--not-drawing"), opts.misfits, strict=True):
+        if n:
+            sim += [flag, str(n)]
     if "--batch" in sim:
         sim.remove("--batch")  # the gateway batches
     out = {k: v for k, v in commands.items() if k != "charger_sim"}

@@ -164,7 +164,7 @@ class Controller:
                 # Late critical arrivals charge only within what the site limit leaves, least laxity first.
                 idx = np.flatnonzero(late)
                 idx = idx[np.lexsort((self.view.tie_rank[idx], sets.laxity_min[idx]))]
-                headroom = limit - float(commands.power_kw[commands.on].sum())
+                headroom = limit - sets.fixed_kw - float(commands.power_kw[commands.on].sum())
                 fits = fill_under(self.view.max_power_kw[idx], headroom)
                 late = np.zeros(self.view.n, dtype=bool)
                 late[idx[fits]] = True

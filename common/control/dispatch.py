@@ -45,22 +45,28 @@ def dispatch(sets: FleetSets, view: FleetView, action: int) -> np.ndarray:
 
 def band_kw(sets: FleetSets, view: FleetView) -> tuple[float, float]:
     """The power band of H_t in kW: the first n_min and the first n_max EVs of the priority order at their max,
-    within the site's limit. What the site can be asked for over the control step (a portfolio splits on it)."""
+    within the site's limit, on top of the non-followers' fixed load. What the site can be asked for over the
+    control step (a portfolio splits on it)."""
     power = np.cumsum(view.max_power_kw[priority_order(sets, view)])
     lo = float(power[sets.n_min - 1]) if sets.n_min > 0 else 0.0
     hi = float(power[sets.n_max - 1]) if sets.n_max > 0 else 0.0
-    if sets.limit_kw is not None:
-        lo, hi = min(lo, sets.limit_kw), min(hi, sets.limit_kw)
+    free = sets.free_kw
+    if free is not None:
+        lo, hi = min(lo, free), min(hi, free)
+    if sets.fixed_kw:
+        lo, hi = lo + sets.fixed_kw, hi + sets.fixed_kw
     return lo, hi
 
 
 def marginal_kw(sets: FleetSets, view: FleetView, order: np.ndarray, target_kw: float | None) -> np.ndarray:
     """For each position j of `order`, the kW its EV is commanded when it is the marginal one (action j+1):
     its max power, or — on a modulating station, not critical, with a target — what is left of the target
-    after the j EVs before it at their max, within [min, max]."""
+    after the fixed load and the j EVs before it at their max, within [min, max]."""
     power = view.max_power_kw[order]
     eligible = view.modulating[order] & ~sets.critical[order]
-    limit = sets.limit_kw
+    limit = sets.free_kw
+    if target_kw is not None and sets.fixed_kw:
+        target_kw = target_kw - sets.fixed_kw  # the fleet's target less what the non-followers draw anyway
     if limit is not None:  # under the site limit the marginal EV fills up to the target or the limit, whichever first
         target_kw = limit if target_kw is None else min(target_kw, limit)
     if target_kw is None or not eligible.any():
@@ -104,8 +110,8 @@ def predicted_fleet_kw(sets: FleetSets, view: FleetView, steps: int, step_min: i
 
     Row a is what dispatching a EVs would draw (row 0 is zero): the first a−1 at their max, the a-th at
     its commanded kW (a modulating marginal EV's share of the target; `target_kw` None: the view's).
-    EVs that fill up or leave draw less. Shape (n_max + 1, steps). For on/off stations, row a is the
-    first a EVs at max, exactly.
+    EVs that fill up or leave draw less. Every row adds the non-followers' fixed load (`FleetSets.fixed_kw`).
+    Shape (n_max + 1, steps). For on/off stations, row a is the first a EVs at max, exactly.
     """
     if target_kw is None:
         target_kw = view.target_kw
@@ -122,4 +128,6 @@ def predicted_fleet_kw(sets: FleetSets, view: FleetView, steps: int, step_min: i
         share = _draw(marginal[modulated], remaining[modulated], departure[modulated], sets.now_min, steps,
                       step_min)
         out[modulated + 1] = out[modulated] + share
+    if sets.fixed_kw:
+        out += sets.fixed_kw
     return out

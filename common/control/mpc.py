@@ -122,7 +122,7 @@ class MPC(Policy):
         evs = np.flatnonzero(d.sets.can_charge)
         if evs.size == 0:
             self.solve_seconds.append(time.perf_counter() - t0)
-            return np.zeros(d.signal_kw.size)
+            return np.full(d.signal_kw.size, d.sets.fixed_kw)
         signal = self._signal(d, starts, lens)
         # Steps each EV is still here, from now (its declared departure; whole steps, as dispatch counts them).
         here = np.maximum(0.0, (view.departure_min[evs] - d.now_min) / d.step_min - self.margin_steps)
@@ -140,8 +140,15 @@ class MPC(Policy):
         # An EV whose need is out of reach even at full power takes all it can (dispatch makes it critical).
         reach = np.bincount(ev_i, weights=cap * energy, minlength=evs.size)
         need = np.minimum(need, reach)
+        # Non-followers draw a fixed load (d.sets.fixed_kw): the program shares out the rest, and adds it back.
+        fixed = d.sets.fixed_kw
+        limit = self._config.site.max_kw
+        if fixed:
+            signal = np.maximum(signal - fixed, 0.0)
         plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, evs.size,
-                           self._config.site.max_kw)
+                           None if limit is None else d.sets.free_kw)
+        if fixed:
+            plan = plan + fixed
         self.solve_seconds.append(time.perf_counter() - t0)
         fine = np.flatnonzero(lens == 1)[: d.signal_kw.size]
         out = np.zeros(d.signal_kw.size)

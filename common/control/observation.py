@@ -20,10 +20,14 @@ class FleetView:
     `min_power_kw` and `modulating` describe each EV's station (docs/design.md §9.3). `target_kw`
     is not a report: it is the fleet power the decision in force aims at (its signal over the
     control step), set by the controller, which a modulating marginal EV fills up to (dispatch).
+
+    `not_following` and `not_drawing` are what a gateway's closed loop says of a plugged EV's station
+    (`Report`): neither is counted on as controllable (`common.control.state.fleet_sets` leaves them out of
+    V); a non-follower's metered power is `fixed_kw`, a load inside the band and under the site limit.
     """
 
     ARRAYS = ("known", "plugged", "departure_min", "energy_needed_kwh", "energy_to_full_kwh", "max_power_kw",
-              "min_power_kw", "modulating")
+              "min_power_kw", "modulating", "not_following", "not_drawing", "fixed_kw")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -35,6 +39,9 @@ class FleetView:
         self.max_power_kw = np.zeros(n)
         self.min_power_kw = np.zeros(n)
         self.modulating = np.zeros(n, dtype=bool)
+        self.not_following = np.zeros(n, dtype=bool)
+        self.not_drawing = np.zeros(n, dtype=bool)
+        self.fixed_kw = np.zeros(n)
         self.tie_rank = np.arange(n)
         self.target_kw: float | None = None
 
@@ -56,6 +63,13 @@ class FleetView:
             self.min_power_kw[live] = report.min_power_kw[p]
         if report.modulating is not None:
             self.modulating[live] = report.modulating[p]
+        # Flags hold while plugged, as the latest report says; a report without them clears them.
+        self.not_following[ids] = p & report.not_following if report.not_following is not None else False
+        self.not_drawing[ids] = p & report.not_drawing if report.not_drawing is not None else False
+        if report.not_following is not None and report.power_kw is not None:
+            self.fixed_kw[ids] = np.where(self.not_following[ids], report.power_kw, 0.0)
+        else:
+            self.fixed_kw[ids] = 0.0
 
     def grown(self, n: int) -> FleetView:
         """A view of `n` slots holding this one's EVs in its first slots (a service that meets new EVs)."""

@@ -58,6 +58,9 @@ class FleetSets:
     Under a site power limit (`site.max_kw`, docs/design.md §3.4) `n_fit` is how many EVs of the priority
     order fit under it, each at its max power (a modulating marginal EV at its min): it caps both bounds of
     H_t, and `capped` marks the critical EVs beyond it, which cannot charge now.
+
+    `fixed_kw` is the power of the plugged EVs whose stations do not follow their limits (`FleetView.fixed_kw`):
+    they are outside V, their draw is a load the action cannot move, and it comes off the site limit first.
     """
 
     now_min: int
@@ -69,6 +72,12 @@ class FleetSets:
     limit_kw: float | None = None  # the site's power limit; None: none
     n_fit: int | None = None  # EVs of the priority order that fit under it
     capped: np.ndarray | None = None  # critical EVs the limit keeps from charging
+    fixed_kw: float = 0.0  # what the non-followers draw, whatever the action
+
+    @property
+    def free_kw(self) -> float | None:
+        """The site limit less the fixed load: what the action's EVs may take (None: no limit)."""
+        return None if self.limit_kw is None else max(0.0, self.limit_kw - self.fixed_kw)
 
     @property
     def n_min(self) -> int:
@@ -92,10 +101,15 @@ def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
     t_r = np.where(plugged, whole_steps_min(view.energy_needed_kwh, view.max_power_kw, step), 0.0)
     laxity = t_a - t_r
     can = plugged & (view.energy_to_full_kwh > 0) & (view.max_power_kw > 0)
+    # A station that does not do as told is not counted on (docs/ocpp.md, the closed loop): a non-drawing EV
+    # leaves H_t, a non-follower's metered power is a fixed load.
+    deaf = plugged & view.not_following
+    can &= ~(deaf | view.not_drawing)
+    fixed = float(view.fixed_kw[deaf].sum()) if deaf.any() else 0.0
     critical = can & (view.energy_needed_kwh > 0) & (laxity <= control)
     limit = config.site.max_kw
     if limit is None:
-        return FleetSets(now_min, can, critical, t_a, t_r, laxity)
+        return FleetSets(now_min, can, critical, t_a, t_r, laxity, fixed_kw=fixed)
     # The site limit: the priority order (dispatch's: U first, then laxity, then id) at max power fills it;
     # the first EV that no longer fits ends every action. A modulating marginal EV fits at its minimum.
     idx = np.flatnonzero(can)
@@ -103,11 +117,12 @@ def fleet_sets(view: FleetView, now_min: int, config: Config) -> FleetSets:
     full = view.max_power_kw[order]
     least = np.where(view.modulating[order] & ~critical[order], view.min_power_kw[order], full)
     before = np.concatenate([[0.0], np.cumsum(full)[:-1]])
-    over = np.flatnonzero(before + least > limit + LIMIT_TOL_KW)
+    free = limit - fixed if fixed else limit
+    over = np.flatnonzero(before + least > free + LIMIT_TOL_KW)
     fit = int(over[0]) if over.size else int(order.size)
     capped = np.zeros(view.n, dtype=bool)
     capped[order[fit:]] = critical[order[fit:]]
-    return FleetSets(now_min, can, critical, t_a, t_r, laxity, float(limit), fit, capped)
+    return FleetSets(now_min, can, critical, t_a, t_r, laxity, float(limit), fit, capped, fixed)
 
 
 def fill_under(power_kw: np.ndarray, headroom_kw: float) -> np.ndarray:

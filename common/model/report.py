@@ -25,6 +25,11 @@ class Report:
     measured from the report that shows it gone. `soc` is informative only (NaN where a station
     cannot read it); the state never uses it. `min_power_kw` and `modulating` describe the
     station (None: 0 kW and on/off, the paper's chargers).
+
+    A real station's gateway may say that a station does not do as told (docs/ocpp.md, the closed loop):
+    `not_following` — it draws beyond the limit in force, so its metered `power_kw` is a load the
+    aggregator cannot move; `not_drawing` — its EV takes nothing under a positive limit while it still
+    needs energy. None: every station follows (the simulator's, the paper's).
     """
 
     plugged: np.ndarray
@@ -35,3 +40,6 @@ class Report:
     soc: np.ndarray
     min_power_kw: np.ndarray | None = None
     modulating: np.ndarray | None = None
+    power_kw: np.ndarray | None = None  # metered mean power of the interval (what a non-follower draws)
+    not_following: np.ndarray | None = None
+    not_drawing: np.ndarray | None = None

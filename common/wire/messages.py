@@ -321,6 +321,13 @@ class Telemetry(Message):
                                       "least power: its n_min EVs (priority order) at their max.")
     band_max_kw: float | None = Field(default=None, ge=0, le=MAX_SITE_KW, description="… and its most: n_max EVs, "
                                       "within the limit.")
+    # The gateways' closed loop (docs/ocpp.md): stations not counted on now, by station id (the first MAX_ENTRIES).
+    not_following: list[Id] = Field(default_factory=list, max_length=MAX_ENTRIES, description="Stations drawing "
+                                    "beyond their limit: their power is a fixed load inside the band.")
+    not_drawing: list[Id] = Field(default_factory=list, max_length=MAX_ENTRIES, description="Stations whose EV takes "
+                                  "nothing under a positive limit while it needs energy: out of H_t.")
+    fixed_kw: NonNeg = Field(default=0.0, le=MAX_SITE_KW, description="What the non-followers draw, whatever the "
+                             "action.")
 
 
 class ReferenceSchedule(Message):
@@ -460,6 +467,13 @@ class EVStatusColumns(Message):
     min_power_kw: bytes | None = Field(default=None, description=_F64_DOC + _KW_DOC + ", at most `max_power_kw`; "
                                        "absent: 0.")
     modulating: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin; absent: all on/off.")
+    # The gateway's closed loop (docs/ocpp.md): what a station does against the limit it holds. Absent: all 0.
+    not_following: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin: the station draws "
+                                        "beyond the limit in force (its power_kw is a load the aggregator cannot "
+                                        "move); absent: all 0.")
+    not_drawing: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin: the EV takes nothing "
+                                      "under a positive limit while it still needs energy (SuspendedEV); absent: "
+                                      "all 0.")
 
     @model_validator(mode="after")
     def _check_columns(self) -> EVStatusColumns:
@@ -472,8 +486,9 @@ class EVStatusColumns(Message):
         to_full = _bounded_column(self.energy_to_full_kwh, n, "energy_to_full_kwh", MAX_EV_KWH, nullable=True)
         _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
         high = _bounded_column(self.max_power_kw, n, "max_power_kw", MAX_EV_KW)
-        if self.modulating is not None:
-            _bool_column(self.modulating, n, "modulating")
+        for name in ("modulating", "not_following", "not_drawing"):
+            if getattr(self, name) is not None:
+                _bool_column(getattr(self, name), n, name)
         if self.min_power_kw is not None:
             low = _bounded_column(self.min_power_kw, n, "min_power_kw", MAX_EV_KW)
             bad = low > high
@@ -499,10 +514,10 @@ class EVStatusColumns(Message):
         return self
 
     def column(self, name: str) -> np.ndarray:
-        """A numeric column as a read-only numpy array (bool for `plugged` and `modulating`); an optional
-        column left out reads as its default (0 kW, on/off)."""
+        """A numeric column as a read-only numpy array (bool for `plugged`, `modulating` and the closed loop's
+        flags); an optional column left out reads as its default (0 kW, on/off, 0)."""
         n = len(self.ev_id)
-        if name in ("plugged", "modulating"):
+        if name in ("plugged", "modulating", "not_following", "not_drawing"):
             data = getattr(self, name)
             return np.zeros(n, dtype=bool) if data is None else _column(data, np.uint8, n, name).astype(bool)
         data = getattr(self, name)

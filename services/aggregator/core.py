@@ -34,6 +34,7 @@ from common.model.rewards import reward
 from common.sim.records import DaySummary, RunRecorder, SimResult
 from common.wire.guard import Rejections
 from common.wire.messages import (
+    MAX_ENTRIES,
     EVStatus,
     EVStatusColumns,
     PVSample,
@@ -121,6 +122,7 @@ class AggregatorCore:
         self._pending: dict[int, EVStatus] = {}
         self._pending_rows: list[tuple[np.ndarray, StatusRows]] = []  # applied before `_pending` (later ones win)
         self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
+        self._station_of: dict[int, str] = {}  # slot → station id, of the slots a closed loop ever flagged
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
@@ -298,10 +300,15 @@ class AggregatorCore:
             self._rank_ids()
         for idx, msg in self._pending_cols:
             n = len(msg.ev_id)
+            loop = None
+            if msg.not_following is not None or msg.not_drawing is not None:  # a gateway's closed loop speaks
+                loop = (msg.column("not_following"), msg.column("not_drawing"))
+                for i in np.flatnonzero(loop[0] | loop[1]).tolist():
+                    self._station_of[int(idx[i])] = msg.station_id[i]
             self._take(idx, np.full(n, msg.time), msg.column("plugged"), msg.column("departure"),
                        msg.column("energy_needed_kwh"), msg.column("energy_to_full_kwh"), msg.column("power_kw"),
                        msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
-                       msg.column("soc"))
+                       msg.column("soc"), loop)
         self._pending_cols = []
 
     def _apply_pending_rows(self) -> None:
@@ -346,8 +353,10 @@ class AggregatorCore:
 
     def _take(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
               needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
-              modulating: np.ndarray, soc: np.ndarray) -> None:
-        """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied."""
+              modulating: np.ndarray, soc: np.ndarray,
+              loop: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied;
+        `loop`: the closed loop's (not_following, not_drawing), None where the sender has none."""
         if self._ranks_stale:
             self._rank_ids()
         epoch = self.clock.epoch_s
@@ -361,7 +370,8 @@ class AggregatorCore:
         self._ended[2] += ended.shortfall_kwh
         view.apply(Report(plugged=plugged, departure_min=departure, energy_needed_kwh=needed,
                           energy_to_full_kwh=to_full, max_power_kw=max_kw, soc=soc, min_power_kw=min_kw,
-                          modulating=modulating), idx)
+                          modulating=modulating, power_kw=power, not_following=None if loop is None else loop[0],
+                          not_drawing=None if loop is None else loop[1]), idx)
         self.power[idx] = power
 
     # -- the tick -------------------------------------------------------------------------------
@@ -559,8 +569,16 @@ class AggregatorCore:
             fallbacks=self.stays.fallbacks(self.view.plugged),
             capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
             headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
-            band_max_kw=self._flex[1],
+            band_max_kw=self._flex[1], not_following=self._flagged(self.view.not_following),
+            not_drawing=self._flagged(self.view.not_drawing), fixed_kw=d.sets.fixed_kw,
         )
+
+    def _flagged(self, flag: np.ndarray) -> list[str]:
+        """The stations of the plugged EVs the closed loop flags now, sorted (telemetry's first MAX_ENTRIES)."""
+        slots = np.flatnonzero(flag & self.view.plugged)
+        if not slots.size:
+            return []
+        return sorted({self._station_of.get(s, self.ids[s]) for s in slots.tolist()})[:MAX_ENTRIES]
 
     def _live_pv_kw(self, now_s: float) -> float:
         """Live: the latest PV sample's power; a feed silent past its interval is held for `pv_hold_min`,

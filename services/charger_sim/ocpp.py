@@ -1,4 +1,4 @@
-"""`evfleet charger-sim --protocol ocpp`: the simulated fleet as OCPP 2.0.1 charging stations.
+"""`evfleet charger-sim --protocol ocpp|ocpp16`: the simulated fleet as OCPP 2.0.1 (or 1.6J) charging stations.
 
 The physics is charger_sim's (`Stations`: the same `Fleet`, the same call order), but each EV's two
 stations (`home-<ev>`, `work-<ev>`, one EVSE each) are `ocpp` ChargePoints with a WebSocket each to the
@@ -19,6 +19,14 @@ The stations check every profile as a conformant OCPP 2.0.1 station does (docs/o
 and refuse one that breaks them; `profiles_rejected` counts those. With `exact` (the default) they also
 send the evfleet customData extension (services/ocpp_gateway/site.py) so that the aggregator sees the
 simulator's numbers to the bit; without it, only what OCPP's standard fields carry.
+
+OCPP 1.6J (`version` "1.6", `ocpp16.py`): the same fleet and steps with 1.6's messages (StartTransaction,
+MeterValues, StopTransaction, StatusNotification, the extension over DataTransfer) and 1.6's profile rules.
+Either version can be told to misbehave (`OcppSimOptions`): stations that take only amperes (1.6), that
+ignore every limit (`not_following`: firmware that charges at full power whatever it holds), or whose car
+stops taking power at `CAR_LIMIT_SOC` (`not_drawing`: SuspendedEV while the driver's target is higher).
+What each station says of itself is its `state` after a step: Charging, SuspendedEV (offered, not taken) or
+SuspendedEVSE (nothing offered).
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import websockets
@@ -43,33 +52,82 @@ from common.model.fleet import HOME, TO_WORK
 from common.wire.bus import BusConfig, Inbox, Keys, LivelinessWatch, open_session, publisher, wait_alive
 from common.wire.messages import Tick
 from services.charger_sim.service import SERVICE, SimOptions, Stations
-from services.ocpp_gateway.service import SUBPROTOCOL, quiet_ocpp_logging, relay_ack_key
+from services.ocpp_gateway.service import SUBPROTOCOL, SUBPROTOCOL_16, quiet_ocpp_logging, relay_ack_key
 from services.ocpp_gateway.site import VENDOR, format_time, parse_time
 from services.reference_feed.service import ReferencePublisher
+
+CAR_LIMIT_SOC = 0.8  # a not-drawing EV's car takes nothing from this SOC on (a charge limit set in the car)
+SIM_VOLTAGE_V = 230.0  # the simulated stations' phase voltage (A limits → kW)
 
 
 @dataclass
 class OcppSimOptions:
     gateway_url: str = "ws://127.0.0.1:9000"
     gateway_id: str = "ocpp"
-    exact: bool = True  # the evfleet customData extension (the simulator's numbers to the bit)
+    exact: bool = True  # the evfleet extension (the simulator's numbers to the bit)
     connect_timeout_s: float = 60.0
     headers: Callable[[str], dict[str, str]] | None = None  # per station id (basic auth)
+    version: str = "2.0.1"  # or "1.6"
+    a_only: int = 0  # 1.6: the stations of the first N EVs take only A (ChargingScheduleAllowedChargingRateUnit)
+    not_following: int = 0  # the stations of the last N EVs ignore every limit
+    not_drawing: int = 0  # the N EVs before those: their car stops taking power at CAR_LIMIT_SOC
+
+    def misfits(self, n: int) -> tuple[frozenset[int], frozenset[int], frozenset[int]]:
+        """(A-only, not following, not drawing) EV indices; ValueError when they do not fit the fleet."""
+        if min(self.a_only, self.not_following, self.not_drawing) < 0:
+            raise ValueError("a count of misbehaving stations is negative")
+        if self.a_only > n or self.not_following + self.not_drawing > n:
+            raise ValueError(f"{self.a_only} A-only, {self.not_following} not following and {self.not_drawing} "
+                             f"not drawing do not fit {n} EVs (the last two are disjoint)")
+        if self.a_only and self.version != "1.6":
+            raise ValueError("A-only stations are OCPP 1.6's (a 2.0.1 station's unit is the gateway's rate_unit)")
+        deaf = frozenset(range(n - self.not_following, n))
+        return frozenset(range(self.a_only)), deaf, frozenset(range(n - self.not_following - self.not_drawing,
+                                                                    n - self.not_following))
 
 
-class SimStation(ChargePoint):
-    """One simulated station with one EVSE: it keeps the profiles a conformant station keeps."""
+class SimHolds:
+    """What a simulated station holds and does, whichever OCPP version it speaks: its profiles, its transaction,
+    its meter and how it behaves. The version's class adds the handlers that fill it."""
 
-    def __init__(self, station_id: str, ws: websockets.ClientConnection, owner: OcppFleet) -> None:
-        super().__init__(station_id, ws, response_timeout=60)
+    def _hold_init(self, owner: OcppFleet) -> None:
         self.owner = owner
         self.ev: int | None = None  # the index of the EV plugged in, if any
-        self.tx: str | None = None
+        self.tx: str | int | None = None
         self.tx_count = 0
         self.seq_no = 0
         self.register_kwh = 0.0
         self.default_kw: float | None = None  # the TxDefaultProfile's limit (None: no limit, full power)
         self.tx_profile: tuple[int, float, float] | None = None  # (id, kW, validTo epoch) of the transaction
+        self.max_kw = math.inf  # 1.6: a ChargePointMaxProfile's limit
+        self.a_only = self.deaf = False  # takes only A; ignores every limit
+        self.state: str | None = None  # the last state it said (Charging, SuspendedEV, SuspendedEVSE)
+
+    def limit(self, now: float) -> tuple[bool, float]:
+        """(charge at all, kW limit) for the step starting at `now`: the TxProfile until validTo, else the default."""
+        p = self.tx_profile
+        if p is not None and p[2] > now:
+            kw = min(p[1], self.max_kw)
+        elif self.default_kw is None:
+            kw = self.max_kw
+        else:
+            kw = min(self.default_kw, self.max_kw)
+        return kw > 0, kw
+
+    def offer_state(self, now: float, takes: bool) -> str:
+        """What the connector is now: offering (Charging, or SuspendedEV when the car does not take it), or not."""
+        go, _ = self.limit(now)
+        if not (go or self.deaf):
+            return "SuspendedEVSE"
+        return "Charging" if takes else "SuspendedEV"
+
+
+class SimStation(SimHolds, ChargePoint):
+    """One simulated OCPP 2.0.1 station with one EVSE: it keeps the profiles a conformant station keeps."""
+
+    def __init__(self, station_id: str, ws: websockets.ClientConnection, owner: OcppFleet) -> None:
+        ChargePoint.__init__(self, station_id, ws, response_timeout=60)
+        self._hold_init(owner)
 
     @on(Action.set_charging_profile)
     def on_set_profile(self, evse_id: int, charging_profile: dict, **_: object) -> call_result.SetChargingProfile:
@@ -79,9 +137,7 @@ class SimStation(ChargePoint):
             return call_result.SetChargingProfile(status="Rejected", status_info={"reason_code": reason[:20]})
         p = charging_profile
         sched = p["charging_schedule"][0]
-        limit = float(sched["charging_schedule_period"][0]["limit"])
-        kw = limit / 1000.0 if sched["charging_rate_unit"] == "W" else \
-            limit * 230.0 * sched["charging_schedule_period"][0].get("number_phases", 3) / 1000.0
+        kw = schedule_kw(sched)
         if p["charging_profile_purpose"] == "TxDefaultProfile":
             self.default_kw = kw
         else:
@@ -127,31 +183,59 @@ class SimStation(ChargePoint):
                     return "limit decimals"
         return None
 
-    def limit(self, now: float) -> tuple[bool, float]:
-        """(charge at all, kW limit) for the step starting at `now`: the TxProfile until validTo, else the default."""
-        p = self.tx_profile
-        if p is not None and p[2] > now:
-            return p[1] > 0, p[1]
-        if self.default_kw is None:
-            return True, math.inf
-        return self.default_kw > 0, self.default_kw
+
+def schedule_kw(sched: dict) -> float:
+    """The kW of a chargingSchedule's first period (snake_case; A per phase at the simulated 230 V)."""
+    first = sched["charging_schedule_period"][0]
+    limit = float(first["limit"])
+    if sched["charging_rate_unit"] == "W":
+        return limit / 1000.0
+    return limit * SIM_VOLTAGE_V * first.get("number_phases", 3) / 1000.0
+
+
+class Msg(NamedTuple):
+    """One OCPP call of a station's step: `payload` (or a function making it when its turn comes: a 1.6
+    transaction's id is known only once StartTransaction is answered), and what to do with the answer."""
+
+    cp: SimHolds
+    payload: object
+    then: Callable[[object], None] | None = None
 
 
 class OcppFleet:
-    """The two stations of every EV and what each says at a step."""
+    """The two stations of every EV and what each says at a step (OCPP 2.0.1, or 1.6 with `opts.version`)."""
 
     def __init__(self, st: Stations, opts: OcppSimOptions) -> None:
         self.st, self.opts = st, opts
-        self.stations: dict[str, SimStation] = {}
-        self.at: list[SimStation | None] = [None] * st.n  # the station each EV is plugged into
+        self.stations: dict[str, SimHolds] = {}
+        self.at: list[SimHolds | None] = [None] * st.n  # the station each EV is plugged into
         self.rejected_profiles: list[tuple[str, str]] = []
         self.profiles = 0
         self.calls = 0
         self.now = 0.0
         self._tasks: list[asyncio.Task] = []
+        self.a_only, self.deaf, self.not_drawing = opts.misfits(st.n)
+        if opts.version == "1.6":
+            from services.charger_sim.ocpp16 import Messages16, SimStation16
+
+            self.make_station: Callable[[str, object], SimHolds] = lambda sid, ws: SimStation16(sid, ws, self)
+            self.say: Messages = Messages16(self)
+            self.subprotocol = SUBPROTOCOL_16
+        else:
+            self.make_station = lambda sid, ws: SimStation(sid, ws, self)
+            self.say = Messages201(self)
+            self.subprotocol = SUBPROTOCOL
 
     def station_ids(self) -> list[str]:
         return [p + e for e in self.st.ids for p in ("home-", "work-")]
+
+    def add_station(self, sid: str, ws: object) -> SimHolds:
+        """A station of the fleet (`ws` None: no socket, the calls handed over directly, as in tests)."""
+        cp = self.make_station(sid, ws)
+        i = self.st.index[sid.split("-", 1)[1]]
+        cp.a_only, cp.deaf = i in self.a_only, i in self.deaf
+        self.stations[sid] = cp
+        return cp
 
     async def connect_all(self) -> None:
         async def one(sid: str) -> None:
@@ -159,7 +243,7 @@ class OcppFleet:
             deadline = time.monotonic() + self.opts.connect_timeout_s
             while True:
                 try:
-                    ws = await connect(f"{self.opts.gateway_url.rstrip('/')}/{sid}", subprotocols=[SUBPROTOCOL],
+                    ws = await connect(f"{self.opts.gateway_url.rstrip('/')}/{sid}", subprotocols=[self.subprotocol],
                                        additional_headers=headers, max_size=1 << 20, ping_interval=None,
                                        compression=None, open_timeout=10)
                     break
@@ -167,50 +251,34 @@ class OcppFleet:
                     if time.monotonic() > deadline:
                         raise
                     await asyncio.sleep(0.2)
-            cp = SimStation(sid, ws, self)
-            self.stations[sid] = cp
+            cp = self.add_station(sid, ws)
             self._tasks.append(asyncio.ensure_future(self._serve(cp)))
-            await self._call(cp, call.BootNotification(
-                charging_station={"model": "evfleet-sim", "vendor_name": "evfleet"}, reason="PowerUp"))
+            await self._call(cp, self.say.boot())
 
         for start in range(0, len(self.station_ids()), 200):  # not every handshake at once
             await asyncio.gather(*(one(s) for s in self.station_ids()[start:start + 200]))
 
-    async def _serve(self, cp: SimStation) -> None:
+    async def _serve(self, cp: SimHolds) -> None:
         with contextlib.suppress(websockets.ConnectionClosed):
-            await cp.start()
+            await cp.start()  # type: ignore[attr-defined]
 
     async def close(self) -> None:
         for cp in self.stations.values():
-            await cp._connection.close()
+            await cp._connection.close()  # type: ignore[attr-defined]
         for t in self._tasks:
             t.cancel()
 
-    async def _call(self, cp: SimStation, payload: object) -> object:
+    async def _call(self, cp: SimHolds, payload: object) -> object:
         self.calls += 1
-        res = await cp.call(payload, suppress=False)
+        res = await cp.call(payload, suppress=False)  # type: ignore[attr-defined]
         return res
 
     # -- a step's messages -------------------------------------------------------------------------
 
-    def _meter(self, i: int, cp: SimStation, ts: str, power_kw: float, soc: float | None) -> list[dict]:
-        samples = [{"value": power_kw, "measurand": "Power.Active.Import", "unit_of_measure": {"unit": "kW"}},
-                   {"value": cp.register_kwh, "measurand": "Energy.Active.Import.Register",
-                    "unit_of_measure": {"unit": "kWh"}}]
-        if soc is not None:
-            samples.append({"value": soc * 100.0, "measurand": "SoC", "unit_of_measure": {"unit": "Percent"}})
-        return [{"timestamp": ts, "sampled_value": samples}]
-
-    def _ext(self, rep, i: int, full: bool = False) -> dict | None:
-        if not self.opts.exact:
-            return None
-        ext = {"vendor_id": VENDOR, "energy_needed_kwh": float(rep.energy_needed_kwh[i])}
-        if rep.plugged[i]:
-            ext["energy_to_full_kwh"] = float(rep.energy_to_full_kwh[i])
-        if full:
-            ext |= {"max_power_kw": float(rep.max_power_kw[i]), "min_power_kw": float(rep.min_power_kw[i]),
-                    "modulating": bool(rep.modulating[i])}
-        return ext
+    def takes(self, i: int) -> bool:
+        """Whether EV i's car takes power now (a not-drawing car at its own limit does not; nor a full one)."""
+        soc = float(self.st.fleet.soc[i])  # NaN where the battery is unknown (a sessions replay): it takes
+        return not soc >= 1.0 and not (i in self.not_drawing and soc >= CAR_LIMIT_SOC)
 
     async def report(self) -> int:
         """Every station's OCPP messages of this step (stations at once, each in order); how many calls."""
@@ -218,7 +286,7 @@ class OcppFleet:
         await asyncio.gather(*(self._send_in_order(msgs) for msgs in self.messages()))
         return self.calls - before
 
-    def messages(self) -> list[list[tuple[SimStation, object]]]:
+    def messages(self) -> list[list[Msg]]:
         """This step's OCPP calls, one list per station that has news (in the order it sends them)."""
         st, f = self.st, self.st.fleet
         rep = f.report()
@@ -232,72 +300,44 @@ class OcppFleet:
             plugged = bool(rep.plugged[i])
             where = self.stations[("home-" if home[i] else "work-") + ev] if plugged else None
             old = self.at[i]
-            msgs: list[tuple[SimStation, object]] = []
+            msgs: list[Msg] = []
             if old is not None and old is not where:
-                msgs += self._departure(old, i, rep, ts)
+                msgs += self.say.departure(old, i, rep, ts)
             if where is not None and where is not old:
-                msgs += self._arrival(where, i, rep, ts, now)
+                msgs += self.say.arrival(where, i, rep, ts, now)
             elif where is not None:
-                where.seq_no += 1
-                msgs.append((where, call.TransactionEvent(
-                    event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=where.seq_no,
-                    transaction_info={"transaction_id": where.tx, "charging_state":
-                                      "Charging" if f.power_kw[i] > 0 else "SuspendedEVSE"},
-                    meter_value=self._meter(i, where, ts, float(f.power_kw[i]), _soc(rep, i)),
-                    custom_data=self._ext(rep, i))))
+                msgs += self.say.update(where, i, rep, ts, now)
             self.at[i] = where
             if msgs:
                 jobs.append(msgs)
         return jobs
 
-    async def _send_in_order(self, msgs: list[tuple[SimStation, object]]) -> None:
-        for cp, payload in msgs:
-            await self._call(cp, payload)
+    async def _send_in_order(self, msgs: list[Msg]) -> None:
+        for m in msgs:
+            res = await self._call(m.cp, m.payload() if callable(m.payload) else m.payload)
+            if m.then is not None:
+                m.then(res)
 
-    def _arrival(self, cp: SimStation, i: int, rep, ts: str, now: float) -> list[tuple[SimStation, object]]:
-        cp.tx_count += 1
-        cp.ev, cp.tx, cp.seq_no, cp.tx_profile = i, f"{cp.id}-{cp.tx_count}", 0, None
-        dep = self.st.clock.epoch_s + float(rep.departure_min[i]) * 60.0
-        need_wh = round(float(rep.energy_needed_kwh[i]) * 1000.0)
-        soc = _soc(rep, i)
-        dc = {"ev_max_power": round(float(rep.max_power_kw[i]) * 1000.0), "energy_amount": need_wh,
-              "ev_energy_capacity": round(float(np.broadcast_to(self.st.fleet.capacity, (self.st.n,))[i]) * 1000.0),
-              "ev_max_current": 100, "ev_max_voltage": 400}
-        if soc is not None:  # a recorded session's battery is unknown (docs/design.md §9.6)
-            dc["state_of_charge"] = round(soc * 100.0)
-        return [
-            (cp, call.StatusNotification(timestamp=ts, connector_status="Occupied", evse_id=1, connector_id=1)),
-            (cp, call.TransactionEvent(
-                event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn", seq_no=0,
-                transaction_info={"transaction_id": cp.tx, "charging_state": "EVConnected"},
-                evse={"id": 1, "connector_id": 1}, id_token={"id_token": self.st.ids[i], "type": "Local"},
-                meter_value=self._meter(i, cp, ts, float(self.st.fleet.power_kw[i]), soc),
-                custom_data=self._ext(rep, i, full=True))),
-            # ISO 15118 needs; the simulated EVs send DC parameters, which carry power in W (AC ones carry
-            # whole amperes: 5 kW would be 7 A).
-            (cp, call.NotifyEVChargingNeeds(
-                evse_id=1, charging_needs={"requested_energy_transfer": "DC", "departure_time": format_time(dep),
-                                           "dc_charging_parameters": dc},
-                custom_data=self._ext(rep, i, full=True))),
-        ]
+    def ext(self, rep, i: int, full: bool = False) -> dict | None:
+        """The evfleet extension's numbers of EV i (snake_case), or None without `exact`."""
+        if not self.opts.exact:
+            return None
+        ext = {"vendor_id": VENDOR, "energy_needed_kwh": float(rep.energy_needed_kwh[i])}
+        if rep.plugged[i]:
+            ext["energy_to_full_kwh"] = float(rep.energy_to_full_kwh[i])
+        if full:
+            ext |= {"max_power_kw": float(rep.max_power_kw[i]), "min_power_kw": float(rep.min_power_kw[i]),
+                    "modulating": bool(rep.modulating[i])}
+        return ext
 
-    def _departure(self, cp: SimStation, i: int, rep, ts: str) -> list[tuple[SimStation, object]]:
-        cp.seq_no += 1
-        tx = cp.tx
-        cp.ev, cp.tx, cp.tx_profile = None, None, None  # a TxProfile ends with its transaction
-        return [
-            (cp, call.TransactionEvent(
-                event_type="Ended", timestamp=ts, trigger_reason="EVDeparted", seq_no=cp.seq_no,
-                transaction_info={"transaction_id": tx, "charging_state": "Idle", "stopped_reason": "EVDisconnected"},
-                meter_value=self._meter(i, cp, ts, float(self.st.fleet.power_kw[i]), None),
-                custom_data=self._ext(rep, i))),
-            (cp, call.StatusNotification(timestamp=ts, connector_status="Available", evse_id=1, connector_id=1)),
-        ]
+    def departure_s(self, rep, i: int) -> float:
+        return self.st.clock.epoch_s + float(rep.departure_min[i]) * 60.0
 
     # -- charging ----------------------------------------------------------------------------------
 
     def charge(self) -> None:
-        """One step under the profiles the stations hold (Stations.charge's arithmetic, for equal bits)."""
+        """One step under the profiles the stations hold (Stations.charge's arithmetic, for equal bits): a
+        station that does not follow charges at full power, a car at its own limit takes nothing."""
         st, f = self.st, self.st.fleet
         now = st.clock.epoch(f.now)
         on = np.ones(st.n, dtype=bool)
@@ -305,7 +345,9 @@ class OcppFleet:
         for i, cp in enumerate(self.at):
             if cp is not None:
                 go, limit = cp.limit(now)
-                on[i] = go
+                if cp.deaf:
+                    go, limit = True, math.inf
+                on[i] = go and (i not in self.not_drawing or self.takes(i))
                 if math.isfinite(limit):
                     kw[i] = min(limit, kw[i]) if not f.modulating[i] else limit
         if f.modulating.any():
@@ -317,6 +359,93 @@ class OcppFleet:
             if cp is not None:
                 cp.register_kwh += float(f.power_kw[i]) * dt_h
         f.tick()
+
+
+class Messages:
+    """A version's messages for the steps of `OcppFleet.messages`."""
+
+    def __init__(self, fleet: OcppFleet) -> None:
+        self.fleet = fleet
+
+    def boot(self) -> object:
+        raise NotImplementedError
+
+    def arrival(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
+        raise NotImplementedError
+
+    def update(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
+        raise NotImplementedError
+
+    def departure(self, cp: SimHolds, i: int, rep, ts: str) -> list[Msg]:
+        raise NotImplementedError
+
+
+class Messages201(Messages):
+    """OCPP 2.0.1: StatusNotification, TransactionEvent, NotifyEVChargingNeeds, with customData."""
+
+    def boot(self) -> object:
+        return call.BootNotification(charging_station={"model": "evfleet-sim", "vendor_name": "evfleet"},
+                                     reason="PowerUp")
+
+    def _meter(self, cp: SimHolds, ts: str, power_kw: float, soc: float | None) -> list[dict]:
+        samples = [{"value": power_kw, "measurand": "Power.Active.Import", "unit_of_measure": {"unit": "kW"}},
+                   {"value": cp.register_kwh, "measurand": "Energy.Active.Import.Register",
+                    "unit_of_measure": {"unit": "kWh"}}]
+        if soc is not None:
+            samples.append({"value": soc * 100.0, "measurand": "SoC", "unit_of_measure": {"unit": "Percent"}})
+        return [{"timestamp": ts, "sampled_value": samples}]
+
+    def update(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
+        fl = self.fleet
+        f = fl.st.fleet
+        cp.seq_no += 1
+        cp.state = cp.offer_state(now, fl.takes(i))
+        return [Msg(cp, call.TransactionEvent(
+            event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=cp.seq_no,
+            transaction_info={"transaction_id": cp.tx, "charging_state": "Charging" if f.power_kw[i] > 0 else
+                              ("SuspendedEV" if cp.state == "SuspendedEV" else "SuspendedEVSE")},
+            meter_value=self._meter(cp, ts, float(f.power_kw[i]), _soc(rep, i)), custom_data=fl.ext(rep, i)))]
+
+    def arrival(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
+        fl = self.fleet
+        cp.tx_count += 1
+        cp.ev, cp.tx, cp.seq_no, cp.tx_profile = i, f"{cp.id}-{cp.tx_count}", 0, None  # type: ignore[attr-defined]
+        need_wh = round(float(rep.energy_needed_kwh[i]) * 1000.0)
+        soc = _soc(rep, i)
+        dc = {"ev_max_power": round(float(rep.max_power_kw[i]) * 1000.0), "energy_amount": need_wh,
+              "ev_energy_capacity": round(float(np.broadcast_to(fl.st.fleet.capacity, (fl.st.n,))[i]) * 1000.0),
+              "ev_max_current": 100, "ev_max_voltage": 400}
+        if soc is not None:  # a recorded session's battery is unknown (docs/design.md §9.6)
+            dc["state_of_charge"] = round(soc * 100.0)
+        return [
+            Msg(cp, call.StatusNotification(timestamp=ts, connector_status="Occupied", evse_id=1, connector_id=1)),
+            Msg(cp, call.TransactionEvent(
+                event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn", seq_no=0,
+                transaction_info={"transaction_id": cp.tx, "charging_state": "EVConnected"},
+                evse={"id": 1, "connector_id": 1}, id_token={"id_token": fl.st.ids[i], "type": "Local"},
+                meter_value=self._meter(cp, ts, float(fl.st.fleet.power_kw[i]), soc),
+                custom_data=fl.ext(rep, i, full=True))),
+            # ISO 15118 needs; the simulated EVs send DC parameters, which carry power in W (AC ones carry
+            # whole amperes: 5 kW would be 7 A).
+            Msg(cp, call.NotifyEVChargingNeeds(
+                evse_id=1, charging_needs={"requested_energy_transfer": "DC",
+                                           "departure_time": format_time(fl.departure_s(rep, i)),
+                                           "dc_charging_parameters": dc},
+                custom_data=fl.ext(rep, i, full=True))),
+        ]
+
+    def departure(self, cp: SimHolds, i: int, rep, ts: str) -> list[Msg]:
+        fl = self.fleet
+        cp.seq_no += 1
+        tx = cp.tx
+        cp.ev, cp.tx, cp.tx_profile, cp.state = None, None, None, None  # a TxProfile ends with its transaction
+        return [
+            Msg(cp, call.TransactionEvent(
+                event_type="Ended", timestamp=ts, trigger_reason="EVDeparted", seq_no=cp.seq_no,
+                transaction_info={"transaction_id": tx, "charging_state": "Idle", "stopped_reason": "EVDisconnected"},
+                meter_value=self._meter(cp, ts, float(fl.st.fleet.power_kw[i]), None), custom_data=fl.ext(rep, i))),
+            Msg(cp, call.StatusNotification(timestamp=ts, connector_status="Available", evse_id=1, connector_id=1)),
+        ]
 
 
 def _soc(rep, i: int) -> float | None:
@@ -413,6 +542,9 @@ async def _run(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOp
     st.write_sessions(opts.days, opts.sessions_out)
     stats["rejected"] = st.rejected.snapshot()
     stats["profiles"] = fleet.profiles
+    stats["ocpp_version"] = ocpp.version
+    stats["misfits"] = {"a_only": sorted(st.ids[i] for i in fleet.a_only), "not_following": sorted(
+        st.ids[i] for i in fleet.deaf), "not_drawing": sorted(st.ids[i] for i in fleet.not_drawing)}
     stats["profiles_rejected"] = len(fleet.rejected_profiles)
     if fleet.rejected_profiles:
         stats["profiles_rejected_first"] = list(fleet.rejected_profiles[0])

@@ -41,6 +41,14 @@ TreesOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: trees in 
 IterOpt = Annotated[int, typer.Option(min=1, max=1000, help="--learn: K, Q-iterations per refit.")]
 GammaOpt = Annotated[float, typer.Option(min=0, max=0.999999, help="--learn: discount factor.")]
 RegressorOpt = Annotated[str, typer.Option(help="--learn: extra_trees or random_forest.")]
+PROTOCOLS = ("zenoh", "ocpp", "ocpp16")  # charger-sim --protocol
+STATIONS = ("sim", "ocpp", "ocpp16")  # up --stations
+AOnlyOpt = Annotated[int, typer.Option(min=0, help="OCPP 1.6 stations: the stations of the first N EVs take only A "
+                                       "(ChargingScheduleAllowedChargingRateUnit = Current).")]
+NotFollowingOpt = Annotated[int, typer.Option(min=0, help="OCPP stations: the stations of the last N EVs ignore "
+                                              "every limit (charge at full power), for the closed loop.")]
+NotDrawingOpt = Annotated[int, typer.Option(min=0, help="OCPP stations: the N EVs before those stop taking power at "
+                                            "80 % SOC (SuspendedEV), for the closed loop.")]
 
 
 def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, regressor, trees, iterations, gamma):
@@ -307,14 +315,19 @@ def register(app: typer.Typer) -> None:
         case: Annotated[Case | None, typer.Option(help="The case whose purchased curve the simulated site publishes "
                                                   "on the reference key (load, ramp; pv: none). Default: the "
                                                   "config's.")] = None,
-        protocol: Annotated[str, typer.Option(help="zenoh: statuses and commands on the bus; ocpp: every station an "
-                                              "OCPP 2.0.1 charge point of `evfleet ocpp-gateway --lockstep`.")]
+        protocol: Annotated[str, typer.Option(help="zenoh: statuses and commands on the bus; ocpp / ocpp16: every "
+                                              "station an OCPP 2.0.1 / 1.6J charge point of `evfleet ocpp-gateway "
+                                              "--lockstep`.")]
         = "zenoh",
         gateway: Annotated[str, typer.Option(help="--protocol ocpp: the gateway's ws://HOST:PORT.")]
         = "ws://127.0.0.1:9000",
         gateway_id: Annotated[str, typer.Option(help="--protocol ocpp: the gateway's bus id.")] = "ocpp",
-        ocpp_exact: Annotated[bool, typer.Option(help="--protocol ocpp: add the evfleet customData (the simulator's "
-                                                 "energies to the bit); off: OCPP's standard fields only.")] = True,
+        ocpp_exact: Annotated[bool, typer.Option(help="--protocol ocpp: add the evfleet extension (customData; 1.6: "
+                                                 "DataTransfer) with the simulator's energies to the bit; off: "
+                                                 "OCPP's standard fields only.")] = True,
+        a_only: AOnlyOpt = 0,
+        not_following: NotFollowingOpt = 0,
+        not_drawing: NotDrawingOpt = 0,
         sessions_out: Annotated[Path | None, typer.Option(help="A sessions replay: write sessions.csv and "
                                                           "sessions.json (the real-driver figures) here.")] = None,
         seed: SeedOpt = None,
@@ -329,8 +342,10 @@ def register(app: typer.Typer) -> None:
         """The simulated stations: publish every EV's status each step, apply the commands."""
         from services.charger_sim.service import SimOptions, run_charger_sim
 
-        if protocol not in ("zenoh", "ocpp"):
-            raise UserError(f"--protocol: {protocol!r}: choose zenoh or ocpp")
+        if protocol not in PROTOCOLS:
+            raise UserError(f"--protocol: {protocol!r}: choose {', '.join(PROTOCOLS)}")
+        if protocol == "zenoh" and (a_only or not_following or not_drawing):
+            raise UserError("--a-only, --not-following, --not-drawing: OCPP stations only (--protocol ocpp or ocpp16)")
         cfg = load_cli_config(config, seed, case, evs, sessions, start)
         if sessions_out is not None:
             check_out_dir(sessions_out, "--sessions-out")
@@ -339,7 +354,7 @@ def register(app: typer.Typer) -> None:
                           start_timeout_s=start_timeout,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case,
                           sessions_out=sessions_out)
-        if protocol == "ocpp":
+        if protocol != "zenoh":
             from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
             from services.ocpp_gateway.service import parse_listen
 
@@ -347,7 +362,13 @@ def register(app: typer.Typer) -> None:
                 parse_listen(gateway)
             except ValueError as exc:
                 raise UserError(f"--gateway: {exc}") from None
-            ocpp = OcppSimOptions(gateway_url=gateway, gateway_id=gateway_id, exact=ocpp_exact)
+            ocpp = OcppSimOptions(gateway_url=gateway, gateway_id=gateway_id, exact=ocpp_exact,
+                                  version="1.6" if protocol == "ocpp16" else "2.0.1", a_only=a_only,
+                                  not_following=not_following, not_drawing=not_drawing)
+            try:
+                ocpp.misfits(cfg.fleet.n_evs)
+            except ValueError as exc:
+                raise UserError(f"--a-only/--not-following/--not-drawing: {exc}") from None
             stats = _service_errors(lambda: run_ocpp_stations(cfg, bus, opts, ocpp))
         else:
             stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))
@@ -553,8 +574,12 @@ def register(app: typer.Typer) -> None:
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         batch: Annotated[bool, typer.Option(help="Batched statuses and commands (large fleets).")] = False,
-        stations: Annotated[str, typer.Option(help="sim: the simulated stations on the bus; ocpp: the same stations "
-                                              "as OCPP 2.0.1 charge points of an `evfleet ocpp-gateway`.")] = "sim",
+        stations: Annotated[str, typer.Option(help="sim: the simulated stations on the bus; ocpp / ocpp16: the same "
+                                              "stations as OCPP 2.0.1 / 1.6J charge points of an `evfleet "
+                                              "ocpp-gateway`.")] = "sim",
+        a_only: AOnlyOpt = 0,
+        not_following: NotFollowingOpt = 0,
+        not_drawing: NotDrawingOpt = 0,
         port: Annotated[int | None, typer.Option(help="Router port on 127.0.0.1 (default: a free one).")] = None,
         learn: LearnOpt = False,
         regressor: RegressorOpt = "extra_trees",
@@ -580,9 +605,20 @@ def register(app: typer.Typer) -> None:
         from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
 
         check_out_dir(out_dir)
-        if stations not in ("sim", "ocpp"):
-            raise UserError(f"--stations: {stations!r}: choose sim or ocpp")
+        if stations not in STATIONS:
+            raise UserError(f"--stations: {stations!r}: choose {', '.join(STATIONS)}")
+        misfits = (a_only, not_following, not_drawing)
+        if stations == "sim" and any(misfits):
+            raise UserError("--a-only, --not-following, --not-drawing: OCPP stations only (--stations ocpp or ocpp16)")
         cfg = load_cli_config(config, seed, case, evs, sessions, start)
+        if any(misfits):
+            from services.charger_sim.ocpp import OcppSimOptions
+
+            try:
+                OcppSimOptions(version="1.6" if stations == "ocpp16" else "2.0.1", a_only=a_only,
+                               not_following=not_following, not_drawing=not_drawing).misfits(cfg.fleet.n_evs)
+            except ValueError as exc:
+                raise UserError(f"--a-only/--not-following/--not-drawing: {exc}") from None
         if sites is not None or sites_file is not None or routers is not None:
             if sessions is not None:
                 raise UserError("--sessions: a mesh (--sites) replays no sessions file; run the site on its own")
@@ -610,8 +646,8 @@ def register(app: typer.Typer) -> None:
         opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
                          evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner,
                          sessions=sessions, start=start.date() if start is not None else None)
-        if stations == "ocpp":
-            opts.stations = "ocpp"
+        opts.stations = stations
+        opts.misfits = misfits
         # The router's port is random unless --port: say how to watch this very run.
         typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
         total = cfg.time.calendar().day_start_step(days)

@@ -19,8 +19,8 @@ from common.model.config import DEFAULT_TIMEZONE
 from common.wire.messages import Id
 from services.files import read_table, validation_line
 
-# OCPP 2.0.1's identityString (the last URL segment) is at most 48 characters; it also becomes a
-# zenoh key chunk (`alive/station/<id>`), so the key alphabet applies too.
+# OCPP 2.0.1's identityString (the last URL segment; 1.6's chargeBoxIdentity) is at most 48 characters; it also
+# becomes a zenoh key chunk (`alive/station/<id>`), so the key alphabet applies too.
 STATION_PATTERN = r"^[A-Za-z0-9_.:@+=-]{1,48}$"
 StationId = Annotated[str, Field(pattern=STATION_PATTERN)]
 HHMM = re.compile(r"^([01]\d|2[0-3]):[0-5]\d$")
@@ -66,7 +66,10 @@ class StationEntry(Assumptions):
     """A charging station allowed to connect, and what the gateway must know of it."""
 
     id: StationId
-    rate_unit: Literal["W", "A"] = Field(default="W", description="The chargingRateUnit its profiles use.")
+    rate_unit: Literal["W", "A"] | None = Field(default=None, description="The chargingRateUnit its profiles use "
+                                                "(an override). None: W for OCPP 2.0.1; for 1.6 what the station's "
+                                                "ChargingScheduleAllowedChargingRateUnit allows (W when both, A when "
+                                                "it cannot be read).")
     phases: int = Field(default=3, ge=1, le=3, description="Phases of an AC station (A limits are per phase).")
     voltage_v: float = Field(default=230.0, gt=0, le=1500, description="Phase voltage for A ↔ kW.")
     max_power_kw: float = Field(default=11.0, gt=0, le=1e4, description="The most it delivers (an EV's own "
@@ -77,10 +80,28 @@ class StationEntry(Assumptions):
                              "false: on/off.")
     fail_safe_kw: float | None = Field(default=None, ge=0, le=1e4, description="The TxDefaultProfile's limit "
                                        "(default: the gateway's; null there: full power).")
+    station_limit_kw: float | None = Field(default=None, gt=0, le=1e5, description="OCPP 1.6: the station's own "
+                                           "limit over all its connectors, sent as a ChargePointMaxProfile on "
+                                           "connector 0 at boot (null: none sent).")
+
+
+class ClosedLoop(_Model):
+    """How the gateway judges a station against the limit it holds (docs/ocpp.md, the closed loop)."""
+
+    enabled: bool = Field(default=True, description="Off: no station is ever flagged.")
+    intervals: int = Field(default=2, ge=1, le=100, description="Metering intervals in a row, after the profile "
+                           "was accepted, that make a station not_following (or, drawing ≈ 0, not_drawing).")
+    tolerance_kw: float = Field(default=0.5, ge=0, le=1e3, description="Drawn beyond the limit by more than "
+                                "max(tolerance_kw, tolerance × limit) is not following.")
+    tolerance: float = Field(default=0.1, ge=0, le=10, description="… the relative part.")
+    idle_kw: float = Field(default=0.2, ge=0, le=1e3, description="At most this is drawing ≈ 0.")
+    recheck_s: float = Field(default=3600.0, gt=0, le=7 * 86_400, description="A not_drawing flag from the meter "
+                             "is lifted after this long (station time) so the EV is tried again (it gets no power "
+                             "meanwhile, so its meter cannot tell).")
 
 
 class GatewayConfig(_Model):
-    """`evfleet ocpp-gateway --config F`."""
+    """`evfleet ocpp-gateway --config F`: one file for OCPP 2.0.1 and 1.6J stations alike."""
 
     gateway_id: Id = Field(default="ocpp", description="The gateway's id on the bus: gateway/<id>/status, …/cmd.")
     timezone: str = Field(default=DEFAULT_TIMEZONE, description="The site's IANA zone: `departure` HH:MM defaults "
@@ -110,6 +131,9 @@ class GatewayConfig(_Model):
     burst: int = Field(default=200, ge=1, le=1_000_000, description="… and at once.")
     response_timeout_s: float = Field(default=30.0, gt=0, le=600, description="How long a station may take to "
                                       "answer a SetChargingProfile.")
+    meter_interval_s: int = Field(default=60, ge=0, le=3600, description="OCPP 1.6: MeterValueSampleInterval set "
+                                  "by ChangeConfiguration at boot (0: left as the station has it).")
+    closed_loop: ClosedLoop = Field(default_factory=ClosedLoop, description="Stations that do not do as told.")
     security_profile: Literal[0, 1, 2] = Field(default=0, description="0: none (a lab); 1: HTTP basic auth; "
                                                "2: basic auth over TLS (wss://).")
     credentials: Path | None = Field(default=None, description="Profiles 1–2: the station credentials file of "

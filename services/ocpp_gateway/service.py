@@ -1,8 +1,11 @@
-"""The OCPP 2.0.1 gateway: a CSMS (WebSocket server, the `ocpp` package) bridged to the evfleet bus.
+"""The OCPP gateway: a CSMS (WebSocket server, the `ocpp` package) for 2.0.1 and 1.6J stations, bridged to the bus.
 
-Stations connect at `ws://HOST:PORT/<station_id>` with subprotocol `ocpp2.0.1`. What they tell becomes one
-`EVStatusColumns` per batch on `gateway/<gateway_id>/status`; the aggregator's `ChargeCommandColumns` on
-`gateway/<gateway_id>/cmd` become TxProfiles (site.py has the mapping; docs/ocpp.md the contract).
+Stations connect at `ws://HOST:PORT/<station_id>` with subprotocol `ocpp2.0.1` or `ocpp1.6` (both offered:
+2.0.1). What they tell becomes one `EVStatusColumns` per batch on `gateway/<gateway_id>/status`; the
+aggregator's `ChargeCommandColumns` on `gateway/<gateway_id>/cmd` become TxProfiles (site.py and v16.py have
+the mapping; docs/ocpp.md the contract). One `StationLink` per WebSocket: its framing checks, rate limit and
+refusal counting are shared, `Link201` and `Link16` hold each version's handlers and requests; everything
+else (the site, the batches, presence, the lockstep, the profiles' send-only-changes) is the same code.
 
 Two ways to run:
 
@@ -34,23 +37,32 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from http import HTTPStatus
+from typing import ClassVar
 from urllib.parse import urlsplit
 
 import websockets
 import zenoh
+from ocpp import v16, v201
+from ocpp.charge_point import ChargePoint
 from ocpp.exceptions import OCPPError
 from ocpp.routing import after, on
-from ocpp.v201 import ChargePoint, call, call_result
+from ocpp.v16 import call as call16
+from ocpp.v16 import call_result as result16
+from ocpp.v16.enums import Action as Action16
+from ocpp.v201 import call, call_result
 from ocpp.v201.enums import Action
 from websockets.asyncio.server import ServerConnection, serve
 
 from common.wire.bus import BusConfig, Inbox, Keys, open_session, publisher, put
 from common.wire.guard import RateLimitedLog, Rejections
 from common.wire.messages import ChargeCommandBatch, ChargeCommandColumns, Tick, pack
+from services.ocpp_gateway import v16 as ocpp16
 from services.ocpp_gateway.config import CredentialsFile, GatewayConfig
-from services.ocpp_gateway.site import RefusedError, Site, Station, format_time
+from services.ocpp_gateway.site import Evse, RefusedError, Site, Station, format_time, tx_payload
 
 SUBPROTOCOL = "ocpp2.0.1"
+SUBPROTOCOL_16 = "ocpp1.6"
+SUBPROTOCOLS = (SUBPROTOCOL, SUBPROTOCOL_16)  # the server's order: a station offering both speaks 2.0.1
 SERVICE = "ocpp_gateway"
 log = logging.getLogger("evfleet.ocpp")
 
@@ -81,6 +93,8 @@ class Counters:
     profiles_failed: dict[str, int] = field(default_factory=dict)
     connections: int = 0
     refused_connections: dict[str, int] = field(default_factory=dict)
+    # What stations answered no to (a refused profile, a CALLERROR, a timeout …): station → reason → count.
+    station_refusals: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def bump(self, table: dict[str, int], key: str, n: int = 1) -> None:
         table[key] = table.get(key, 0) + n
@@ -120,13 +134,30 @@ class Bucket:
 
 
 class StationLink(ChargePoint):
-    """One station's WebSocket, as the `ocpp` package's ChargePoint with the gateway's handlers."""
+    """One station's WebSocket, as the `ocpp` package's ChargePoint: what both versions share (framing, rate
+    limit, refusals counted); `Link201` and `Link16` add each version's handlers and requests."""
+
+    version = "?"
+    codes: ClassVar[dict[str, str]] = {}  # CALLERROR codes as this version spells them
 
     def __init__(self, gw: Gateway, st: Station, ws: ServerConnection) -> None:
         super().__init__(st.id, ws, response_timeout=gw.config.response_timeout_s)
         self.gw, self.st = gw, st
         self.bucket = Bucket(gw.config.rate_per_s, gw.config.burst)
         self._reason: str | None = None  # the reason of the CALLERROR about to go out (ours), else its code
+        self.setup: asyncio.Task | None = None  # what is sent after boot (defaults, configuration)
+        self.clearing: dict[int, asyncio.Task] = {}  # 1.6: a ClearChargingProfile in flight, per connector
+
+    async def ready(self) -> None:
+        """Before a TxProfile: the boot's set-up has been answered (the station's unit is known)."""
+        if self.setup is not None:
+            await asyncio.shield(self.setup)
+
+    def tx_request(self, e: Evse, power_kw: float, valid_until: float) -> object:
+        raise NotImplementedError
+
+    async def configure(self) -> None:
+        """After BootNotification (1.6: also on the first command of a station that never booted here)."""
 
     async def route_message(self, raw: str | bytes) -> None:
         """Rate limit, then answer what is not OCPP-J at all (the package would drop it silently)."""
@@ -158,6 +189,9 @@ class StationLink(ChargePoint):
         if message.startswith("[4"):  # every CALLERROR we answer is counted by reason and logged
             with contextlib.suppress(ValueError, IndexError):
                 frame = json.loads(message)
+                if frame[2] in self.codes:  # the package and we speak 2.0.1's codes; 1.6 has its own spelling
+                    frame[2] = self.codes[frame[2]]
+                    message = json.dumps(frame)
                 reason = self._reason or str(frame[2])
                 self.gw.reject(reason, self.st.id, f"{frame[2]}: {frame[3]}")
             self._reason = None
@@ -168,12 +202,26 @@ class StationLink(ChargePoint):
         self._reason = exc.reason
         return _CallError(exc.code, str(exc))
 
-    def _apply(self, fn: Callable[..., None], **kwargs: object) -> None:
+    def _apply(self, fn: Callable[..., object], **kwargs: object) -> object:
         try:
-            fn(self.st, **kwargs)
+            out = fn(self.st, **kwargs)
         except RefusedError as exc:
             raise self._refuse(exc) from None
         self.gw.changed()
+        return out
+
+
+class Link201(StationLink):
+    """An OCPP 2.0.1 station: TransactionEvent, NotifyEVChargingNeeds …; TxProfiles by EVSE."""
+
+    _call, _call_result, _ocpp_version = v201.call, v201.call_result, "2.0.1"
+    version = "2.0.1"
+
+    def tx_request(self, e: Evse, power_kw: float, valid_until: float) -> object:
+        return call.SetChargingProfile(**tx_payload(e, power_kw, valid_until))
+
+    async def configure(self) -> None:
+        await self.gw.call_profile(self, call.SetChargingProfile(**self.gw.site.default_profile(self.st)), "default")
 
     @on(Action.boot_notification)
     def on_boot(self, charging_station: dict, reason: str, **_: object) -> call_result.BootNotification:
@@ -182,8 +230,8 @@ class StationLink(ChargePoint):
                                             interval=self.gw.config.heartbeat_s, status="Accepted")
 
     @after(Action.boot_notification)
-    async def after_boot(self, **_: object) -> None:
-        await self.gw.install_default(self)
+    def after_boot(self, **_: object) -> asyncio.Task:
+        return self.gw.start_setup(self)
 
     @on(Action.heartbeat)
     def on_heartbeat(self, **_: object) -> call_result.Heartbeat:
@@ -215,6 +263,95 @@ class StationLink(ChargePoint):
         return call_result.NotifyEVChargingNeeds(status="Accepted")
 
 
+class Link16(StationLink):
+    """An OCPP 1.6J charge point: StartTransaction numbered here, connectors, A or W as it allows."""
+
+    _call, _call_result, _ocpp_version = v16.call, v16.call_result, "1.6"
+    version = "1.6"
+    codes = ocpp16.CALLERROR_CODES
+
+    def __init__(self, gw: Gateway, st: Station, ws: ServerConnection) -> None:
+        super().__init__(gw, st, ws)
+        self._stopped: Evse | None = None
+
+    def tx_request(self, e: Evse, power_kw: float, valid_until: float) -> object:
+        return call16.SetChargingProfile(**ocpp16.tx_profile(e, power_kw, valid_until))
+
+    async def configure(self) -> None:
+        """GetConfiguration (the units it takes), MeterValueSampleInterval, the TxDefaultProfile, and the
+        ChargePointMaxProfile where the station's limit is configured."""
+        gw, st = self.gw, self.st
+        res = await gw.call(self, call16.GetConfiguration(key=ocpp16.CONFIG_KEYS), "GetConfiguration")
+        keys = {k.get("key"): k.get("value") for k in (getattr(res, "configuration_key", None) or [])
+                if isinstance(k, dict)}
+        st.allowed_units = ocpp16.allowed_units(keys.get(ocpp16.RATE_UNIT_KEY))
+        if res is not None and st.allowed_units is None and st.entry.rate_unit is None:
+            gw.refused(st.id, "GetConfiguration:no_rate_unit", f"{ocpp16.RATE_UNIT_KEY} not read: A assumed")
+        interval = gw.config.meter_interval_s
+        if interval and keys.get(ocpp16.INTERVAL_KEY) != str(interval):
+            res = await gw.call(self, call16.ChangeConfiguration(key=ocpp16.INTERVAL_KEY, value=str(interval)),
+                                "ChangeConfiguration")
+            status = getattr(res, "status", None)
+            if res is not None and status not in ("Accepted", "RebootRequired"):
+                gw.refused(st.id, f"ChangeConfiguration:{status}", f"{ocpp16.INTERVAL_KEY}={interval}")
+        await gw.call_profile(self, call16.SetChargingProfile(**ocpp16.default_profile(gw.site, st)), "default")
+        limit = ocpp16.max_profile(st)
+        if limit is not None:
+            await gw.call_profile(self, call16.SetChargingProfile(**limit), "station_max")
+
+    @on(Action16.boot_notification)
+    def on_boot(self, charge_point_vendor: str, charge_point_model: str, **_: object) -> result16.BootNotification:
+        self.st.booted = True
+        return result16.BootNotification(current_time=format_time(time.time()), interval=self.gw.config.heartbeat_s,
+                                         status="Accepted")
+
+    @after(Action16.boot_notification)
+    def after_boot(self, **_: object) -> asyncio.Task:
+        return self.gw.start_setup(self)
+
+    @on(Action16.heartbeat)
+    def on_heartbeat(self, **_: object) -> result16.Heartbeat:
+        return result16.Heartbeat(current_time=format_time(time.time()))
+
+    @on(Action16.authorize)
+    def on_authorize(self, id_tag: str, **_: object) -> result16.Authorize:
+        return result16.Authorize(id_tag_info={"status": "Accepted"})
+
+    @on(Action16.status_notification)
+    def on_status(self, **kwargs: object) -> result16.StatusNotification:
+        self._apply(lambda st, **kw: ocpp16.status_notification(self.gw.site, st, **kw), **kwargs)
+        return result16.StatusNotification()
+
+    @on(Action16.start_transaction)
+    def on_start(self, **kwargs: object) -> result16.StartTransaction:
+        tx = self._apply(lambda st, **kw: ocpp16.start_transaction(self.gw.site, st, **kw), **kwargs)
+        return result16.StartTransaction(transaction_id=int(tx), id_tag_info={"status": "Accepted"})  # type: ignore[arg-type]
+
+    @on(Action16.stop_transaction)
+    def on_stop(self, **kwargs: object) -> result16.StopTransaction:
+        self._stopped = self._apply(lambda st, **kw: ocpp16.stop_transaction(self.gw.site, st, **kw),
+                                    **kwargs)  # type: ignore[assignment]
+        return result16.StopTransaction(id_tag_info={"status": "Accepted"} if kwargs.get("id_tag") else None)
+
+    @after(Action16.stop_transaction)
+    def after_stop(self, **_: object) -> asyncio.Task | None:
+        e, self._stopped = self._stopped, None
+        return None if e is None else self.gw.start_clear(self, e)
+
+    @on(Action16.meter_values)
+    def on_meter(self, **kwargs: object) -> result16.MeterValues:
+        self._apply(lambda st, **kw: ocpp16.meter_values(self.gw.site, st, **kw), **kwargs)
+        return result16.MeterValues()
+
+    @on(Action16.data_transfer)
+    def on_data(self, **kwargs: object) -> result16.DataTransfer:
+        status = self._apply(lambda st, **kw: ocpp16.data_transfer(self.gw.site, st, **kw), **kwargs)
+        return result16.DataTransfer(status=status)  # type: ignore[arg-type]
+
+
+LINKS: dict[str, type[StationLink]] = {SUBPROTOCOL: Link201, SUBPROTOCOL_16: Link16}
+
+
 class Gateway:
     """The CSMS and its bus side, in one asyncio loop (zenoh's callbacks hand over with call_soon_threadsafe)."""
 
@@ -227,6 +364,8 @@ class Gateway:
         self.counters = Counters()
         self.log = RateLimitedLog(SERVICE)
         self.rejected = Rejections(self.log)  # OCPP refused (CALLERROR) by reason, and bus input refused
+        self.answers_log = RateLimitedLog(f"{SERVICE} (stations' answers)")  # what stations refused us
+        self.site.on_flag = self._on_flag
         self.links: dict[str, StationLink] = {}
         self.tokens: dict[str, object] = {}
         self.seq = 0
@@ -241,6 +380,20 @@ class Gateway:
 
     def reject(self, reason: str, source: str, detail: str) -> None:
         self.rejected.add(reason, 1, source, detail)
+
+    def _on_flag(self, e: Evse, kind: str, set_: bool) -> None:
+        loop = e.loop
+        limit = f"{loop.kw:g} kW TxProfile" if loop.kw is not None else "the default profile"
+        self.say(f"station {e.station.id} connector {e.evse_id} ({e.ev_id}): {kind} "
+                 f"{'set' if set_ else 'cleared'} (metered {e.power_kw:g} kW under {limit}"
+                 f"{', SuspendedEV' if loop.suspended_ev else ''})")
+        self.event("flag", (e.station.id, kind, set_))
+
+    def refused(self, station_id: str, reason: str, detail: str = "") -> None:
+        """A station answered no (or not at all): counted per station and reason, logged per both at most every 10 s."""
+        table = self.counters.station_refusals.setdefault(station_id, {})
+        table[reason] = table.get(reason, 0) + 1
+        self.answers_log(f"{station_id}:{reason}", station_id, f"{reason} {detail}".strip())
 
     def changed(self) -> None:
         self._dirty = True
@@ -294,9 +447,9 @@ class Gateway:
         if old is not None:  # the station reconnected before its old socket closed: the new one wins
             with contextlib.suppress(Exception):
                 await old._connection.close()
-        link = StationLink(self, st, ws)
+        link = LINKS.get(ws.subprotocol or "", Link201)(self, st, ws)
         self.links[sid] = link
-        st.connected, st.dropped_at = True, None
+        st.connected, st.dropped_at, st.version = True, None, link.version
         self.counters.connections += 1
         self._token(sid, True)
         self.event("connected", sid)
@@ -319,28 +472,61 @@ class Gateway:
         elif not up and sid in self.tokens:
             self.tokens.pop(sid).undeclare()  # type: ignore[attr-defined]
 
-    async def install_default(self, link: StationLink) -> None:
-        """After BootNotification: the TxDefaultProfile (the fail-safe the station keeps without us)."""
-        payload = self.site.default_profile(link.st)
-        await self._call_profile(link, payload, "default")
+    def start_setup(self, link: StationLink) -> asyncio.Task:
+        """After BootNotification: the version's set-up (TxDefaultProfile, the fail-safe the station keeps without
+        us; 1.6: its configuration first), one at a time; TxProfiles to the station wait for it."""
+        async def run(before: asyncio.Task | None) -> None:
+            if before is not None:
+                with contextlib.suppress(Exception):
+                    await before
+            await link.configure()
 
-    async def _call_profile(self, link: StationLink, payload: dict, what: str) -> bool:
+        link.setup = asyncio.ensure_future(run(link.setup))
+        return link.setup
+
+    def start_clear(self, link: StationLink, e: Evse) -> asyncio.Task:
+        """1.6, after StopTransaction: ClearChargingProfile of the TxProfile we set (the next TxProfile on the
+        connector waits for it, so the clear cannot remove the next transaction's)."""
+        payload = ocpp16.clear_profile(e)
+
+        async def run() -> None:
+            res = await self.call(link, call16.ClearChargingProfile(**payload), "ClearChargingProfile")
+            status = getattr(res, "status", None)
+            if res is not None and status not in ("Accepted", "Unknown"):  # Unknown: it dropped it with the transaction
+                self.refused(link.st.id, f"ClearChargingProfile:{status}")
+
+        task = link.clearing[e.evse_id] = asyncio.ensure_future(run())
+        task.add_done_callback(lambda t: link.clearing.get(e.evse_id) is t and link.clearing.pop(e.evse_id))
+        return task
+
+    async def call(self, link: StationLink, request: object, what: str) -> object | None:
+        """A request to a station; its result, or None when it timed out, errored or left (counted per station)."""
         try:
-            # Our own payloads are built to the schema; the station's answer is checked below.
-            res = await link.call(call.SetChargingProfile(**payload), suppress=False, skip_schema_validation=True)
+            # Our own payloads are built to the schema; the station's answer is checked by the caller.
+            return await link.call(request, suppress=False, skip_schema_validation=True)
         except TimeoutError:
-            self.counters.bump(self.counters.profiles_failed, "timeout")
-            return False
+            reason = "timeout"
         except OCPPError as exc:
-            self.counters.bump(self.counters.profiles_failed, f"callerror:{getattr(exc, 'code', '?')}")
-            return False
+            reason = f"callerror:{getattr(exc, 'code', '?')}"
         except websockets.ConnectionClosed:
-            self.counters.bump(self.counters.profiles_failed, "disconnected")
+            reason = "disconnected"
+        if what in ("tx", "default", "station_max"):
+            self.counters.bump(self.counters.profiles_failed, reason)
+        self.refused(link.st.id, f"{what}:{reason}")
+        return None
+
+    async def call_profile(self, link: StationLink, request: object, what: str) -> bool:
+        """A SetChargingProfile; whether the station accepted it (a refusal counted by purpose and status)."""
+        res = await self.call(link, request, what)
+        if res is None:
             return False
         status = getattr(res, "status", None)
         if status != "Accepted":
             self.counters.bump(self.counters.profiles_failed, f"{what}:{status}")
+            self.refused(link.st.id, f"{what}:{status}")
             return False
+        if what == "default":
+            self.site.default_accepted(link.st, None if self.opts.lockstep else time.time())
         return True
 
     # -- commands → TxProfiles ------------------------------------------------------------------
@@ -355,34 +541,42 @@ class Gateway:
         sends = []
         for ev_id, kw, until in rows:
             try:
-                found = self.site.profile_for(ev_id, kw, until)
+                evse = self.site.to_send(ev_id, kw, until)
             except LookupError:
                 self.counters.bump(self.counters.profiles_failed, "no_transaction")
                 continue
-            if found is None:
+            if evse is None:
                 self.counters.profiles_unchanged += 1
                 continue
-            evse, payload = found
             link = self.links.get(evse.station.id)
             if link is None:
                 self.counters.bump(self.counters.profiles_failed, "disconnected")
                 continue
-            sends.append(self._send_profile(link, evse, payload, kw, until))
+            sends.append(self._send_profile(link, evse, kw, until))
         self.counters.commands += len(rows)
         if sends:
             await asyncio.gather(*sends)
         self.event("commands_applied", len(rows))
         return len(rows)
 
-    async def _send_profile(self, link: StationLink, evse, payload: dict, kw: float, until: float) -> None:
+    async def _send_profile(self, link: StationLink, evse: Evse, kw: float, until: float) -> None:
         # Re-sent (a timeout, a refusal) while the command is still in force and still the latest for this EVSE.
+        if link.setup is None and link.version == "1.6":  # connected without a boot here: read its units first
+            self.start_setup(link)
+        await link.ready()
+        clearing = link.clearing.get(evse.evse_id)
+        if clearing is not None:
+            await asyncio.shield(clearing)
         tx = evse.tx_id
+        if tx is None:
+            return
+        request = link.tx_request(evse, kw, until)
         for attempt in range(3):
-            if await self._call_profile(link, payload, "tx"):
+            if await self.call_profile(link, request, "tx"):
                 if evse.tx_id == tx:
-                    evse.sent = (kw, until)
+                    self.site.accepted(evse, kw, until, None if self.opts.lockstep else time.time())
                 self.counters.profiles_sent += 1
-                self.event("profile", (link.st.id, payload))
+                self.event("profile", (link.st.id, request))
                 return
             if attempt == 2 or evse.tx_id != tx or link.st.id not in self.links or \
                     (not self.opts.lockstep and time.time() + 1.0 >= until):
@@ -515,7 +709,7 @@ class Gateway:
             own = [session.liveliness().declare_token(self.keys.station_alive(gw)),
                    session.liveliness().declare_token(self.keys.alive(SERVICE))]
             try:
-                async with serve(self.handler, host, port, subprotocols=[SUBPROTOCOL], ssl=ctx,
+                async with serve(self.handler, host, port, subprotocols=list(SUBPROTOCOLS), ssl=ctx,
                                  process_request=self.process_request, max_size=1 << 20, ping_interval=None,
                                  compression=None, close_timeout=2):
                     self.say(f"listening on {self.opts.listen} for {len(self.config.stations)} listed station(s)"
@@ -543,7 +737,11 @@ class Gateway:
                 "profiles_sent": c.profiles_sent, "profiles_unchanged": c.profiles_unchanged,
                 "profiles_failed": dict(c.profiles_failed), "connections": c.connections,
                 "refused_connections": dict(c.refused_connections), "rejected": self.rejected.snapshot(),
-                "assumed": dict(self.site.assumed), "evs": len(self.site.evs)}
+                "assumed": dict(self.site.assumed), "evs": len(self.site.evs),
+                "station_refusals": {k: dict(v) for k, v in sorted(c.station_refusals.items())},
+                "flagged": dict(self.site.flagged),
+                "stations": {v: sum(1 for st in self.site.stations.values() if st.version == v and st.booted)
+                             for v in ("2.0.1", "1.6")}}
 
 
 def quiet_ocpp_logging() -> None:

@@ -5,6 +5,11 @@ EV → `EVStatusColumns` fields. A charge command → a TxProfile for the EVSE t
 transaction. The mapping is docs/ocpp.md's; what is refused raises `RefusedError` with the CALLERROR code
 the spec asks for, and the caller answers with it (the message never reaches the bus).
 
+The state machine (stations, EVSEs or connectors, transactions, EVs, the batch, the closed loop of
+`follow.py`) is one for both OCPP versions; the OCPP 2.0.1 messages are read here (`Site.transaction_event`
+…), the 1.6J ones in `v16.py`, which calls the same `begin` / `meter` / `refresh` / `end`. An OCPP 1.6
+connector is an `Evse` here (one connector per EVSE, connectorId = evseId).
+
 The evfleet vendor extension: a station may add `customData` `{"vendorId": "org.evfleet", ...}` with
 `energyNeededKwh`, `energyToFullKwh`, `maxPowerKw`, `minPowerKw`, `modulating` (OCPP 2.0.1 allows
 customData on every message). The simulated stations do, because the standard fields cannot carry
@@ -15,6 +20,8 @@ does not, and the standard fields are used.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from zoneinfo import ZoneInfo
@@ -23,11 +30,13 @@ import numpy as np
 
 from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, f64_bytes, u8_bytes, valid_id
 from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, StationEntry
+from services.ocpp_gateway.follow import Loop
 
 VENDOR = "org.evfleet"
 TX_DEFAULT_ID = 1  # one TxDefaultProfile per station, on EVSE 0 (all EVSEs)
 TX_PROFILE_BASE = 100  # TxProfile id = base + evseId: one id per EVSE, reused for every transaction (K01.FR.06)
 PLUGGED_STATES = {"Charging", "EVConnected", "SuspendedEV", "SuspendedEVSE"}  # chargingState: an EV is connected
+OUT_OF_SERVICE = {"Faulted", "Unavailable"}  # a connector that cannot deliver: its EV stays, at 0 kW max
 NAN = float("nan")
 
 
@@ -70,49 +79,80 @@ def _number(v: object, what: str) -> float:
 
 
 _SCALE = {"W": 1e-3, "kW": 1.0, "Wh": 1e-3, "kWh": 1.0, "Percent": 1.0, "A": 1.0}
+_NAMES = {"Power.Active.Import": "power_kw", "Energy.Active.Import.Register": "register_kwh", "SoC": "soc",
+          "Current.Import": "current_a"}
+_UNIT = {"power_kw": "W", "register_kwh": "Wh", "soc": "Percent", "current_a": "A"}  # each measurand's default
+_PHASES = {"L1", "L2", "L3", "L1-N", "L2-N", "L3-N"}  # per-phase values summed (N and line-to-line ones skipped)
 
 
-def read_samples(meter_value: object) -> dict[str, float]:
-    """The measurands evfleet reads from `meterValue` (the latest sample of each): kW, kWh, SoC 0–1.
+def reduce_samples(samples: list[tuple[str, str | None, object, str | None, int]],
+                   entry: StationEntry) -> dict[str, float]:
+    """The measurands evfleet reads (the latest sample of each), from (measurand, phase, value, unit,
+    multiplier) of either OCPP version: `power_kw`, `register_kwh`, `soc` (0–1).
 
-    `Power.Active.Import` → `power_kw`, `Energy.Active.Import.Register` → `register_kwh`, `SoC` → `soc`
-    (units W / kW, Wh / kWh, Percent, with `multiplier` as a power of ten). Per-phase values are skipped:
-    the station's total is what counts.
+    `Power.Active.Import` (W, kW) is the station's total, or the sum of its phases where no total is sent;
+    without any power, `Current.Import` (A) gives it: the phases' sum × `voltage_v` (a current without a
+    phase: × `phases` too). A unit that does not fit its measurand is refused (`bad_unit`).
     """
-    out: dict[str, float] = {}
+    total: dict[str, float] = {}
+    phased: dict[str, dict[str, float]] = {}
+    for measurand, phase, raw, unit, mult in samples:
+        name = _NAMES.get(measurand)
+        if name is None or (phase is not None and (phase not in _PHASES or name in ("soc", "register_kwh"))):
+            continue
+        u = unit if unit is not None else _UNIT[name]
+        if u not in _SCALE or (name == "soc") != (u == "Percent") or (name == "current_a") != (u == "A"):
+            raise RefusedError("PropertyConstraintViolation", "bad_unit", f"{measurand} in {u!r}")
+        value = _number(raw, measurand) * _SCALE[u] * (10.0 ** int(mult) if mult else 1.0)
+        if name == "soc":
+            value /= 100.0
+            if not 0 <= value <= 1:
+                raise RefusedError("PropertyConstraintViolation", "bad_value", f"SoC {value * 100:g} % out of 0–100")
+        elif not 0 <= value <= (MAX_EV_KW if name == "power_kw" else 1e9):
+            raise RefusedError("PropertyConstraintViolation", "bad_value", f"{measurand} {value:g} out of range")
+        if phase is None:
+            total[name] = value
+        else:
+            phased.setdefault(name, {})[phase[:2]] = value
+    out = {k: v for k, v in total.items() if k != "current_a"}
+    if "power_kw" not in out and "power_kw" in phased:
+        out["power_kw"] = sum(phased["power_kw"].values())
+    if "power_kw" not in out:
+        volts = entry.voltage_v / 1000.0
+        if "current_a" in phased:
+            out["power_kw"] = sum(phased["current_a"].values()) * volts
+        elif "current_a" in total:
+            out["power_kw"] = total["current_a"] * volts * entry.phases
+        if out.get("power_kw", 0.0) > MAX_EV_KW:
+            raise RefusedError("PropertyConstraintViolation", "bad_value", f"Current.Import: {out['power_kw']:g} kW")
+    return out
+
+
+def read_samples(meter_value: object, entry: StationEntry) -> dict[str, float]:
+    """OCPP 2.0.1 `meterValue[].sampledValue[]` (numbers, `unitOfMeasure` with a power-of-ten `multiplier`)."""
     if not isinstance(meter_value, list):
-        return out
+        return {}
+    out = []
     for mv in meter_value:
         for sv in (mv.get("sampled_value") or []) if isinstance(mv, dict) else []:
-            if not isinstance(sv, dict) or sv.get("phase") is not None:
+            if not isinstance(sv, dict):
                 continue
-            measurand = sv.get("measurand", "Energy.Active.Import.Register")
-            name = {"Power.Active.Import": "power_kw", "Energy.Active.Import.Register": "register_kwh",
-                    "SoC": "soc"}.get(measurand)
-            if name is None:
-                continue
-            unit = sv.get("unit_of_measure") or {}
-            default = {"power_kw": "W", "register_kwh": "Wh", "soc": "Percent"}[name]
-            u = unit.get("unit", default) if isinstance(unit, dict) else default
-            if u not in _SCALE or (name == "soc") != (u == "Percent"):
-                raise RefusedError("PropertyConstraintViolation", "bad_unit", f"{measurand} in {u!r}")
-            mult = unit.get("multiplier", 0) if isinstance(unit, dict) else 0
-            value = _number(sv.get("value"), measurand) * _SCALE[u] * (10.0 ** int(mult) if mult else 1.0)
-            if name == "soc":
-                value /= 100.0
-                if not 0 <= value <= 1:
-                    raise RefusedError("PropertyConstraintViolation", "bad_value",
-                                       f"SoC {value * 100:g} % out of 0–100")
-            elif not 0 <= value <= (MAX_EV_KW if name == "power_kw" else 1e9):
-                raise RefusedError("PropertyConstraintViolation", "bad_value", f"{measurand} {value:g} out of range")
-            out[name] = value
-    return out
+            unit = sv.get("unit_of_measure")
+            unit = unit if isinstance(unit, dict) else {}
+            out.append((sv.get("measurand", "Energy.Active.Import.Register"), sv.get("phase"), sv.get("value"),
+                        unit.get("unit"), unit.get("multiplier", 0)))
+    return reduce_samples(out, entry)
 
 
 def _extension(custom: object) -> dict[str, float | bool]:
     """The evfleet customData fields, when the vendor is ours (anything else is ignored, as OCPP says)."""
     if not isinstance(custom, dict) or custom.get("vendor_id") != VENDOR:
         return {}
+    return extension_fields(custom)
+
+
+def extension_fields(custom: dict) -> dict[str, float | bool]:
+    """The evfleet extension's numbers (snake_case keys; 2.0.1 customData, or 1.6 DataTransfer data)."""
     out: dict[str, float | bool] = {}
     for key, name in (("energy_needed_kwh", "need"), ("energy_to_full_kwh", "to_full"), ("max_power_kw", "max"),
                       ("min_power_kw", "min")):
@@ -147,6 +187,8 @@ class EV:
     min_kw: float = 0.0
     modulating: bool = False
     soc: float = NAN
+    not_following: bool = False  # the closed loop's flags (follow.py)
+    not_drawing: bool = False
     evse: Evse | None = None  # where it is plugged now
     changed: bool = True
 
@@ -178,6 +220,9 @@ class Evse:
     sent: tuple[float, float] | None = None  # the TxProfile (limit kW, validTo) the station holds for tx_id
     token: IdTokenEntry | None = None  # the transaction's id token, where the config lists it (its defaults)
     assumed: set[str] = field(default_factory=set)
+    counted: set[str] = field(default_factory=set)  # … of which a batch has carried (counted once per stay)
+    out_of_service: bool = False  # Faulted or Unavailable: it delivers nothing now
+    loop: Loop = field(default_factory=Loop)  # the closed loop over the transaction
 
     def delivered(self) -> float:
         if self.register_kwh is None or self.register0_kwh is None:
@@ -194,10 +239,22 @@ class Station:
     connected: bool = False
     booted: bool = False
     dropped_at: float | None = None  # monotonic time of the WebSocket drop
+    version: str = "2.0.1"  # the OCPP version of its (last) connection
+    allowed_units: frozenset[str] | None = None  # 1.6: ChargingScheduleAllowedChargingRateUnit as read (W, A)
+    default: tuple[float, float] | None = None  # the TxDefaultProfile it accepted: (kW, station time from)
 
     @property
     def id(self) -> str:
         return self.entry.id
+
+    @property
+    def rate_unit(self) -> str:
+        """The unit of its profiles: the config's, else W (2.0.1; a 1.6 station that takes it), else A."""
+        if self.entry.rate_unit is not None:
+            return self.entry.rate_unit
+        if self.version == "2.0.1" or (self.allowed_units is not None and "W" in self.allowed_units):
+            return "W"
+        return "A"  # a 1.6 station that takes only Current, or that cannot say: A is what every AC one takes
 
     def evse(self, evse_id: object) -> Evse:
         if isinstance(evse_id, bool) or not isinstance(evse_id, int) or not 1 <= evse_id <= 64:
@@ -218,6 +275,15 @@ class Site:
         self.evs: dict[str, EV] = {}
         self._order: list[str] = []  # EV ids, sorted: the batch order (the aggregator's slots, "ties by id")
         self.assumed: dict[str, int] = {}  # value → EVs that stay got it from the config, not the EV
+        self._tx: int | None = None  # OCPP 1.6: the last transaction id the gateway gave
+        self.flagged: dict[str, int] = {}  # closed loop: how often each flag was set
+        self.on_flag: Callable[[Evse, str, bool], None] | None = None  # (EVSE, flag, set) as it changes
+
+    def next_transaction_id(self) -> int:
+        """OCPP 1.6: a new transaction id (the central system numbers them; an integer, 31 bits)."""
+        # The first one from the clock: unlikely to meet one a station still runs from before a gateway restart.
+        self._tx = int(time.time() * 1000) % 1_000_000_000 if self._tx is None else (self._tx + 1) % 2_000_000_000
+        return self._tx
 
     # -- stations ---------------------------------------------------------------------------------
 
@@ -247,9 +313,12 @@ class Site:
             raise RefusedError("PropertyConstraintViolation", "out_of_order", f"StatusNotification at {timestamp} is "
                           f"older than the EVSE's last message")
         e.last_time = t
-        e.occupied = connector_status == "Occupied"
+        if connector_status in OUT_OF_SERVICE and e.tx_id is not None:
+            e.out_of_service = True  # the EV stays plugged; it cannot be charged now
+        else:
+            e.occupied, e.out_of_service = connector_status == "Occupied", False
         if e.ev_id is not None:
-            self._update(e, t)
+            self.refresh(e, t)
 
     def transaction_event(self, st: Station, event_type: object, timestamp: object, trigger_reason: object,
                           seq_no: object, transaction_info: object, meter_value: object = None,
@@ -269,27 +338,29 @@ class Site:
         if t < e.last_time:
             raise RefusedError("PropertyConstraintViolation", "out_of_order",
                           f"transaction {tx}: {timestamp} is older than the EVSE's last message")
-        samples = read_samples(meter_value)
+        samples = read_samples(meter_value, st.entry)
         ext = _extension(custom_data)
         if e.tx_id != tx:  # Started, or a transaction we first hear of (the gateway restarted): it begins here
-            self._begin(e, tx, t, id_token, samples)
+            token = id_token.get("id_token") if isinstance(id_token, dict) else None
+            self.begin(e, tx, t, token if isinstance(token, str) else None, samples)
         e.seq_no, e.last_time = seq_no, t
-        self._meter(e, samples)
+        self.meter(e, samples, t)
         e.exact.update(ext)
         state = transaction_info.get("charging_state")
         if event_type == "Ended":
             ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
-            self._end(e, t)
+            self.end(e, t)
             if ev is not None:
                 ev.changed = True
             return
         if state is not None:
             e.occupied = state in PLUGGED_STATES
+            e.loop.state(state)
         elif trigger_reason in ("CablePluggedIn", "EVDetected"):
             e.occupied = True
         elif trigger_reason == "EVDeparted":
             e.occupied = False
-        self._update(e, t)
+        self.refresh(e, t)
 
     def meter_values(self, st: Station, evse_id: object, meter_value: object, custom_data: object = None,
                      **_: object) -> None:
@@ -303,10 +374,10 @@ class Site:
             raise RefusedError("PropertyConstraintViolation", "out_of_order", "MeterValues older than the EVSE's last "
                           "message")
         e.last_time = t
-        self._meter(e, read_samples(meter_value))
+        self.meter(e, read_samples(meter_value, st.entry), t)
         e.exact.update(_extension(custom_data))
         if e.ev_id is not None:
-            self._update(e, t)
+            self.refresh(e, t)
 
     def charging_needs(self, st: Station, charging_needs: object, evse_id: object, custom_data: object = None,
                        **_: object) -> None:
@@ -339,7 +410,7 @@ class Site:
         e.exact.update(_extension(custom_data))
         e.assumed -= {"departure", "energy"} if e.departure is not None else {"energy"}
         if e.ev_id is not None:
-            self._update(e, e.last_time)
+            self.refresh(e, e.last_time)
 
     def station_gone(self, st: Station) -> int:
         """The station's WebSocket has been gone past the grace: its EVs are reported unplugged."""
@@ -347,7 +418,7 @@ class Site:
         for e in st.evses.values():
             if e.ev_id is not None:
                 ev = self.evs.get(e.ev_id)
-                self._end(e, e.last_time, keep_tx=True)
+                self.end(e, e.last_time, keep_tx=True)
                 if ev is not None:
                     ev.changed = True
                     n += 1
@@ -369,56 +440,62 @@ class Site:
                           f"EVSE {evse_id} runs transaction {e.tx_id}, not {tx}")
         return e
 
-    def _ev_id(self, st: Station, e: Evse, id_token: object) -> tuple[str, IdTokenEntry | None]:
-        token = id_token.get("id_token") if isinstance(id_token, dict) else None
-        entry = self.config.id_tokens.get(token) if isinstance(token, str) else None
+    def _ev_id(self, st: Station, e: Evse, token: str | None) -> tuple[str, IdTokenEntry | None]:
+        entry = self.config.id_tokens.get(token) if token is not None else None
         if entry is not None and entry.ev_id is not None:
             return entry.ev_id, entry
         if self.config.ev_id == "id_token" and isinstance(token, str) and valid_id(token):
             return token, entry
         return f"{st.id}-{e.evse_id}", entry
 
-    def _begin(self, e: Evse, tx: str, t: float, id_token: object, samples: dict[str, float]) -> None:
+    def begin(self, e: Evse, tx: str, t: float, id_token: str | None, samples: dict[str, float]) -> None:
+        """A transaction begins on `e` at `t` (Started; or one the gateway first hears of, after its restart)."""
         if e.tx_id is not None:  # a new transaction replaces one whose end we never heard of
-            self._end(e, t)
+            self.end(e, t)
         st = e.station
         ev_id, token = self._ev_id(st, e, id_token)
         other = self.evs.get(ev_id)
         if other is not None and other.evse is not None and other.evse is not e:
-            self._end(other.evse, t)  # the EV left the other EVSE without it telling us
+            self.end(other.evse, t)  # the EV left the other EVSE without it telling us
         e.tx_id, e.ev_id, e.seq_no, e.started_at = tx, ev_id, -1, t
         e.register0_kwh = samples.get("register_kwh", e.register_kwh)
         e.departure = e.need_kwh = e.need_at_kwh = e.capacity_kwh = e.ev_max_kw = e.ev_min_kw = None
-        e.exact, e.sent, e.assumed, e.soc = {}, None, set(), NAN
-        e.occupied, e.token = True, token
+        e.exact, e.sent, e.assumed, e.counted, e.soc = {}, None, set(), set(), NAN
+        e.occupied, e.token, e.out_of_service = True, token, False
+        e.loop.begin(t)
         if other is None:
             other = self.evs[ev_id] = EV(ev_id, st.id)
             self._order = sorted(self.evs)
         other.evse = e
         other.station_id = st.id
 
-    def _end(self, e: Evse, t: float, keep_tx: bool = False) -> None:
+    def end(self, e: Evse, t: float, keep_tx: bool = False) -> None:
+        """The stay on `e` is over (`keep_tx`: only for the bus, the station being gone; its transaction may go on)."""
         ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
         if ev is not None and ev.evse is e:
             ev.needed = self._lacked(e)
             ev.power = e.power_kw  # the last interval's mean, reported once more with the departure
             ev.plugged = False
             ev.departure = ev.to_full = ev.soc = NAN
+            ev.not_following = ev.not_drawing = False
             ev.evse = None
             ev.changed = True
         if not keep_tx:
             e.tx_id = e.ev_id = None
             e.sent = None
-            e.occupied = False
+            e.occupied = e.out_of_service = False
             e.exact = {}
+            e.loop.begin(t)
 
-    def _meter(self, e: Evse, samples: dict[str, float]) -> None:
+    def meter(self, e: Evse, samples: dict[str, float], t: float) -> None:
+        """Meter values of `e` at `t` (what `reduce_samples` read); a power is a reading for the closed loop."""
         if "register_kwh" in samples:
             e.register_kwh = samples["register_kwh"]
             if e.register0_kwh is None:
                 e.register0_kwh = e.register_kwh
         if "power_kw" in samples:  # without a power sample the last one stands
             e.power_kw = samples["power_kw"]
+            e.loop.reading(t, e.power_kw)
         if "soc" in samples:
             e.soc = samples["soc"]
 
@@ -457,8 +534,8 @@ class Site:
                 return dep.timestamp()
         return NAN  # not declared: the aggregator's default stay
 
-    def _update(self, e: Evse, t: float) -> None:
-        """The EV's row from its EVSE's state (a plugged EV)."""
+    def refresh(self, e: Evse, t: float) -> None:
+        """The EV's row from its EVSE's state at `t` (a plugged EV), the closed loop judged."""
         ev = self.evs.get(e.ev_id) if e.ev_id is not None else None
         if ev is None:
             return
@@ -467,10 +544,11 @@ class Site:
         if ev.evse is not e:
             return
         entry = e.station.entry
-        before = set(e.assumed)
         x = e.exact
         high = float(x["max"]) if "max" in x else min(entry.max_power_kw, e.ev_max_kw or math.inf)
         low = float(x["min"]) if "min" in x else max(entry.min_power_kw, e.ev_min_kw or 0.0)
+        if entry.station_limit_kw is not None:
+            high = min(high, entry.station_limit_kw)  # one connector never gets more than its station
         to_full = NAN
         if "to_full" in x:
             to_full = float(x["to_full"])
@@ -492,9 +570,20 @@ class Site:
         ev.min_kw = min(low, high)
         ev.modulating = bool(x["modulating"]) if "modulating" in x else entry.modulating
         ev.soc = e.soc if e.occupied else NAN
+        if e.out_of_service:
+            ev.max_kw = ev.min_kw = 0.0  # out of V until the connector is back
+        loop = e.loop
+        if loop.judge(self.config.closed_loop, t, e.station.default, high, low, needed) and e.occupied:
+            for kind, now, was in (("not_following", loop.not_following, ev.not_following),
+                                   ("not_drawing", loop.not_drawing, ev.not_drawing)):
+                if now != was:
+                    if now:
+                        self.flagged[kind] = self.flagged.get(kind, 0) + 1
+                    if self.on_flag is not None:
+                        self.on_flag(e, kind, now)
+        ev.not_following = e.occupied and loop.not_following
+        ev.not_drawing = e.occupied and loop.not_drawing
         ev.changed = True
-        for what in e.assumed - before:
-            self.assumed[what] = self.assumed.get(what, 0) + 1
 
     # -- bus out ----------------------------------------------------------------------------------
 
@@ -504,9 +593,19 @@ class Site:
         if not ids:
             return None
         rows = [self.evs[i] for i in ids]
+        for r in rows:  # what the bus is told that came from the configuration, once per stay
+            e = r.evse
+            if e is not None and r.plugged and e.assumed - e.counted:
+                for what in e.assumed - e.counted:
+                    self.assumed[what] = self.assumed.get(what, 0) + 1
+                e.counted |= e.assumed
         f = np.array([[r.departure, r.needed, r.to_full, r.power, r.max_kw, r.min_kw, r.soc] for r in rows],
                      dtype=np.float64).reshape(len(rows), 7)
-        return {
+        loop = {}
+        if any(r.not_following or r.not_drawing for r in rows):  # only when the closed loop has something to say
+            loop = {"not_following": u8_bytes(np.array([r.not_following for r in rows])),
+                    "not_drawing": u8_bytes(np.array([r.not_drawing for r in rows]))}
+        return loop | {
             "v": 1, "seq": seq, "time": time_s, "gateway_id": gateway_id, "ev_id": ids,
             "station_id": [r.station_id for r in rows], "plugged": u8_bytes(np.array([r.plugged for r in rows])),
             "departure": f64_bytes(f[:, 0]), "energy_needed_kwh": f64_bytes(f[:, 1]),
@@ -533,38 +632,71 @@ class Site:
         of what the station holds is not sent. An EV without an ongoing transaction gets nothing (a
         TxProfile needs one, K01.FR.03); the caller counts it.
         """
+        e = self.to_send(ev_id, power_kw, valid_until)
+        return None if e is None else (e, tx_payload(e, power_kw, valid_until))
+
+    def to_send(self, ev_id: str, power_kw: float, valid_until: float) -> Evse | None:
+        """The EVSE a command's TxProfile goes to, or None: the station holds it already (either version)."""
         ev = self.evs.get(ev_id)
         e = ev.evse if ev is not None else None
         if e is None or e.tx_id is None or not e.station.connected:
             raise LookupError(ev_id)
-        entry = e.station.entry
         if e.sent is not None and e.sent[0] == power_kw and e.sent[1] >= valid_until:
             return None
-        return e, {"evse_id": e.evse_id, "charging_profile": {
-            "id": TX_PROFILE_BASE + e.evse_id, "stack_level": 0, "charging_profile_purpose": "TxProfile",
-            "charging_profile_kind": "Relative", "transaction_id": e.tx_id, "valid_to": format_time(valid_until),
-            "charging_schedule": [schedule(entry, power_kw, e.evse_id)]}}
+        return e
+
+    def accepted(self, e: Evse, power_kw: float, valid_until: float, at: float | None) -> None:
+        """The station accepted the TxProfile: it holds from the EVSE's last message on (or the wall clock
+        `at` live, whichever is later), for the closed loop."""
+        e.sent = (power_kw, valid_until)
+        e.loop.accepted(kw_of(e.station.entry, limit_of(e.station.entry, power_kw, e.station.rate_unit),
+                              e.station.rate_unit), valid_until, max(e.last_time, at if at is not None else -math.inf))
+
+    def default_accepted(self, st: Station, at: float | None) -> None:
+        """The station accepted the TxDefaultProfile of boot (its limit is what a connector holds without us)."""
+        last = max((e.last_time for e in st.evses.values()), default=-math.inf)
+        kw = kw_of(st.entry, limit_of(st.entry, self.fail_safe_kw(st), st.rate_unit), st.rate_unit)
+        st.default = (kw, max(last, at if at is not None else -math.inf))
 
     def default_profile(self, st: Station) -> dict:
         """The TxDefaultProfile of boot: the fail-safe, for every EVSE and every transaction to come."""
         return {"evse_id": 0, "charging_profile": {
             "id": TX_DEFAULT_ID, "stack_level": 0, "charging_profile_purpose": "TxDefaultProfile",
-            "charging_profile_kind": "Relative", "charging_schedule": [schedule(st.entry, self.fail_safe_kw(st), 1)]}}
+            "charging_profile_kind": "Relative",
+            "charging_schedule": [schedule(st.entry, self.fail_safe_kw(st), 1, st.rate_unit)]}}
 
 
-def limit_of(entry: StationEntry, power_kw: float) -> float:
-    """A kW limit in the station's unit, at most one decimal (W; or A per phase: kW / (V × phases))."""
-    if entry.rate_unit == "W":
+def tx_payload(e: Evse, power_kw: float, valid_until: float) -> dict:
+    """OCPP 2.0.1 SetChargingProfile (snake_case) for the EVSE's transaction: the TxProfile, one id per EVSE."""
+    return {"evse_id": e.evse_id, "charging_profile": {
+        "id": TX_PROFILE_BASE + e.evse_id, "stack_level": 0, "charging_profile_purpose": "TxProfile",
+        "charging_profile_kind": "Relative", "transaction_id": e.tx_id, "valid_to": format_time(valid_until),
+        "charging_schedule": [schedule(e.station.entry, power_kw, e.evse_id, e.station.rate_unit)]}}
+
+
+def limit_of(entry: StationEntry, power_kw: float, unit: str | None = None) -> float:
+    """A kW limit in `unit` (default the entry's, else W), at most one decimal (W; or A per phase:
+    kW / (V × phases))."""
+    if (unit or entry.rate_unit or "W") == "W":
         return round(power_kw * 1000.0, 1)
     return round(power_kw * 1000.0 / (entry.voltage_v * entry.phases), 1)
 
 
-def kw_of(entry: StationEntry, limit: float) -> float:
-    return limit / 1000.0 if entry.rate_unit == "W" else limit * entry.voltage_v * entry.phases / 1000.0
+def kw_of(entry: StationEntry, limit: float, unit: str | None = None) -> float:
+    if (unit or entry.rate_unit or "W") == "W":
+        return limit / 1000.0
+    return limit * entry.voltage_v * entry.phases / 1000.0
 
 
-def schedule(entry: StationEntry, power_kw: float, schedule_id: int) -> dict:
-    period: dict = {"start_period": 0, "limit": limit_of(entry, power_kw)}
-    if entry.rate_unit == "A":
-        period["number_phases"] = entry.phases
-    return {"id": schedule_id, "charging_rate_unit": entry.rate_unit, "charging_schedule_period": [period]}
+def period(entry: StationEntry, power_kw: float, unit: str) -> dict:
+    """The one schedule period of a profile (both versions): from 0, the limit, and A's phases."""
+    out: dict = {"start_period": 0, "limit": limit_of(entry, power_kw, unit)}
+    if unit == "A":
+        out["number_phases"] = entry.phases
+    return out
+
+
+def schedule(entry: StationEntry, power_kw: float, schedule_id: int, unit: str | None = None) -> dict:
+    """An OCPP 2.0.1 chargingSchedule of one period."""
+    unit = unit or entry.rate_unit or "W"
+    return {"id": schedule_id, "charging_rate_unit": unit, "charging_schedule_period": [period(entry, power_kw, unit)]}

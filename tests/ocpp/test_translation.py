@@ -12,7 +12,7 @@ from ocpp.charge_point import camel_to_snake_case, remove_nones, serialize_as_di
 
 from common.model.config import Config
 from common.wire.messages import EVStatusColumns, decode, pack
-from services.charger_sim.ocpp import OcppFleet, OcppSimOptions, SimStation
+from services.charger_sim.ocpp import OcppFleet, OcppSimOptions
 from services.charger_sim.service import Stations
 from services.ocpp_gateway.config import GatewayConfig, StationEntry
 from services.ocpp_gateway.site import RefusedError, Site, format_time, kw_of, limit_of, parse_time
@@ -31,12 +31,12 @@ def run_day(exact: bool, evs: int = 12, seed: int = 3, steps: int = 144):
     st = Stations(Config().with_overrides(seed=seed).with_fleet_size(evs))
     fleet = OcppFleet(st, OcppSimOptions(exact=exact))
     for sid in fleet.station_ids():
-        fleet.stations[sid] = SimStation(sid, None, fleet)  # no socket: the calls are handed over directly
+        fleet.add_station(sid, None)  # no socket: the calls are handed over directly
     site = Site(GatewayConfig(allow_unknown=True, station=StationEntry(id="default", modulating=False)))
     for k in range(steps):
         st.fleet.advance_events()
         for msgs in fleet.messages():
-            for cp, payload in msgs:
+            for cp, payload, _ in msgs:
                 station = site.station(cp.id)
                 getattr(site, HANDLERS[type(payload).__name__])(station, **as_received(payload))
         batch = decode(pack(site.columns(k + 1, st.clock.step_epoch(k), "ocpp")), EVStatusColumns)
