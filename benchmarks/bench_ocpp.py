@@ -1,7 +1,7 @@
-"""1,000 OCPP 2.0.1 stations on one `evfleet ocpp-gateway`: how long from a control step's last status to its
-last SetChargingProfile, and whether anything is lost (target: ≤ 1 s on 2 cores).
+"""1,000 OCPP 2.0.1 (or 1.6J) stations on one `evfleet ocpp-gateway`: how long from a control step's last status to
+its last SetChargingProfile, and whether anything is lost (target: ≤ 1 s on 2 cores).
 
-    python benchmarks/bench_ocpp.py [--stations 1000] [--steps 6]
+    python benchmarks/bench_ocpp.py [--stations 1000] [--steps 6] [--version 2.0.1|1.6|both]
 
 Real processes for the gateway (`--lockstep`) and the aggregator (greedy on a purchased curve), a router and
 the stations in this process: each station is a plain WebSocket speaking OCPP-J frames (light, so that the
@@ -12,6 +12,11 @@ step is a control step: every EV is commanded) and the gateway turns its command
 then acks the step. Per control step it prints: statuses (last answer received) → last SetChargingProfile
 received at a station, and → the gateway's ack; the profiles received (one per station, or it says what was
 lost), and the gateway's counters at the end. Exit 1 if anything was lost or refused.
+
+`--version 1.6`: the same with OCPP 1.6J charge points (subprotocol ocpp1.6): the boot is answered with
+GetConfiguration (Current,Power), ChangeConfiguration and the TxDefaultProfile; a plug-in is StatusNotification,
+StartTransaction (the gateway numbers it) and StatusNotification Charging; a step's status is MeterValues with the
+transactionId. `--version both` runs 2.0.1, then 1.6, in one sitting, and prints the two side by side.
 """
 
 from __future__ import annotations
@@ -43,6 +48,10 @@ GW = "bench-gw"
 
 
 class Station:
+    """An OCPP 2.0.1 station in raw OCPP-J frames."""
+
+    subprotocol = "ocpp2.0.1"
+
     def __init__(self, sid: str, ws) -> None:
         self.sid, self.ws, self.ids = sid, ws, itertools.count(1)
         self.pending: dict[str, asyncio.Future] = {}
@@ -51,14 +60,22 @@ class Station:
         self.register_wh = 0.0
         self.reader: asyncio.Task | None = None
 
+    def answer(self, action: str, payload: dict) -> dict:
+        return {"status": "Accepted"}
+
     async def read(self) -> None:
         async for raw in self.ws:
             f = json.loads(raw)
             if f[0] == 2:
-                self.profiles.append((time.perf_counter(), f[3]))
-                await self.ws.send(json.dumps([3, f[1], {"status": "Accepted"}]))
+                if f[2] == "SetChargingProfile":
+                    self.profiles.append((time.perf_counter(), f[3]))
+                await self.ws.send(json.dumps([3, f[1], self.answer(f[2], f[3])]))
             else:
                 self.pending.pop(f[1]).set_result(f)
+
+    async def boot(self) -> None:
+        await self.call("BootNotification", {"chargingStation": {"model": "bench", "vendorName": "evfleet"},
+                                             "reason": "PowerUp"})
 
     async def call(self, action: str, payload: dict) -> list:
         uid = str(next(self.ids))
@@ -99,7 +116,43 @@ class Station:
             "meterValue": self.meter(ts, watts)})
 
 
-async def run(n: int, steps: int, tmp: Path) -> int:
+class Station16(Station):
+    """An OCPP 1.6J charge point in raw OCPP-J frames (values as strings, the unit in each sample)."""
+
+    subprotocol = "ocpp1.6"
+    tx: int | None = None
+
+    def answer(self, action: str, payload: dict) -> dict:
+        if action == "GetConfiguration":
+            return {"configurationKey": [{"key": "ChargingScheduleAllowedChargingRateUnit", "readonly": True,
+                                          "value": "Current,Power"}]}
+        return {"status": "Accepted"}
+
+    async def boot(self) -> None:
+        await self.call("BootNotification", {"chargePointVendor": "evfleet", "chargePointModel": "bench"})
+
+    def meter(self, ts: str, watts: float) -> list[dict]:
+        return [{"timestamp": ts, "sampledValue": [
+            {"value": f"{watts:.1f}", "measurand": "Power.Active.Import", "unit": "W"},
+            {"value": f"{self.register_wh:.1f}", "measurand": "Energy.Active.Import.Register", "unit": "Wh"}]}]
+
+    async def plug_in(self, t: float) -> None:
+        ts = format_time(t)
+        await self.call("StatusNotification", {"connectorId": 1, "errorCode": "NoError", "status": "Preparing",
+                                               "timestamp": ts})
+        f = await self.call("StartTransaction", {"connectorId": 1, "idTag": f"ev-{self.sid}", "meterStart": 0,
+                                                 "timestamp": ts})
+        self.tx = f[2]["transactionId"]
+        await self.call("StatusNotification", {"connectorId": 1, "errorCode": "NoError", "status": "Charging",
+                                               "timestamp": ts})
+
+    async def update(self, t: float, watts: float) -> None:
+        self.register_wh += watts / 6.0
+        await self.call("MeterValues", {"connectorId": 1, "transactionId": self.tx,
+                                        "meterValue": self.meter(format_time(t), watts)})
+
+
+async def run(n: int, steps: int, tmp: Path, version: str = "2.0.1") -> tuple[int, dict]:
     ep, ws_port = f"tcp/127.0.0.1:{free_port()}", free_port()
     keys = Keys(SITE)
     (tmp / "gw.json").write_text(json.dumps({"gateway_id": GW, "allow_unknown": True, "burst": 1000,
@@ -137,22 +190,25 @@ async def run(n: int, steps: int, tmp: Path) -> int:
 
             async def join(i: int) -> None:
                 sid = f"cs{i:04d}"
+                kind = Station16 if version == "1.6" else Station
                 for _ in range(300):
                     try:
-                        ws = await websockets.connect(f"ws://127.0.0.1:{ws_port}/{sid}", subprotocols=["ocpp2.0.1"],
-                                                      max_size=1 << 20, ping_interval=None, open_timeout=30)
+                        ws = await websockets.connect(f"ws://127.0.0.1:{ws_port}/{sid}",
+                                                      subprotocols=[kind.subprotocol], max_size=1 << 20,
+                                                      ping_interval=None, open_timeout=30)
                         break
                     except OSError:
                         await asyncio.sleep(0.1)
-                st = Station(sid, ws)
+                st = kind(sid, ws)
                 st.reader = asyncio.ensure_future(st.read())  # kept: a task nobody holds may be collected
-                await st.call("BootNotification", {"chargingStation": {"model": "bench", "vendorName": "evfleet"},
-                                                   "reason": "PowerUp"})
+                await st.boot()
                 stations.append(st)
 
             for start in range(0, n, 100):
                 await asyncio.gather(*(join(i) for i in range(start, min(n, start + 100))))
-            print(f"{n} stations connected and booted in {time.perf_counter() - t_connect:.1f} s", flush=True)
+            booted_s = time.perf_counter() - t_connect
+            print(f"OCPP {version}: {n} stations connected and booted in {booted_s:.1f} s", flush=True)
+            await asyncio.sleep(1.0 if version == "1.6" else 0.0)  # the boots' configuration calls answered
             await asyncio.to_thread(_wait_token, z, keys, "aggregator")
             await asyncio.gather(*(s.plug_in(clock.step_epoch(0)) for s in stations))
             lost = 0
@@ -190,7 +246,8 @@ async def run(n: int, steps: int, tmp: Path) -> int:
             print(f"worst last status → last SetChargingProfile over {len(rows)} control steps: {1000 * worst:.0f} ms "
                   f"(target 1000 ms); lost: {lost}")
             bad = lost or stats["profiles_failed"] or stats["rejected"] or set(batches) - {n}
-            return 1 if bad else 0
+            return (1 if bad else 0), {"rows": rows, "booted_s": booted_s, "lost": lost, "stats": stats,
+                                       "batches": len(batches)}
         finally:
             for s in subs:
                 s.undeclare()
@@ -215,9 +272,23 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stations", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=6, help="simulation steps (every second one a control step)")
+    ap.add_argument("--version", choices=("2.0.1", "1.6", "both"), default="2.0.1", help="the stations' OCPP")
     a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        sys.exit(asyncio.run(run(a.stations, a.steps, Path(tmp))))
+    versions = ("2.0.1", "1.6") if a.version == "both" else (a.version,)
+    results = {}
+    for v in versions:
+        with tempfile.TemporaryDirectory() as tmp:
+            results[v] = asyncio.run(run(a.stations, a.steps, Path(tmp), v))
+    if len(results) > 1:
+        print(f"\n{'control step':>12} " + " ".join(f"{'OCPP ' + v + ' profile / ack ms':>26}" for v in versions))
+        for i, (k, *_rest) in enumerate(results[versions[0]][1]["rows"]):
+            cells = [results[v][1]["rows"][i] for v in versions]
+            print(f"{k:>12} " + " ".join(f"{1000 * c[3]:>16.0f} / {1000 * c[4]:>7.0f}" for c in cells))
+        for v in versions:
+            r = results[v][1]
+            print(f"OCPP {v}: booted in {r['booted_s']:.1f} s, lost {r['lost']}, batches {r['batches']}, "
+                  f"profiles sent {r['stats']['profiles_sent']}, failed {r['stats']['profiles_failed']}")
+    sys.exit(max(code for code, _ in results.values()))
 
 
 if __name__ == "__main__":

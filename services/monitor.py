@@ -251,7 +251,18 @@ def format_line(t: Telemetry, zone: ZoneInfo) -> str:
     rejected = f"  rejected {sum(t.rejected.values())}" if t.rejected else ""
     return (f"{when} d{t.day:<3} fleet {t.fleet_kw:7.1f} kW  {name} {signal_kw:7.1f} kW  "
             f"H [{t.n_min:>4},{t.n_max:>4}] a {t.action:>4} forced {t.forced:>3}  r {t.reward:>11.2f}  "
-            f"{''.join(bar)} {t.policy}{rejected}")
+            f"{''.join(bar)} {t.policy}{rejected}{deviants(t)}")
+
+
+def deviants(t: Telemetry, most: int = 5) -> str:
+    """The stations the closed loop does not count on (docs/ocpp.md), by id: the first `most` of each kind."""
+    out = ""
+    for label, ids in (("not following", t.not_following), ("not drawing", t.not_drawing)):
+        if ids:
+            more = f" +{len(ids) - most}" if len(ids) > most else ""
+            fixed = f" ({t.fixed_kw:.1f} kW fixed)" if label == "not following" else ""
+            out += f"  {label}: {', '.join(ids[:most])}{more}{fixed}"
+    return out
 
 
 class PortfolioView:

@@ -598,9 +598,12 @@ def _write_ocpp(gw: OcppGatewayEntry, out: Path, mount: Path, openssl: str, ca: 
         # OCPP 2.0.1 BasicAuthPassword: 16–40 characters; 32 random URL-safe ones.
         password = secrets.token_urlsafe(24)
         creds[sid] = StationCredential.make(password, secrets.token_hex(16)).model_dump()
+        profile = 2 if ca is not None else 1
         lines = [f"# OCPP 2.0.1 settings of charging station {sid} for gateway {gw.id}. Keep private.",
                  f"SecurityCtrlr.Identity={sid}", f"SecurityCtrlr.BasicAuthPassword={password}",
-                 f"SecurityCtrlr.SecurityProfile={2 if ca is not None else 1}",
+                 f"SecurityCtrlr.SecurityProfile={profile}",
+                 "# OCPP 1.6J (security whitepaper): the same password as AuthorizationKey, the charge point id "
+                 f"{sid} as the user", f"AuthorizationKey={password}", f"SecurityProfile={profile}",
                  f"CSMS URL={scheme}://{gw.hostnames[0]}:9000/{sid}"]
         if ca is not None:
             lines.append(f"CSMS root certificate={mount / 'ocpp' / gw.id / 'ca.pem'}")

@@ -9,8 +9,9 @@ what the station says of the EV (`Loop.state`: SuspendedEV, Charging). `Loop.jud
   accepted, or straddles its validTo, is not judged). One reading within the limit clears it.
 - `not_drawing`: the station says SuspendedEV, or `rule.intervals` readings in a row at ≈ 0 under a limit
   the EV could charge at (above `idle_kw` and its minimum), while it still needs energy. Power drawn, or
-  the station saying Charging, clears it; a flag from the meter alone is lifted after `rule.recheck_s` (an
-  EV that is not counted on gets no power, so its meter cannot say when it would draw again).
+  the station saying Charging, clears it; otherwise it is lifted after `rule.recheck_s` unless the station
+  still says SuspendedEV (an EV that is not counted on is offered nothing, so the station then says
+  SuspendedEVSE and neither its state nor its meter can tell when it would draw again: it is tried again).
 
 Times are the station's (its messages' time stamps): the simulated clock in lockstep, the wall clock live.
 """
@@ -37,7 +38,7 @@ class Loop:
     over: int = 0  # readings in a row beyond the limit
     idle: int = 0  # readings in a row at ≈ 0 under a positive limit while the EV needs energy
     suspended_ev: bool = False  # the station says the EV does not take what is offered
-    idle_since: float | None = None  # station time the meter made it not_drawing
+    dry_since: float | None = None  # station time it became not_drawing (by its state or its meter)
     not_following: bool = False
     not_drawing: bool = False
 
@@ -46,7 +47,11 @@ class Loop:
         self.__dict__.update(Loop(last_t=t).__dict__)
 
     def accepted(self, kw: float, until: float, since: float) -> None:
-        self.kw, self.until, self.since = kw, until, since
+        """A TxProfile accepted at station time `since`; the same limit re-sent with a later validTo (every
+        control step) continues the one in force, so its readings stay judged."""
+        if not (self.kw == kw and self.until >= since):
+            self.since = since
+        self.kw, self.until = kw, until
 
     def reading(self, t: float, kw: float) -> None:
         if t > self.last_t:
@@ -56,7 +61,7 @@ class Loop:
         """What the station says of the connector (OCPP 1.6 status, 2.0.1 chargingState)."""
         self.suspended_ev = charging_state == "SuspendedEV"
         if charging_state == "Charging":
-            self.idle, self.idle_since = 0, None
+            self.idle, self.dry_since = 0, None
 
     def limit_at(self, t: float, default: tuple[float, float] | None) -> tuple[float, float] | None:
         """(kW, since) in force at `t`: the TxProfile until its validTo, then the TxDefaultProfile (None: none)."""
@@ -92,14 +97,16 @@ class Loop:
                     self.not_following = True
                 offered = min(limit, cap_kw)
                 if kw > rule.idle_kw:
-                    self.idle, self.idle_since = 0, None
+                    self.idle, self.dry_since = 0, None
                 elif needs and offered > rule.idle_kw and offered >= min_kw - 1e-9:
                     self.idle += 1
-                    if self.idle >= rule.intervals and self.idle_since is None:
-                        self.idle_since = at
+                    if self.idle >= rule.intervals and self.dry_since is None:
+                        self.dry_since = at
                 else:
                     self.idle = 0
-        if self.idle_since is not None and t - self.idle_since >= rule.recheck_s and not self.suspended_ev:
-            self.idle, self.idle_since = 0, None  # tried again from now
-        self.not_drawing = needs and (self.suspended_ev or self.idle_since is not None)
+        if self.suspended_ev and needs and self.dry_since is None:
+            self.dry_since = t
+        if self.dry_since is not None and t - self.dry_since >= rule.recheck_s and not self.suspended_ev:
+            self.idle, self.dry_since = 0, None  # tried again from now
+        self.not_drawing = needs and self.dry_since is not None
         return before != (self.not_following, self.not_drawing)

@@ -384,7 +384,7 @@ class Gateway:
     def _on_flag(self, e: Evse, kind: str, set_: bool) -> None:
         loop = e.loop
         limit = f"{loop.kw:g} kW TxProfile" if loop.kw is not None else "the default profile"
-        self.say(f"station {e.station.id} connector {e.evse_id} ({e.ev_id}): {kind} "
+        self.say(f"station {e.station.id} connector {e.evse_id} ({e.ev_id}) at {format_time(e.last_time)}: {kind} "
                  f"{'set' if set_ else 'cleared'} (metered {e.power_kw:g} kW under {limit}"
                  f"{', SuspendedEV' if loop.suspended_ev else ''})")
         self.event("flag", (e.station.id, kind, set_))

@@ -558,7 +558,11 @@ class Site:
                 cap = next((a.battery_kwh for a in self._defaults(e) if a.battery_kwh is not None), None)
             if cap is not None and not math.isnan(e.soc):
                 to_full = cap * (1.0 - e.soc)
-        needed = float(x["need"]) if "need" in x else self._need(e)
+        if "need" in x:
+            needed = float(x["need"])
+            e.assumed.discard("energy")  # the extension said it (after a start that had only the defaults)
+        else:
+            needed = self._need(e)
         if not math.isnan(to_full):
             needed = min(needed, to_full)  # the contract: a need that fits (which one is wrong cannot be told)
         ev.plugged = e.occupied

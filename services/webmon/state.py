@@ -73,6 +73,13 @@ def _num(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _deviation(not_following: object, not_drawing: object) -> str | None:
+    """The closed loop's word on a station (docs/ocpp.md): not_following, not_drawing, or None (it does as told)."""
+    if not_following:
+        return "not_following"
+    return "not_drawing" if not_drawing else None
+
+
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
@@ -256,14 +263,15 @@ class MonitorState:
                 return None
 
         names = ("plugged", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
-                 "min_power_kw", "modulating", "soc")
+                 "min_power_kw", "modulating", "soc", "not_following", "not_drawing")
         cols = {n: col(n) for n in names}
         for i, ev_id in enumerate(m.ev_id):
             v = {n: (c[i] if c is not None else None) for n, c in cols.items()}
             self._status(ev_id, m.station_id[i], m.gateway_id, bool(v["plugged"]), _num(v["departure"]),
                          _num(v["energy_needed_kwh"]), _num(v["energy_to_full_kwh"]), _num(v["power_kw"]),
                          _num(v["max_power_kw"]), _num(v["min_power_kw"]),
-                         None if v["modulating"] is None else bool(v["modulating"]), _num(v["soc"]), m.time)
+                         None if v["modulating"] is None else bool(v["modulating"]), _num(v["soc"]), m.time,
+                         _deviation(v["not_following"], v["not_drawing"]))
 
     def _row(self, ev_id: str) -> dict:
         row = self.evs.get(ev_id)
@@ -273,16 +281,18 @@ class MonitorState:
                 "energy_needed_kwh": None, "energy_to_full_kwh": None, "departure": None, "power_kw": None,
                 "max_power_kw": None, "min_power_kw": None, "modulating": None, "status_time": None,
                 "laxity_min": None, "overstay": False, "assumed": [], "cmd_kw": None, "forced": False,
-                "valid_until": None, "cmd_time": None, "failsafe": False,
+                "valid_until": None, "cmd_time": None, "failsafe": False, "deviation": None,
             }
         self._dirty_evs.add(ev_id)
         return row
 
     def _status(self, ev_id: str, station_id: str, gateway: str | None, plugged: bool, departure: float | None,
                 needed: float | None, to_full: float | None, power: float | None, max_power: float | None,
-                min_power: float | None, modulating: bool | None, soc: float | None, t: float) -> None:
+                min_power: float | None, modulating: bool | None, soc: float | None, t: float,
+                deviation: str | None = None) -> None:
         row = self._row(ev_id)
         row.update(station_id=station_id, gateway_id=gateway, plugged=bool(plugged), soc=_num(soc),
+                   deviation=deviation if plugged else None,
                    energy_needed_kwh=_num(needed), energy_to_full_kwh=_num(to_full) if plugged else None,
                    departure=_num(departure) if plugged else None, power_kw=_num(power), max_power_kw=_num(max_power),
                    min_power_kw=_num(min_power), modulating=modulating, status_time=float(t))
@@ -390,6 +400,9 @@ class MonitorState:
                         "p50_ms": _percentile(lat, 50) * 1000 if lat else None,
                         "p95_ms": _percentile(lat, 95) * 1000 if lat else None},
             "services": {k: v for k, v in sorted(self.services.items())},
+            "closed_loop": {"not_following": list(latest.get("not_following") or []),
+                            "not_drawing": list(latest.get("not_drawing") or []),
+                            "fixed_kw": _num(latest.get("fixed_kw"))},
             "stations": {
                 "present": sorted(k for k, v in self.stations.items() if v["up"]),
                 "absent": {k: v["since"] for k, v in sorted(self.stations.items()) if not v["up"]},

@@ -145,6 +145,29 @@ def test_gateway_batches_and_columns_fill_the_same_rows() -> None:
     json.dumps(st.snapshot(), allow_nan=False)  # NaN never reaches a page
 
 
+def test_stations_that_do_not_do_as_told_show_by_station_in_the_table_and_the_counters() -> None:
+    from services.monitor import format_line
+
+    st = state()
+    t = EPOCH
+    cols = EVStatusColumns(
+        seq=1, time=t, gateway_id="gw", ev_id=["p", "q", "r"], station_id=["CP-1", "CP-2", "CP-3"],
+        plugged=u8_bytes(np.array([1, 1, 1])), departure=f64_bytes(np.full(3, np.nan)),
+        energy_needed_kwh=f64_bytes(np.full(3, 5.0)), energy_to_full_kwh=f64_bytes(np.full(3, np.nan)),
+        power_kw=f64_bytes(np.array([11.0, 0.0, 4.0])), max_power_kw=f64_bytes(np.full(3, 11.0)),
+        soc=f64_bytes(np.full(3, np.nan)), not_following=u8_bytes(np.array([1, 0, 0])),
+        not_drawing=u8_bytes(np.array([0, 1, 0])))
+    st.apply(event("status_batch", cols))
+    tel = telemetry(0, 15.0, reference=16.0, pv=None, not_following=["CP-1"], not_drawing=["CP-2"], fixed_kw=11.0)
+    st.apply(event("telemetry", tel))
+    rows = {r["ev_id"]: r for r in st.snapshot()["evs"]}
+    assert [rows[e]["deviation"] for e in "pqr"] == ["not_following", "not_drawing", None]
+    assert st.counters()["closed_loop"] == {"not_following": ["CP-1"], "not_drawing": ["CP-2"], "fixed_kw": 11.0}
+    line = format_line(tel, Config().time.calendar().zone)  # the terminal monitor
+    assert line.endswith("not following: CP-1 (11.0 kW fixed)  not drawing: CP-2")
+    assert "not following" not in format_line(telemetry(1, 15.0), Config().time.calendar().zone)
+
+
 def test_lockstep_latency_is_tick_to_ack_at_control_steps_and_an_unacked_tick_is_a_fail_safe_step() -> None:
     st = state()
     for k in range(6):

@@ -226,6 +226,11 @@
     const svc = c.services || {};
     setv("v-services", Object.keys(svc).join(","),
       Object.keys(svc).map((k) => k + (svc[k].up ? " ✓" : " ✗")).join(" · ") || "no service tokens seen");
+    const cl = c.closed_loop || {};
+    const listed = (ids) => (ids || []).length ? ids.slice(0, 5).join(", ") + (ids.length > 5 ? ", … (" + ids.length + ")" : "") : "none";
+    setv("v-not-following", (cl.not_following || []).join(","), listed(cl.not_following));
+    setv("v-not-drawing", (cl.not_drawing || []).join(","), listed(cl.not_drawing));
+    setv("v-fixed-kw", cl.fixed_kw, isNum(cl.fixed_kw) ? num(cl.fixed_kw, 1) : "—");
     setv("v-failsafe-steps", c.failsafe_steps, c.failsafe_steps === null ? "—" : String(c.failsafe_steps));
     setv("v-failsafe-evs", c.evs_on_failsafe, String(c.evs_on_failsafe));
     setv("v-telemetry-n", c.telemetry, String(c.telemetry));
@@ -276,6 +281,8 @@
     if (r.overstay) f.push(["overstay", "overstay"]);
     for (const a of r.assumed || []) f.push(["assumed", a + " assumed"]);
     if (r.failsafe) f.push(["failsafe", "fail-safe"]);
+    if (r.deviation === "not_following") f.push(["deviant", "not following"]);
+    if (r.deviation === "not_drawing") f.push(["deviant", "not drawing"]);
     return f;
   }
   function sortValue(r, key) {
