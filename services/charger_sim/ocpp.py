@@ -37,7 +37,6 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import websockets
@@ -51,13 +50,19 @@ from common.model.config import Case, Config
 from common.model.fleet import HOME, TO_WORK
 from common.wire.bus import BusConfig, Inbox, Keys, LivelinessWatch, open_session, publisher, wait_alive
 from common.wire.messages import Tick
+from services.charger_sim.ocpp16 import Messages16, SimStation16
+from services.charger_sim.ocpp_station import (
+    CAR_LIMIT_SOC,
+    Messages,
+    Msg,
+    SimHolds,
+    schedule_kw,
+    soc_of,
+)
 from services.charger_sim.service import SERVICE, SimOptions, Stations
 from services.ocpp_gateway.service import SUBPROTOCOL, SUBPROTOCOL_16, quiet_ocpp_logging, relay_ack_key
 from services.ocpp_gateway.site import VENDOR, format_time, parse_time
 from services.reference_feed.service import ReferencePublisher
-
-CAR_LIMIT_SOC = 0.8  # a not-drawing EV's car takes nothing from this SOC on (a charge limit set in the car)
-SIM_VOLTAGE_V = 230.0  # the simulated stations' phase voltage (A limits → kW)
 
 
 @dataclass
@@ -84,42 +89,6 @@ class OcppSimOptions:
         deaf = frozenset(range(n - self.not_following, n))
         return frozenset(range(self.a_only)), deaf, frozenset(range(n - self.not_following - self.not_drawing,
                                                                     n - self.not_following))
-
-
-class SimHolds:
-    """What a simulated station holds and does, whichever OCPP version it speaks: its profiles, its transaction,
-    its meter and how it behaves. The version's class adds the handlers that fill it."""
-
-    def _hold_init(self, owner: OcppFleet) -> None:
-        self.owner = owner
-        self.ev: int | None = None  # the index of the EV plugged in, if any
-        self.tx: str | int | None = None
-        self.tx_count = 0
-        self.seq_no = 0
-        self.register_kwh = 0.0
-        self.default_kw: float | None = None  # the TxDefaultProfile's limit (None: no limit, full power)
-        self.tx_profile: tuple[int, float, float] | None = None  # (id, kW, validTo epoch) of the transaction
-        self.max_kw = math.inf  # 1.6: a ChargePointMaxProfile's limit
-        self.a_only = self.deaf = False  # takes only A; ignores every limit
-        self.state: str | None = None  # the last state it said (Charging, SuspendedEV, SuspendedEVSE)
-
-    def limit(self, now: float) -> tuple[bool, float]:
-        """(charge at all, kW limit) for the step starting at `now`: the TxProfile until validTo, else the default."""
-        p = self.tx_profile
-        if p is not None and p[2] > now:
-            kw = min(p[1], self.max_kw)
-        elif self.default_kw is None:
-            kw = self.max_kw
-        else:
-            kw = min(self.default_kw, self.max_kw)
-        return kw > 0, kw
-
-    def offer_state(self, now: float, takes: bool) -> str:
-        """What the connector is now: offering (Charging, or SuspendedEV when the car does not take it), or not."""
-        go, _ = self.limit(now)
-        if not (go or self.deaf):
-            return "SuspendedEVSE"
-        return "Charging" if takes else "SuspendedEV"
 
 
 class SimStation(SimHolds, ChargePoint):
@@ -184,24 +153,6 @@ class SimStation(SimHolds, ChargePoint):
         return None
 
 
-def schedule_kw(sched: dict) -> float:
-    """The kW of a chargingSchedule's first period (snake_case; A per phase at the simulated 230 V)."""
-    first = sched["charging_schedule_period"][0]
-    limit = float(first["limit"])
-    if sched["charging_rate_unit"] == "W":
-        return limit / 1000.0
-    return limit * SIM_VOLTAGE_V * first.get("number_phases", 3) / 1000.0
-
-
-class Msg(NamedTuple):
-    """One OCPP call of a station's step: `payload` (or a function making it when its turn comes: a 1.6
-    transaction's id is known only once StartTransaction is answered), and what to do with the answer."""
-
-    cp: SimHolds
-    payload: object
-    then: Callable[[object], None] | None = None
-
-
 class OcppFleet:
     """The two stations of every EV and what each says at a step (OCPP 2.0.1, or 1.6 with `opts.version`)."""
 
@@ -216,8 +167,6 @@ class OcppFleet:
         self._tasks: list[asyncio.Task] = []
         self.a_only, self.deaf, self.not_drawing = opts.misfits(st.n)
         if opts.version == "1.6":
-            from services.charger_sim.ocpp16 import Messages16, SimStation16
-
             self.make_station: Callable[[str, object], SimHolds] = lambda sid, ws: SimStation16(sid, ws, self)
             self.say: Messages = Messages16(self)
             self.subprotocol = SUBPROTOCOL_16
@@ -361,25 +310,6 @@ class OcppFleet:
         f.tick()
 
 
-class Messages:
-    """A version's messages for the steps of `OcppFleet.messages`."""
-
-    def __init__(self, fleet: OcppFleet) -> None:
-        self.fleet = fleet
-
-    def boot(self) -> object:
-        raise NotImplementedError
-
-    def arrival(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
-        raise NotImplementedError
-
-    def update(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
-        raise NotImplementedError
-
-    def departure(self, cp: SimHolds, i: int, rep, ts: str) -> list[Msg]:
-        raise NotImplementedError
-
-
 class Messages201(Messages):
     """OCPP 2.0.1: StatusNotification, TransactionEvent, NotifyEVChargingNeeds, with customData."""
 
@@ -404,14 +334,14 @@ class Messages201(Messages):
             event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=cp.seq_no,
             transaction_info={"transaction_id": cp.tx, "charging_state": "Charging" if f.power_kw[i] > 0 else
                               ("SuspendedEV" if cp.state == "SuspendedEV" else "SuspendedEVSE")},
-            meter_value=self._meter(cp, ts, float(f.power_kw[i]), _soc(rep, i)), custom_data=fl.ext(rep, i)))]
+            meter_value=self._meter(cp, ts, float(f.power_kw[i]), soc_of(rep, i)), custom_data=fl.ext(rep, i)))]
 
     def arrival(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
         fl = self.fleet
         cp.tx_count += 1
         cp.ev, cp.tx, cp.seq_no, cp.tx_profile = i, f"{cp.id}-{cp.tx_count}", 0, None  # type: ignore[attr-defined]
         need_wh = round(float(rep.energy_needed_kwh[i]) * 1000.0)
-        soc = _soc(rep, i)
+        soc = soc_of(rep, i)
         dc = {"ev_max_power": round(float(rep.max_power_kw[i]) * 1000.0), "energy_amount": need_wh,
               "ev_energy_capacity": round(float(np.broadcast_to(fl.st.fleet.capacity, (fl.st.n,))[i]) * 1000.0),
               "ev_max_current": 100, "ev_max_voltage": 400}
@@ -446,12 +376,6 @@ class Messages201(Messages):
                 meter_value=self._meter(cp, ts, float(fl.st.fleet.power_kw[i]), None), custom_data=fl.ext(rep, i))),
             Msg(cp, call.StatusNotification(timestamp=ts, connector_status="Available", evse_id=1, connector_id=1)),
         ]
-
-
-def _soc(rep, i: int) -> float | None:
-    """EV `i`'s SoC, or None where the fleet cannot tell (NaN)."""
-    v = float(rep.soc[i])
-    return v if v == v else None
 
 
 def run_ocpp_stations(config: Config, bus: BusConfig, opts: SimOptions, ocpp: OcppSimOptions,

@@ -1,6 +1,7 @@
 """The simulated stations as OCPP 1.6J charge points (`charger-sim --protocol ocpp16`).
 
-The fleet, the steps and the physics are `ocpp.OcppFleet`'s; this is what a 1.6 charge point says and keeps.
+The fleet, the steps and the physics are `ocpp.OcppFleet`'s; this is what a 1.6 charge point says and keeps
+(over `ocpp_station`'s state, shared with 2.0.1's).
 Per step, for an EV that plugs in: StatusNotification Preparing, StartTransaction (idTag the EV id; the
 gateway answers the transactionId), the evfleet extension over DataTransfer, StatusNotification (Charging,
 SuspendedEV or SuspendedEVSE), MeterValues; for a plugged EV: MeterValues (Power.Active.Import,
@@ -25,7 +26,7 @@ from ocpp.routing import on
 from ocpp.v16 import ChargePoint, call, call_result
 from ocpp.v16.enums import Action
 
-from services.charger_sim.ocpp import SIM_VOLTAGE_V, Messages, Msg, OcppFleet, SimHolds, _soc, schedule_kw
+from services.charger_sim.ocpp_station import SIM_VOLTAGE_V, Messages, Msg, Owner, SimHolds, schedule_kw, soc_of
 from services.ocpp_gateway.site import VENDOR, parse_time
 
 MAX_STACK_LEVEL = 3
@@ -35,7 +36,7 @@ METER_INTERVAL_S = 600  # what the simulated charge point starts with (the gatew
 class SimStation16(SimHolds, ChargePoint):
     """One simulated 1.6 charge point with one connector: it keeps the profiles a conformant one keeps."""
 
-    def __init__(self, station_id: str, ws: websockets.ClientConnection | None, owner: OcppFleet) -> None:
+    def __init__(self, station_id: str, ws: websockets.ClientConnection | None, owner: Owner) -> None:
         ChargePoint.__init__(self, station_id, ws, response_timeout=60)
         self._hold_init(owner)
         self.config = {"MeterValueSampleInterval": str(METER_INTERVAL_S), "ChargeProfileMaxStackLevel":
@@ -186,7 +187,7 @@ class Messages16(Messages):
         fl = self.fleet
         f = fl.st.fleet
         state = cp.offer_state(now, fl.takes(i))
-        return [self._meter_call(cp, ts, float(f.power_kw[i]), _soc(rep, i)), *self._extension(cp, rep, i),
+        return [self._meter_call(cp, ts, float(f.power_kw[i]), soc_of(rep, i)), *self._extension(cp, rep, i),
                 *self._status(cp, state, ts)]
 
     def arrival(self, cp: SimHolds, i: int, rep, ts: str, now: float) -> list[Msg]:
@@ -201,7 +202,7 @@ class Messages16(Messages):
                                               meter_start=round(cp.register_kwh * 1000.0), timestamp=ts), started)
         return [*self._status(cp, "Preparing", ts), start, *self._extension(cp, rep, i, full=True, departure=True),
                 *self._status(cp, cp.offer_state(now, fl.takes(i)), ts),
-                self._meter_call(cp, ts, float(fl.st.fleet.power_kw[i]), _soc(rep, i))]
+                self._meter_call(cp, ts, float(fl.st.fleet.power_kw[i]), soc_of(rep, i))]
 
     def departure(self, cp: SimHolds, i: int, rep, ts: str) -> list[Msg]:
         fl = self.fleet

@@ -6,7 +6,9 @@ what the station says of the EV (`Loop.state`: SuspendedEV, Charging). `Loop.jud
 
 - `not_following`: `rule.intervals` readings in a row beyond the limit in force by more than the tolerance,
   each over an interval wholly under that limit (a reading whose interval began before the profile was
-  accepted, or straddles its validTo, is not judged). One reading within the limit clears it.
+  accepted, or straddles its validTo, is not judged). One reading within the limit clears it. A station
+  that refuses the transaction's TxProfile (`refused`: one without smart charging) is not_following until
+  it accepts one: whatever it draws is a load nobody can move.
 - `not_drawing`: the station says SuspendedEV, or `rule.intervals` readings in a row at ≈ 0 under a limit
   the EV could charge at (above `idle_kw` and its minimum), while it still needs energy. Power drawn, or
   the station saying Charging, clears it; otherwise it is lifted after `rule.recheck_s` unless the station
@@ -39,6 +41,7 @@ class Loop:
     idle: int = 0  # readings in a row at ≈ 0 under a positive limit while the EV needs energy
     suspended_ev: bool = False  # the station says the EV does not take what is offered
     dry_since: float | None = None  # station time it became not_drawing (by its state or its meter)
+    refused: bool = False  # the station refused the transaction's TxProfile: whatever it draws, it draws
     not_following: bool = False
     not_drawing: bool = False
 
@@ -52,6 +55,8 @@ class Loop:
         if not (self.kw == kw and self.until >= since):
             self.since = since
         self.kw, self.until = kw, until
+        if self.refused:  # it takes profiles after all: judged by its meter from here on
+            self.refused, self.over, self.not_following = False, 0, False
 
     def reading(self, t: float, kw: float) -> None:
         if t > self.last_t:
@@ -104,6 +109,8 @@ class Loop:
                         self.dry_since = at
                 else:
                     self.idle = 0
+        if self.refused:
+            self.not_following = True
         if self.suspended_ev and needs and self.dry_since is None:
             self.dry_since = t
         if self.dry_since is not None and t - self.dry_since >= rule.recheck_s and not self.suspended_ev:

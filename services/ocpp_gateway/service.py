@@ -146,6 +146,7 @@ class StationLink(ChargePoint):
         self.bucket = Bucket(gw.config.rate_per_s, gw.config.burst)
         self._reason: str | None = None  # the reason of the CALLERROR about to go out (ours), else its code
         self.setup: asyncio.Task | None = None  # what is sent after boot (defaults, configuration)
+        self.answered_no = False  # the last request was refused (not merely unanswered)
         self.clearing: dict[int, asyncio.Task] = {}  # 1.6: a ClearChargingProfile in flight, per connector
 
     async def ready(self) -> None:
@@ -501,6 +502,7 @@ class Gateway:
 
     async def call(self, link: StationLink, request: object, what: str) -> object | None:
         """A request to a station; its result, or None when it timed out, errored or left (counted per station)."""
+        link.answered_no = False
         try:
             # Our own payloads are built to the schema; the station's answer is checked by the caller.
             return await link.call(request, suppress=False, skip_schema_validation=True)
@@ -508,6 +510,7 @@ class Gateway:
             reason = "timeout"
         except OCPPError as exc:
             reason = f"callerror:{getattr(exc, 'code', '?')}"
+            link.answered_no = True  # e.g. NotImplemented: a charge point without smart charging
         except websockets.ConnectionClosed:
             reason = "disconnected"
         if what in ("tx", "default", "station_max"):
@@ -522,6 +525,7 @@ class Gateway:
             return False
         status = getattr(res, "status", None)
         if status != "Accepted":
+            link.answered_no = True
             self.counters.bump(self.counters.profiles_failed, f"{what}:{status}")
             self.refused(link.st.id, f"{what}:{status}")
             return False
@@ -578,6 +582,9 @@ class Gateway:
                 self.counters.profiles_sent += 1
                 self.event("profile", (link.st.id, request))
                 return
+            if attempt == 2 and link.answered_no and evse.tx_id == tx:
+                self.site.refused_profile(evse)  # it cannot be controlled: its draw is a fixed load until it can
+                self.changed()
             if attempt == 2 or evse.tx_id != tx or link.st.id not in self.links or \
                     (not self.opts.lockstep and time.time() + 1.0 >= until):
                 return

@@ -129,18 +129,25 @@ def reduce_samples(samples: list[tuple[str, str | None, object, str | None, int]
 
 
 def read_samples(meter_value: object, entry: StationEntry) -> dict[str, float]:
-    """OCPP 2.0.1 `meterValue[].sampledValue[]` (numbers, `unitOfMeasure` with a power-of-ten `multiplier`)."""
+    """`meterValue[].sampledValue[]` of either version: 2.0.1's numbers with `unitOfMeasure` (a power-of-ten
+    `multiplier`), 1.6's strings with `unit` in the sample (signed data skipped)."""
     if not isinstance(meter_value, list):
         return {}
     out = []
     for mv in meter_value:
         for sv in (mv.get("sampled_value") or []) if isinstance(mv, dict) else []:
-            if not isinstance(sv, dict):
+            if not isinstance(sv, dict) or sv.get("format") == "SignedData":
                 continue
-            unit = sv.get("unit_of_measure")
-            unit = unit if isinstance(unit, dict) else {}
-            out.append((sv.get("measurand", "Energy.Active.Import.Register"), sv.get("phase"), sv.get("value"),
-                        unit.get("unit"), unit.get("multiplier", 0)))
+            measurand = sv.get("measurand", "Energy.Active.Import.Register")
+            uom = sv.get("unit_of_measure")
+            uom = uom if isinstance(uom, dict) else {"unit": sv.get("unit")}
+            raw = sv.get("value")
+            try:
+                value: object = float(raw) if isinstance(raw, str) else raw
+            except ValueError:
+                raise RefusedError("TypeConstraintViolation", "bad_value",
+                                   f"{measurand}: not a number: {str(raw)[:40]!r}") from None
+            out.append((measurand, sv.get("phase"), value, uom.get("unit"), uom.get("multiplier", 0)))
     return reduce_samples(out, entry)
 
 
@@ -655,6 +662,12 @@ class Site:
         e.sent = (power_kw, valid_until)
         e.loop.accepted(kw_of(e.station.entry, limit_of(e.station.entry, power_kw, e.station.rate_unit),
                               e.station.rate_unit), valid_until, max(e.last_time, at if at is not None else -math.inf))
+
+    def refused_profile(self, e: Evse) -> None:
+        """The station refused every try of a TxProfile for its transaction (no smart charging, or a rule it
+        keeps): it cannot be told anything, so it is not_following from its next status on (follow.py)."""
+        e.loop.refused = True
+        self.refresh(e, e.last_time)
 
     def default_accepted(self, st: Station, at: float | None) -> None:
         """The station accepted the TxDefaultProfile of boot (its limit is what a connector holds without us)."""

@@ -36,7 +36,7 @@ from services.ocpp_gateway.site import (
     format_time,
     parse_time,
     period,
-    reduce_samples,
+    read_samples,
 )
 
 MAX_PROFILE_ID = 2  # the ChargePointMaxProfile, on connector 0
@@ -50,25 +50,6 @@ CALLERROR_CODES = {"FormatViolation": "FormationViolation", "OccurrenceConstrain
                    "OccurenceConstraintViolation", "RpcFrameworkError": "FormationViolation",
                    "MessageTypeNotSupported": "FormationViolation"}
 SINCE_EVER = "1970-01-01T00:00:00Z"  # an Absolute schedule that has always been in force
-
-
-def read_samples(meter_value: object, entry: StationEntry) -> dict[str, float]:
-    """1.6 `meterValue[].sampledValue[]`: values are strings, `unit` sits in the sample; signed data is skipped."""
-    if not isinstance(meter_value, list):
-        return {}
-    out = []
-    for mv in meter_value:
-        for sv in (mv.get("sampled_value") or []) if isinstance(mv, dict) else []:
-            if not isinstance(sv, dict) or sv.get("format") == "SignedData":
-                continue
-            raw, measurand = sv.get("value"), sv.get("measurand", "Energy.Active.Import.Register")
-            try:
-                value: object = float(raw) if isinstance(raw, str) else raw
-            except ValueError:
-                raise RefusedError("TypeConstraintViolation", "bad_value",
-                                   f"{measurand}: not a number: {str(raw)[:40]!r}") from None
-            out.append((measurand, sv.get("phase"), value, sv.get("unit"), 0))
-    return reduce_samples(out, entry)
 
 
 def _times(meter_value: object) -> list[float]:

@@ -53,15 +53,23 @@ class Raw:
         self.ws, self.ids = ws, itertools.count(1)
         self.frames: asyncio.Queue = asyncio.Queue()
         self.profiles: list[dict] = []
+        self.calls: list[tuple[str, dict]] = []  # what the gateway asked, in order
         self.task = asyncio.ensure_future(self._read())
+
+    def answer(self, action: str, payload: dict) -> list:
+        """The frame that answers the gateway's CALL (after the unique id): CALLRESULT Accepted."""
+        return [3, {"status": "Accepted"}]
 
     async def _read(self) -> None:
         with contextlib.suppress(websockets.ConnectionClosed):
             async for raw in self.ws:
                 f = json.loads(raw)
                 if f[0] == 2:
-                    self.profiles.append(f[3])
-                    await self.ws.send(json.dumps([3, f[1], {"status": "Accepted"}]))
+                    self.calls.append((f[2], f[3]))
+                    if f[2] == "SetChargingProfile":
+                        self.profiles.append(f[3])
+                    kind, *rest = self.answer(f[2], f[3])
+                    await self.ws.send(json.dumps([kind, f[1], *rest]))
                 else:
                     await self.frames.put(f)
 

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import contextlib
-import itertools
-import json
 import time
 
 import msgpack
@@ -21,57 +18,37 @@ from common.wire.bus import free_port, open_session, router_config
 from common.wire.messages import f64_bytes, u8_bytes
 from services.ocpp_gateway.config import GatewayConfig, StationEntry, load_credentials
 from tests.conftest import plain_session
-from tests.ocpp.test_gateway import SITE, batches, running, wait_row
+from tests.ocpp.test_gateway import SITE, Raw, batches, running, wait_row
 
 T0 = "2020-04-01T07:00:00Z"
 
 
-class ChargePoint16:
+class ChargePoint16(Raw):
     """A 1.6 charge point in raw OCPP-J: it answers GetConfiguration with `units`, accepts ChangeConfiguration and
-    ClearChargingProfile, and accepts every SetChargingProfile unless `refuse` names its purpose."""
+    ClearChargingProfile, and accepts every SetChargingProfile unless `refuse` names its purpose (or, not `smart`,
+    answers them NotImplemented: no Smart Charging feature profile)."""
 
-    def __init__(self, ws, units: str = "Current,Power", refuse: str = "") -> None:
-        self.ws, self.units, self.refuse = ws, units, refuse
-        self.ids = itertools.count(1)
-        self.frames: asyncio.Queue = asyncio.Queue()
-        self.calls: list[tuple[str, dict]] = []  # what the gateway asked, in order
-        self.task = asyncio.ensure_future(self._read())
+    def __init__(self, ws, units: str = "Current,Power", refuse: str = "", smart: bool = True) -> None:
+        self.units, self.refuse, self.smart = units, refuse, smart
+        super().__init__(ws)
 
-    async def _read(self) -> None:
-        with contextlib.suppress(websockets.ConnectionClosed):
-            async for raw in self.ws:
-                f = json.loads(raw)
-                if f[0] != 2:
-                    await self.frames.put(f)
-                    continue
-                action, payload = f[2], f[3]
-                self.calls.append((action, payload))
-                if action == "GetConfiguration":
-                    answer = {"configurationKey": [
-                        {"key": "ChargingScheduleAllowedChargingRateUnit", "readonly": True, "value": self.units},
-                        {"key": "MeterValueSampleInterval", "readonly": False, "value": "900"}],
-                        "unknownKey": [k for k in payload.get("key", []) if k not in (
-                            "ChargingScheduleAllowedChargingRateUnit", "MeterValueSampleInterval")]}
-                elif action == "SetChargingProfile":
-                    purpose = payload["csChargingProfiles"]["chargingProfilePurpose"]
-                    answer = {"status": "Rejected" if purpose == self.refuse else "Accepted"}
-                else:
-                    answer = {"status": "Accepted"}
-                await self.ws.send(json.dumps([3, f[1], answer]))
-
-    async def send_raw(self, text: str) -> list:
-        await self.ws.send(text)
-        return await asyncio.wait_for(self.frames.get(), 5)
-
-    async def call(self, action: str, payload: dict) -> list:
-        return await self.send_raw(json.dumps([2, str(next(self.ids)), action, payload]))
+    def answer(self, action: str, payload: dict) -> list:
+        if action == "GetConfiguration":
+            known = ("ChargingScheduleAllowedChargingRateUnit", "MeterValueSampleInterval")
+            return [3, {"configurationKey": [
+                {"key": "ChargingScheduleAllowedChargingRateUnit", "readonly": True, "value": self.units},
+                {"key": "MeterValueSampleInterval", "readonly": False, "value": "900"}],
+                "unknownKey": [k for k in payload.get("key", []) if k not in known]}]
+        if action == "SetChargingProfile" and not self.smart:
+            return [4, "NotImplemented", "no smart charging", {}]
+        if action == "SetChargingProfile":
+            purpose = payload["csChargingProfiles"]["chargingProfilePurpose"]
+            return [3, {"status": "Rejected" if purpose == self.refuse else "Accepted"}]
+        return [3, {"status": "Accepted"}]
 
     async def boot(self) -> None:
         f = await self.call("BootNotification", {"chargePointVendor": "Acme", "chargePointModel": "AC-22"})
         assert f[0] == 3 and f[2]["status"] == "Accepted", f
-
-    def profiles(self) -> list[dict]:
-        return [p for a, p in self.calls if a == "SetChargingProfile"]
 
     async def settled(self, n: int, timeout: float = 5.0) -> None:
         deadline = time.monotonic() + timeout
@@ -114,13 +91,13 @@ def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_vers
                 assert [c[0] for c in cw.calls] == ["GetConfiguration", "ChangeConfiguration", "SetChargingProfile",
                                                     "SetChargingProfile"]
                 assert cw.calls[1][1] == {"key": "MeterValueSampleInterval", "value": "30"}
-                default, cap = (p["csChargingProfiles"] for p in cw.profiles())
-                assert (cw.profiles()[0]["connectorId"], default["chargingProfilePurpose"],
+                default, cap = (p["csChargingProfiles"] for p in cw.profiles)
+                assert (cw.profiles[0]["connectorId"], default["chargingProfilePurpose"],
                         default["chargingSchedule"]["chargingRateUnit"]) == (0, "TxDefaultProfile", "W")
                 assert default["chargingSchedule"]["chargingSchedulePeriod"] == [{"startPeriod": 0, "limit": 11000.0}]
                 assert (cap["chargingProfilePurpose"], cap["chargingSchedule"]["chargingSchedulePeriod"][0]["limit"]) \
                     == ("ChargePointMaxProfile", 22000.0)
-                a_default = ca.profiles()[0]["csChargingProfiles"]["chargingSchedule"]
+                a_default = ca.profiles[0]["csChargingProfiles"]["chargingSchedule"]
                 assert a_default == {"chargingRateUnit": "A", "chargingSchedulePeriod": [
                     {"startPeriod": 0, "limit": 10.1, "numberPhases": 3}]}  # 7 kW fail-safe on 230 V × 3
                 # A transaction on the A-only charge point; a command → a TxProfile in A with its transactionId.
@@ -136,17 +113,17 @@ def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_vers
                 assert (await ca.call("MeterValues", meter))[0] == 3
                 await asyncio.to_thread(wait_row, out, "CARD-7", lambda r: r["plugged"] and
                                         r["power_kw"] == pytest.approx(4.968))
-                n = len(ca.profiles())
+                n = len(ca.profiles)
                 command(z, "gw16", "CARD-7", 5.0)
                 await ca.settled(len(ca.calls) + 1)
-                assert len(ca.profiles()) == n + 1
-                tx_profile = ca.profiles()[-1]
+                assert len(ca.profiles) == n + 1
+                tx_profile = ca.profiles[-1]
                 prof = tx_profile["csChargingProfiles"]
                 assert (tx_profile["connectorId"], prof["chargingProfilePurpose"], prof["transactionId"]) == \
                     (1, "TxProfile", tx)
                 assert prof["chargingSchedule"]["chargingRateUnit"] == "A"
                 assert all(p["csChargingProfiles"]["chargingSchedule"]["chargingRateUnit"] == "A"
-                           for p in ca.profiles())  # an A-only charge point never gets W
+                           for p in ca.profiles)  # an A-only charge point never gets W
                 n = len(ca.calls)
                 stop = await ca.call("StopTransaction", {"meterStop": 3400, "timestamp": "2020-04-01T07:30:00Z",
                                                          "transactionId": tx, "reason": "EVDisconnected"})
@@ -190,6 +167,44 @@ def test_refusals_are_counted_per_station_and_reason():
         asyncio.run(scenario())
         assert gw.counters.station_refusals == {"CP-R": {"default:Rejected": 1}}
         assert gw.counters.profiles_failed == {"default:Rejected": 1}
+
+
+def test_a_charge_point_without_smart_charging_is_a_fixed_load():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = GatewayConfig(gateway_id="gw16n", stations=[StationEntry(id="CP-N")], batch_s=0.05)
+    with open_session(router_config(ep)), plain_session(ep) as z, running(cfg, ep) as (gw, port):
+        seen: list[tuple[bool, float]] = []
+        z.declare_subscriber(f"evfleet/{SITE}/gateway/gw16n/status", lambda s: seen.append(_loop_row(s)))
+
+        async def scenario() -> None:
+            async with connect(port, "CP-N") as ws:
+                cp = ChargePoint16(ws, smart=False)
+                await cp.boot()
+                start = await cp.call("StartTransaction", {"connectorId": 1, "idTag": "ev-9", "meterStart": 0,
+                                                           "timestamp": T0})
+                await cp.call("MeterValues", {"connectorId": 1, "transactionId": start[2]["transactionId"],
+                                              "meterValue": [{"timestamp": T0, "sampledValue": [
+                                                  {"value": "7000", "measurand": "Power.Active.Import"}]}]})
+                command(z, "gw16n", "ev-9", 0.0)
+                deadline = time.monotonic() + 10
+                while not any(nf for nf, _ in seen):
+                    assert time.monotonic() < deadline, (seen[-3:], gw.counters.station_refusals)
+                    await asyncio.sleep(0.05)
+
+        asyncio.run(scenario())
+        assert next(kw for nf, kw in seen if nf) == 7.0  # what it draws is the fixed load
+        refusals = gw.counters.station_refusals["CP-N"]
+        assert refusals == {"default:callerror:NotImplemented": 1, "tx:callerror:NotImplemented": 3}
+
+
+def _loop_row(sample) -> tuple[bool, float]:
+    from common.wire.messages import EVStatusColumns, decode
+
+    b = decode(sample.payload.to_bytes(), EVStatusColumns)
+    if "ev-9" not in b.ev_id:
+        return False, 0.0
+    i = b.ev_id.index("ev-9")
+    return bool(b.column("not_following")[i]), float(b.column("power_kw")[i])
 
 
 def test_basic_auth_for_16_charge_points(tmp_path):

@@ -1,10 +1,11 @@
-"""OCPP → evfleet without a network: the simulated stations' own OCPP calls, fed to the gateway's `Site`, give
-the simulator's statuses — to the bit with the evfleet customData extension, and within what OCPP's standard
-fields can carry without it (docs/ocpp.md, "Equality")."""
+"""OCPP → evfleet without a network: the simulated stations' own OCPP calls (2.0.1, and 1.6J through `v16.py`), fed
+to the gateway's `Site`, give the simulator's statuses — to the bit with the evfleet extension (customData, or 1.6's
+DataTransfer), and within what OCPP's standard fields can carry without it (docs/ocpp.md, "Lockstep")."""
 
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,11 +15,15 @@ from common.model.config import Config
 from common.wire.messages import EVStatusColumns, decode, pack
 from services.charger_sim.ocpp import OcppFleet, OcppSimOptions
 from services.charger_sim.service import Stations
+from services.ocpp_gateway import v16
 from services.ocpp_gateway.config import GatewayConfig, StationEntry
 from services.ocpp_gateway.site import RefusedError, Site, format_time, kw_of, limit_of, parse_time
 
 HANDLERS = {"StatusNotification": "status_notification", "TransactionEvent": "transaction_event",
             "MeterValues": "meter_values", "NotifyEVChargingNeeds": "charging_needs"}
+HANDLERS_16 = {"StatusNotification": v16.status_notification, "StartTransaction": v16.start_transaction,
+               "MeterValues": v16.meter_values, "StopTransaction": v16.stop_transaction,
+               "DataTransfer": v16.data_transfer}
 
 
 def as_received(payload: object) -> dict:
@@ -26,21 +31,32 @@ def as_received(payload: object) -> dict:
     return camel_to_snake_case(snake_to_camel_case(remove_nones(serialize_as_dict(payload))))
 
 
-def run_day(exact: bool, evs: int = 12, seed: int = 3, steps: int = 144):
-    """Yield (sim statuses, gateway batch) per step of one day, everyone charging at full power."""
+def handle(site: Site, version: str, station_id: str, payload: object) -> object:
+    """One OCPP call of a simulated station, handed to the gateway's handler of its version; what it answers."""
+    station = site.station(station_id)
+    station.version = version
+    name, kwargs = type(payload).__name__, as_received(payload)
+    if version == "1.6":
+        return HANDLERS_16[name](site, station, **kwargs)
+    return getattr(site, HANDLERS[name])(station, **kwargs)
+
+
+def run_day(exact: bool, evs: int = 12, seed: int = 3, steps: int = 144, version: str = "2.0.1"):
+    """Yield (sim statuses, gateway batch, site) per step of one day, everyone charging at full power."""
     st = Stations(Config().with_overrides(seed=seed).with_fleet_size(evs))
-    fleet = OcppFleet(st, OcppSimOptions(exact=exact))
+    fleet = OcppFleet(st, OcppSimOptions(exact=exact, version=version))
     for sid in fleet.station_ids():
         fleet.add_station(sid, None)  # no socket: the calls are handed over directly
     site = Site(GatewayConfig(allow_unknown=True, station=StationEntry(id="default", modulating=False)))
     for k in range(steps):
         st.fleet.advance_events()
         for msgs in fleet.messages():
-            for cp, payload, _ in msgs:
-                station = site.station(cp.id)
-                getattr(site, HANDLERS[type(payload).__name__])(station, **as_received(payload))
+            for cp, payload, then in msgs:
+                out = handle(site, version, cp.id, payload() if callable(payload) else payload)
+                if then is not None:  # 1.6 StartTransaction: the transactionId the gateway gave
+                    then(SimpleNamespace(transaction_id=out))
         batch = decode(pack(site.columns(k + 1, st.clock.step_epoch(k), "ocpp")), EVStatusColumns)
-        yield st.status_fields(0), batch
+        yield st.status_fields(0), batch, site
         site.published()
         fleet.charge()
 
@@ -52,9 +68,10 @@ def _by_ev(batch: EVStatusColumns) -> dict[str, dict]:
     return {e: {n: cols[n][i] for n in names} | {"station_id": batch.station_id[i]} for i, e in enumerate(batch.ev_id)}
 
 
-def test_with_the_extension_the_gateway_reports_the_simulators_statuses_to_the_bit():
-    seen_departures = 0
-    for k, (sim, batch) in enumerate(run_day(exact=True)):
+@pytest.mark.parametrize("version", ["2.0.1", "1.6"])
+def test_with_the_extension_the_gateway_reports_the_simulators_statuses_to_the_bit(version):
+    seen_departures, site = 0, None
+    for k, (sim, batch, site) in enumerate(run_day(exact=True, version=version)):  # noqa: B007 - the last is read
         got = _by_ev(batch)
         assert batch.ev_id == sorted(batch.ev_id)  # the aggregator's slots come out in id order
         for s in sim:
@@ -71,11 +88,12 @@ def test_with_the_extension_the_gateway_reports_the_simulators_statuses_to_the_b
                 seen_departures += 1
                 assert math.isnan(g["departure"]) and math.isnan(g["energy_to_full_kwh"])
     assert seen_departures > 0  # the day had EVs on the road
+    assert site is not None and site.assumed == {}  # the extension said everything: nothing came from the configuration
 
 
 def test_without_it_the_standard_fields_give_all_but_the_energies_exactly():
     worst_need = worst_full = 0.0
-    for k, (sim, batch) in enumerate(run_day(exact=False)):
+    for k, (sim, batch, _) in enumerate(run_day(exact=False)):
         got = _by_ev(batch)
         for s in sim:
             g = got[s["ev_id"]]

@@ -1,70 +1,22 @@
-"""OCPP 1.6J → evfleet without a network, and the closed loop judged on the gateway's state machine: the simulated
-charge points' own 1.6 calls, fed to the gateway's `Site` through `v16.py`, give the simulator's statuses to the bit
-(with the evfleet extension over DataTransfer); a station that draws beyond its limit, or an EV that takes nothing,
-is flagged on the batch and cleared when it does as told again (docs/ocpp.md)."""
+"""OCPP 1.6J → evfleet without a network, and the closed loop judged on the gateway's state machine (the simulated
+charge points' day is `test_translation.py`'s, both versions): 1.6 input read by the standard, the payloads a 1.6
+charge point is sent, and a station that draws beyond its limit, or an EV that takes nothing, flagged on the batch
+and cleared when it does as told again (docs/ocpp.md)."""
 
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from common.model.config import Config
 from common.wire.messages import EVStatusColumns, decode, pack
-from services.charger_sim.ocpp import OcppFleet, OcppSimOptions
-from services.charger_sim.service import Stations
 from services.ocpp_gateway import v16
 from services.ocpp_gateway.config import ClosedLoop, GatewayConfig, StationEntry
 from services.ocpp_gateway.site import RefusedError, Site, format_time
-from tests.ocpp.test_translation import _by_ev, as_received
 
-HANDLERS = {"StatusNotification": v16.status_notification, "StartTransaction": v16.start_transaction,
-            "MeterValues": v16.meter_values, "StopTransaction": v16.stop_transaction,
-            "DataTransfer": v16.data_transfer}
 T0 = 1585724400.0  # 2020-04-01T07:00:00Z
 W_EVERY = 60.0  # the tests' metering interval
-
-
-def feed(site: Site, msgs) -> None:
-    """A station's calls of one step, in order, each answered as the gateway answers it."""
-    for cp, payload, then in msgs:
-        payload = payload() if callable(payload) else payload
-        out = HANDLERS[type(payload).__name__](site, site.station(cp.id), **as_received(payload))
-        if then is not None:
-            then(SimpleNamespace(transaction_id=out))
-
-
-def test_with_the_extension_the_gateway_reports_the_simulators_statuses_to_the_bit():
-    st = Stations(Config().with_overrides(seed=3).with_fleet_size(12))
-    fleet = OcppFleet(st, OcppSimOptions(version="1.6"))
-    for sid in fleet.station_ids():
-        fleet.add_station(sid, None)
-    site = Site(GatewayConfig(allow_unknown=True, station=StationEntry(id="default", modulating=False)))
-    for sid in fleet.station_ids():
-        site.station(sid).version = "1.6"
-    departures = 0
-    for k in range(144):
-        st.fleet.advance_events()
-        for msgs in fleet.messages():
-            feed(site, msgs)
-        got = _by_ev(decode(pack(site.columns(k + 1, st.clock.step_epoch(k), "ocpp")), EVStatusColumns))
-        for s in st.status_fields(0):
-            g = got[s["ev_id"]]
-            assert (bool(g["plugged"]), g["station_id"]) == (s["plugged"], s["station_id"]), (k, s["ev_id"])
-            for name in ("energy_needed_kwh", "power_kw"):
-                assert g[name] == s[name], (k, s["ev_id"], name)
-            if s["plugged"]:
-                for name in ("departure", "energy_to_full_kwh", "max_power_kw", "min_power_kw"):
-                    assert g[name] == s[name], (k, s["ev_id"], name)
-                assert g["soc"] == pytest.approx(s["soc"], abs=1e-12)
-            else:
-                departures += 1
-        site.published()
-        fleet.charge()
-    assert departures > 0
-    assert site.assumed == {}  # the extension said everything: nothing came from the configuration
 
 
 def plugged_station(rule: ClosedLoop | None = None, need_kwh: float = 20.0, **entry: object) -> tuple[Site, object]:
