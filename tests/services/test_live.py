@@ -121,3 +121,39 @@ def test_control_live_without_a_tick_or_a_forecast():
     out = core.control_live(now + 60, validity_s=90.0)  # no new status: the latest ones stand
     assert core.control.forecast_class == 3 and out.telemetry.pv_kw == 3.0 and out.telemetry.fleet_kw == 5.0
     assert len(out.commands) == 2
+
+
+def test_the_closed_loops_flags_reach_the_view_the_commands_and_telemetry():
+    """A gateway batch with `not_following` / `not_drawing`: the aggregator commands around the fixed load and
+    names the stations in telemetry; the next batch without the columns clears them."""
+    import numpy as np
+
+    from common.control.registry import make_policy
+    from common.model.config import Case, Config
+    from common.wire.messages import EVStatusColumns, ReferenceSchedule, f64_bytes, u8_bytes
+    from services.aggregator.core import AggregatorCore
+
+    core = AggregatorCore(Config(), Case.load, make_policy("greedy"), None)
+    now = time.time()
+    core.on_reference(ReferenceSchedule(seq=1, time=now, start=now - 3600, step_s=600, values_kw=[16.0] * 24))
+
+    def batch(seq: int, **flags: list[int]) -> EVStatusColumns:
+        return EVStatusColumns(
+            seq=seq, time=now, gateway_id="gw", ev_id=["a", "b", "c"], station_id=["CP-1", "CP-2", "CP-3"],
+            plugged=u8_bytes(np.ones(3)), departure=f64_bytes(now + np.array([3.0, 5.0, 7.0]) * 3600),
+            energy_needed_kwh=f64_bytes(np.full(3, 20.0)), energy_to_full_kwh=f64_bytes(np.full(3, 40.0)),
+            power_kw=f64_bytes(np.array([0.0, 0.0, 11.0])), max_power_kw=f64_bytes(np.full(3, 11.0)),
+            min_power_kw=f64_bytes(np.full(3, 4.1)), modulating=u8_bytes(np.ones(3)), soc=f64_bytes(np.full(3, 0.5)),
+            **{k: u8_bytes(np.array(v)) for k, v in flags.items()})
+
+    core.on_status_columns(batch(1, not_following=[0, 0, 1], not_drawing=[0, 1, 0]))
+    out = core.control_live(now, validity_s=90.0)
+    (cols,) = out.columns
+    kw = dict(zip(cols["ev_id"], np.frombuffer(cols["power_kw"]).tolist(), strict=True))
+    assert kw == {"a": 5.0, "b": 0.0, "c": 0.0}  # 16 kW bought, 11 drawn regardless: a takes the 5 left
+    t = out.telemetry
+    assert (t.not_following, t.not_drawing, t.fixed_kw, t.n_max) == (["CP-3"], ["CP-2"], 11.0, 1)
+    assert t.band_min_kw == 11.0 and t.band_max_kw == 22.0
+    core.on_status_columns(batch(2))
+    t = core.control_live(now + 60, validity_s=90.0).telemetry
+    assert (t.not_following, t.not_drawing, t.fixed_kw, t.n_max) == ([], [], 0.0, 3)

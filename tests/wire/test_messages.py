@@ -276,6 +276,8 @@ def test_columnar_status_round_trip_and_columns():
     ({"min_power_kw": f64_bytes([0.0, 9.0, 0.0])}, "inconsistent"),  # above max_power_kw
     ({"min_power_kw": f64_bytes([0.0, 0.0])}, "column_length"),
     ({"modulating": bytes([0, 2, 1])}, "wrong_type"),
+    ({"not_following": bytes([0, 2, 1])}, "wrong_type"),  # the closed loop's flags are booleans too
+    ({"not_drawing": bytes([0, 1])}, "column_length"),
     ({"extra": 1}, "unknown_field"),
 ])
 def test_columnar_status_is_validated_vectorised(over, reason):
@@ -294,6 +296,11 @@ def test_columnar_status_edge_values_and_named_entry():
     with pytest.raises(MessageError, match=r"energy_needed_kwh\[2\] \('ev-2'\)"):
         decode(pack(_columns(energy_needed_kwh=f64_bytes([1.0, 1.0, 2.5]))), EVStatusColumns)
     assert decode(pack(_columns(0)), EVStatusColumns).ev_id == []  # an empty batch is a batch
+    assert not ok.column("not_following").any() and not ok.column("not_drawing").any()  # absent: nobody flagged
+    flagged = decode(pack(_columns(not_following=u8_bytes([0, 0, 1]), not_drawing=u8_bytes([1, 0, 0]))),
+                     EVStatusColumns)
+    assert flagged.column("not_following").tolist() == [False, False, True]
+    assert flagged.column("not_drawing").tolist() == [True, False, False]
 
 
 def test_columnar_commands_and_shared_key_decoding():
