@@ -349,13 +349,9 @@ def register(app: typer.Typer) -> None:
         cfg = load_cli_config(config, seed, case, evs, sessions, start)
         if sessions_out is not None:
             check_out_dir(sessions_out, "--sessions-out")
-        bus = _bus(site, connect, mode)
-        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
-                          start_timeout_s=start_timeout,
-                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case,
-                          sessions_out=sessions_out)
+        ocpp = None
         if protocol != "zenoh":
-            from services.charger_sim.ocpp import OcppSimOptions, run_ocpp_stations
+            from services.charger_sim.ocpp import OcppSimOptions
             from services.ocpp_gateway.service import parse_listen
 
             try:
@@ -369,6 +365,14 @@ def register(app: typer.Typer) -> None:
                 ocpp.misfits(cfg.fleet.n_evs)
             except ValueError as exc:
                 raise UserError(f"--a-only/--not-following/--not-drawing: {exc}") from None
+        bus = _bus(site, connect, mode)
+        opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
+                          start_timeout_s=start_timeout,
+                          wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()), reference_case=case,
+                          sessions_out=sessions_out)
+        if ocpp is not None:
+            from services.charger_sim.ocpp import run_ocpp_stations
+
             stats = _service_errors(lambda: run_ocpp_stations(cfg, bus, opts, ocpp))
         else:
             stats = _service_errors(lambda: run_charger_sim(cfg, bus, opts))

@@ -23,7 +23,12 @@ from services.runner import UpOptions, service_commands
     (["up", "--not-drawing", "1", "--policy", "greedy"], "OCPP stations only"),
     (["up", "--stations", "ocpp16", "--evs", "3", "--a-only", "4", "--policy", "greedy"], "do not fit 3 EVs"),
 ])
-def test_a_bad_value_is_one_line_and_exit_2(args, says, capsys, tmp_path):
+def test_a_bad_value_is_one_line_and_exit_2(args, says, capsys, tmp_path, monkeypatch):
+    def started(*_: object, **__: object) -> None:
+        raise AssertionError("the bad value was let through: the services were started")
+
+    monkeypatch.setattr("services.cli.bus._bus", started)
+    monkeypatch.setattr("services.runner.run_services", started)
     if args[0] == "up":
         args = [*args, "--out", str(tmp_path / "up")]
     with pytest.raises(SystemExit) as exc:
