@@ -1,4 +1,4 @@
-"""`evfleet ocpp-gateway`: the OCPP 2.0.1 gateway (services/ocpp_gateway, docs/ocpp.md)."""
+"""`evfleet ocpp-gateway`: the OCPP 2.0.1 and 1.6J gateway (services/ocpp_gateway, docs/ocpp.md)."""
 
 from __future__ import annotations
 
@@ -21,10 +21,12 @@ def register(app: typer.Typer) -> None:
                                             "profile 2); a station at ws://HOST:PORT/<station_id>.")]
         = "ws://0.0.0.0:9000",
         config: Annotated[Path | None, typer.Option("--config", help="The gateway's file (TOML or JSON): stations, "
-                                                    "id tokens, defaults, fail-safe, security (docs/ocpp.md).")]
+                                                    "id tokens, defaults, fail-safe, security, closed loop "
+                                                    "(docs/ocpp.md).")]
         = None,
         lockstep: Annotated[bool, typer.Option("--lockstep", help="Sim mode: a batch per simulator tick, and a step's "
-                                               "ack once its profiles are answered (`evfleet up --stations ocpp`).")]
+                                               "ack once its profiles are answered (`evfleet up --stations "
+                                               "ocpp|ocpp16`).")]
         = False,
         stats_out: Annotated[Path | None, typer.Option("--stats", help="Write the gateway's counters here (JSON) "
                                                        "when it stops.")] = None,
@@ -32,7 +34,7 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
     ) -> None:
-        """A CSMS for OCPP 2.0.1 charging stations, bridged to the evfleet bus."""
+        """A CSMS for OCPP 2.0.1 and 1.6J charging stations, bridged to the evfleet bus."""
         from services.ocpp_gateway.config import load_config, load_credentials
         from services.ocpp_gateway.service import GatewayOptions, parse_listen, run_gateway
 

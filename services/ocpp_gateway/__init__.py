@@ -1,1 +1,1 @@
-"""An OCPP 2.0.1 gateway: a CSMS that charging stations connect to, bridged to the evfleet bus (docs/ocpp.md)."""
+"""An OCPP gateway: a CSMS that 2.0.1 and 1.6J charging stations connect to, bridged to the bus (docs/ocpp.md)."""
