@@ -146,7 +146,6 @@ class StationLink(ChargePoint):
         self.bucket = Bucket(gw.config.rate_per_s, gw.config.burst)
         self._reason: str | None = None  # the reason of the CALLERROR about to go out (ours), else its code
         self.setup: asyncio.Task | None = None  # what is sent after boot (defaults, configuration)
-        self.answered_no = False  # the last request was refused (not merely unanswered)
         self.clearing: dict[int, asyncio.Task] = {}  # 1.6: a ClearChargingProfile in flight, per connector
 
     async def ready(self) -> None:
@@ -502,30 +501,32 @@ class Gateway:
 
     async def call(self, link: StationLink, request: object, what: str) -> object | None:
         """A request to a station; its result, or None when it timed out, errored or left (counted per station)."""
-        link.answered_no = False
+        return (await self._request(link, request, what))[0]
+
+    async def _request(self, link: StationLink, request: object, what: str) -> tuple[object | None, bool]:
+        """(result or None, whether the station answered no: a CALLERROR such as NotImplemented, not a timeout)."""
         try:
             # Our own payloads are built to the schema; the station's answer is checked by the caller.
-            return await link.call(request, suppress=False, skip_schema_validation=True)
+            return await link.call(request, suppress=False, skip_schema_validation=True), False
         except TimeoutError:
-            reason = "timeout"
+            reason, answered = "timeout", False
         except OCPPError as exc:
-            reason = f"callerror:{getattr(exc, 'code', '?')}"
-            link.answered_no = True  # e.g. NotImplemented: a charge point without smart charging
+            reason, answered = f"callerror:{getattr(exc, 'code', '?')}", True
         except websockets.ConnectionClosed:
-            reason = "disconnected"
+            reason, answered = "disconnected", False
         if what in ("tx", "default", "station_max"):
             self.counters.bump(self.counters.profiles_failed, reason)
         self.refused(link.st.id, f"{what}:{reason}")
-        return None
+        return None, answered
 
-    async def call_profile(self, link: StationLink, request: object, what: str) -> bool:
-        """A SetChargingProfile; whether the station accepted it (a refusal counted by purpose and status)."""
-        res = await self.call(link, request, what)
+    async def call_profile(self, link: StationLink, request: object, what: str) -> bool | None:
+        """A SetChargingProfile: True accepted, False refused (a status other than Accepted, or a CALLERROR), None
+        not answered (a timeout, the station gone); a refusal counted by purpose and status."""
+        res, answered_no = await self._request(link, request, what)
         if res is None:
-            return False
+            return False if answered_no else None
         status = getattr(res, "status", None)
         if status != "Accepted":
-            link.answered_no = True
             self.counters.bump(self.counters.profiles_failed, f"{what}:{status}")
             self.refused(link.st.id, f"{what}:{status}")
             return False
@@ -576,13 +577,14 @@ class Gateway:
             return
         request = link.tx_request(evse, kw, until)
         for attempt in range(3):
-            if await self.call_profile(link, request, "tx"):
+            outcome = await self.call_profile(link, request, "tx")
+            if outcome:
                 if evse.tx_id == tx:
                     self.site.accepted(evse, kw, until, None if self.opts.lockstep else time.time())
                 self.counters.profiles_sent += 1
                 self.event("profile", (link.st.id, request))
                 return
-            if attempt == 2 and link.answered_no and evse.tx_id == tx:
+            if attempt == 2 and outcome is False and evse.tx_id == tx:
                 self.site.refused_profile(evse)  # it cannot be controlled: its draw is a fixed load until it can
                 self.changed()
             if attempt == 2 or evse.tx_id != tx or link.st.id not in self.links or \
