@@ -27,6 +27,11 @@ class Report:
     station (None: 0 kW and on/off, the paper's chargers). `station_id` and `driver_id` name the
     station and the driver (an id token) where known, per EV (None: not reported); the driver model
     reads them at plug-in (docs/design.md §9.7).
+
+    A real station's gateway may say that a station does not do as told (docs/ocpp.md, the closed loop):
+    `not_following` — it draws beyond the limit in force, so its metered `power_kw` is a load the
+    aggregator cannot move; `not_drawing` — its EV takes nothing under a positive limit while it still
+    needs energy. None: every station follows (the simulator's, the paper's).
     """
 
     plugged: np.ndarray
@@ -39,3 +44,6 @@ class Report:
     modulating: np.ndarray | None = None
     station_id: list[str] | None = None
     driver_id: list[str | None] | None = None
+    power_kw: np.ndarray | None = None  # metered mean power of the interval (what a non-follower draws)
+    not_following: np.ndarray | None = None
+    not_drawing: np.ndarray | None = None
