@@ -10,7 +10,7 @@ baselines. Prints per candidate the paired figures the issue judges by — the l
 greedy on declared departures and charging at once) and the tracking error on the day-ahead curve as a
 multiple of greedy's and MPC's on declared departures and of greedy's and MPC's with the same driver model —
 and writes them to `OUT/tune_drivers.json` and `.md`. The defaults tune on the summer 2019 Caltech file
-(../shared/data), never on the bundled 2020 file the results are reported on.
+(bundled), never on the 2020 file the results are reported on.
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ from common.control.registry import make_policy  # noqa: E402
 from common.learn.drivers import CrossFitted, fit_site_model  # noqa: E402
 from common.learn.fqi import FittedQIteration, FQIPolicy  # noqa: E402
 from common.learn.training import train  # noqa: E402
+from common.model.bundled import CALTECH_SESSIONS_2019  # noqa: E402
 from common.model.config import Case, Config, parse_config  # noqa: E402
 from common.model.sessions import build_replay, resolve_sessions  # noqa: E402
 from common.yardstick.run import run_policy  # noqa: E402
 
-TUNING_FILE = ROOT.parent / "shared" / "data" / "acn_caltech_2019-05-01_2019-08-31.csv.gz"
+TUNING_FILE = CALTECH_SESSIONS_2019  # the summer 2019 Caltech file, bundled: never the 2020 one results are reported on
 WEEKS = ("2019-06-30", "2019-07-07", "2019-07-14", "2019-07-21", "2019-07-28", "2019-08-04", "2019-08-11",
          "2019-08-18", "2019-08-25")
 CANDIDATES = ((0.5, None), (0.3, None), (0.3, 0.05), (0.2, 0.05), (0.15, 0.05), (0.1, 0.05), (0.1, None))
@@ -65,22 +66,33 @@ def main() -> None:
     ap.add_argument("--case", default="load")
     ap.add_argument("--seed", type=int, default=100, help="training seed (evaluation: + 1000)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sessions")
+    ap.add_argument("--candidates", default=None, help="quantile/priority pairs, e.g. 0.2/0.05,0.3/none "
+                    "(default: the grid of the published run)")
+    ap.add_argument("--learner", default="{}", help="JSON of FittedQIteration parameters (e.g. trust margin)")
+    ap.add_argument("--epochs", type=int, default=1, help="passes over the training days (the sessions replay "
+                    "does not depend on the controller, so a site can replay its history more than once)")
     args = ap.parse_args()
+    global CANDIDATES
+    if args.candidates:
+        CANDIDATES = tuple((float(q), None if p.lower() == "none" else float(p))
+                           for q, p in (c.split("/") for c in args.candidates.split(",")))
+    extra = json.loads(args.learner)
     if not args.file.is_file():
-        sys.exit(f"tune_drivers: {args.file} does not exist (the tuning file lives in ../shared/data)")
+        sys.exit(f"tune_drivers: {args.file} does not exist")
     case = Case(args.case)
     weeks = args.weeks.split(",")
     t0 = time.time()
     base = config_for(args.file, args.train_start, args.seed)
     history = build_replay(base).history
     assert history is not None
-    declared = train(base, case, args.train_days, FittedQIteration(random_state=args.seed)).model.q_function()
+    declared = train(base, case, args.train_days, FittedQIteration(random_state=args.seed, **extra),
+                     epochs=args.epochs).model.q_function()
     learned = {}
     for q, qp in CANDIDATES:
         tc = config_for(args.file, args.train_start, args.seed, q, qp)
-        learner = FittedQIteration(random_state=args.seed, driver_features=True)
-        learned[(q, qp)] = train(tc, case, args.train_days, learner,
-                                 drivers=CrossFitted(tc, history, args.train_days)).model.q_function()
+        learner = FittedQIteration(random_state=args.seed, driver_features=True, **extra)
+        learned[(q, qp)] = train(tc, case, args.train_days, learner, drivers=CrossFitted(tc, history, args.train_days),
+                                 epochs=args.epochs).model.q_function()
         print(f"trained the learner for quantile {q}, priority {qp} ({time.time() - t0:.0f} s)", flush=True)
     rows: dict[str, dict] = {}
     for week in weeks:

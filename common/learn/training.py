@@ -99,11 +99,13 @@ class OnlineTrainer:
 
 def train(config: Config, case: Case, days: int, learner: FittedQIteration,
           snapshot_days: tuple[int, ...] = (), on_day: Callable[[DayLog], None] | None = None,
-          drivers: StayPredictor | None = None) -> TrainResult:
+          drivers: StayPredictor | None = None, epochs: int = 1) -> TrainResult:
     """Train for `days` days; the returned model is Q after the last day's fit. With `drivers` the controller
-    plans with the departures they predict, and the learner must read their inputs (`driver_features`)."""
-    if days < 1:
-        raise ValueError("days must be at least 1")
+    plans with the departures they predict, and the learner must read their inputs (`driver_features`).
+    `epochs` > 1 replays the same days again from the start (a recorded site's drivers do not depend on the
+    controller, so its history can be lived more than once); the log and exploration count the days lived."""
+    if days < 1 or epochs < 1:
+        raise ValueError("days and epochs must be at least 1")
     if (drivers is not None) != bool(learner.driver_features):
         raise ValueError("a learner reads the driver model's inputs (driver_features) exactly when it trains with one")
     sim = FleetSim(config, case, drivers=drivers)
@@ -114,7 +116,9 @@ def train(config: Config, case: Case, days: int, learner: FittedQIteration,
     snapshots: dict[int, QModel] = {}
     reports: list[FitReport] = []
     model: QModel | None = None
-    for day in range(days):
+    for day in range(days * epochs):
+        if day and day % days == 0:  # the next pass over the same days, from an empty site again
+            decision = sim.reset()
         trainer.begin_day(day)
         summary: DaySummary | None = None
         s = trainer.observe(decision)

@@ -491,7 +491,7 @@ class PVConfig(_Model):
 class DriversConfig(_Model):
     """The driver model and how control uses it (docs/design.md §9.7)."""
 
-    quantile: float = Field(default=0.3, gt=0, lt=1, description="Dispatch plans with this quantile of a stay's "
+    quantile: float = Field(default=0.1, gt=0, lt=1, description="Dispatch plans with this quantile of a stay's "
                             "predicted length given it lasted until now (never later than declared): the "
                             "critical set and the laxities.")
     priority_quantile: float | None = Field(default=None, gt=0, lt=1, description="The quantile the priority "

@@ -87,3 +87,21 @@ def test_declared_error_changes_only_what_drivers_declare():
     # The oracle stays a bound: an early leaver has no target in its program.
     ev = evaluate_policies(cfg, "load", 1, baselines=("greedy", "latest"), on_off=False)
     assert not ev.bound_violations
+
+
+def test_the_caltech_commute_example_gives_the_simulated_fleet_early_leavers():
+    """examples/commute_caltech.toml (`calibrate --fit` on the bundled file): training on simulated days sees
+    early leavers (docs/design.md §9.7)."""
+    from pathlib import Path
+
+    from common.model.config import load_config
+
+    cfg = load_config(Path(__file__).parents[2] / "examples" / "commute_caltech.toml").with_fleet_size(40)
+    assert cfg.commute.declared_error_sd_h > 1.0
+    fleet = Fleet(cfg)
+    left = 0
+    for _ in range(2 * 144):
+        d, _ = fleet.advance_events()
+        left += d.left_early
+        fleet.tick()
+    assert left > 5
