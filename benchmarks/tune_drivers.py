@@ -6,11 +6,12 @@ Trains evfleet's learner on a replay of `--train-days` days from `--train-start`
 model, once per candidate, and once on declared departures), then runs, on each evaluated week (`--weeks`: the
 Sundays before them; the Sunday is the warm-up day, Monday to Friday are reported), every candidate
 (`drivers.quantile`, `drivers.priority_quantile`) with greedy, MPC and the learner, and the declared
-baselines. Prints per candidate the paired figures the issue judges by — the left-early gap closed (between
-greedy on declared departures and charging at once) and the tracking error on the day-ahead curve as a
-multiple of greedy's and MPC's on declared departures and of greedy's and MPC's with the same driver model —
-and writes them to `OUT/tune_drivers.json` and `.md`. The defaults tune on the summer 2019 Caltech file
-(bundled), never on the 2020 file the results are reported on.
+baselines, and the all-knowing on/off oracle: its own schedule and its count per control step replayed with
+least-laxity dispatch (how much a count policy could gain at all). Prints per candidate the paired figures the
+issue judges by — the left-early gap closed (between greedy on declared departures and charging at once) and
+the tracking error on the day-ahead curve as a multiple of greedy's and MPC's on declared departures and of
+greedy's and MPC's with the same driver model — and writes them to `OUT/tune_drivers.json` and `.md`. The
+defaults tune on the summer 2019 Caltech file (bundled), never on the 2020 file the results are reported on.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ from common.learn.training import train  # noqa: E402
 from common.model.bundled import CALTECH_SESSIONS_2019  # noqa: E402
 from common.model.config import Case, Config, parse_config  # noqa: E402
 from common.model.sessions import build_replay, resolve_sessions  # noqa: E402
-from common.yardstick.run import run_policy  # noqa: E402
+from common.yardstick.oracle import OraclePolicy, solve_oracle  # noqa: E402
+from common.yardstick.run import WARMUP_DAYS, run_policy  # noqa: E402
+from common.yardstick.sessions import horizon_for  # noqa: E402
 
 TUNING_FILE = CALTECH_SESSIONS_2019  # the summer 2019 Caltech file, bundled: never the 2020 one results are reported on
 WEEKS = ("2019-06-30", "2019-07-07", "2019-07-14", "2019-07-21", "2019-07-28", "2019-08-04", "2019-08-11",
@@ -120,11 +123,19 @@ def main() -> None:
             f = runs["fqi+drivers"][0]
             rows[key]["fqi+drivers"]["tracking_vs_same"].append(
                 f / min(runs["greedy+drivers"][0], runs["mpc+drivers"][0]))
+        # The all-knowing on/off oracle: its own schedule, and its count of charging EVs per control step replayed
+        # with least-laxity dispatch (what a count policy could do if it knew everything).
+        solution = solve_oracle(ec, case, WARMUP_DAYS + REPORTED_DAYS, on_off=True,
+                                horizon=horizon_for(ec, case, WARMUP_DAYS + REPORTED_DAYS))
+        per["oracle counts"] = figures(run_policy(ec, case, OraclePolicy(solution), REPORTED_DAYS, "o", False))
+        schedule = -float(np.sum(solution.reward_per_day[WARMUP_DAYS:]))
         decl = rows.setdefault("declared", {})
-        for n in ("fqi", "mpc"):
+        for n in ("fqi", "mpc", "oracle counts"):
             r = decl.setdefault(n, {"tracking_vs_greedy": [], "gap_closed": []})
             r["tracking_vs_greedy"].append(per[n][0] / g_err)
             r["gap_closed"].append((g_left - per[n][1]) / gap if gap > 0 else None)
+        r = decl.setdefault("oracle schedule", {"tracking_vs_greedy": [], "gap_closed": []})
+        r["tracking_vs_greedy"].append(schedule / g_err)
         print(f"week {week} done ({time.time() - t0:.0f} s)", flush=True)
     lines = [f"# Tuning the driver model's quantiles ({args.case} case)", "",
              f"`python benchmarks/tune_drivers.py` on {args.file.name}: trained on {args.train_days} days from "
