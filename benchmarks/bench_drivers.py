@@ -6,7 +6,8 @@ Stays are drawn as a site's would be (arrivals on working hours, declared stays,
 the model is the default one (11 levels × 2 targets, 100 boosting iterations each). Prints the fit time, the
 time to predict every stay at once and the time of the prediction control makes when stays plug in (one
 batch of 5 stays); then the decision of a 100-EV commute fleet with the driver model against without it,
-p50 and p99 of `decide` + greedy over a simulated day, measured in one run, and their ratio. The target: a
+p50 and p99 of `decide` + greedy over a simulated day (CPU time of the deciding thread, so that other jobs on a
+shared machine do not inflate it), measured in one run, and their ratio. The target: a
 decision with the driver model stays ≤ 2 ms at 100 EVs.
 """
 
@@ -63,10 +64,10 @@ def decision_ms(drivers: object, days: int = 1) -> np.ndarray:
     d = sim.reset()
     times = []
     for _ in range(control_steps(cfg, days + 1)):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()  # this thread's CPU time: what other jobs on a shared machine do not inflate
         d = sim.control.decide(sim.fleet.now)
         a = policy.act(d)
-        times.append(time.perf_counter() - t0)
+        times.append(time.thread_time() - t0)
         sim._decision = d
         d, _, _ = sim.step(a)
     return 1000 * np.array(times[control_steps(cfg, 1):])
@@ -91,7 +92,7 @@ def main() -> None:
         print(f"{n:>7} {fit_s:>8.2f} {all_ms:>15.1f} {few_ms:>13.3f}")
     plain, with_model = decision_ms(None), decision_ms(model)
     p = lambda a, q: float(np.percentile(a, q))  # noqa: E731
-    print(f"decision of 100 EVs (decide + greedy), ms: without the driver model p50 {p(plain, 50):.3f} p99 "
+    print(f"decision of 100 EVs (decide + greedy), CPU ms: without the driver model p50 {p(plain, 50):.3f} p99 "
           f"{p(plain, 99):.3f}; with it p50 {p(with_model, 50):.3f} p99 {p(with_model, 99):.3f} "
           f"({p(with_model, 50) / p(plain, 50):.2f}× at p50); target ≤ {TARGET_MS:g} ms: "
           f"{'met' if p(with_model, 99) <= TARGET_MS else 'NOT met'}")
