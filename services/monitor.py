@@ -22,7 +22,16 @@ from zoneinfo import ZoneInfo
 import zenoh
 from rich.console import Console
 
-from common.wire.bus import SITE_PATTERN, BusConfig, BusTimeoutError, Inbox, Keys, LivelinessWatch, open_session
+from common.wire.bus import (
+    SITE_PATTERN,
+    BusConfig,
+    BusTimeoutError,
+    Inbox,
+    Keys,
+    LivelinessWatch,
+    open_session,
+    sliced_get,
+)
 from common.wire.guard import Rejections
 from common.wire.messages import (
     ChargeCommand,
@@ -184,7 +193,7 @@ class MonitorFeed:
         now = time.monotonic()
         if now - self._window_at >= WINDOW_S:
             self._new_window(now)
-        ev = self.q.get(timeout=timeout)
+        ev = sliced_get(self.q, timeout)  # woken every WAKE_S: SIGTERM is handled (common.wire.bus)
         if ev.tag == "telemetry":
             self._new_window(time.monotonic())
         return ev

@@ -2,8 +2,10 @@
 
 Children are started with `subprocess` (never forked from a process holding a zenoh session),
 each in its own session so that Ctrl-C reaches only `up`, which then stops them in order:
-SIGTERM (they close their sessions in `finally`), then SIGKILL after a grace period. Every child
-talks to the router on 127.0.0.1 at a free port, so parallel runs never meet.
+SIGTERM (they close their sessions in `finally`), then SIGKILL after a grace period. `up` stops them
+so on SIGINT, SIGTERM and SIGHUP alike (services.stopping), and a child gets SIGTERM from the kernel
+when `up` dies without a chance to (kill -9: PR_SET_PDEATHSIG). Every child talks to the router on
+127.0.0.1 at a free port, so parallel runs never meet.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from datetime import date
 from pathlib import Path
 
 from common.model.config import Case
+from services.stopping import child_env, signals_held
 
 GRACE_S = 5.0
 BUS_ENV = ("EVFLEET_USER", "EVFLEET_PASSWORD", "EVFLEET_PASSWORD_FILE", "EVFLEET_TLS_CA", "EVFLEET_TLS_CERT",
@@ -170,17 +173,19 @@ def _tail(path: Path, lines: int = 3) -> str:
 
 
 def _stop(procs: dict[str, subprocess.Popen]) -> None:
-    # Reverse start order: the router goes last so that the others can still close cleanly.
-    for p in reversed(list(procs.values())):
-        if p.poll() is None:
-            p.terminate()
-    deadline = time.monotonic() + GRACE_S
-    for p in reversed(list(procs.values())):
-        try:
-            p.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    # Reverse start order: the router goes last so that the others can still close cleanly. A second
+    # signal meanwhile would leave children unwaited; the stop is bounded anyway (GRACE_S, then SIGKILL).
+    with signals_held():
+        for p in reversed(list(procs.values())):
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + GRACE_S
+        for p in reversed(list(procs.values())):
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 class TickWatch:
@@ -267,7 +272,7 @@ def run_processes(commands: dict[str, tuple[list[str], Path]], routers: set[str]
             log = path.open("w", encoding="utf-8")
             files.append(log)
             procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                           start_new_session=True, env=_local_env())
+                                           start_new_session=True, env=child_env(_local_env()))
         if on_start is not None:
             on_start(procs)
         started = time.monotonic()

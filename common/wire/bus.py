@@ -6,6 +6,10 @@ Known traps of zenoh-python 1.x this module designs around:
   session here is a context manager (`open_session`), closed in `finally`.
 - A child forked after a session exists cannot use zenoh: services are separate processes
   started with `subprocess`, or threads.
+- zenoh runs each callback in a Python thread of its own ("pyo3-closure"), a daemon one when the
+  subscriber was declared from a daemon thread; it ends a few ms after its session closes. One still
+  alive when the interpreter finalises is pthread_exit-ed through Rust frames and the process aborts
+  ("FATAL: exception not rethrown"): at exit we wait for them (`wait_for_callback_threads`).
 - Multicast scouting is off by default (it does not cross Docker networks and makes parallel
   tests find each other): endpoints are explicit, `tcp/127.0.0.1:PORT` locally.
 - Statuses and commands go reliable with `CongestionControl.BLOCK`: DROP loses messages under
@@ -14,18 +18,20 @@ Known traps of zenoh-python 1.x this module designs around:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import queue
 import re
 import socket
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import zenoh
@@ -35,6 +41,7 @@ from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
 from common.wire.messages import ROW_DECODERS, Message, MessageError, Rows, decode, encode, unpack_maps
 
 DEFAULT_PORT = 7447
+T = TypeVar("T")
 ROOT = "evfleet"
 
 
@@ -144,6 +151,43 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+# No wait here blocks longer than WAKE_S at a time: the kernel may hand SIGTERM to one of zenoh's threads, and
+# Python runs its handler in the main thread only once that wakes (an untimed wait sleeps through the signal).
+WAKE_S = 0.2
+
+
+def sliced_get(q: queue.Queue[T], timeout: float | None = None) -> T:
+    """`q.get(timeout=timeout)` (None: no limit), woken every WAKE_S so that a signal's handler can run."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        left = WAKE_S if deadline is None else min(WAKE_S, deadline - time.monotonic())
+        try:
+            return q.get(timeout=max(0.0, left))
+        except queue.Empty:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise
+
+
+CALLBACK_THREAD = "(pyo3-closure)"  # in the name of the thread zenoh-python runs a callback in
+_exit_hook: list[bool] = []
+
+
+def callback_threads() -> list[threading.Thread]:
+    """zenoh's callback threads alive now (one per callback subscriber, ending once its session is closed)."""
+    return [t for t in threading.enumerate() if CALLBACK_THREAD in t.name and t is not threading.current_thread()]
+
+
+def wait_for_callback_threads(timeout_s: float = 2.0) -> int:
+    """Join zenoh's callback threads for at most `timeout_s` in all; returns how many are still alive.
+
+    Registered at exit by `open_session`: after the last session closes, its callback threads still
+    take a few ms to end, and a daemon one the interpreter finalises under aborts the process."""
+    deadline = time.monotonic() + timeout_s
+    for t in callback_threads():
+        t.join(max(0.0, deadline - time.monotonic()))
+    return len(callback_threads())
+
+
 @contextlib.contextmanager
 def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
     """A zenoh session that is always closed, however the block ends.
@@ -157,8 +201,9 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
     stop) and said nothing while a wrong password kept it out. Between attempts SIGTERM is
     handled and, once, a line says what we wait for.
     """
-    import sys
-
+    if not _exit_hook:  # atexit runs after the non-daemon threads are joined, before finalisation
+        _exit_hook.append(True)
+        atexit.register(wait_for_callback_threads)
     forever = bus.mode != "router" and bus.connect_timeout_ms == -1
     attempt = bus.model_copy(update={"connect_timeout_ms": 2000}) if forever else bus
     warned = False
@@ -524,7 +569,7 @@ class Inbox:
         What the channels hold goes first (the per-EV messages of a step come before its tick or
         ack, as they were sent)."""
         if not self._bulk:
-            return self.q.get(timeout=timeout)
+            return sliced_get(self.q, timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             if self._ready or self._drain():

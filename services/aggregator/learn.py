@@ -31,6 +31,7 @@ from common.learn.experience import Experience, Observed
 from common.learn.fqi import FittedQIteration
 from common.learn.training import OnlineTrainer
 from common.model.config import Case, Config
+from common.wire.bus import WAKE_S
 from services.aggregator.core import Transition
 
 SCHEMA = """
@@ -148,8 +149,14 @@ class Refitter:
             self.wait()
 
     def wait(self, timeout: float | None = None) -> bool:
+        # In slices of WAKE_S: the main thread waits here (common.wire.bus).
+        deadline = None if timeout is None else time.monotonic() + timeout
         with self._cv:
-            ok = self._cv.wait_for(lambda: self._done >= self._requested or self.error is not None, timeout)
+            while not (ok := self._done >= self._requested or self.error is not None):
+                left = WAKE_S if deadline is None else min(WAKE_S, deadline - time.monotonic())
+                if left <= 0:
+                    break
+                self._cv.wait(left)
             self._raise()
             return ok
 

@@ -5,7 +5,6 @@ loopback, in lockstep. The per-service commands are what `docker-compose.yml` ru
 """
 
 import contextlib
-import signal
 from pathlib import Path
 from typing import Annotated
 
@@ -65,6 +64,8 @@ def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, re
     except StoreError as exc:
         raise UserError(f"--store: {exc}") from None
 
+
+STOPPED_REFIT_S = 2.0  # how long a stopped learning aggregator waits for the refit under way
 
 # Where each BusConfig field comes from, for one-line errors: options, or (credentials) the
 # environment — secrets never go on the command line, where `ps` shows them to every user.
@@ -157,20 +158,12 @@ def _service_policy(policy: str | None, model: Path | None, config, case):
         return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
 
 
-def _terminate_on_sigterm() -> None:
-    # SIGTERM (docker stop, `evfleet up` stopping us) unwinds like Ctrl-C, so sessions close in
-    # `finally` and the process never hangs on exit.
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, handler)
-
-
 def _service_errors(fn):
-    """Run a service body; a lost peer is one line and exit 1, Ctrl-C is 130."""
+    """Run a service body; a lost peer is one line and exit 1, Ctrl-C (SIGTERM, SIGHUP) is 130."""
     from common.wire.bus import BusTimeoutError
+    from services.stopping import stop_on_signals
 
-    _terminate_on_sigterm()
+    stop_on_signals()  # docker stop, `evfleet up` stopping us: sessions close in `finally`
     try:
         return fn()
     except BusTimeoutError as exc:
@@ -264,7 +257,7 @@ def register(app: typer.Typer) -> None:
 
         from pydantic import ValidationError
 
-        from common.wire.bus import DEFAULT_PORT, BusConfig, open_session
+        from common.wire.bus import DEFAULT_PORT, WAKE_S, BusConfig, open_session
 
         load_cli_config(config)
         # With a config file and no --listen, the file's endpoints stand (a secure profile listens on tls/).
@@ -287,7 +280,9 @@ def register(app: typer.Typer) -> None:
                 meshed = f", meshed with {', '.join(connect)}" if connect else ""
                 typer.echo(f"evfleet router listening on {shown}{meshed} (access control {'on' if acl else 'off'}, "
                            f"user/password {'required' if users else 'off'})", err=True)
-                threading.Event().wait()
+                stop = threading.Event()
+                while not stop.wait(WAKE_S):  # never an untimed wait (common.wire.bus)
+                    pass
 
         _service_errors(body)
 
@@ -526,12 +521,16 @@ def register(app: typer.Typer) -> None:
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
                                      reference=curve)
+        finished = False
         try:
             result = _service_errors(lambda: run_aggregator(
                 cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
+            finished = True
         finally:
             if learning is not None:
-                learning.close()
+                # Stopped: a refit under way is not waited for long (its transitions are stored: the next run
+                # refits them); it runs in a daemon thread, which dies with the process.
+                learning.close(None if finished else STOPPED_REFIT_S)
         if learning is not None:
             typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
                        f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
@@ -578,7 +577,9 @@ def register(app: typer.Typer) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
         from common.wire.bus import free_port
         from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
+        from services.stopping import stop_on_signals
 
+        stop_on_signals()  # SIGTERM, SIGHUP: stop the children as Ctrl-C does
         check_out_dir(out_dir)
         if stations not in ("sim", "ocpp"):
             raise UserError(f"--stations: {stations!r}: choose sim or ocpp")

@@ -25,11 +25,12 @@ import hmac
 import ipaddress
 import json
 import queue
+import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlencode
 
@@ -400,9 +401,23 @@ def serve(web: WebMonitor, sock: socket.socket, bus: BusConfig, log: Callable[[s
     import uvicorn
 
     class Server(uvicorn.Server):
-        def handle_exit(self, sig: int, frame: object) -> None:  # Ctrl-C, SIGTERM: the pages' streams end first
+        def handle_exit(self, sig: int, frame: object) -> None:  # Ctrl-C, SIGTERM, SIGHUP: the streams end first
             web.hub.close()
             super().handle_exit(sig, frame)  # type: ignore[arg-type]
+
+        @contextlib.contextmanager
+        def capture_signals(self) -> Iterator[None]:
+            # uvicorn captures SIGINT and SIGTERM only, and raises them again once stopped, under the handlers
+            # it found (ours: exit 130); SIGHUP (a closed terminal) takes the same way out.
+            with super().capture_signals():
+                if threading.current_thread() is not threading.main_thread():
+                    yield
+                    return
+                old = signal.signal(signal.SIGHUP, self.handle_exit)  # type: ignore[arg-type]
+                try:
+                    yield
+                finally:
+                    signal.signal(signal.SIGHUP, old)
 
     stop = threading.Event()
     server = Server(uvicorn.Config(web.app(), log_level="warning", access_log=False, timeout_graceful_shutdown=3,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass
 
 import pytest
 
 from services.cli import main
+from services.stopping import STOP_SIGNALS
 
 
 @dataclass
@@ -25,8 +27,13 @@ def cli(capsys):
     """`cli("simulate", "--days", "1")` → the exit code and what went to stdout and stderr."""
 
     def run(*args: str) -> Outcome:
-        with pytest.raises(SystemExit) as exc:
-            main([str(a) for a in args])
+        kept = {s: signal.getsignal(s) for s in STOP_SIGNALS}  # a service takes them over
+        try:
+            with pytest.raises(SystemExit) as exc:
+                main([str(a) for a in args])
+        finally:
+            for s, handler in kept.items():
+                signal.signal(s, handler)
         cap = capsys.readouterr()
         code = exc.value.code
         return Outcome(code if isinstance(code, int) else (0 if code is None else 1), cap.out, cap.err)

@@ -68,7 +68,6 @@ def test_a_bad_out_is_one_line_and_exit_2_before_any_work(command, variant, tmp_
         raise AssertionError(f"{command} started its work ({work}) before checking --out")
 
     monkeypatch.setattr(f"{module}.{name}", tripwire)
-    monkeypatch.setattr("services.cli.bus._terminate_on_sigterm", lambda: None)  # keep pytest's SIGTERM
     out = _bad_out(tmp_path, variant)
     try:
         r = cli(*args, "--out", out)

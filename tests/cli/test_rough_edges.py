@@ -91,7 +91,6 @@ def test_the_aggregator_falls_back_to_greedy_naming_a_text_model_once(tmp_path, 
         raise KeyboardInterrupt  # stop here: the service would now join the bus
 
     monkeypatch.setattr("services.aggregator.service.run_aggregator", fake_run)
-    monkeypatch.setattr("services.cli.bus._terminate_on_sigterm", lambda: None)
     r = cli("aggregator", "--model", text, "--evs", "8", "--connect", "tcp/127.0.0.1:9")
     assert r.code == 130
     assert len(r.err_lines) == 1 and r.err_lines[0].count(str(text)) == 1, r.err

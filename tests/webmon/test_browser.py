@@ -71,7 +71,7 @@ def chromium():
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    """Stop a process as Ctrl-C would: `up` then stops its router and services itself (a SIGTERM would not)."""
+    """Stop a process as Ctrl-C would: `up` then stops its router and services itself."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
