@@ -39,7 +39,7 @@ zenoh's ACL (1.10.2) filters by message type and flow at the router: `ingress` i
 to the router, `egress` what the router forwards to it, and a message passes when a rule's key
 expression *includes* the message's. A rule carries one list of flows for all its messages, so "in"
 and "out" are separate rules (one rule with both flows would let a subscriber publish too). Besides
-the data, two things must be let out to the right users (`learns`, `queried`; docs/security.md):
+the data, declarations and queries must be let out to the right users (`learns`, `queried`; docs/security.md):
 
 - a declared publisher (`declare_publisher`) asks the router which subscribers match it and, once
   answered, sends only while it knows of one; the answer is the subscribers' own declarations
@@ -48,6 +48,8 @@ the data, two things must be let out to the right users (`learns`, `queried`; do
   and so does a plain `put` on the same key from that session. So each sender may hear of the
   subscriptions of the users that receive what it sends, in the shapes those users may declare
   (declarations: key expressions, never a payload);
+- a declared querier, likewise, sends only while it knows of a matching queryable: each asker may hear
+  of the queryables it may ask (`declare_queryable` egress on its `ask` keys);
 - a query reaches a queryable only if the queryable's user may receive the query's key expression
   (`query` egress): the aggregator asks `B/ev/*/status`, so each station is let the queries on
   `B/ev/*/status` out — they reach only the queryables it may declare, on its own keys, and only
@@ -339,6 +341,9 @@ def access_control(all_roles: list[Role], bind_certificates: bool) -> dict:
         if r.ask:
             mine.append(_rule(f"{r.user}/ask", "ingress", ["query"], r.ask))
             mine.append(_rule(f"{r.user}/ask-receive", "egress", ["reply"], r.ask))
+            # A declared querier (`declare_querier`) sends only while it knows of a queryable: it must hear
+            # of the queryables it may ask (their declarations: key expressions, no payload).
+            mine.append(_rule(f"{r.user}/ask-learn", "egress", ["declare_queryable"], r.ask))
         if r.answer:
             mine.append(_rule(f"{r.user}/answer", "ingress", ["declare_queryable", "reply"], r.answer))
             if asked := queried(r, all_roles):

@@ -102,6 +102,29 @@ def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def layer(mod: str) -> int | None:
+    """The layer of a module of common/ (its subpackage's place in LAYERS); None elsewhere."""
+    parts = mod.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 1 and parts[0] == "common" and parts[1] in LAYERS else None
+
+
+def into_services(edges: dict[str, set[str]]) -> list[str]:
+    """The imports of services/ from common/, as "module -> module"."""
+    return sorted(f"{m} -> {t}" for m, ts in edges.items() if m.startswith("common") for t in ts
+                  if t.startswith("services"))
+
+
+def stray_modules(edges: dict[str, set[str]]) -> list[str]:
+    """Modules of common/ outside its subpackages."""
+    return [m for m in edges if m.startswith("common.") and layer(m) is None]
+
+
+def upward(edges: dict[str, set[str]]) -> list[str]:
+    """The imports within common/ of a higher layer, as "module -> module"."""
+    return sorted(f"{m} -> {t}" for m, ts in edges.items() if layer(m) is not None for t in ts
+                  if layer(t) is not None and layer(t) > layer(m))  # type: ignore[operator]
+
+
 @pytest.fixture(scope="module")
 def graph() -> dict[str, set[str]]:
     return import_graph()
@@ -112,26 +135,27 @@ def test_no_import_cycles(graph):
 
 
 def test_common_never_imports_services(graph):
-    upward = sorted(f"{m} -> {t}" for m, ts in graph.items() if m.startswith("common")
-                    for t in ts if t.startswith("services"))
-    assert upward == []
+    assert into_services(graph) == []
 
 
 def test_common_subpackages_import_only_those_below(graph):
-    def layer(mod: str) -> int | None:
-        parts = mod.split(".")
-        return LAYERS.index(parts[1]) if len(parts) > 1 and parts[0] == "common" and parts[1] in LAYERS else None
-
-    modules = [m for m in graph if m.startswith("common.")]
-    stray = [m for m in modules if layer(m) is None]
-    assert stray == [], f"modules of common/ outside its subpackages {LAYERS}: {stray}"
-    upward = sorted(f"{m} -> {t}" for m in modules for t in graph[m]
-                    if layer(t) is not None and layer(t) > layer(m))  # type: ignore[operator]
-    assert upward == []
+    assert stray_modules(graph) == [], f"modules of common/ outside its subpackages {LAYERS}"
+    assert upward(graph) == []
 
 
 def test_the_checks_can_fail():
-    """The cycle finder and the layer rule see a planted cycle and an upward import."""
-    planted = {"common.model.a": {"common.sim.b"}, "common.sim.b": {"common.model.a"}, "common.wire.c": set()}
+    """Each rule, run on a planted graph, finds what was planted there and nothing else."""
+    planted = {"common.model.a": {"common.sim.b"}, "common.sim.b": {"common.model.a", "common.model.d"},
+               "common.model.d": set(), "common.wire.c": {"services.x", "common.model.d"}, "services.x": set(),
+               "common.loose": set()}
     assert cycles(planted) == [["common.model.a", "common.sim.b"]]
-    assert LAYERS.index("model") < LAYERS.index("sim")
+    assert upward(planted) == ["common.model.a -> common.sim.b"]  # sim → model is downward: allowed
+    assert into_services(planted) == ["common.wire.c -> services.x"]
+    assert stray_modules(planted) == ["common.loose"]
+
+
+def test_the_graph_holds_the_real_imports(graph):
+    """Rules run on an empty graph would pass anything: it holds imports at module level, in functions, relative."""
+    assert "common.learn.qfunction" in graph["common.learn.fqi"]
+    assert "common.learn.qmodel" in graph["common.learn.fqi"]  # imported inside load_policy
+    assert "services.cli.bus" in graph["services.cli.monitor"]

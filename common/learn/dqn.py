@@ -43,6 +43,7 @@ import hashlib
 import importlib.util
 import io
 import json
+import pickle  # for UnpicklingError only: nothing here unpickles
 import time
 import zipfile
 from collections.abc import Callable
@@ -389,15 +390,18 @@ def load_dqn(path: Path | str, config: Config, case: Case | None = None) -> DQNM
     try:
         with zipfile.ZipFile(io.BytesIO(blob)) as z:
             state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
-    except (KeyError, zipfile.BadZipFile, RuntimeError, OSError) as exc:
-        raise DQNModelError(f"{zpath}: cannot read the network weights ({type(exc).__name__}: {exc})") from None
+    except (KeyError, zipfile.BadZipFile, RuntimeError, OSError, pickle.UnpicklingError) as exc:
+        # UnpicklingError: the weights-only unpickler met something that is not a tensor (a planted call).
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise DQNModelError(f"{zpath}: cannot read the network weights ({type(exc).__name__}: {reason})") from None
     settings = DQNSettings.from_dict(dict(meta.get("settings", {})))
     env = DQNEnv(EVFleetEnv(config, model_case, days=1))
     sb3 = _make_sb3(env, replace(settings, buffer_size=1), 0, config.time.controls_per_day, 1)
     try:
         sb3.policy.load_state_dict(state)
     except (RuntimeError, TypeError) as exc:
-        raise DQNModelError(f"{zpath}: the weights do not fit the described network ({exc})") from None
+        raise DQNModelError(f"{zpath}: the weights do not fit the described network ({' '.join(str(exc).split())})"
+                            ) from None
     scale = np.asarray(meta["scale"], dtype=np.float64)
     return DQNModel(sb3, model_case, tuple(meta["features"]), str(meta.get("config_digest", "")), settings,
                     int(meta.get("trained_days", 0)), scale)

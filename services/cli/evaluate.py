@@ -155,12 +155,12 @@ def register(app: typer.Typer) -> None:
                                          f"({', '.join(map(str, settings.seeds))})", param_hint="--paper-seeds")
             settings = dataclasses.replace(settings, paper_seeds=tuple(sorted(set(paper_seeds))))
         check_out_dir(out_dir)
-        if dqn and not dqn_mod.available():
-            err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}")
         base = load_config(config)
         if base.fleet.source == "sessions":
             raise UserError("--config: reproduce runs the paper's commute fleet; evaluate a sessions replay with "
                             "`evfleet evaluate --sessions FILE`")
+        if dqn and not dqn_mod.available():  # once the request stands; no markup (it ate `[drl]`), one line
+            err.print(f"note: DQN left out: {dqn_mod.INSTALL_HINT}", markup=False, soft_wrap=True)
         data = run_reproduce(settings, load_cli_config(config), out_dir, log=lambda m: err.print(m, markup=False))
         out.print(format_tables(data), markup=False, highlight=False, soft_wrap=True)
         out.print(f"wrote {out_dir / 'tables.md'}, {out_dir / 'tables.json'} and the figures")

@@ -338,3 +338,14 @@ def test_reproduction_tables_give_one_seed_no_spread() -> None:
     one, two = format_tables(_tables_data(1)), format_tables(_tables_data(2))
     assert "1 (1 seed)" in one and "100.0% (1 seed)" in one and "± 0" not in one
     assert "1 ± 0" in two and "(1 seed)" not in two
+
+
+def test_reproduce_without_the_drl_extra_says_so_with_the_install_line_intact(tmp_path, monkeypatch, cli) -> None:
+    def stop(*_a, **_k):
+        raise KeyboardInterrupt  # the note is out: no need to run it
+
+    monkeypatch.setattr("common.learn.dqn.available", lambda: False)
+    monkeypatch.setattr("common.yardstick.reproduce.reproduce", stop)
+    r = cli("reproduce", "--quick", "--out", tmp_path / "rep")
+    notes = [line for line in r.err_lines if "DQN left out" in line]
+    assert len(notes) == 1 and "pip install -e '.[drl]'" in notes[0], r.err  # markup ate `[drl]`

@@ -75,6 +75,7 @@ def test_whole_runs_stay_feasible_and_meet_every_target(case) -> None:
     cfg = Config(seed=3).with_fleet_size(25)
     mpc = MPC()
     r = simulate(cfg, mpc, 2, case)
+    assert mpc.failures == 0  # every step the program's: a failed solve acts like greedy, which passes the rest
     assert all(d.deadline_misses == 0 for d in r.days)
     assert np.all((r.trace["action"] >= r.trace["n_min"]) & (r.trace["action"] <= r.trace["n_max"]))
     assert len(mpc.solve_seconds) == 2 * cfg.time.controls_per_day

@@ -89,6 +89,20 @@ def test_dqn_trains_acts_within_h_and_is_deterministic(tmp_path) -> None:
         load_dqn(tmp_path / "nowhere" / "dqn.zip", TINY)
 
 
+TRIPPED: list[str] = []
+
+
+def _tripwire() -> dict:
+    """What a planted pickle calls when unpickled: arbitrary code from a model file."""
+    TRIPPED.append("unpickled")
+    return {}
+
+
+class _Planted:
+    def __reduce__(self):
+        return (_tripwire, ())
+
+
 @needs_drl
 def test_loading_never_unpickles(tmp_path, monkeypatch) -> None:
     """`load_dqn` reads only the weights (torch weights-only), never SB3's cloudpickled data."""
@@ -103,3 +117,31 @@ def test_loading_never_unpickles(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(cloudpickle, "loads", boom)
     monkeypatch.setattr("pickle.loads", boom)
     load_dqn(tmp_path, TINY, Case.load)
+
+
+@needs_drl
+def test_planted_code_in_the_weights_is_refused_not_run(tmp_path) -> None:
+    """A policy.pth whose pickle calls a function (its hash rewritten to match): a full unpickler would run it;
+    the weights-only one refuses the file, with one line."""
+    import hashlib
+    import io
+    import zipfile
+
+    import torch
+
+    train_dqn(TINY, Case.load, 1, FAST).model.save(tmp_path)
+    zpath = tmp_path / "dqn.zip"
+    planted = io.BytesIO()
+    torch.save({"q_net.q_net.0.weight": _Planted()}, planted)
+    out = io.BytesIO()
+    with zipfile.ZipFile(zpath) as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            dst.writestr(item, planted.getvalue() if item.filename == "policy.pth" else src.read(item))
+    zpath.write_bytes(out.getvalue())
+    meta = json.loads((tmp_path / "dqn.json").read_text())
+    meta["zip_sha256"] = hashlib.sha256(out.getvalue()).hexdigest()
+    (tmp_path / "dqn.json").write_text(json.dumps(meta))
+    TRIPPED.clear()
+    with pytest.raises(DQNModelError, match="cannot read the network weights") as exc:
+        load_dqn(tmp_path, TINY, Case.load)
+    assert TRIPPED == [] and "\n" not in str(exc.value)

@@ -150,14 +150,18 @@ def test_training_is_deterministic_per_seed() -> None:
     assert a.log[0].epsilon == 1.0 and a.log[2].epsilon == pytest.approx(0.95)
 
 
-def test_short_training_beats_day_zero_random_policy() -> None:
+def test_short_training_beats_greedy_and_the_day_zero_random_policy() -> None:
+    # Eight days on 20 EVs: on three held-out days the learner is 11% better than greedy (−485 against −543 a
+    # day; random −21,455). Acting like greedy, or at random, fails it.
     cfg = Config(seed=4).with_fleet_size(20)
     result = train(cfg, Case.load, 8, FittedQIteration(n_estimators=20, random_state=4), snapshot_days=(0,))
     held_out = cfg.with_overrides(seed=104)
-    fqi = np.mean([d.reward for d in evaluate(held_out, Case.load, result.model, 3)])
+    days = evaluate(held_out, Case.load, result.model, 3)
+    fqi = np.mean([d.reward for d in days])
+    greedy = np.mean([d.reward for d in evaluate(held_out, Case.load, None, 3, "greedy")])
     rand = np.mean([d.reward for d in evaluate(held_out, Case.load, None, 3, "random")])
-    assert fqi > rand
-    assert all(d.deadline_misses == 0 for d in evaluate(held_out, Case.load, result.model, 2))
+    assert fqi > greedy + 0.05 * abs(greedy) and greedy > rand
+    assert all(d.deadline_misses == 0 for d in days)
 
 
 @pytest.fixture(scope="module")

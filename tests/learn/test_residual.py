@@ -72,20 +72,29 @@ def test_the_window_bounds_targets_and_actions() -> None:
     cand, starts = candidate_rows(np.array([[1.0], [2.0]]), np.array([[8, 12], [5, 6]]), np.array([10, 5]))
     assert cand[:, 1].tolist() == [8, 9, 10, 11, 12, 5, 6] and cand[:, 2].tolist() == [-2, -1, 0, 1, 2, 0, 1]
     assert starts.tolist() == [0, 5]
-    # a trained windowed policy never acts further than the window from greedy
+    # the learner's model carries its window
     cfg = Config(seed=6).with_fleet_size(30)
     res = train(cfg, Case.load, 2, FittedQIteration(n_estimators=5, n_iterations=3, action_window=1, random_state=6))
-    sim = FleetSim(cfg.with_overrides(seed=106), Case.load)
-    policy = FQIPolicy(res.model.q_function())
-    policy.reset(sim.config, Case.load)
-    d = sim.reset()
-    moved = 0
-    for _ in range(72):
-        a = policy.act(d)
-        assert abs(a - d.greedy_action) <= 1 and d.n_min <= a <= d.n_max
-        moved += a != d.greedy_action
-        d, _, _ = sim.step(a)
     assert res.model.q_function().window == 1
+    # acting: a Q that rises with a − a_greedy wants the top of H; the window holds it to greedy + 1
+    names = FittedQIteration().feature_names(Case.load)
+    offsets = np.arange(-40, 41, dtype=float)
+    rows = np.zeros((offsets.size, len(names) + 2))
+    rows[:, -1] = offsets  # only a − a_greedy varies: the tree splits on it alone
+    tree = FlatForest.from_sklearn(ExtraTreesRegressor(n_estimators=1, max_features=1.0, random_state=0)
+                                   .fit(rows, offsets))
+    windowed = FQIPolicy(QFunction(tree, names, relative_action=True, window=1))
+    unbounded = FQIPolicy(QFunction(tree, names, relative_action=True, window=None))
+    sim = FleetSim(cfg.with_overrides(seed=106), Case.load)
+    d = sim.reset()
+    moved = far = 0
+    for _ in range(72):
+        a, g = windowed.act(d), d.greedy_action
+        assert a == min(d.n_max, g + 1)
+        moved += a != g
+        far += unbounded.act(d) == d.n_max > g + 1  # without the window it goes to the top of H
+        d, _, _ = sim.step(a)
+    assert moved > 10 and far > 10
 
 
 def test_the_residual_targets_use_r_hat_of_the_window_only() -> None:

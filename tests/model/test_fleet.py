@@ -19,9 +19,21 @@ def test_paper_defaults() -> None:
     assert (c.fleet.n_evs, c.fleet.battery_kwh, c.fleet.charge_power_kw) == (100, 16.67, 5.0)
     assert (c.time.sim_step_min, c.time.control_step_min) == (10, 20)
     assert (c.time.steps_per_day, c.time.controls_per_day) == (144, 72)
-    # a full step adds 5% SOC; empty to full takes 200 min
-    assert pytest.approx(0.05, abs=1e-4) == 5.0 * 10 / 60 / 16.67
     assert set(policy_names()) >= set(BASELINES)
+
+
+def test_a_full_step_adds_five_percent_and_empty_to_full_takes_200_minutes() -> None:
+    cfg = Config()
+    fleet = Fleet(cfg.with_fleet_size(1))
+    fleet.location[:] = HOME
+    fleet.soc[:] = 0.0
+    fleet.charge(np.ones(1, bool))
+    assert fleet.soc[0] == pytest.approx(0.05, abs=1e-4)
+    steps = 1
+    while fleet.soc[0] < 1.0 - 1e-3:  # the 21st step only tops up the last 0.02%
+        fleet.charge(np.ones(1, bool))
+        steps += 1
+    assert steps * cfg.time.sim_step_min == 200
 
 
 def test_commute_events_ordered_and_on_grid(config) -> None:

@@ -134,8 +134,12 @@ def test_output_never_exceeds_plant_rating(base: Config, tmy_cfg: Config) -> Non
     kwp = base.pv.plant_size_kwp(base.fleet.n_evs)
     for cfg in (base, tmy_cfg):
         src = make_pv_source(cfg)
-        peak = max(src.day(d).kw.max() for d in range(61))
-        assert 0.5 * kwp < peak <= 1.1 * kwp
+        peak = max(src.day(d).kw.max() for d in range(61))  # the year's peak falls in these days (0.93 kWp)
+        assert 0.5 * kwp < peak <= kwp  # the nameplate: the performance ratio (0.85) keeps even a cloud-edge
+        # enhanced noon below it
+    model = make_pv_source(base)
+    for d in range(61):  # the model, step by step: at most its cloud enhancement (index 1.1) of clear sky
+        assert np.all(model.day(d).kw <= 1.1 * clear_sky_kw(base, d) + 1e-9)
 
 
 def test_kw_is_read_only(base: Config) -> None:

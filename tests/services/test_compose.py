@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -48,9 +49,19 @@ def test_up_starts_valid_invocations(tmp_path):
 
     opts = UpOptions(case=Case.pv, policy="greedy", model=None, days=1, speed=0.0, out=tmp_path, seed=1, evs=50)
     group = typer.main.get_command(app)
-    for cmd in service_commands(opts, 7447).values():
-        args = cmd[3:]  # after python -m services
-        group.get_command(None, args[0]).make_context(args[0], list(args[1:]))
+    cmds = service_commands(opts, 7447)
+    assert list(cmds) == ["router", "aggregator", "pv_feed", "charger_sim"]  # the simulator last: it waits
+    params = {}
+    for name, cmd in cmds.items():
+        assert cmd[:3] == [sys.executable, "-m", "services"]
+        params[name] = group.get_command(None, cmd[3]).make_context(cmd[3], list(cmd[4:])).params  # parses
+    assert params["router"]["listen"] == ["tcp/127.0.0.1:7447"]
+    for name in ("aggregator", "pv_feed", "charger_sim"):  # every service on the run's router, site and fleet
+        got = params[name]
+        assert (got["connect"], got["site"], got["seed"], got["evs"]) == (["tcp/127.0.0.1:7447"], "up", 1, 50), name
+    agg, sim = params["aggregator"], params["charger_sim"]
+    assert (agg["case"], agg["policy"], agg["model"], agg["out_dir"]) == (Case.pv, "greedy", None, tmp_path)
+    assert (sim["case"], sim["days"], sim["speed"], sim["batch"]) == (Case.pv, 1, 0.0, False)
 
 
 def test_up_learn_starts_valid_invocations(tmp_path):

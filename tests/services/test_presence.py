@@ -22,7 +22,7 @@ import zenoh
 from services.aggregator.presence import PresenceState
 
 HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
+REPO = HERE.parents[1]  # the repository: from tests/, `python -m services` would find the test package
 SITE = "presence"
 PERIOD = 0.25
 DETECT_S = 0.2  # allowance for the router to see a killed station's connection reset (measured: ~2 ms)

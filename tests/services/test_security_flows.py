@@ -243,6 +243,19 @@ def _drain(q: queue.Queue) -> list:
             return out
 
 
+QUERIER_HEARS_S = 0.2  # more than the router takes to answer a new querier's interest (0.05 s sufficed, 40 of 40)
+
+
+def until_matching(querier: zenoh.Querier, timeout: float) -> None:
+    """Give a declared querier the time to hear of its queryables: once the router has answered it, it sends only
+    while it knows of one (the `ask-learn` rule); sent at once, it would go out before that answer and prove less.
+    Its matching status counts only queryables complete for its key (never true for a wildcard): so at most
+    `QUERIER_HEARS_S`."""
+    deadline = time.monotonic() + min(timeout, QUERIER_HEARS_S)
+    while not querier.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("style", ["get", "querier"])
 def test_station_queryables_answer_the_aggregator_for_their_own_evs_only(bus: Bus, style: str):
     # A restarted aggregator asks the stations for the statuses it missed
@@ -270,6 +283,7 @@ def test_station_queryables_answer_the_aggregator_for_their_own_evs_only(bus: Bu
         else:
             querier = s.declare_querier(selector, timeout=timeout, consolidation=every)
             try:
+                until_matching(querier, timeout)
                 replies = list(querier.get())
             finally:
                 querier.undeclare()

@@ -14,9 +14,9 @@ import pytest
 
 from common.control.observation import FleetView
 from common.control.registry import make_policy
-from common.control.state import fleet_sets
+from common.control.state import build_state, fleet_sets
 from common.model.config import Case, Config
-from common.model.fleet import Fleet
+from common.model.fleet import TO_HOME, Fleet
 from common.model.report import Report
 from common.sim.records import TRACE_COLUMNS
 from common.sim.simulator import FleetSim, simulate
@@ -83,23 +83,32 @@ def test_same_seed_same_trajectory_other_seed_other(case) -> None:
 
 
 def test_state_is_built_from_the_observation_not_the_truth() -> None:
-    # On the road an EV reports nothing: the view keeps its last plugged report.
+    # On the road an EV reports nothing: the view keeps its last plugged report, and the state's T (time to
+    # full of every known EV) counts it. In the evening the drivers going home left work short of full, so the
+    # view and the truth (no reading: 0) differ there, and a state read from the truth would lose their T.
     cfg = Config(seed=2).with_fleet_size(30)
     sim = FleetSim(cfg, Case.load)
-    pol = make_policy("uncontrolled")
+    pol = make_policy("latest")  # charge as little as allowed: work ends with room left in the batteries
     d = sim.reset()
-    while not (sim.fleet.location == 1).any():  # until someone is driving to work
+    for _ in range(72):  # until someone drives home with room left (the first day's evening)
         d, _, _ = sim.step(pol.act(d))
-    driving = np.flatnonzero(sim.fleet.location == 1)
-    assert not sim.view.plugged[driving].any()
+        driving = np.flatnonzero((sim.fleet.location == TO_HOME) & (sim.view.energy_to_full_kwh > 0.5))
+        if driving.size:
+            break
+    assert driving.size, "nobody drove home with room left in the view"
     truth = sim.fleet.report()
+    assert not sim.view.plugged[driving].any() and not truth.plugged[driving].any()
     assert np.all(truth.energy_to_full_kwh[driving] == 0)  # the truth has no reading
-    assert np.all(sim.view.energy_to_full_kwh[driving] >= 0)
-    # the view still holds what they had when they unplugged (full: their home target is 100%)
-    np.testing.assert_allclose(sim.view.energy_to_full_kwh[driving], 0.0, atol=1e-6)
-    # the state's sets use the view only
-    sets = fleet_sets(sim.view, sim.fleet.now, cfg)
-    assert not sets.can_charge[driving].any()
+    seen = FleetView(cfg.fleet.n_evs)
+    seen.apply(truth)  # what a state built from the truth would see
+
+    def t_full(view: FleetView) -> float:
+        return build_state(view, fleet_sets(view, d.now_min, cfg), cfg, Case.load)[3]
+
+    assert d.select(("T",))[0] == t_full(sim.view)
+    assert t_full(seen) < t_full(sim.view)  # the drivers' stale room is in T from the view only
+    # the state's sets use the view only: nobody on the road can charge
+    assert not fleet_sets(sim.view, d.now_min, cfg).can_charge[driving].any()
 
 
 def test_fleet_view_keeps_last_energies_of_unplugged_evs() -> None:

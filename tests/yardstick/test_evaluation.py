@@ -21,8 +21,10 @@ TINY = Config(seed=21).with_fleet_size(8)
 
 @pytest.fixture(scope="module")
 def tiny_model():
-    learner = FittedQIteration(n_estimators=4, n_iterations=3, random_state=21)
-    return train(TINY, Case.load, 2, learner).model
+    # Four days: enough that it acts on its own (a two-day model acted exactly like greedy on these days, so
+    # an evaluation that dropped it for greedy went unnoticed).
+    learner = FittedQIteration(n_estimators=10, random_state=21)
+    return train(TINY, Case.load, 4, learner).model
 
 
 @pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
@@ -63,6 +65,8 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
             ev.runs[name].reward - greedy.reward)
         assert r.vs_greedy_mean == pytest.approx(float(np.mean(diff))), name
     assert rows["greedy"].vs_greedy_mean == 0.0 and rows["mpc"].decision_ms > 0
+    if case is Case.load:  # the model's own decisions, not greedy's
+        assert not np.array_equal(ev.runs["fqi"].reward, greedy.reward)
     assert rows["latest"].forced_per_day > 0 and rows["oracle"].forced_per_day is None
 
 
@@ -108,6 +112,8 @@ def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_mo
     assert data["seed"] == 7
     names = [p["name"] for p in data["policies"]]
     assert names[:3] == ["oracle", "oracle_on_off_schedule", "fqi"] and "mpc" in names
+    policies = {p["name"]: p for p in data["policies"]}
+    assert policies["fqi"]["reward_mean"] != policies["greedy"]["reward_mean"]  # the model acted, not greedy
     assert (out / "power_day.png").exists() and (out / "soc_ev.png").exists()
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:  # the model's own config and seed: not held out

@@ -40,6 +40,10 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
             paper = rows[name]["measure"]
             assert paper[0] is not None and paper[1] is not None and paper[2] is None, (case, name)
         assert rows["greedy"]["vs_greedy"] == [0.0, 0.0, 0.0]
+        # The learned controllers act on their own Q (load: fqi +58, +47, −353 a day against greedy on the three
+        # seeds; the paper's −10,184, −4,180): a run that acted like greedy would show 0 everywhere.
+        for name in ("fqi", "fqi_paper"):
+            assert any(v not in (0.0, None) for v in rows[name]["vs_greedy"]), (case, name)
         if case != "pv":
             assert rows["oracle_on_off_schedule"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
         assert len(table_paired(data, case)) == 3
