@@ -1,4 +1,4 @@
-# evfleet on a Zenoh router, one container per service (DESIGN.md §8).
+# evfleet on a Zenoh router, one container per service (docs/design.md §8).
 # Multicast scouting does not cross Docker networks: every client connects to the router
 # explicitly (EVFLEET_CONNECT) and waits for it (connect/timeout_ms = -1, the default).
 # Run: docker compose up --build; the aggregator writes its results to ./out/compose.

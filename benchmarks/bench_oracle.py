@@ -1,4 +1,4 @@
-"""Solve times and objectives of the oracle (common/oracle.py) for 1 and 7 days, 100 EVs.
+"""Solve times and objectives of the oracle (common/yardstick/oracle.py) for 1 and 7 days, 100 EVs.
 
     python benchmarks/bench_oracle.py [--evs N] [--seed S] [--hold] [--replay]
 

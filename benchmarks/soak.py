@@ -1,7 +1,7 @@
 """Soak: a large fleet for days over the bus, with garbage on it and the aggregator killed once.
 
     python benchmarks/soak.py                      # 10,000 EVs, 3 days, 1% garbage, one kill -9
-    python benchmarks/soak.py --evs 200 --days 2   # the reduced size CI runs (tests/test_soak.py)
+    python benchmarks/soak.py --evs 200 --days 2   # the reduced size CI runs (tests/services/test_soak.py)
 
 Real processes on a loopback router, in lockstep at speed 0 (columnar gateway batches: at 10,000
 EVs one message per EV misses the control-step target, see bench_bus.py): a router, the PV feed,

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from common.model.validation import first_error
+
 
 def read_table(path: Path) -> object:
     """The parsed file: TOML when it ends in .toml, JSON otherwise; ValueError with one line naming it."""
@@ -24,7 +26,5 @@ def read_table(path: Path) -> object:
 
 def validation_line(path: Path, exc: ValidationError) -> str:
     """A model's first validation error as one line: the file, where in it, what is wrong."""
-    e = exc.errors()[0]
-    where = ".".join(str(p) for p in e["loc"])
-    msg = str(e["msg"]).removeprefix("Value error, ")
+    where, msg = first_error(exc)
     return f"{path}: {where + ': ' if where else ''}{msg}"

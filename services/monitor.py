@@ -13,8 +13,10 @@ from __future__ import annotations
 import contextlib
 import queue
 import re
+import statistics
 import time
-from collections.abc import Callable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from zoneinfo import ZoneInfo
@@ -263,34 +265,88 @@ def format_line(t: Telemetry, zone: ZoneInfo) -> str:
             f"{''.join(bar)} {t.policy}{rejected}")
 
 
+QUIET_MIN_S = 5.0  # an adaptive quiet threshold is never shorter (a demo at speed 0 sends many messages a second)
+QUIET_GAPS = 20  # telemetry gaps the adaptive threshold looks at
+
+
+def quiet_after_s(gaps: Sequence[float], control_s: float, given: float | None = None) -> float:
+    """Seconds without telemetry after which a site is stale: `given`, else 3 × its usual gap between telemetry
+    messages (the median of `gaps`), at least QUIET_MIN_S and at most 3 control steps (the longest a live site
+    is silent)."""
+    if given is not None:
+        return given
+    longest = 3.0 * control_s
+    return min(longest, max(QUIET_MIN_S, 3.0 * statistics.median(gaps))) if gaps else longest
+
+
+def _add(values: Iterable[float | None]) -> float | None:
+    """The sum, or None when no value is known."""
+    known = [v for v in values if v is not None]
+    return float(sum(known)) if known else None
+
+
+def portfolio_totals(latest: Mapping[str, Mapping], stale: Iterable[str] = ()) -> dict:
+    """The portfolio now from each site's latest telemetry (`Telemetry` fields): the one definition of the
+    terminal's portfolio line and the web page's total. A stale site is left out (and listed under `stale`);
+    the reference and the error are those of the sites that follow one (`tracking`: a PV site has none to
+    miss), so that a PV site's charging is not counted against a curve it never had."""
+    gone = set(stale)
+    counted = [name for name in sorted(latest) if name not in gone]
+    now = [latest[name] for name in counted]
+    tracking = [t for t in now if t.get("reference_kw") is not None]
+    return {"fleet_kw": _add(t.get("fleet_kw") for t in now),
+            "reference_kw": _add(t["reference_kw"] for t in tracking),
+            "pv_kw": _add(t.get("pv_kw") for t in now),
+            "error_kw": _add(t["fleet_kw"] - t["reference_kw"] for t in tracking), "tracking": len(tracking),
+            "headroom_kw": _add(t.get("headroom_kw") for t in now), "max_kw": _add(t.get("max_kw") for t in now),
+            "limited": sum(1 for t in now if t.get("max_kw") is not None),
+            "deadline_misses": int(sum(t.get("deadline_misses") or 0 for t in now)),
+            "counted": counted, "stale": sorted(gone & set(latest))}
+
+
 class PortfolioView:
-    """Every site's latest telemetry (`--site '*'`): each one's power against its reference, and the total against
-    the portfolio's curve — the sum of the sites' references, which is the curve wherever the portfolio could split
-    it within the sites' bands (`evfleet portfolio`)."""
+    """Every site's latest telemetry (`--site '*'`) and the portfolio line under each (`portfolio_totals`: a site
+    quiet past its threshold is left out and named stale, as on the web page). The total reference is the sum
+    of the sites' references, which is the portfolio's curve wherever `evfleet portfolio` could split it within
+    the sites' bands."""
 
-    def __init__(self) -> None:
-        self.latest: dict[str, Telemetry] = {}
+    def __init__(self, control_s: float, quiet_after: float | None = None) -> None:
+        self.control_s, self.quiet_after = control_s, quiet_after
+        self.latest: dict[str, dict] = {}
+        self.at: dict[str, float] = {}
+        self.gaps: dict[str, deque[float]] = {}
 
-    def take(self, key: str, t: Telemetry) -> str:
+    def take(self, key: str, t: Telemetry, at: float | None = None) -> str:
         site = site_of(key)
-        self.latest[site] = t
+        at = time.time() if at is None else at
+        if site in self.at:
+            self.gaps.setdefault(site, deque(maxlen=QUIET_GAPS)).append(max(0.0, at - self.at[site]))
+        self.latest[site], self.at[site] = t.model_dump(mode="json"), at
         return site
 
-    def line(self, zone: ZoneInfo) -> str:
-        fleet = sum(t.fleet_kw for t in self.latest.values())
-        ref = sum(t.reference_kw or 0.0 for t in self.latest.values())
-        pv = sum(t.pv_kw or 0.0 for t in self.latest.values())
-        when = datetime.fromtimestamp(max(t.time for t in self.latest.values()), zone).strftime("%m-%d %H:%M")
-        headroom = [t.headroom_kw for t in self.latest.values() if t.headroom_kw is not None]
-        more = f"  headroom {sum(headroom):7.1f} kW" if headroom else ""
-        misses = sum(t.deadline_misses for t in self.latest.values())
-        return (f"{when} portfolio of {len(self.latest)}: fleet {fleet:8.1f} kW  ref {ref:8.1f} kW  "
-                f"error {fleet - ref:+8.1f} kW" + (f"  PV {pv:8.1f} kW" if pv else "") + f"{more}  misses {misses}")
+    def stale(self, now: float) -> list[str]:
+        return [s for s, at in self.at.items()
+                if now - at > quiet_after_s(self.gaps.get(s, ()), self.control_s, self.quiet_after)]
+
+    def line(self, zone: ZoneInfo, now: float | None = None) -> str:
+        now = time.time() if now is None else now
+        tot = portfolio_totals(self.latest, self.stale(now))
+        shown = [self.latest[s] for s in tot["counted"]]
+        when = datetime.fromtimestamp(max(t["time"] for t in shown), zone).strftime("%m-%d %H:%M")
+
+        def kw(name: str) -> float:
+            return tot[name] or 0.0
+
+        more = f"  headroom {kw('headroom_kw'):7.1f} kW" if tot["headroom_kw"] is not None else ""
+        gone = f"  stale {', '.join(tot['stale'])}" if tot["stale"] else ""
+        return (f"{when} portfolio of {len(shown)}: fleet {kw('fleet_kw'):8.1f} kW  ref {kw('reference_kw'):8.1f} kW"
+                f"  error {kw('error_kw'):+8.1f} kW" + (f"  PV {kw('pv_kw'):8.1f} kW" if tot["pv_kw"] else "")
+                + f"{more}  misses {tot['deadline_misses']}{gone}")
 
 
 def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_timeout_s: float | None = None,
                 console: Console | None = None, on_ready: Callable[[str], None] | None = None,
-                site: str | None = None) -> int:
+                site: str | None = None, control_s: float = 1200.0, quiet_after: float | None = None) -> int:
     """Print one line per telemetry message; stop after `count` or `idle_timeout_s` of silence.
 
     `site` '*' watches every site: each line is the site's, and a portfolio line (`PortfolioView`) follows it.
@@ -299,7 +355,7 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
     """
     console = console or Console()
     n = 0
-    portfolio = PortfolioView() if site == ALL_SITES else None
+    portfolio = PortfolioView(control_s, quiet_after) if site == ALL_SITES else None
     with open_feed(bus, site=site) as feed:
         if on_ready is not None:
             on_ready(f"waiting for telemetry on {feed.keys.telemetry} via {where(bus)}")
@@ -312,6 +368,6 @@ def run_monitor(bus: BusConfig, zone: ZoneInfo, count: int | None = None, idle_t
             n += 1
             line = format_line(ev.message, zone)
             if portfolio is not None:
-                line = f"{portfolio.take(ev.key, ev.message):<12} {line}\n{portfolio.line(zone)}"
+                line = f"{portfolio.take(ev.key, ev.message, ev.at):<12} {line}\n{portfolio.line(zone, ev.at)}"
             console.print(line, highlight=False, markup=False, soft_wrap=True)
     return n

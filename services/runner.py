@@ -82,9 +82,31 @@ def local_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def monitor_command(site: str, port: int) -> str:
-    """The `evfleet monitor` invocation that watches the run of `up` on `site` and `port`."""
-    return f"evfleet monitor --connect {local_endpoint(port)} --site {site}"
+def monitor_command(site: str, port: int, web: bool = False) -> str:
+    """The `evfleet monitor` invocation that watches the run of `up` on `site` and `port` (`web`: the live page)."""
+    return f"evfleet monitor{' --web' if web else ''} --connect {local_endpoint(port)} --site {site}"
+
+
+WATCH_AFTER_S = 2.0  # a run still going this long is worth watching: only then is it said how
+
+
+class WatchHint:
+    """Says once, on stderr, how to watch a run of `up` — the terminal monitor and the live page — if the run is
+    still going `WATCH_AFTER_S` after it began (a lockstep run over in a second has nothing to watch, and its
+    router's port is gone by the time one reads the line). `poll()` from the run's poll loop."""
+
+    def __init__(self, site: str, port: int, say: Callable[[str], None]) -> None:
+        self.lines = [f"watch it live: {monitor_command(site, port)}",
+                      f"  or in a browser: {monitor_command(site, port, web=True)} (it prints the page's URL)"]
+        self.say = say
+        self.started = time.monotonic()
+        self.said = False
+
+    def poll(self) -> None:
+        if not self.said and time.monotonic() - self.started >= WATCH_AFTER_S:
+            self.said = True
+            for line in self.lines:
+                self.say(line)
 
 
 def router_command(listen: str, connect: list[str] | tuple[str, ...] = (), config: Path | None = None) -> list[str]:

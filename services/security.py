@@ -624,7 +624,8 @@ def _write_ocpp(gw: OcppGatewayEntry, out: Path, mount: Path, openssl: str, ca: 
 
 
 def read_env_file(path: Path) -> dict[str, str]:
-    """KEY=VALUE lines of an env file written here (comments and blank lines skipped)."""
+    """KEY=VALUE lines of an env file written here (comments and blank lines skipped). Test-only: the services
+    read their environment, which docker (`env_file`) or the shell sets from these files."""
     env: dict[str, str] = {}
     for line in path.read_text(encoding="utf-8").splitlines():
         if line.strip() and not line.lstrip().startswith("#"):

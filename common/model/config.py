@@ -11,7 +11,7 @@ import hashlib
 import json
 import tomllib
 from datetime import date, datetime, timedelta
-from enum import Enum, StrEnum
+from enum import StrEnum
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -28,6 +28,8 @@ from pydantic import (
     model_serializer,
     model_validator,
 )
+
+from common.model.validation import first_error
 
 MINUTES_PER_DAY = 1440
 
@@ -410,12 +412,6 @@ class RampCaseConfig(_Model):
         return self
 
 
-class WeatherClass(int, Enum):
-    cloudy = 1
-    partly_cloudy = 2
-    clear = 3
-
-
 def _default_transitions() -> tuple[tuple[float, float, float], ...]:
     # Rows/columns ordered cloudy, partly cloudy, clear. Coastal southern California in spring:
     # mostly clear, with spells of marine layer; a clear day is most often followed by another.
@@ -531,9 +527,8 @@ _FLEET_SOURCE_DEFAULTS = {k: v for k, v in FleetConfig().model_dump(mode="json")
 
 
 def _one_line(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    where = ".".join(str(p) for p in err["loc"]) or "config"
-    msg = err["msg"].removeprefix("Value error, ")
+    where, msg = first_error(exc)
+    where = where or "config"
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     return f"{where}: {msg}{more}"
 

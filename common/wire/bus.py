@@ -225,7 +225,7 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
         session.close()
 
 
-# -- key expressions (DESIGN.md §8) ---------------------------------------------------------
+# -- key expressions (docs/design.md §8) ---------------------------------------------------------
 
 
 @dataclass(frozen=True)

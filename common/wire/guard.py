@@ -1,7 +1,7 @@
 """Admission of received messages: per-source order, a flood cap, rejection counts, bounded logging.
 
 What arrives on the bus is not trusted. Before a message reaches a service's loop it passes, per
-source (the key expression it came on, which for every key of DESIGN.md §8 names one publisher):
+source (the key expression it came on, which for every key of docs/design.md §8 names one publisher):
 
 1. **flood cap, raw**: at most `raw_limit` samples per source per window, counted *before* decoding,
    so a babbling publisher costs a dictionary lookup, not a msgpack parse;

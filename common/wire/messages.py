@@ -1,4 +1,4 @@
-"""The wire contract of DESIGN.md §8: pydantic models, a msgpack codec and the JSON Schema export.
+"""The wire contract of docs/design.md §8: pydantic models, a msgpack codec and the JSON Schema export.
 
 Every message is a msgpack map with `v` (schema version), `seq` (per publisher, increasing) and
 `time` (epoch seconds; simulated time in sim mode). The field names are the contract a station
@@ -38,6 +38,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
+
+from common.model.validation import first_error
 
 SCHEMA_VERSION = 1
 
@@ -743,8 +745,8 @@ def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Mes
         return model.__pydantic_validator__.validate_python(raw, strict=True)
     except ValidationError as exc:
         e = exc.errors(include_url=False, include_input=False)[0]
-        where = ".".join(str(p) for p in e["loc"])
-        msg = f"{where}: {e['msg']}" if where else e["msg"]  # our model-level errors name the field themselves
+        where, text = first_error(exc)
+        msg = f"{where}: {text}" if where else text  # our model-level errors name the field themselves
         raise MessageError(f"invalid {model.kind}: {msg}", _reason(e["type"])) from None
 
 

@@ -3,7 +3,7 @@
 Every simulation step: apply the departures and arrivals due now, publish every EV's status (so a
 plug-in or unplug is seen at once), publish the tick, wait (lockstep) for the aggregator's ack,
 charge under the commands in force, advance. An EV whose command has expired or never came
-charges at full power: the fail-safe of DESIGN.md §8.
+charges at full power: the fail-safe of docs/design.md §8.
 
 Without an aggregator (its liveliness token gone: killed, restarting) the stations do not wait:
 they run on the fail-safe, at the run's pace (or `absent_step_s` per step), and wait for acks

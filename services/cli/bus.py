@@ -25,6 +25,14 @@ from services.cli.helpers import (
     replay_days,
 )
 
+
+def _policy_help() -> str:
+    from common.control.registry import policy_names
+
+    return f"A policy by name: {', '.join(policy_names())} (fqi from --model)."
+
+
+PolicyOpt = Annotated[str | None, typer.Option(help=_policy_help())]
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
 ConnectOpt = Annotated[
     list[str] | None,
@@ -76,10 +84,11 @@ _BUS_SOURCES = {"site": "--site", "mode": "--mode", "connect": "--connect", "lis
 
 def _bus_error(exc) -> str:
     """The first error of a BusConfig ValidationError as one line, named by where the value came from."""
-    e = exc.errors()[0]
-    msg = str(e["msg"]).removeprefix("Value error, ")
-    loc = e["loc"]
-    return f"{_BUS_SOURCES.get(str(loc[0]), loc[0])}: {msg}" if loc else msg
+    from common.model.validation import first_error
+
+    where, msg = first_error(exc)
+    field = where.split(".", 1)[0]
+    return f"{_BUS_SOURCES.get(field, field)}: {msg}" if where else msg
 
 
 def _bus_credentials() -> dict:
@@ -179,7 +188,7 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
     from common.sim.results import read_summary
     from common.wire.bus import free_port
     from services.mesh import load_sites_file, plan_mesh
-    from services.runner import ServiceError
+    from services.runner import ServiceError, WatchHint
 
     if stations != "sim":
         raise UserError("--sites: the mesh runs the simulated stations (--stations sim)")
@@ -206,9 +215,9 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
                 _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
             except UserError as exc:
                 raise UserError(f"site {site.name!r}: {exc}") from None
-    typer.echo(f"watch it live: evfleet monitor --connect {mesh.endpoint(0)} --site '*'", err=True)
+    hint = WatchHint("'*'", mesh.ports[0], lambda line: typer.echo(line, err=True))
     try:
-        mesh.run()
+        mesh.run(on_poll=hint.poll)
     except ServiceError as exc:
         typer.echo(f"evfleet: error: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -448,7 +457,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def aggregator(
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
-        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        policy: PolicyOpt = None,
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
         out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
         feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
@@ -542,7 +551,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def up(
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
-        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        policy: PolicyOpt = None,
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
         days: Annotated[int | None, typer.Option(min=1, max=3650, help="Days to simulate (default 1; a sessions "
                                                  "replay: the file's days from --start).")] = None,
@@ -576,7 +585,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
         from common.wire.bus import free_port
-        from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
+        from services.runner import ServiceError, TickWatch, UpOptions, WatchHint, run_services
         from services.stopping import stop_on_signals
 
         stop_on_signals()  # SIGTERM, SIGHUP: stop the children as Ctrl-C does
@@ -613,8 +622,8 @@ def register(app: typer.Typer) -> None:
                          sessions=sessions, start=start.date() if start is not None else None)
         if stations == "ocpp":
             opts.stations = "ocpp"
-        # The router's port is random unless --port: say how to watch this very run.
-        typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
+        # The router's port is random unless --port: say how to watch this very run, once it is worth it.
+        hint = WatchHint(opts.site, opts.port, lambda line: typer.echo(line, err=True))
         total = cfg.time.calendar().day_start_step(days)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value} over the bus: simulated steps", total=total)
@@ -622,6 +631,7 @@ def register(app: typer.Typer) -> None:
             watch = None if bar.disable else TickWatch(opts.site, opts.port).start()
 
             def on_poll() -> None:
+                hint.poll()
                 if watch is not None:
                     with contextlib.suppress(Exception):  # cosmetic: never fails the run
                         bar.update(task, completed=watch.steps)

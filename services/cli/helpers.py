@@ -8,17 +8,20 @@ from __future__ import annotations
 
 import os
 import tempfile
+import textwrap
 from datetime import date, datetime
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from pydantic import BaseModel, ValidationError
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from common.model.config import Case, Config, load_config, parse_config
+from common.model.config import Case, Config, ConfigError, load_config, parse_config
+from common.model.validation import first_error
 from common.sim.records import SimResult
 
 out = Console()
@@ -38,8 +41,8 @@ def validated(model: type[BaseModel], **values: object) -> BaseModel:
     try:
         return model.model_validate(values)
     except ValidationError as exc:
-        e = exc.errors()[0]
-        raise UserError(f"--{'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+        where, msg = first_error(exc)
+        raise UserError(f"--{where}: {msg}" if where else msg) from None
 
 
 def check_out_dir(path: Path, option: str = "--out") -> Path:
@@ -102,7 +105,12 @@ def load_cli_config(path: Path | None, seed: int | None = None, case: Case | Non
         if evs is not None:
             raise UserError("--evs: a sessions replay's fleet is its file's stations")
         return resolve_sessions(cfg)
-    return cfg.with_fleet_size(evs) if evs is not None else cfg
+    if evs is None:
+        return cfg
+    try:
+        return cfg.with_fleet_size(evs)
+    except ConfigError as exc:  # named as the user gave it (`fleet.n_evs` is the config file's name)
+        raise UserError(f"--evs: {str(exc).removeprefix('fleet.n_evs: ')}") from None
 
 
 def progress() -> Progress:
@@ -113,14 +121,30 @@ def progress() -> Progress:
     )
 
 
+def fitted_table(title: str, heads: list[str], rows: list[list[str]], caption: str | None = None,
+                 left: int = 0) -> Table:
+    """A table that fits a narrow terminal (80 columns) instead of cutting its cells ("-2,165,7…"): one space
+    between columns, each column as wide as its longest cell line (a caller splits a cell of two figures into
+    two lines) or header word, the header wrapped to that width; cells fold only on a terminal too narrow even
+    for that. The first `left` columns are text, the others right-aligned figures."""
+    table = Table(title=title, caption=caption, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0),
+                  show_edge=False, caption_justify="left")
+    for i, head in enumerate(heads):
+        widest = max((len(line) for r in rows for line in r[i].splitlines()), default=1)
+        width = max(widest, *(len(w) for w in head.split()))
+        table.add_column("\n".join(textwrap.wrap(head, width)), justify="left" if i < left else "right",
+                         overflow="fold")
+    for r in rows:
+        table.add_row(*r)
+    return table
+
+
 def print_day_table(result: SimResult) -> None:
     """The day summaries of a run as a table on stdout."""
     pv = result.case is Case.pv
-    table = Table(title=f"{result.case.value} case under {result.policy}")
     cols = ["day", "reward", "energy kWh", "forced", "misses"]
     cols += ["PV kWh", "PV used", "weather/I2"] if pv else ["ref kWh", "RMSE kW"]
-    for c in cols:
-        table.add_column(c, justify="right")
+    rows = []
     for d in result.days:
         row = [str(d.day), f"{d.reward:,.1f}", f"{d.energy_kwh:,.1f}", str(d.forced), str(d.deadline_misses)]
         if pv:
@@ -128,8 +152,14 @@ def print_day_table(result: SimResult) -> None:
             row += [f"{d.pv_kwh:,.1f}", util, f"{d.weather_class}/{d.forecast_class}"]
         else:
             row += [f"{d.reference_kwh:,.1f}", f"{d.tracking_rmse_kw:.2f}"]
-        table.add_row(*row)
-    out.print(table)
+        rows.append(row)
+    caption = (WEATHER_NOTE if pv else None)
+    out.print(fitted_table(f"{result.case.value} case under {result.policy}", cols, rows, caption))
+
+
+# What the day table's weather/I2 column holds (docs/design.md §5.3): the day's weather class, then the day-ahead
+# forecast of it that the state carries as I2 (right with probability pv.forecast_accuracy).
+WEATHER_NOTE = "weather/I2: the day's weather class / its day-ahead forecast (state I2); 1 cloudy, 2 partly, 3 clear"
 
 
 def note_sessions(cfg: Config) -> None:
@@ -180,10 +210,7 @@ def drivers_cells(block: dict) -> list[str]:
 
 def print_drivers_table(blocks: dict[str, dict], title: str = "real drivers") -> None:
     """Real-driver figures per policy (a sessions replay) as a table on stdout."""
-    table = Table(title=title)
-    table.add_column("policy")
-    for head, _, _ in DRIVER_COLUMNS:
-        table.add_column(head, justify="right")
-    for name, block in blocks.items():
-        table.add_row(name, *drivers_cells(block))
-    out.print(table)
+    heads = ["policy", *(head for head, _, _ in DRIVER_COLUMNS)]
+    # kWh over its count (n) in one cell: two lines, so that the table fits 80 columns
+    rows = [[name, *(c.replace(" (", "\n(") for c in drivers_cells(block))] for name, block in blocks.items()]
+    out.print(fitted_table(title, heads, rows, left=1))

@@ -24,8 +24,6 @@ def _web_options(listen: str, quiet_after: float | None) -> tuple:
         where = parse_listen(listen)
     except ValueError as exc:
         raise UserError(f"--listen: {exc}") from None
-    if quiet_after is not None and not quiet_after > 0:  # also NaN
-        raise UserError(f"--quiet-after: must be more than 0 seconds, not {quiet_after:g}")
     token = token_from_env(dict(os.environ))
     if token is not None and not re.fullmatch(TOKEN_PATTERN, token):
         raise UserError(f"{TOKEN_ENV}: 16 to 256 of A-Z a-z 0-9 . _ ~ - (e.g. python3 -c "
@@ -53,9 +51,10 @@ def register(app: typer.Typer) -> None:
                                           "instead of printing lines.")] = False,
         listen: Annotated[str, typer.Option(help="--web: HOST:PORT to serve on (port 0: a free one). Off "
                                             "loopback it needs EVFLEET_MONITOR_TOKEN.")] = DEFAULT_LISTEN,
-        quiet_after: Annotated[float | None, typer.Option(help="--web: seconds without telemetry before the page "
-                                                          "says 'no data since …' (default: 3 × the usual gap "
-                                                          "between telemetry messages, at least 5 s).")] = None,
+        quiet_after: Annotated[float | None, typer.Option(help="Seconds without telemetry before a site counts as "
+                                                          "stale (the page says 'no data since …'; the portfolio "
+                                                          "total leaves it out). Default: 3 × the usual gap "
+                                                          "between its telemetry messages, at least 5 s.")] = None,
         site: SiteOpt = "demo",
         connect: ConnectOpt = None,
         mode: ModeOpt = "client",
@@ -68,6 +67,8 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--timeout: must be more than 0 seconds, not {timeout:g}")
         if web and count is not None:
             raise UserError("--count: the terminal monitor's; the web page runs until stopped")
+        if quiet_after is not None and not quiet_after > 0:  # also NaN
+            raise UserError(f"--quiet-after: must be more than 0 seconds, not {quiet_after:g}")
         from services.monitor import ALL_SITES
 
         cfg = load_cli_config(config)
@@ -82,7 +83,8 @@ def register(app: typer.Typer) -> None:
         zone = ZoneInfo(cfg.time.timezone)
         n = _service_errors(lambda: run_monitor(bus, zone, count=count, idle_timeout_s=timeout,
                                                 on_ready=lambda m: typer.echo(f"monitor: {m}", err=True),
-                                                site=site))
+                                                site=site, control_s=cfg.time.control_step_min * 60.0,
+                                                quiet_after=quiet_after))
         typer.echo(f"monitor: {n} telemetry messages", err=True)
 
     @app.command()

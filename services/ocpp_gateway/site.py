@@ -560,6 +560,7 @@ def limit_of(entry: StationEntry, power_kw: float) -> float:
 
 
 def kw_of(entry: StationEntry, limit: float) -> float:
+    """The kW of a limit in the station's unit: `limit_of` undone (test-only: the tests check the round trip)."""
     return limit / 1000.0 if entry.rate_unit == "W" else limit * entry.voltage_v * entry.phases / 1000.0
 
 

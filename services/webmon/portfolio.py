@@ -31,7 +31,7 @@ import time
 from common.model.config import Config
 from common.wire.bus import SITE_PATTERN
 from common.wire.messages import Telemetry
-from services.monitor import ALL_SITES, BusEvent, site_of
+from services.monitor import ALL_SITES, BusEvent, portfolio_totals, site_of
 from services.webmon.state import MonitorState
 
 SITE_FIELDS = ("time", "step", "day", "fleet_kw", "reference_kw", "pv_kw", "n_min", "n_max", "band_min_kw",
@@ -45,12 +45,6 @@ def _site_view(part: dict) -> dict:
     out = {k: v for k, v in part.items() if k not in ("evs", "latest", "zone", "kind")}
     out["latest"] = None if latest is None else {k: latest.get(k) for k in SITE_FIELDS}
     return out
-
-
-def _add(values: list[float | None]) -> float | None:
-    """The sum, or None when no value is known."""
-    known = [v for v in values if v is not None]
-    return float(sum(known)) if known else None
 
 
 class PortfolioState:
@@ -149,22 +143,12 @@ class PortfolioState:
         return {name: st.status(now) for name, st in sorted(self.sites.items())}
 
     def totals(self, now: float | None = None, status: dict[str, dict] | None = None) -> dict:
-        """The sites' latest telemetry added up, stale sites left out (and named)."""
+        """The sites' latest telemetry added up, stale sites left out (and named): `portfolio_totals`, as the
+        terminal's portfolio line."""
         now = time.time() if now is None else now
         status = self.site_status(now) if status is None else status
-        counted = [name for name, s in status.items() if not s["quiet"] and self.sites[name].latest is not None]
-        latest = [self.sites[name].latest or {} for name in counted]
-        fleet = _add([t.get("fleet_kw") for t in latest])
-        tracking = [t for t in latest if t.get("reference_kw") is not None]  # a PV site has no reference to miss
-        ref = _add([t["reference_kw"] for t in tracking])
-        error = _add([t["fleet_kw"] - t["reference_kw"] for t in tracking])
-        return {"fleet_kw": fleet, "reference_kw": ref, "pv_kw": _add([t.get("pv_kw") for t in latest]),
-                "error_kw": error, "tracking": len(tracking),
-                "headroom_kw": _add([t.get("headroom_kw") for t in latest]),
-                "max_kw": _add([t.get("max_kw") for t in latest]),
-                "limited": sum(1 for t in latest if t.get("max_kw") is not None),
-                "deadline_misses": int(sum(t.get("deadline_misses") or 0 for t in latest)),
-                "counted": counted, "stale": [name for name, s in status.items() if s["quiet"]]}
+        latest = {name: st.latest for name, st in self.sites.items() if st.latest is not None}
+        return portfolio_totals(latest, [name for name, s in status.items() if s["quiet"]])
 
     def status(self, now: float | None = None) -> dict:
         """The page's state (quiet once every site is), each site's (`sites`: its stale marker) and the total now

@@ -137,8 +137,3 @@ def write_html(data: dict, out: Path) -> Path:
     except OSError as exc:
         raise ReportError(f"--out: cannot write {out}: {exc.strerror or exc}") from None
     return out
-
-
-def write_report(run_dir: Path, out: Path) -> Path:
-    """Render `run_dir` into the HTML file `out`; return it."""
-    return write_html(report_data(run_dir), out)

@@ -45,10 +45,8 @@ from common.wire.messages import (
     Telemetry,
     Tick,
 )
-from services.monitor import BusEvent
+from services.monitor import QUIET_GAPS, BusEvent, quiet_after_s
 
-QUIET_MIN_S = 5.0  # an adaptive quiet threshold is never shorter (a demo at speed 0 sends many messages a second)
-QUIET_GAPS = 20  # telemetry gaps the adaptive threshold looks at
 LATENCY_KEPT = 500  # latencies the percentiles are taken over
 TICKS_KEPT = 64  # ticks kept open for a late ack; older ones are settled (acked or on the fail-safe)
 LIVE_SKEW_S = 3600.0  # a telemetry stamped within this of the wall clock is live (its time is the decision's)
@@ -359,10 +357,7 @@ class MonitorState:
     def quiet_threshold_s(self) -> float:
         if self.quiet_after_s is not None:
             return self.quiet_after_s
-        longest = 3.0 * self.control_s
-        if not self._gaps:
-            return longest
-        return min(longest, max(QUIET_MIN_S, 3.0 * statistics.median(self._gaps)))
+        return quiet_after_s(self._gaps, self.control_s)
 
     def status(self, now: float | None = None) -> dict:
         now = time.time() if now is None else now

@@ -117,19 +117,35 @@ def test_up_prints_the_monitor_line_of_its_own_router_and_site(tmp_path, monkeyp
 
     def fake_run(opts, on_poll=None):
         used.append(opts)
+        on_poll()  # the run is going past WATCH_AFTER_S (0 here)
+        on_poll()
         raise KeyboardInterrupt
 
     monkeypatch.setattr("services.runner.run_services", fake_run)
+    monkeypatch.setattr("services.runner.WATCH_AFTER_S", 0.0)
     r = cli("up", "--case", "load", "--policy", "greedy", "--days", "1", "--evs", "8", "--out", tmp_path)
     assert r.code == 130
     opts = used[0]
     assert opts.port  # chosen before the run, so that it can be printed
-    line = r.err_lines[0]
+    line, web = r.err_lines[:2]  # once, however often polled
     assert line == f"watch it live: evfleet monitor --connect {local_endpoint(opts.port)} --site {opts.site}"
+    assert web == (f"  or in a browser: evfleet monitor --web --connect {local_endpoint(opts.port)} --site "
+                   f"{opts.site} (it prints the page's URL)")
+    assert sum("watch it live" in e for e in r.err_lines) == 1
     agg = service_commands(opts, opts.port)["aggregator"]  # what the telemetry's publisher is told
     shown = line.split()
     assert shown[shown.index("--connect") + 1] == agg[agg.index("--connect") + 1]
     assert shown[shown.index("--site") + 1] == agg[agg.index("--site") + 1]
+
+
+def test_up_says_nothing_of_watching_a_run_over_before_it_is_worth_it(tmp_path, monkeypatch, cli) -> None:
+    def fake_run(opts, on_poll=None):
+        on_poll()  # at once: far within WATCH_AFTER_S
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("services.runner.run_services", fake_run)
+    r = cli("up", "--case", "load", "--policy", "greedy", "--days", "1", "--evs", "8", "--out", tmp_path)
+    assert r.code == 130 and "watch it live" not in r.err and "monitor --" not in r.err, r.err
 
 
 def test_monitor_without_a_router_gives_up_after_its_timeout_with_one_line() -> None:

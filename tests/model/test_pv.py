@@ -1,4 +1,4 @@
-"""PV generation (common/pv.py): plant geometry, the weather-class model, the TMY replay, errors."""
+"""PV generation (common/model/pv.py): plant geometry, the weather-class model, the TMY replay, errors."""
 
 from __future__ import annotations
 

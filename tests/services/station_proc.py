@@ -1,6 +1,6 @@
 """A tiny standalone station for the presence tests: plain zenoh + msgpack, as a third-party wallbox would be.
 
-    python tests/station_proc.py --connect tcp/127.0.0.1:PORT --site S --station wb-1 --evs 2
+    python tests/services/station_proc.py --connect tcp/127.0.0.1:PORT --site S --station wb-1 --evs 2
 
 Declares `evfleet/<site>/alive/station/<station>`, then publishes an `EVStatus` map for each of its
 EVs (`<station>-ev-<i>`) every `--every` seconds: plugged, departure an hour ahead, one `seq`

@@ -1,8 +1,8 @@
 """Presence (issue 6, item 2): liveliness tokens tell the live aggregator which stations are gone.
 
 The end-to-end tests use real processes: the router (`python -m services router`) and two stations
-(`tests/station_proc.py`, plain zenoh) as subprocesses, the live aggregator in a thread of this
-process (as tests/test_live.py does), a watcher session here reading telemetry and commands. The
+(`tests/services/station_proc.py`, plain zenoh) as subprocesses, the live aggregator in a thread of this
+process (as tests/services/test_live.py does), a watcher session here reading telemetry and commands. The
 bookkeeping itself (`PresenceState`) is tested alone with a fake clock.
 """
 

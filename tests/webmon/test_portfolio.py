@@ -181,3 +181,25 @@ def test_the_portfolio_json_over_http_with_the_single_site_pages_access_rules() 
         (kind, first), (kind2, status) = read_events(url, 2, auth)
         assert kind == "snapshot" and sorted(first["sites"]) == ["north", "south"]
         assert kind2 == "status" and set(status["sites"]) == {"north", "south"} and "totals" in status
+
+
+def test_the_terminal_and_the_page_total_the_portfolio_alike() -> None:
+    """One definition (`services.monitor.portfolio_totals`): a PV site's charging is no tracking error, and a site
+    gone quiet is left out of the total, in the terminal's portfolio line as on the page."""
+    from zoneinfo import ZoneInfo
+
+    from services.monitor import PortfolioView
+
+    page, line = portfolio(quiet_after_s=30.0), PortfolioView(control_s=1200.0, quiet_after=30.0)
+    events = [tel("north", 0, 20.0, 25.0, at=1000.0),
+              BusEvent("telemetry", Keys("sunny").telemetry, telemetry(0, 40.0, pv=45.0), 1000.0),
+              tel("south", 0, 12.0, 10.0, at=960.0)]  # 40 s before: quiet past 30 s
+    for ev in events:
+        page.apply(ev)
+        line.take(ev.key, ev.message, ev.at)
+    tot = page.status(now=1000.0)["totals"]
+    assert (tot["fleet_kw"], tot["reference_kw"], tot["error_kw"], tot["pv_kw"]) == (60.0, 25.0, -5.0, 45.0)
+    assert tot["counted"] == ["north", "sunny"] and tot["stale"] == ["south"]
+    text = line.line(ZoneInfo(Config().time.timezone), now=1000.0)
+    assert "portfolio of 2: fleet     60.0 kW  ref     25.0 kW  error     -5.0 kW  PV     45.0 kW" in text
+    assert text.endswith("stale south")
