@@ -6,6 +6,8 @@ import re
 import subprocess
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 # A path into the repository, as the docs, docstrings and comments cite one: `common/wire/bus.py`, `docs/ocpp.md`.
 CITED = re.compile(r"(?<![\w/.-])((?:docs|tests|common|services|benchmarks|tools|examples|deploy)/[\w./-]*\w)(\*?)")
@@ -13,9 +15,12 @@ NOT_TEXT = (".csv", ".gz", ".epw", ".png", ".npz", ".zip")
 
 
 def tracked() -> list[Path]:
+    """The repository's text files (git's: tracked, or new and not ignored)."""
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
     out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
                          capture_output=True, text=True, check=True).stdout.split()
-    return [ROOT / f for f in out if not f.endswith(NOT_TEXT) and (ROOT / f).is_file()]
+    return [ROOT / f for f in out if not f.endswith(NOT_TEXT) and not f.startswith(".venv") and (ROOT / f).is_file()]
 
 
 def broken_citations(files: list[Path]) -> list[str]:

@@ -296,7 +296,9 @@ if sys.argv[1] == "unhooked":
 """
 
 
-@pytest.mark.parametrize("hook", ["hooked", "unhooked"])
+# From Python 3.14 a thread entering a finalising interpreter hangs instead of exiting: no abort to show.
+@pytest.mark.parametrize("hook", ["hooked", pytest.param("unhooked", marks=pytest.mark.skipif(
+    sys.version_info >= (3, 14), reason="Python 3.14 hangs such a thread instead of exiting it"))])
 def test_a_process_exits_cleanly_while_a_zenoh_callback_thread_is_ending(hook) -> None:
     r = subprocess.run([sys.executable, "-c", EXIT_SCRIPT, hook], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
