@@ -94,10 +94,12 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
                     killed.set()
 
             sub = z.declare_subscriber(Keys(SITE).ack, on_ack)
-            # 0.02 s per step; without an aggregator the stations go on at that pace.
+            # 0.02 s per step; without an aggregator 0.1 s at least, so that the outage's steps (246 at most) last
+            # longer than the second aggregator takes to start: at the run's pace (5 s) a loaded machine's was
+            # slower, and the stations ended the run on the fail-safe before it joined.
             sim = start_service("charger-sim", "--days", str(DAYS), "--speed", "30000", "--wait-for", "aggregator",
-                           "--ack-timeout", "30", "--stats", str(tmp_path / "sim.json"), *common,
-                           log=tmp_path / "sim.log")
+                                "--ack-timeout", "30", "--absent-step", "0.1", "--stats", str(tmp_path / "sim.json"),
+                                *common, log=tmp_path / "sim.log")
             procs.append(sim)
             assert killed.wait(120), (tmp_path / "agg1.log").read_text()
             first.wait(10)
