@@ -41,8 +41,8 @@ from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
 from common.wire.messages import ROW_DECODERS, Message, MessageError, Rows, decode, encode, unpack_maps
 
 DEFAULT_PORT = 7447
-T = TypeVar("T")
 ROOT = "evfleet"
+T = TypeVar("T")  # what a queue holds (`sliced_get`)
 
 
 # A site name: one key chunk of evfleet/<site>/… (also a user-name part in the secure profile).

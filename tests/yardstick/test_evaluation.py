@@ -65,8 +65,9 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
             ev.runs[name].reward - greedy.reward)
         assert r.vs_greedy_mean == pytest.approx(float(np.mean(diff))), name
     assert rows["greedy"].vs_greedy_mean == 0.0 and rows["mpc"].decision_ms > 0
-    if case is Case.load:  # the model's own decisions, not greedy's
+    if case is Case.load:  # the model's own decisions: not greedy's (−480), nor random's (−545 against −3,103)
         assert not np.array_equal(ev.runs["fqi"].reward, greedy.reward)
+        assert rows["fqi"].reward_mean > 0.5 * rows["random"].reward_mean
     assert rows["latest"].forced_per_day > 0 and rows["oracle"].forced_per_day is None
 
 
@@ -113,7 +114,8 @@ def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_mo
     names = [p["name"] for p in data["policies"]]
     assert names[:3] == ["oracle", "oracle_on_off_schedule", "fqi"] and "mpc" in names
     policies = {p["name"]: p for p in data["policies"]}
-    assert policies["fqi"]["reward_mean"] != policies["greedy"]["reward_mean"]  # the model acted, not greedy
+    assert policies["fqi"]["reward_mean"] != policies["greedy"]["reward_mean"]  # the model acted, not greedy,
+    assert policies["fqi"]["reward_mean"] > 0.5 * policies["random"]["reward_mean"]  # nor at random
     assert (out / "power_day.png").exists() and (out / "soc_ev.png").exists()
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:  # the model's own config and seed: not held out

@@ -44,6 +44,8 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
         # seeds; the paper's −10,184, −4,180): a run that acted like greedy would show 0 everywhere.
         for name in ("fqi", "fqi_paper"):
             assert any(v not in (0.0, None) for v in rows[name]["vs_greedy"]), (case, name)
+        if case != "pv":  # ... and not at random: under a third of its error (load −545 against −7,150 on seed 0)
+            assert all(f > 0.3 * r for f, r in zip(rows["fqi"]["measure"], rows["random"]["measure"], strict=True))
         if case != "pv":
             assert rows["oracle_on_off_schedule"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
         assert len(table_paired(data, case)) == 3
