@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from common.wire.bus import BusConfig, Inbox, Keys, free_port, open_session  # noqa: E402
 from common.wire.guard import RateLimitedLog  # noqa: E402
 from common.wire.messages import Tick  # noqa: E402
+from services.aggregator.learn import lived_transitions  # noqa: E402
 from services.chaos import Sprayer  # noqa: E402
 
 SITE = "soak"
@@ -46,23 +47,6 @@ ABSENT_STEP_S = 0.1  # the stations' pace without an aggregator: the outage span
 def _service(args: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "services", *args], cwd=ROOT, stdin=subprocess.DEVNULL,
                             stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def lived_keys(acks: list[tuple[int, int]], total: int, spd: int, spc: int) -> set[tuple[int, int]]:
-    """(day, control index) of the transitions aggregators lived: between two decisions of one of them,
-    and the final one's last decision (its s' is the closing state). An ack's seq restarts per process."""
-    runs: list[list[int]] = []
-    last = None
-    for seq, step in acks:
-        if last is None or seq <= last:
-            runs.append([])
-        runs[-1].append(step)
-        last = seq
-    keys: set[tuple[int, int]] = set()
-    for n, steps in enumerate(runs):
-        decisions = [k for k in steps if k % spc == 0 and k < total]
-        keys |= {(k // spd, (k % spd) // spc) for k in (decisions if n == len(runs) - 1 else decisions[:-1])}
-    return keys
 
 
 def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: float, out: Path,
@@ -148,8 +132,9 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
     db = sqlite3.connect(out / "agg" / "experience.sqlite")
     rows = db.execute("SELECT day, step FROM transitions WHERE run = ?", (SITE,)).fetchall()
     db.close()
-    expected = lived_keys(acks, total, spd, spc)
+    expected, maybe = lived_transitions(acks, total, spd, spc)
     stored = {tuple(r) for r in rows}
+    lived = expected | (maybe & stored)  # the killed one's last transition, if it stored it before acking
     return {
         "evs": evs, "days": days, "steps": total, "messages": "per EV" if per_ev else "columnar batches",
         "garbage_ratio": garbage, "wall_s": round(wall, 1),
@@ -158,8 +143,8 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
         "stations": {"accepted": st["accepted"], "rejected": st["rejected"]},
         "ack_ms": st.get("ack_ms"), "orphan_steps": st["orphan_steps"], "ack_lost": st["ack_lost"],
         "departures": st["departures"], "deadline_misses": st["deadline_misses"],
-        "experience_rows": len(rows), "lived_control_steps": len(expected),
-        "rows_lost": len(expected - stored), "rows_unexpected": len(stored - expected),
+        "experience_rows": len(rows), "lived_control_steps": len(lived),
+        "rows_lost": len(expected - stored), "rows_unexpected": len(stored - lived),
         "rows_duplicated": len(rows) - len(stored),
     }
 

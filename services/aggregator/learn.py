@@ -257,3 +257,35 @@ class Learning:
             self.refitter.close(timeout)
         finally:
             self.store.close()
+
+
+def lived_transitions(acks: list[tuple[int, int]], total: int, steps_per_day: int,
+                      steps_per_control: int) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
+    """What the store of a lockstep learning run must hold, judged from its acks on the bus (`(seq, step)` in
+    arrival order; an aggregator's seq starts again at 1, so a restart shows): `(keys, maybe)`.
+
+    `keys`: the (day, control index) of every transition an aggregator lived — between two of its own
+    decisions, and the final one's last decision (its s' is the closing state). `maybe`: the transitions a
+    killed aggregator may have stored beyond them — its last acked decision's, when it had taken the next
+    decision (and stored the transition that ends there, which comes before that step's ack) as it died.
+    The check of the restart test and of the soak (`benchmarks/soak.py`)."""
+    runs: list[list[int]] = []
+    last = None
+    for seq, step in acks:
+        if last is None or seq <= last:
+            runs.append([])
+        runs[-1].append(step)
+        last = seq
+
+    def key(k: int) -> tuple[int, int]:
+        return k // steps_per_day, (k % steps_per_day) // steps_per_control
+
+    keys: set[tuple[int, int]] = set()
+    maybe: set[tuple[int, int]] = set()
+    for n, steps in enumerate(runs):
+        decisions = [k for k in steps if k % steps_per_control == 0 and k < total]
+        final = n == len(runs) - 1
+        keys |= {key(k) for k in (decisions if final else decisions[:-1])}
+        if not final and decisions:
+            maybe.add(key(decisions[-1]))
+    return keys, maybe - keys

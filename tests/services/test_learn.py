@@ -139,3 +139,17 @@ def test_up_learn_in_lockstep_is_train(tmp_path, case, days, evs):
     assert model.trained_days == days
     assert all(np.array_equal(a, b) for a, b in zip(model.forest.arrays().values(),
                                                     ref.model.forest.arrays().values(), strict=True))
+
+
+def test_lived_transitions_from_the_acks_of_a_killed_and_a_restarted_aggregator():
+    from services.aggregator.learn import lived_transitions
+
+    spd, spc, total = 8, 2, 16  # two days of 4 control steps
+    first = [(1, 0), (2, 1), (3, 2), (4, 3), (5, 4), (6, 5)]  # killed after acking step 5: its last decision 4
+    second = [(1, 10), (2, 11), (3, 12), (4, 13), (5, 14), (6, 15), (7, 16)]  # joined at 10, acked the close
+    keys, maybe = lived_transitions(first + second, total, spd, spc)
+    # the first lived 0→2 and 2→4; the second 10→12, 12→14, and 14→ the closing state
+    assert keys == {(0, 0), (0, 1), (1, 1), (1, 2), (1, 3)}
+    # 4→6 only if the first took the decision at 6 (storing 4's transition) before the SIGKILL, unacked
+    assert maybe == {(0, 2)}
+    assert lived_transitions(second, total, spd, spc) == ({(1, 1), (1, 2), (1, 3)}, set())  # no restart

@@ -24,6 +24,7 @@ from common.model.config import Case, Config
 from common.sim.simulator import simulated_daily_kwh
 from common.wire.bus import BusConfig, Inbox, Keys, free_port, open_session, router_config
 from services.aggregator.core import AggregatorCore
+from services.aggregator.learn import lived_transitions
 from services.aggregator.service import recover_statuses
 from services.charger_sim.service import LastStatuses, Stations
 from tests.conftest import kill_all, start_service
@@ -32,40 +33,6 @@ SITE = "restart"
 DAYS = 3
 SPD, SPC = 144, 2
 KILL_AT = SPD + 41  # an ack of a simulation step between two control steps, on day 1
-
-
-def _incarnations(acks: list[tuple[int, int]]) -> list[list[int]]:
-    """The acked steps of each aggregator in turn (an aggregator's ack seq starts again at 1)."""
-    out: list[list[int]] = []
-    last_seq = None
-    for seq, step in acks:
-        if last_seq is None or seq <= last_seq:
-            out.append([])
-        out[-1].append(step)
-        last_seq = seq
-    return out
-
-
-def _key(k: int) -> tuple[int, int]:
-    """(day, control index) of the transition whose decision was at step k."""
-    return k // SPD, (k % SPD) // SPC
-
-
-def _expected_keys(acks: list[tuple[int, int]], total: int) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
-    """(keys, maybe): the (day, control index) of every transition an aggregator lived — between two of its own
-    decisions, and the last decision of the final one, whose s' is the closing state — and the transition a
-    killed one may also have stored: its last acked decision's, if it had taken the next decision (and stored
-    the transition that ends there, which comes before its ack) when the SIGKILL landed."""
-    keys: set[tuple[int, int]] = set()
-    maybe: set[tuple[int, int]] = set()
-    runs = _incarnations(acks)
-    for n, steps in enumerate(runs):
-        decisions = [k for k in steps if k % SPC == 0 and k < total]
-        final = n == len(runs) - 1
-        keys |= {_key(k) for k in (decisions if final else decisions[:-1])}
-        if not final and decisions:
-            maybe.add(_key(decisions[-1]))
-    return keys, maybe
 
 
 @pytest.mark.slow
@@ -122,7 +89,7 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     db.close()
     stored = {tuple(r) for r in rows}
     assert len(rows) == len(stored)  # no transition twice
-    expected, maybe = _expected_keys(acks, total)
+    expected, maybe = lived_transitions(acks, total, SPD, SPC)
     assert expected <= stored <= expected | maybe  # none lost, none invented
     # Steps nobody acked ran on the fail-safe. A rejoining aggregator may answer a tick or two the
     # stations sent before its token reached them (they did not wait for those).
@@ -130,8 +97,9 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     assert stats["orphan_steps"] - 3 <= unacked <= stats["orphan_steps"]
 
     log2 = (tmp_path / "agg2.log").read_text()
-    first = _incarnations(acks)[0]
-    before = len({k for k in stored if k <= _key(max(first))})  # the first's transitions, as the store has them
+    restart = next(i for i in range(1, len(acks)) if acks[i][0] <= acks[i - 1][0])  # the second's first ack
+    first_last = max(step for _, step in acks[:restart])
+    before = len({k for k in stored if k <= (first_last // SPD, first_last % SPD // SPC)})  # the first's, stored
     assert f"refit: {before} transitions" in log2  # the model is rebuilt from the store at start-up
     assert "0 already stored" in log2
 
