@@ -5,7 +5,6 @@ loopback, in lockstep. The per-service commands are what `docker-compose.yml` ru
 """
 
 import contextlib
-import signal
 from pathlib import Path
 from typing import Annotated
 
@@ -28,6 +27,14 @@ from services.cli.helpers import (
     resolve_drivers,
 )
 
+
+def _policy_help() -> str:
+    from common.control.registry import policy_names
+
+    return f"A policy by name: {', '.join(policy_names())} (fqi from --model)."
+
+
+PolicyOpt = Annotated[str | None, typer.Option(help=_policy_help())]
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
 ConnectOpt = Annotated[
     list[str] | None,
@@ -76,6 +83,8 @@ def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, re
         raise UserError(f"--store: {exc}") from None
 
 
+STOPPED_REFIT_S = 2.0  # how long a stopped learning aggregator waits for the refit under way
+
 # Where each BusConfig field comes from, for one-line errors: options, or (credentials) the
 # environment — secrets never go on the command line, where `ps` shows them to every user.
 _BUS_SOURCES = {"site": "--site", "mode": "--mode", "connect": "--connect", "listen": "--listen",
@@ -85,10 +94,11 @@ _BUS_SOURCES = {"site": "--site", "mode": "--mode", "connect": "--connect", "lis
 
 def _bus_error(exc) -> str:
     """The first error of a BusConfig ValidationError as one line, named by where the value came from."""
-    e = exc.errors()[0]
-    msg = str(e["msg"]).removeprefix("Value error, ")
-    loc = e["loc"]
-    return f"{_BUS_SOURCES.get(str(loc[0]), loc[0])}: {msg}" if loc else msg
+    from common.model.validation import first_error
+
+    where, msg = first_error(exc)
+    field = where.split(".", 1)[0]
+    return f"{_BUS_SOURCES.get(field, field)}: {msg}" if where else msg
 
 
 def _bus_credentials() -> dict:
@@ -177,20 +187,12 @@ def _service_policy(policy: str | None, model: Path | None, config, case):
         return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
 
 
-def _terminate_on_sigterm() -> None:
-    # SIGTERM (docker stop, `evfleet up` stopping us) unwinds like Ctrl-C, so sessions close in
-    # `finally` and the process never hangs on exit.
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, handler)
-
-
 def _service_errors(fn):
-    """Run a service body; a lost peer is one line and exit 1, Ctrl-C is 130."""
+    """Run a service body; a lost peer is one line and exit 1, Ctrl-C (SIGTERM, SIGHUP) is 130."""
     from common.wire.bus import BusTimeoutError
+    from services.stopping import stop_on_signals
 
-    _terminate_on_sigterm()
+    stop_on_signals()  # docker stop, `evfleet up` stopping us: sessions close in `finally`
     try:
         return fn()
     except BusTimeoutError as exc:
@@ -206,7 +208,7 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
     from common.sim.results import read_summary
     from common.wire.bus import free_port
     from services.mesh import load_sites_file, plan_mesh
-    from services.runner import ServiceError
+    from services.runner import ServiceError, WatchHint
 
     if stations != "sim":
         raise UserError("--sites: the mesh runs the simulated stations (--stations sim)")
@@ -233,9 +235,9 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
                 _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
             except UserError as exc:
                 raise UserError(f"site {site.name!r}: {exc}") from None
-    typer.echo(f"watch it live: evfleet monitor --connect {mesh.endpoint(0)} --site '*'", err=True)
+    hint = WatchHint("'*'", mesh.ports[0], lambda line: typer.echo(line, err=True))
     try:
-        mesh.run()
+        mesh.run(on_poll=hint.poll)
     except ServiceError as exc:
         typer.echo(f"evfleet: error: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -298,7 +300,7 @@ def register(app: typer.Typer) -> None:
 
         from pydantic import ValidationError
 
-        from common.wire.bus import DEFAULT_PORT, BusConfig, open_session
+        from common.wire.bus import DEFAULT_PORT, WAKE_S, BusConfig, open_session
 
         load_cli_config(config)
         # With a config file and no --listen, the file's endpoints stand (a secure profile listens on tls/).
@@ -321,7 +323,9 @@ def register(app: typer.Typer) -> None:
                 meshed = f", meshed with {', '.join(connect)}" if connect else ""
                 typer.echo(f"evfleet router listening on {shown}{meshed} (access control {'on' if acl else 'off'}, "
                            f"user/password {'required' if users else 'off'})", err=True)
-                threading.Event().wait()
+                stop = threading.Event()
+                while not stop.wait(WAKE_S):  # never an untimed wait (common.wire.bus)
+                    pass
 
         _service_errors(body)
 
@@ -507,7 +511,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def aggregator(
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
-        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        policy: PolicyOpt = None,
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
         out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
         feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
@@ -581,12 +585,16 @@ def register(app: typer.Typer) -> None:
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
                                      reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
+        finished = False
         try:
             result = _service_errors(lambda: run_aggregator(
                 cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
+            finished = True
         finally:
             if learning is not None:
-                learning.close()
+                # Stopped: a refit under way is not waited for long (its transitions are stored: the next run
+                # refits them); it runs in a daemon thread, which dies with the process.
+                learning.close(None if finished else STOPPED_REFIT_S)
         if learning is not None:
             typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
                        f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
@@ -598,7 +606,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def up(
         case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
-        policy: Annotated[str | None, typer.Option(help="A baseline by name.")] = None,
+        policy: PolicyOpt = None,
         model: Annotated[Path | None, typer.Option(help="A trained model (the learner's file).")] = None,
         days: Annotated[int | None, typer.Option(min=1, max=3650, help="Days to simulate (default 1; a sessions "
                                                  "replay: the file's days from --start).")] = None,
@@ -641,8 +649,10 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Start a router and the three services as processes, run in lockstep, stop them all."""
         from common.wire.bus import free_port
-        from services.runner import ServiceError, TickWatch, UpOptions, monitor_command, run_services
+        from services.runner import ServiceError, TickWatch, UpOptions, WatchHint, run_services
+        from services.stopping import stop_on_signals
 
+        stop_on_signals()  # SIGTERM, SIGHUP: stop the children as Ctrl-C does
         check_out_dir(out_dir)
         if stations not in STATIONS:
             raise UserError(f"--stations: {stations!r}: choose {', '.join(STATIONS)}")
@@ -693,8 +703,8 @@ def register(app: typer.Typer) -> None:
         opts.misfits = misfits
         if reference != "sim":
             _up_reference(opts, reference, cfg)
-        # The router's port is random unless --port: say how to watch this very run.
-        typer.echo(f"watch it live: {monitor_command(opts.site, opts.port)}", err=True)
+        # The router's port is random unless --port: say how to watch this very run, once it is worth it.
+        hint = WatchHint(opts.site, opts.port, lambda line: typer.echo(line, err=True))
         total = cfg.time.calendar().day_start_step(days)
         with progress() as bar:
             task = bar.add_task(f"{opts.case.value} over the bus: simulated steps", total=total)
@@ -702,6 +712,7 @@ def register(app: typer.Typer) -> None:
             watch = None if bar.disable else TickWatch(opts.site, opts.port).start()
 
             def on_poll() -> None:
+                hint.poll()
                 if watch is not None:
                     with contextlib.suppress(Exception):  # cosmetic: never fails the run
                         bar.update(task, completed=watch.steps)

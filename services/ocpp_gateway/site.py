@@ -700,6 +700,7 @@ def limit_of(entry: StationEntry, power_kw: float, unit: str | None = None) -> f
 
 
 def kw_of(entry: StationEntry, limit: float, unit: str | None = None) -> float:
+    """The kW of a limit in the station's unit (or `unit`): `limit_of` undone."""
     if (unit or entry.rate_unit or "W") == "W":
         return limit / 1000.0
     return limit * entry.voltage_v * entry.phases / 1000.0

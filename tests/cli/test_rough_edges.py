@@ -91,7 +91,6 @@ def test_the_aggregator_falls_back_to_greedy_naming_a_text_model_once(tmp_path, 
         raise KeyboardInterrupt  # stop here: the service would now join the bus
 
     monkeypatch.setattr("services.aggregator.service.run_aggregator", fake_run)
-    monkeypatch.setattr("services.cli.bus._terminate_on_sigterm", lambda: None)
     r = cli("aggregator", "--model", text, "--evs", "8", "--connect", "tcp/127.0.0.1:9")
     assert r.code == 130
     assert len(r.err_lines) == 1 and r.err_lines[0].count(str(text)) == 1, r.err
@@ -118,19 +117,35 @@ def test_up_prints_the_monitor_line_of_its_own_router_and_site(tmp_path, monkeyp
 
     def fake_run(opts, on_poll=None):
         used.append(opts)
+        on_poll()  # the run is going past WATCH_AFTER_S (0 here)
+        on_poll()
         raise KeyboardInterrupt
 
     monkeypatch.setattr("services.runner.run_services", fake_run)
+    monkeypatch.setattr("services.runner.WATCH_AFTER_S", 0.0)
     r = cli("up", "--case", "load", "--policy", "greedy", "--days", "1", "--evs", "8", "--out", tmp_path)
     assert r.code == 130
     opts = used[0]
     assert opts.port  # chosen before the run, so that it can be printed
-    line = r.err_lines[0]
+    line, web = r.err_lines[:2]  # once, however often polled
     assert line == f"watch it live: evfleet monitor --connect {local_endpoint(opts.port)} --site {opts.site}"
+    assert web == (f"  or in a browser: evfleet monitor --web --connect {local_endpoint(opts.port)} --site "
+                   f"{opts.site} (it prints the page's URL)")
+    assert sum("watch it live" in e for e in r.err_lines) == 1
     agg = service_commands(opts, opts.port)["aggregator"]  # what the telemetry's publisher is told
     shown = line.split()
     assert shown[shown.index("--connect") + 1] == agg[agg.index("--connect") + 1]
     assert shown[shown.index("--site") + 1] == agg[agg.index("--site") + 1]
+
+
+def test_up_says_nothing_of_watching_a_run_over_before_it_is_worth_it(tmp_path, monkeypatch, cli) -> None:
+    def fake_run(opts, on_poll=None):
+        on_poll()  # at once: far within WATCH_AFTER_S
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("services.runner.run_services", fake_run)
+    r = cli("up", "--case", "load", "--policy", "greedy", "--days", "1", "--evs", "8", "--out", tmp_path)
+    assert r.code == 130 and "watch it live" not in r.err and "monitor --" not in r.err, r.err
 
 
 def test_monitor_without_a_router_gives_up_after_its_timeout_with_one_line() -> None:
@@ -339,3 +354,14 @@ def test_reproduction_tables_give_one_seed_no_spread() -> None:
     one, two = format_tables(_tables_data(1)), format_tables(_tables_data(2))
     assert "1 (1 seed)" in one and "100.0% (1 seed)" in one and "± 0" not in one
     assert "1 ± 0" in two and "(1 seed)" not in two
+
+
+def test_reproduce_without_the_drl_extra_says_so_with_the_install_line_intact(tmp_path, monkeypatch, cli) -> None:
+    def stop(*_a, **_k):
+        raise KeyboardInterrupt  # the note is out: no need to run it
+
+    monkeypatch.setattr("common.learn.dqn.available", lambda: False)
+    monkeypatch.setattr("common.yardstick.reproduce.reproduce", stop)
+    r = cli("reproduce", "--quick", "--out", tmp_path / "rep")
+    notes = [line for line in r.err_lines if "DQN left out" in line]
+    assert len(notes) == 1 and "pip install -e '.[drl]'" in notes[0], r.err  # markup ate `[drl]`

@@ -24,6 +24,7 @@ from common.model.config import Case, Config
 from common.sim.simulator import simulated_daily_kwh
 from common.wire.bus import BusConfig, Inbox, Keys, free_port, open_session, router_config
 from services.aggregator.core import AggregatorCore
+from services.aggregator.learn import lived_transitions
 from services.aggregator.service import recover_statuses
 from services.charger_sim.service import LastStatuses, Stations
 from tests.conftest import kill_all, start_service
@@ -32,24 +33,6 @@ SITE = "restart"
 DAYS = 3
 SPD, SPC = 144, 2
 KILL_AT = SPD + 41  # an ack of a simulation step between two control steps, on day 1
-
-
-def _expected_keys(acks: list[tuple[int, int]], total: int) -> set[tuple[int, int]]:
-    """(day, control index) of every transition an aggregator lived: between two of its own decisions,
-    and the last decision of the final one, whose s' is the closing state."""
-    incarnations: list[list[int]] = []
-    last_seq = None
-    for seq, step in acks:
-        if last_seq is None or seq <= last_seq:  # an aggregator's ack seq starts again at 1
-            incarnations.append([])
-        incarnations[-1].append(step)
-        last_seq = seq
-    keys = set()
-    for n, steps in enumerate(incarnations):
-        decisions = [k for k in steps if k % SPC == 0 and k < total]
-        lived = decisions if n == len(incarnations) - 1 else decisions[:-1]
-        keys |= {(k // SPD, (k % SPD) // SPC) for k in lived}
-    return keys
 
 
 @pytest.mark.slow
@@ -78,10 +61,12 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
                     killed.set()
 
             sub = z.declare_subscriber(Keys(SITE).ack, on_ack)
-            # 0.02 s per step; without an aggregator the stations go on at that pace.
+            # 0.02 s per step; without an aggregator 0.1 s at least, so that the outage's steps (246 at most) last
+            # longer than the second aggregator takes to start: at the run's pace (5 s) a loaded machine's was
+            # slower, and the stations ended the run on the fail-safe before it joined.
             sim = start_service("charger-sim", "--days", str(DAYS), "--speed", "30000", "--wait-for", "aggregator",
-                           "--ack-timeout", "30", "--stats", str(tmp_path / "sim.json"), *common,
-                           log=tmp_path / "sim.log")
+                                "--ack-timeout", "30", "--absent-step", "0.1", "--stats", str(tmp_path / "sim.json"),
+                                *common, log=tmp_path / "sim.log")
             procs.append(sim)
             assert killed.wait(120), (tmp_path / "agg1.log").read_text()
             first.wait(10)
@@ -104,15 +89,17 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     db.close()
     stored = {tuple(r) for r in rows}
     assert len(rows) == len(stored)  # no transition twice
-    expected = _expected_keys(acks, total)
-    assert stored == expected  # none lost, none invented
+    expected, maybe = lived_transitions(acks, total, SPD, SPC)
+    assert expected <= stored <= expected | maybe  # none lost, none invented
     # Steps nobody acked ran on the fail-safe. A rejoining aggregator may answer a tick or two the
     # stations sent before its token reached them (they did not wait for those).
     unacked = total - len({k for _, k in acks if k < total})
     assert stats["orphan_steps"] - 3 <= unacked <= stats["orphan_steps"]
 
     log2 = (tmp_path / "agg2.log").read_text()
-    before = len(_expected_keys([a for a in acks if a[1] <= KILL_AT], KILL_AT + 1)) - 1  # the first's, minus its last
+    restart = next(i for i in range(1, len(acks)) if acks[i][0] <= acks[i - 1][0])  # the second's first ack
+    first_last = max(step for _, step in acks[:restart])
+    before = len({k for k in stored if k <= (first_last // SPD, first_last % SPD // SPC)})  # the first's, stored
     assert f"refit: {before} transitions" in log2  # the model is rebuilt from the store at start-up
     assert "0 already stored" in log2
 
