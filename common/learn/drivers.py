@@ -201,10 +201,10 @@ class DriverModel:
         x = prediction_design(self, facts)
         f = self.forest_
         out = {}
+        bounds = np.concatenate([self._starts, [f.n_trees]])  # each (target, level)'s first tree, and the end
         for t in targets:  # only the trees of the targets asked for (control reads the stay alone)
             i = self.targets.index(t)
-            groups = self._starts[i * m:(i + 1) * m + 1] if (i + 1) * m < self._starts.size else \
-                np.concatenate([self._starts[i * m:], [f.n_trees]])
+            groups = bounds[i * m:(i + 1) * m + 1]
             roots = f.roots[groups[0]:groups[-1]]
             leaves = walk(x, roots, f.feature, f.threshold, f.left, f.right, self.missing_left_)
             raw = np.add.reduceat(f.value[leaves], groups[:-1] - groups[0], axis=1)
