@@ -4,11 +4,14 @@ Two of openleadr 0.5.36's methods are replaced (pinned: they are its internals):
 so that a VTN that cannot be reached, an HTTP error, a payload that fails the OpenADR schema, a bad
 signature or a foreign certificate are each counted and logged by reason (openleadr only logs them)
 and the VTN's HTTP `Date` gives its clock; `_on_event`, so that the decisions and the response codes
-are `VenCore`'s. Registration, polling, reports and re-registration stay openleadr's.
+are `VenCore`'s. Registration, polling and reports stay openleadr's; its re-registration (a VTN that
+restarted or forgot us asks for it) is wrapped: openleadr's reads a loop only its `run` sets, and starts
+a second report worker beside the first.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import email.utils
 import time
@@ -86,6 +89,15 @@ class Ven(OpenADRClient):
             self._fault("vtn_error", f"{message_type}: {response.get('response_code')} "
                                      f"{response.get('response_description')}")
         return message_type, payload
+
+    async def create_party_reregistration(self, registration_id=None):
+        self.core.counts["reregistration"] += 1
+        self.log(f"VTN {self.vtn_url} asked us to register again")
+        self.loop = asyncio.get_running_loop()
+        old = getattr(self, "report_queue_task", None)
+        if old is not None:
+            old.cancel()
+        await super().create_party_reregistration(registration_id)
 
     async def update_report(self, report_request_id):
         if not self.has_reading():

@@ -46,12 +46,18 @@ class LabVtn:
     reports: dict[str, list[tuple[datetime, float]]] = field(default_factory=dict)
     opts: dict[str, str] = field(default_factory=dict)  # event id → the VEN's last opt
     registered: list[str] = field(default_factory=list)
+    forgotten: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
-        extra = {"ven_lookup": self._lookup} if self.ven_fingerprints else {}
         self.server = OpenADRServer(vtn_id=self.vtn_id, http_host=self.host, http_port=self.port,
                                     requested_poll_freq=timedelta(seconds=self.poll_s), show_fingerprint=False,
-                                    **self.tls, **extra)
+                                    **self.tls)
+        # openleadr keeps a `ven_lookup` given to its constructor on the VTNService *class*: every later server in
+        # the process would ask a dead lab's lookup and send its VENs re-registration requests. Ours goes on this
+        # server's own services. Over TLS without fingerprints there is none (openleadr would refuse every VEN).
+        if self.ven_fingerprints or not self.tls.get("http_cert"):
+            for service in self.server.services.values():
+                service.ven_lookup = self._lookup
         self.server.app.middlewares.extend(self.middlewares)
         # Our own event queue (openleadr's "external" polling): openleadr's internal one dates the events' status
         # from the wall clock and drops the "completed" ones, which a simulated day's all are.
@@ -81,6 +87,7 @@ class LabVtn:
         name = payload.get("ven_name") or ""
         if self.ven_names and name not in self.ven_names:
             return False
+        self.forgotten.discard(name)
         if name not in self.registered:
             self.registered.append(name)
             if self.on_enrol is not None:
@@ -88,10 +95,20 @@ class LabVtn:
         return name, f"reg-{name}"
 
     def _lookup(self, ven_id: str) -> dict:
-        if ven_id not in self.ven_fingerprints:
-            return {}
-        return {"ven_id": ven_id, "ven_name": ven_id, "fingerprint": self.ven_fingerprints[ven_id],
-                "registration_id": f"reg-{ven_id}"}
+        """What the VTN knows of a VEN: without a registration id (a VEN it never registered, or `forget`s) openleadr
+        answers the VEN's next request with oadrRequestReregistration."""
+        info = {"ven_id": ven_id, "ven_name": ven_id}
+        if self.ven_fingerprints:
+            if ven_id not in self.ven_fingerprints:
+                return {}
+            info["fingerprint"] = self.ven_fingerprints[ven_id]
+        if (self.ven_fingerprints or ven_id in self.registered) and ven_id not in self.forgotten:
+            info["registration_id"] = f"reg-{ven_id}"
+        return info
+
+    def forget(self, ven_id: str) -> None:
+        """Drop a VEN's registration, as a restarted VTN would; its events stay queued for it."""
+        self.forgotten.add(ven_id)
 
     def _register_report(self, ven_id, resource_id, measurement, unit, scale, min_sampling_interval,
                          max_sampling_interval):

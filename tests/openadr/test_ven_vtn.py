@@ -106,6 +106,20 @@ def test_a_vtn_down_at_start_gives_no_schedule_until_it_is_up_then_the_event_arr
     assert any("not registered" in line and "trying again" in line for line in ven.lines)
 
 
+def test_a_vtn_that_forgets_the_ven_gets_it_registered_again_and_its_next_event_answered(bus, ven):
+    with lab_vtn(poll_s=1) as vt:
+        ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2))
+        ven.wait(lambda: SITE in vt.vtn.registered, what="the registration")
+        vt.call(vt.vtn.forget, SITE)  # as a restarted VTN: the next poll is answered with oadrRequestReregistration
+        ven.wait(lambda: SITE not in vt.vtn.forgotten, what="the VEN registering again")
+        eid = vt.call(vt.vtn.send, SITE, curve_intervals(grid_now(), STEP, [7.5] * 3))
+        ven.wait(lambda: vt.vtn.opts.get(eid) == "optIn", what="the answer to the event sent after")
+        ven.wait(lambda: any(m.values_kw == [7.5] * 3 for _, m in ven.refs), what="the event's curve published")
+    counts = ven.finish()
+    assert counts["reregistration"] == 1 and counts["opt_in"] == 1
+    assert any("asked us to register again" in line for line in ven.lines)
+
+
 def test_malformed_past_broken_and_overlapping_events_each_handled_logged_and_counted(bus, ven):
     garble = {"polls": 0}
 
