@@ -35,6 +35,17 @@ Two sources, picked by `config.pv.source`:
 Both sources forecast the class day-ahead (I2) from stream ("forecast", d): the true class with
 probability `forecast_accuracy`, otherwise one of the other two, uniformly.
 
+Reproducible across machines: numpy computes the transcendental functions pvlib's solar position
+and irradiance use (exp, log, arccos, arcsin, arctan, tan, …) with different code on different CPUs
+(AVX-512 SVML kernels, or the C library's), so the same irradiance can differ in its last bits from
+one machine to another — and a learner trained on PV differs from the first tree split the bits
+flip. Every irradiance (W/m²) is therefore rounded, where it is computed, to a grid of
+`IRRADIANCE_QUANTUM_W_M2` (1 mW/m², a millionth of a clear sky's peak, far below what any
+pyranometer resolves), and the model's clear-sky index to `INDEX_QUANTUM`: a last-bit difference
+moves a value across a grid boundary with a probability of about 10⁻⁹ per value, and everything
+computed from the rounded values (kW = POA × kWp × PR / 1000, the day's class) is plain IEEE
+arithmetic, the same everywhere.
+
 Speed: solar position and clear sky are computed for blocks of `_BLOCK_DAYS` calendar days in one
 vectorised pvlib call and cached (`functools.lru_cache`, keyed by the dates, the time grid and the
 plant geometry — not the plant size, which only scales), so `day()` costs well under a
@@ -79,6 +90,8 @@ _INDEX_MAX = 1.1  # upper clip of the model's clear-sky index (cloud enhancement
 _CLEAR_THRESHOLD = 0.8  # TMY daily clear-sky index above which a day is class 3
 _PARTLY_THRESHOLD = 0.5  # … above which a day is class 2
 _MAX_IRRADIANCE = 2000.0  # W/m²; larger EPW values are missing-data codes (9999) or corrupt
+IRRADIANCE_QUANTUM_W_M2 = 1e-3  # the grid of every irradiance (module doc: reproducible across machines)
+INDEX_QUANTUM = 1e-6  # the grid of the model's clear-sky index and of the expected daily yield's index
 _CUM_DAYS = np.array([0, 31, 59, 90, 120, 151, 181, 212, 243, 273, 304, 334])  # non-leap year
 
 
@@ -166,6 +179,12 @@ def _locate(config: Config, d: int) -> tuple[int, int]:
     return block, row
 
 
+def _on_grid(a: np.ndarray, quantum: float) -> np.ndarray:
+    """`a` rounded to multiples of `quantum`: exact IEEE steps only (a division, a rint, a product), so
+    inputs that differ in their last bits give the same values unless they straddle a grid boundary."""
+    return np.rint(np.asarray(a, dtype=np.float64) / quantum) * quantum
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.flags.writeable = False
@@ -178,7 +197,7 @@ def _poa(site: _Site, zenith: np.ndarray, azimuth: np.ndarray, dni, ghi, dhi) ->
         site.tilt_deg, site.azimuth_deg, zenith, azimuth, dni, ghi, dhi, model="isotropic"
     )
     poa = np.nan_to_num(np.asarray(irr["poa_global"], dtype=np.float64), nan=0.0)
-    return np.where(zenith < 90.0, np.clip(poa, 0.0, None), 0.0)
+    return _on_grid(np.where(zenith < 90.0, np.clip(poa, 0.0, None), 0.0), IRRADIANCE_QUANTUM_W_M2)
 
 
 @lru_cache(maxsize=512)
@@ -209,7 +228,7 @@ def _geometry(site: _Site, grid: _Grid, block: int) -> _Geometry:
         unix_s=_frozen(unix_s),
         zenith=_frozen(zen.reshape(shape)),
         azimuth=_frozen(azi.reshape(shape)),
-        cs_ghi=_frozen(np.clip(ghi, 0.0, None).reshape(shape)),
+        cs_ghi=_frozen(_on_grid(np.clip(ghi, 0.0, None), IRRADIANCE_QUANTUM_W_M2).reshape(shape)),
         cs_poa=_frozen(poa.reshape(shape)),
     )
 
@@ -278,7 +297,7 @@ class _ModelSource:
         if n > 1:
             b, a = [sd * math.sqrt(1.0 - self._phi**2)], [1.0, -self._phi]
             x[1:], _ = lfilter(b, a, eps[1:], zi=[self._phi * x[0]])
-        return np.clip(mean + x, 0.0, _INDEX_MAX)
+        return _on_grid(np.clip(mean + x, 0.0, _INDEX_MAX), INDEX_QUANTUM)
 
     def day(self, d: int) -> PVDay:
         wc = self.weather_class(d)
@@ -394,6 +413,7 @@ def _tmy_block(
 
     ghi, dni, dhi = interp(tmy.ghi), interp(tmy.dni), interp(tmy.dhi)
     poa = _poa(site, zen, geom.azimuth.ravel(), dni, ghi, dhi)
+    ghi = _on_grid(ghi, IRRADIANCE_QUANTUM_W_M2)
     shape = geom.unix_s.shape
     return _frozen(poa.reshape(shape)), _frozen(ghi.reshape(shape))
 
@@ -451,5 +471,6 @@ def expected_daily_kwh_per_kwp(config: Config, days: range) -> float:
     p = np.asarray(pv.transitions, dtype=np.float64)
     w, v = np.linalg.eig(p.T)
     pi = np.abs(np.real(v[:, int(np.argmin(np.abs(w - 1.0)))]))
-    index = float(pi @ np.asarray(pv.class_clear_sky_index) / pi.sum())
+    # LAPACK's eigenvectors differ in their last bits with the BLAS kernels of the CPU: the index on its grid.
+    index = float(_on_grid(pi @ np.asarray(pv.class_clear_sky_index) / pi.sum(), INDEX_QUANTUM))
     return float(np.mean([clear_sky_kw(cfg, d).sum() * step_h for d in days])) * index

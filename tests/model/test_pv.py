@@ -12,7 +12,7 @@ import pvlib
 import pytest
 
 from common.model.config import Config, parse_config
-from common.model.pv import PVDataError, PVDay, PVSource, clear_sky_kw, make_pv_source, tmy_path
+from common.model.pv import IRRADIANCE_QUANTUM_W_M2, PVDataError, PVDay, PVSource, clear_sky_kw, make_pv_source, tmy_path
 
 STEP_H = 10 / 60  # default δs in hours
 LA = "America/Los_Angeles"
@@ -115,8 +115,9 @@ def test_clear_sky_matches_pvlib_directly(base: Config) -> None:
     poa = pvlib.irradiance.get_total_irradiance(
         pv.tilt_deg, pv.azimuth_deg, sp["apparent_zenith"], sp["azimuth"], cs["dni"], cs["ghi"], cs["dhi"]
     )["poa_global"].iloc[0]
-    expected = pv.plant_size_kwp(base.fleet.n_evs) * poa / 1000 * pv.performance_ratio
-    assert clear_sky_kw(base, d)[k] == pytest.approx(expected, rel=1e-9)
+    scale = pv.plant_size_kwp(base.fleet.n_evs) / 1000 * pv.performance_ratio
+    # POA on its grid (common/model/pv.py: reproducible across machines): within half a quantum
+    assert clear_sky_kw(base, d)[k] == pytest.approx(poa * scale, abs=0.5 * IRRADIANCE_QUANTUM_W_M2 * scale * 1.001)
 
 
 def test_clear_sky_energy_plausible_and_linear(base: Config) -> None:
