@@ -7,9 +7,12 @@ config (its seed gives the fleet, its trips and the weather): day 0 is a warm-up
 
 **Held out.** The evaluation seed must differ from the training seed, so that the evaluated fleet
 and days were never seen in training. The rule the tools apply: `evfleet evaluate` refuses a model
-whose recorded config digest equals the evaluation config's (same config, same seed), and warns
-when the evaluation seed equals the model learner's `random_state` (which `evfleet train` sets to
-the training seed). `evfleet reproduce` trains with seed s and evaluates with `s + EVAL_SEED_OFFSET`.
+whose recorded config digest equals the evaluation config's (same config, same seed), and refuses
+an evaluation seed equal to the model learner's `random_state` (which `evfleet train` sets to the
+training seed) whatever the fleet size: the EVs' draws do not depend on it, so another `--evs` on
+the training seed runs on the trained-on drivers (a sessions replay's drivers are the file's: there
+the held-out days are the dates). `evfleet reproduce` trains with seed s and evaluates with
+`s + EVAL_SEED_OFFSET`.
 
 **Rows.** `oracle` is the continuous program (the bound on every policy: its figures are the
 solver's schedule, not a simulation); `oracle_on_off_schedule` is the on/off oracle's own per-EV

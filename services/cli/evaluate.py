@@ -95,9 +95,11 @@ def register(app: typer.Typer) -> None:
         if qmodel is not None and qmodel.config_digest == cfg.digest():
             raise UserError(f"--seed: the model {model} was trained on exactly this configuration and seed "
                             f"({eval_seed}); evaluate on held-out days with another --seed")
-        if train_seed is not None and train_seed == eval_seed:
-            err.print(f"warning: evaluation seed {eval_seed} equals the model's training seed: the days may not be "
-                      "held out")
+        if train_seed is not None and train_seed == eval_seed and cfg.fleet.source != "sessions":
+            # The seed draws the EVs and their trips (whatever the fleet size): these would be the trained-on ones.
+            raise UserError(f"--seed: evaluation seed {eval_seed} equals the model's training seed, so the drivers are "
+                            f"the ones it trained on (at any --evs); pass another --seed (default: training seed + "
+                            f"{EVAL_SEED_OFFSET})")
         driver_model = resolve_drivers(drivers, cfg, model, needed=qmodel is not None and qmodel.reads_drivers)
         if (dqn is not None or opts.dqn_days) and not dqn_mod.available():
             raise UserError(f"--dqn/--dqn-days: {dqn_mod.INSTALL_HINT}")
