@@ -27,9 +27,21 @@ Two programs, both written per EV per simulation step with the SOC chain across 
   simulator holds an action for a control step); that breaks the network structure, so that
   variant is a MILP.
 
-The on/off model counts the partial last step of a charge to 100% as a full step of P; its
-schedule executed per EV with the simulator's physics (an EV takes only what fits) gives the
-reported `reward`, which the continuous objective bounds. `objective` is the model's own value.
+**The on/off bound and its replay.** `objective` is the on/off program's optimum, the bound of an
+on/off fleet (`objective_bound` and `mip_gap` say how far from proved it is: 0 for the network LP,
+whose basic optimum is integral; HiGHS's own gap for a MILP); `model_fleet_kw` and
+`model_reward_per_day` are that program's own fleet power (P·n) and reward per day. The model counts
+the partial last step of a charge to 100% as a full step of P. Its schedule executed per EV with the
+simulator's physics (an EV takes only what fits) gives `fleet_kw` and the reported `reward`: on those
+partial steps the fleet draws less than planned, with no EV put on to make it up, so the replayed
+schedule tracks worse than the bound, and worse than policies that see the real draw (MPC, FQI). The
+replay is one more row of an evaluation, not a yardstick (`common.yardstick.run`). The bound is of
+the whole-step model, a fleet whose EVs draw P at every step they are on. A simulated fleet's EVs
+also draw the part-step that fills a battery (and may fill one at work, which the program's
+whole-step stays do not allow): those levels lie outside the program, so against a simulated fleet
+the bound is checked, not proved. On a small fleet they matter: with 8 EVs on the load case, greedy,
+MPC and the replay itself exceed it (tests/yardstick/test_evaluation.py); on the 100-EV evaluations
+of docs/results none does.
 
 Targets are hard wherever they are physically reachable; where a target is out of reach even
 charging at full power at every plugged step since the horizon start (of that program's kind:
@@ -258,7 +270,13 @@ class OracleSolution:
     step_min: int
     max_fractionality: float = 0.0  # on/off: largest distance of an x from {0, 1}
     pv_utilisation_per_day: np.ndarray | None = field(default=None)
-    objective_bound: float | None = None  # a mixed fleet's MILP: the best `objective` possible (reward units)
+    objective_bound: float | None = None  # on/off: the best `objective` possible (reward units; the LP's: itself)
+    mip_gap: float | None = None  # on/off: |objective_bound − objective| / |objective| (0: proved optimal)
+    model_fleet_kw: np.ndarray | None = None  # on/off: the program's own fleet power per step (P·n), kW
+    # on/off: the program's own reward per day, from `model_fleet_kw` (sums to `objective`; a mixed fleet's tracking
+    # objective is the square's piecewise-linear form through the integer kW, within 0.25 kW² a step of it)
+    model_reward_per_day: np.ndarray | None = None
+    model_pv_utilisation_per_day: np.ndarray | None = None  # on/off, case pv: the program's own per day
 
     @property
     def reward(self) -> float:
@@ -271,6 +289,23 @@ class OracleSolution:
             return None
         total = float(self.signal_kw.sum())
         return float(np.minimum(self.signal_kw, self.fleet_kw).sum() / total) if total > 0 else None
+
+    def replay_loss(self, from_step: int = 0) -> dict | None:
+        """On/off: why the schedule replayed with the simulator's physics falls short of the program's optimum,
+        from simulation step `from_step` on: the steps where the EVs draw less than the model's P·n (the partial
+        last step of a charge to full, counted as a full step in the model), the energy short, and the reward
+        of the model and of the replay in all and on those steps alone."""
+        if self.model_fleet_kw is None:
+            return None
+        model, real, signal = (a[from_step:] for a in (self.model_fleet_kw, self.fleet_kw, self.signal_kw))
+        short = model - real > 1e-9
+        dt_h = self.step_min / 60.0
+        r_model, r_real = reward(self.case, model, signal), reward(self.case, real, signal)
+        return {"steps": int(model.size), "short_steps": int(short.sum()),
+                "kwh_short": float((model - real)[short].sum() * dt_h),
+                "model_reward": float(r_model.sum()), "replay_reward": float(r_real.sum()),
+                "model_reward_short_steps": float(r_model[short].sum()),
+                "replay_reward_short_steps": float(r_real[short].sum())}
 
     def control_counts(self, mode: str = "first") -> np.ndarray:
         """The fleet count per control step: the first step's `n` ("first"), the rounded mean ("mean")
@@ -377,21 +412,39 @@ def _per_day(h: Horizon, values: np.ndarray) -> np.ndarray:
     return values.reshape(h.days, -1).sum(axis=1)
 
 
+def _pv_utilisation(h: Horizon, fleet_kw: np.ndarray) -> np.ndarray | None:
+    if h.case is not Case.pv:
+        return None
+    pv_day = _per_day(h, h.signal_kw)
+    used = _per_day(h, np.minimum(h.signal_kw, fleet_kw))
+    return np.divide(used, pv_day, out=np.full(h.days, np.nan), where=pv_day > 0)
+
+
+def _mip_gap(objective: float, bound: float | None) -> float | None:
+    if bound is None or not np.isfinite(bound):
+        return None
+    return max(0.0, abs(bound - objective)) / max(abs(objective), 1e-9)
+
+
 def _finish(h: Horizon, *, on_off: bool, hold: bool, power: sp.csr_matrix, n_on: np.ndarray, objective: float,
-            misses: list[Miss], solve_s: float, build_s: float, status: str, frac: float = 0.0) -> OracleSolution:
+            misses: list[Miss], solve_s: float, build_s: float, status: str, frac: float = 0.0,
+            model_kw: np.ndarray | None = None, bound: float | None = None) -> OracleSolution:
+    """The solution's figures: the schedule executed (`fleet_kw`, `reward_per_day`) and, for on/off, the
+    program's own (`model_kw`: its fleet power per step; `bound`: the best objective possible)."""
     fleet_kw = np.asarray(power.sum(axis=0)).ravel()
     r = reward(h.case, fleet_kw, h.signal_kw)
-    util = None
-    if h.case is Case.pv:
-        pv_day = _per_day(h, h.signal_kw)
-        used = _per_day(h, np.minimum(h.signal_kw, fleet_kw))
-        util = np.divide(used, pv_day, out=np.full(h.days, np.nan), where=pv_day > 0)
+    util = _pv_utilisation(h, fleet_kw)
+    model: dict = {}
+    if model_kw is not None:
+        model = dict(model_fleet_kw=model_kw, model_reward_per_day=_per_day(h, reward(h.case, model_kw, h.signal_kw)),
+                     model_pv_utilisation_per_day=_pv_utilisation(h, model_kw), objective_bound=bound,
+                     mip_gap=_mip_gap(objective, bound))
     return OracleSolution(
         case=h.case, days=h.days, on_off=on_off, hold_control_step=hold, fleet_kw=fleet_kw,
         signal_kw=h.signal_kw, power_kw=power, n_on=n_on, objective=objective, reward_per_day=_per_day(h, r),
         misses=misses, solve_seconds=solve_s, build_seconds=build_s, status=status,
         steps_per_control=h.config.time.steps_per_control, step_min=h.step_min, max_fractionality=frac,
-        pv_utilisation_per_day=util,
+        pv_utilisation_per_day=util, **model,
     )
 
 
@@ -590,23 +643,29 @@ def _solve_on_off(h: Horizon, hold: bool, t0: float, time_limit: float) -> Oracl
                    options={"time_limit": time_limit, "mip_rel_gap": 1e-6})
         ok = res.status == 0 or (res.status == 1 and res.x is not None)
         status = "optimal" if res.status == 0 else f"time limit ({res.message})"
+        dual = getattr(res, "mip_dual_bound", None)
     else:
         from scipy.optimize import linprog
 
         res = linprog(cost, A_eq=a, b_eq=np.zeros(n_rows), bounds=np.column_stack([lb, ub]), method="highs-ds")
         ok = res.status == 0
         status = "optimal"
+        dual = res.fun if ok else None  # the LP's optimum bounds its integer points; integral: it is one
     solve_s = time.perf_counter() - t1
     if not ok:
         raise _infeasible(h, "HiGHS", res.message)
     x = res.x[:m]
     frac = float(np.max(np.minimum(x, 1.0 - x), initial=0.0))
     on = x > 0.5
-    objective = -(float(res.fun) + const)  # reward units: −Σ (P_ref − P n)², or Σ min(PV, P n)
     power = _execute_on_off(h, pair_stay, _pair_ev, pair_k, on)
     n_on = np.bincount(pair_k[on], minlength=n_k)
+    model_kw = h.power_kw * n_on.astype(np.float64)
+    # reward units: −Σ (P_ref − P n)², or Σ min(PV, P n); a fractional LP point (never seen) is valued as rounded
+    objective = -(float(res.fun) + const) if frac <= INTEGRALITY_TOL else float(reward(h.case, model_kw,
+                                                                                        h.signal_kw).sum())
+    bound = None if dual is None or not np.isfinite(dual) else -(float(dual) + const)
     return _finish(h, on_off=True, hold=hold, power=power, n_on=n_on, objective=objective, misses=misses,
-                   solve_s=solve_s, build_s=build_s, status=status, frac=frac)
+                   solve_s=solve_s, build_s=build_s, status=status, frac=frac, model_kw=model_kw, bound=bound)
 
 
 def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
@@ -689,11 +748,11 @@ def _solve_mixed(h: Horizon, t0: float, time_limit: float) -> OracleSolution:
     objective = -(float(res.fun) + const) if h.case is not Case.pv else -float(res.fun)
     power = _execute_on_off(h, pair_stay, pair_ev, pair_k, x)
     n_on = np.bincount(pair_k[x > 0], minlength=n_k)
-    sol = _finish(h, on_off=True, hold=False, power=power, n_on=n_on, objective=objective, misses=misses,
-                  solve_s=solve_s, build_s=build_s, status=status, frac=frac)
+    model_kw = np.bincount(pair_k, weights=kw * x, minlength=n_k)
     if bound is not None and np.isfinite(bound):
-        sol.objective_bound = -(float(bound) + const) if h.case is not Case.pv else -float(bound)
-    return sol
+        bound = -(float(bound) + const) if h.case is not Case.pv else -float(bound)
+    return _finish(h, on_off=True, hold=False, power=power, n_on=n_on, objective=objective, misses=misses,
+                   solve_s=solve_s, build_s=build_s, status=status, frac=frac, model_kw=model_kw, bound=bound)
 
 
 def solve_oracle(config: Config, case: Case | str | None, days: int, *, on_off: bool = False,

@@ -20,7 +20,8 @@ TABLE_ROWS: tuple[tuple[str, str], ...] = (
 )
 # The table of every controller, in this order (those a run has).
 CONTROLLERS: tuple[tuple[str, str], ...] = (
-    ("oracle", "continuous oracle (bound)"), ("oracle_on_off_schedule", "on/off oracle schedule (realistic bound)"),
+    ("oracle", "continuous oracle (bound)"), ("oracle_on_off", "on/off oracle (bound of an on/off fleet)"),
+    ("oracle_on_off_schedule", "on/off oracle's schedule, replayed"),
     ("mpc", "MPC (plugged EVs, reference / PV forecast ahead)"), ("greedy", "myopic greedy"),
     ("fqi", "FQI, evfleet's learner"), ("fqi_paper", "FQI, the paper's (random forest, --exact-paper)"),
     ("dqn", "DQN"), ("uncontrolled", "uncontrolled"), ("latest", "latest"), ("random", "random"),
@@ -48,12 +49,13 @@ def format_markdown(ev: CaseEvaluation) -> str:
     lines = [f"### Case {ev.case.value}: {held_out} (after {warmup}), seed {ev.seed}, {ev.n_evs} EVs", "",
              f"Reward per day in {unit}, mean ± std over the days. "
              + ("Share of the oracle: PV used as a share of the continuous oracle's. " if pv else
-                "× on/off error: squared tracking error as a multiple of the on/off oracle schedule's (the "
-                "realistic bound; the continuous oracle's error is ≈ 0, so no ratio to it is given; lower is "
-                "better). ")
+                "× on/off bound's error: squared tracking error as a multiple of the on/off oracle's (the "
+                "optimum of the on/off program, the bound of an on/off fleet; the continuous oracle's error is "
+                "≈ 0, so no ratio to it is given; lower is better). ")
              + "Δ greedy: the per-day difference to greedy on the same days, mean ± std over the days "
                f"({'PV utilisation, points' if pv else 'kW² per day'}; > 0 is better).", ""]
-    head = ["policy", "reward / day", "PV utilisation" if pv else None, "share of oracle" if pv else "× on/off error",
+    head = ["policy", "reward / day", "PV utilisation" if pv else None,
+            "share of oracle" if pv else "× on/off bound's error",
             "Δ greedy", "forced EV-steps / day", "deadline misses", "decision ms"]
     head = [h for h in head if h is not None]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -70,11 +72,9 @@ def format_markdown(ev: CaseEvaluation) -> str:
                   _fmt(r.decision_ms, ".1f")]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    if ev.oracle_on_off_gap is not None:
-        lines.append(f"On/off oracle: its model objective is {_fmt(ev.oracle_on_off_gap, ',.1f')} below the "
-                     f"continuous bound over the {WARMUP_DAYS + ev.days}-day horizon; oracle solve time "
-                     f"{ev.oracle_seconds:.1f} s.")
-    lines.append("Bound check (whole horizon, warm-up included): "
+    if ev.on_off_bound is not None:
+        lines += on_off_lines(ev)
+    lines.append(f"Oracle solve time {ev.oracle_seconds:.1f} s. Bound check (whole horizon, warm-up included): "
                  + ("OK, no policy above the continuous oracle." if not ev.bound_violations
                     else f"VIOLATED by {', '.join(ev.bound_violations)}."))
     lines += [f"Note: {n}" for n in ev.notes]
@@ -93,6 +93,43 @@ def format_markdown(ev: CaseEvaluation) -> str:
 
         lines += ["", calibration_markdown(ev.driver_calibration)]
     return "\n".join(lines) + "\n"
+
+
+def _gap(b: dict) -> str:
+    if b["mip_gap"] is None:
+        return "MIP gap unknown (no dual bound)"
+    if b["mip_gap"] == 0.0 and b["status"] == "optimal":
+        return f"MIP gap 0: the network LP's optimum is integral (largest fractionality {b['max_fractionality']:.1g})"
+    return f"MIP gap {b['mip_gap']:.2%} ({b['status']})"
+
+
+def on_off_lines(ev: CaseEvaluation) -> list[str]:
+    """What the on/off bound is, how well it is proved, and why its replayed schedule loses."""
+    b = ev.on_off_bound
+    assert b is not None
+    pv = ev.case is Case.pv
+    unit = "kW·steps of PV used" if pv else "kW²"
+    lines = [f"On/off oracle (the bound of an on/off fleet): the on/off program's optimum is "
+             f"{_fmt(b['objective'], ',.0f')} {unit} over the {b['horizon_days']}-day horizon (warm-up included), "
+             f"{_gap(b)}; {_fmt(ev.oracle_on_off_gap, ',.0f')} below the continuous bound. Its row is the program's "
+             "own figures on the reported days (every EV on draws P for the step)."]
+    r = b.get("replay")
+    if r:
+        lines.append(
+            f"Its schedule replayed with the simulator's physics (`oracle_on_off_schedule`, one more row) reaches "
+            f"{_fmt(r['replay_reward'], ',.0f')} against the program's {_fmt(r['model_reward'], ',.0f')} on the "
+            f"reported days: at {r['short_steps']} of {r['steps']} steps an EV's last step to full takes less than "
+            f"the full step the program counts ({_fmt(r['kwh_short'], ',.1f')} kWh short in all), and the schedule "
+            f"puts no other EV on to make it up; on those steps the program has "
+            f"{_fmt(r['model_reward_short_steps'], ',.0f')} and the replay "
+            f"{_fmt(r['replay_reward_short_steps'], ',.0f')}, on every other step they are the same. "
+            "A policy that sees the real draw (MPC, FQI) can beat the replay.")
+    if ev.above_on_off_bound:
+        lines.append(f"Above the on/off bound over the horizon: {', '.join(ev.above_on_off_bound)}. The bound is of "
+                     "the whole-step program; the part-steps that fill a battery lie outside it, and here they pay.")
+    else:
+        lines.append("On/off bound check (whole horizon): no row above it.")
+    return lines
 
 
 def write_evaluation(ev: CaseEvaluation, out: Path, plots: bool = True) -> list[Path]:
@@ -171,7 +208,7 @@ def table_iii(data: dict) -> list[list[str]] | None:
 
 
 def table_controllers(data: dict, case: str) -> list[list[str]]:
-    """Every controller on the same held-out days: measure, × on/off error (tracking) or share of the oracle
+    """Every controller on the same held-out days: measure, × on/off bound's error (tracking) or share of the oracle
     (PV), paired Δ greedy, forced EV-steps per day and deadline misses; mean (± std) over seeds."""
     pct = case == "pv"
     rows = []
@@ -214,6 +251,26 @@ def table_paired(data: dict, case: str) -> list[list[str]]:
              cell(diff(paper, greedy, i))] for i, s in enumerate(seeds)]
 
 
+def on_off_summary(data: dict, case: str) -> list[str]:
+    """Under a case's table: how well the on/off bound is proved over the seeds and what its replay loses."""
+    bounds = [b for b in data["cases"][case].get("on_off_bound") or [] if b is not None]
+    if not bounds:
+        return []
+    gaps = [b["mip_gap"] for b in bounds]
+    gap = "unknown" if None in gaps else ("0 (the network LP's optimum is integral)" if max(gaps) == 0 else
+                                          f"at most {max(gaps):.2%}")
+    replays = [b["replay"] for b in bounds if b.get("replay")]
+    line = (f"The on/off oracle is the on/off program's optimum over each seed's horizon, MIP gap {gap}; its row is "
+            "the program's own figures (every EV on draws P for the step).")
+    if replays:
+        share = np.mean([r["short_steps"] / r["steps"] for r in replays])
+        kwh = np.mean([r["kwh_short"] / data["settings"]["eval_days"] for r in replays])
+        line += (f" Its schedule replayed with the simulator's physics is one more row: at {share:.0%} of the steps an "
+                 f"EV's last step to full draws less than the full step the program counts ({kwh:,.1f} kWh a day), "
+                 "with no other EV put on to make it up, which policies that see the real draw can beat.")
+    return ["", line]
+
+
 def _md_table(head: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *("| " + " | ".join(r) + " |" for r in rows)]
 
@@ -235,7 +292,8 @@ def format_tables(data: dict) -> str:
                                     f"({', '.join(map(str, s['paper_seeds']))}) only" if s.get("paper_seeds") else "")
              + "." + (" **Quick run (CI sizes): not comparable with the paper.**"
                                       if s.get("quick") else ""), ""]
-    head = ["controller", "reward / day", "× on/off error", "Δ greedy / day", "forced EV-steps / day", "misses"]
+    head = ["controller", "reward / day", "× on/off bound's error", "Δ greedy / day", "forced EV-steps / day",
+            "misses"]
     head_pv = ["controller", "PV utilisation", "share of oracle", "Δ greedy (points)", "forced EV-steps / day",
                "misses"]
     for letter, case, title in (("A", "load", "case 0, load following"), ("B", "ramp", "case 1, ramp service"),
@@ -244,6 +302,7 @@ def format_tables(data: dict) -> str:
             continue
         lines += [f"## Table {letter}: every controller, {title}", ""]
         lines += _md_table(head_pv if case == "pv" else head, table_controllers(data, case))
+        lines += on_off_summary(data, case)
         unit = "PV utilisation, points" if case == "pv" else "kW² per day"
         lines += ["", f"Paired per training seed ({unit}; > 0: the first is better):", ""]
         lines += _md_table(["seed", "FQI − greedy", "MPC − greedy", "FQI − MPC", "FQI (paper) − greedy"],

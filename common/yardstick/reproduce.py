@@ -116,6 +116,7 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
         days = settings.days(case)
         rows: dict[str, dict[str, list]] = {}
         training_curves: dict[str, list[float]] = {}
+        bounds: list[dict | None] = []  # per seed: the on/off program's optimum, MIP gap, replay loss
         for i, seed in enumerate(settings.seeds):
             cfg = base.with_overrides(seed=seed, case=case.value).with_fleet_size(settings.n_evs)
             eval_cfg = cfg.with_overrides(seed=seed + EVAL_SEED_OFFSET)
@@ -161,6 +162,7 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
                                 f"paper's (its Q after day 0 and day {mid}: fqi_paper_day0, fqi_paper_day{mid})"
                                 + ("; dqn likewise" if use_dqn else ""))
                 write_evaluation(ev, Path(out) / case.value)
+            bounds.append(ev.on_off_bound)
             figs = _row_figures(ev)
             for name, f in figs.items():
                 row = rows.setdefault(name, {k: [None] * len(settings.seeds) for k in _ROW_FIELDS})
@@ -168,7 +170,7 @@ def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path
                     row[k][i] = f[k]
             say(f"{case.value} seed {seed}: " + ", ".join(f"{n} {f['measure']:,.4g}" for n, f in figs.items()))
         cases[case.value] = {"train_days": days, "seeds": list(settings.seeds), "rows": rows,
-                             "training_curves": training_curves}
+                             "training_curves": training_curves, "on_off_bound": bounds}
     timings["total"] = time.perf_counter() - t_all
     data = {"settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.__dict__.items()},
             "eval_seed_rule": f"evaluation seed = training seed + {EVAL_SEED_OFFSET}",

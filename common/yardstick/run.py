@@ -15,16 +15,20 @@ the held-out days are the dates). `evfleet reproduce` trains with seed s and eva
 `s + EVAL_SEED_OFFSET`.
 
 **Rows.** `oracle` is the continuous program (the bound on every policy: its figures are the
-solver's schedule, not a simulation); `oracle_on_off_schedule` is the on/off oracle's own per-EV
-schedule executed with the simulator's physics (`OracleSolution.reward_per_day`): the realistic
-bound of an on/off fleet (a count policy cannot replay it: the least-laxity dispatch picks other
-EVs than the oracle's). Then the learned policies and the baselines, `mpc` among them.
+solver's schedule, not a simulation). `oracle_on_off` is the on/off program's optimum, the bound of
+an on/off fleet: its own figures (`OracleSolution.model_reward_per_day`, the fleet drawing P per EV
+on), with the MIP gap that proves it (`on_off_bound`). `oracle_on_off_schedule` is that program's
+per-EV schedule replayed with the simulator's physics (`OracleSolution.reward_per_day`): one more
+row, not a yardstick. It loses to the bound where an EV's last step to full takes less than the
+full step the program counted, and no other EV is put on to make it up (`on_off_bound["replay"]`,
+`OracleSolution.replay_loss`); policies that see the real draw (MPC, FQI) can beat it. Then the
+learned policies and the baselines, `mpc` among them.
 
 **Against the bounds.** PV case: the policy's PV used as a share of the continuous oracle's
 (Σ min(PV, P) over the reported days; ≤ 100%). Tracking cases: the continuous oracle follows the
 references almost exactly (its error is ≈ 0), so a ratio to it says nothing; the policy's squared
-tracking error Σ (P_ref − P)² is given as a multiple of the on/off schedule's ("× on/off error",
-lower is better, 1× is the realistic bound).
+tracking error Σ (P_ref − P)² is given as a multiple of the on/off bound's on the reported days
+("× on/off bound's error", lower is better, 1× is the bound's).
 
 **Paired against greedy.** Every policy runs on the same days as greedy: `vs_greedy` is the mean
 and std over the reported days of the per-day difference policy − greedy (reward per day in the
@@ -33,11 +37,16 @@ tracking cases, PV utilisation in the PV case); > 0 is better than greedy.
 **The bound.** The continuous oracle bounds the reward of any policy over the whole horizon it
 was solved on (warm-up included); `bound_violations` lists every policy above it there (a bug in
 one or the other). On the reported days alone a policy could in principle beat it by having spent
-more on day 0; that is reported too (`beats_oracle_on_reported_days`).
+more on day 0; that is reported too (`beats_oracle_on_reported_days`). The on/off bound is of the
+whole-step program, whose EVs draw P at every step on: a simulated fleet's part-steps that fill a
+battery lie outside it, so it is checked, not proved: every row above it over the horizon (the
+replay among them) is listed in `above_on_off_bound` (on a small fleet it happens, see
+`common.yardstick.oracle`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -119,10 +128,32 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
 
 
 def _schedule_run(solution: OracleSolution, config: Config) -> PolicyRun:
-    """The on/off oracle's own per-EV schedule executed with the simulator's physics (not replayed)."""
+    """The on/off oracle's own per-EV schedule replayed with the simulator's physics (one more row)."""
     run = oracle_run(solution, config)
     run.name = "oracle_on_off_schedule"
     return run
+
+
+def on_off_bound_run(solution: OracleSolution, config: Config) -> PolicyRun:
+    """The on/off program's optimum on the reported days: its own fleet power and reward (the bound of an
+    on/off fleet; over the whole horizon `horizon_reward` is the program's objective)."""
+    if solution.model_fleet_kw is None or solution.model_reward_per_day is None:
+        raise ValueError("not an on/off oracle solution")
+    skip = WARMUP_DAYS * config.time.steps_per_day
+    run = oracle_run(solution, config)
+    pv = solution.model_pv_utilisation_per_day
+    return dataclasses.replace(
+        run, name="oracle_on_off", reward=np.asarray(solution.model_reward_per_day)[WARMUP_DAYS:],
+        pv_utilisation=None if pv is None else np.asarray(pv, dtype=float)[WARMUP_DAYS:],
+        fleet_kw=solution.model_fleet_kw[skip:], horizon_reward=solution.objective, drivers=None)
+
+
+def on_off_bound(solution: OracleSolution, config: Config) -> dict:
+    """The on/off program's optimum, how well it is proved (MIP gap) and why its replayed schedule loses."""
+    return {"objective": solution.objective, "objective_bound": solution.objective_bound,
+            "mip_gap": solution.mip_gap, "status": solution.status, "max_fractionality": solution.max_fractionality,
+            "horizon_days": solution.days,
+            "replay": solution.replay_loss(WARMUP_DAYS * config.time.steps_per_day)}
 
 
 def oracle_run(solution: OracleSolution, config: Config) -> PolicyRun:
@@ -154,7 +185,7 @@ class PolicyRow:
     forced_per_day: float | None
     deadline_misses: int
     share_of_oracle: float | None  # PV: used / the continuous oracle's used (tracking: None, see the module doc)
-    on_off_multiple: float | None  # tracking: squared error / the on/off schedule's (PV: None)
+    on_off_multiple: float | None  # tracking: squared error / the on/off bound's (PV: None)
     vs_greedy_mean: float | None  # paired per-day difference to greedy (reward, or PV utilisation)
     vs_greedy_std: float | None
     decision_ms: float | None  # median time of a decision (policies that measure it: mpc)
@@ -181,15 +212,15 @@ def share_of_oracle(run: PolicyRun, oracle: PolicyRun) -> float | None:
     return _pv_used(run) / o if o > 0 else None
 
 
-def on_off_multiple(run: PolicyRun, schedule: PolicyRun | None) -> float | None:
-    """Tracking: Σ (P_ref − P)² / the on/off schedule's (the realistic bound); PV: None."""
-    if run.case is Case.pv or schedule is None:
+def on_off_multiple(run: PolicyRun, bound: PolicyRun | None) -> float | None:
+    """Tracking: Σ (P_ref − P)² / the on/off bound's on the same days; PV: None."""
+    if run.case is Case.pv or bound is None:
         return None
-    o = -schedule.total_reward
-    return (-run.total_reward) / o if o > ORACLE_ERROR_FLOOR_KW2 * schedule.reward.size else None
+    o = -bound.total_reward
+    return (-run.total_reward) / o if o > ORACLE_ERROR_FLOOR_KW2 * bound.reward.size else None
 
 
-def summarise(run: PolicyRun, oracle: PolicyRun | None, schedule: PolicyRun | None = None,
+def summarise(run: PolicyRun, oracle: PolicyRun | None, bound: PolicyRun | None = None,
               greedy: PolicyRun | None = None, decision_ms: float | None = None) -> PolicyRow:
     pv = run.pv_utilisation
     diff = measure(run) - measure(greedy) if greedy is not None else None
@@ -200,7 +231,7 @@ def summarise(run: PolicyRun, oracle: PolicyRun | None, schedule: PolicyRun | No
         forced_per_day=float(run.forced.mean()) if run.forced is not None else None,
         deadline_misses=int(run.misses.sum()),
         share_of_oracle=share_of_oracle(run, oracle) if oracle is not None else None,
-        on_off_multiple=on_off_multiple(run, schedule),
+        on_off_multiple=on_off_multiple(run, bound),
         vs_greedy_mean=float(np.nanmean(diff)) if diff is not None else None,
         vs_greedy_std=float(np.nanstd(diff)) if diff is not None else None,
         decision_ms=decision_ms, horizon_reward=run.horizon_reward,
@@ -220,6 +251,8 @@ class CaseEvaluation:
     oracle_seconds: float = 0.0
     bound_violations: list[str] = field(default_factory=list)
     beats_oracle_on_reported_days: list[str] = field(default_factory=list)
+    on_off_bound: dict | None = None  # the on/off program's optimum, MIP gap and replay loss (`on_off_bound()`)
+    above_on_off_bound: list[str] = field(default_factory=list)  # simulated policies above it over the horizon
     notes: list[str] = field(default_factory=list)
     driver_calibration: dict | None = None  # the driver model on the reported days' stays (§9.7)
 
@@ -231,13 +264,16 @@ class CaseEvaluation:
             "case": self.case.value, "days": self.days, "warmup_days": WARMUP_DAYS, "seed": self.seed,
             "n_evs": self.n_evs, "config_digest": self.config_digest,
             "share_of_oracle": "pv: PV used / the continuous oracle's PV used",
-            "on_off_multiple": "tracking: squared error / the on/off oracle schedule's (lower is better)",
+            "on_off_multiple": "tracking: squared error / the on/off bound's on the reported days (lower is better)",
             "vs_greedy": "per-day difference to greedy on the same days (reward, or PV utilisation), mean and std",
             "policies": [r.as_dict() for r in self.rows],
             "per_day_reward": {n: [float(x) for x in r.reward] for n, r in self.runs.items()},
             "oracle_on_off_gap": self.oracle_on_off_gap, "oracle_seconds": self.oracle_seconds,
             "bound_violations": self.bound_violations,
-            "beats_oracle_on_reported_days": self.beats_oracle_on_reported_days, "notes": self.notes,
+            "beats_oracle_on_reported_days": self.beats_oracle_on_reported_days,
+            **({"on_off_bound": self.on_off_bound, "above_on_off_bound": self.above_on_off_bound}
+               if self.on_off_bound is not None else {}),
+            "notes": self.notes,
             **({"drivers": self.drivers()} if self.drivers() else {}),
             **({"driver_model": self.driver_calibration} if self.driver_calibration is not None else {}),
         }
@@ -283,13 +319,14 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
     starting("continuous oracle")
     cont = solve_oracle(config, case, horizon_days, horizon=h)
     runs: dict[str, PolicyRun] = {"oracle": oracle_run(cont, config)}
-    gap = None
+    gap = sol = None
     seconds = cont.solve_seconds + cont.build_seconds
     if on_off:
         starting("on/off oracle")
         sol = solve_oracle(config, case, horizon_days, on_off=True, horizon=h)
         seconds += sol.solve_seconds + sol.build_seconds
         gap = float(cont.objective - sol.objective)
+        runs["oracle_on_off"] = on_off_bound_run(sol, config)
         runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
     timing: dict[str, float] = {}
     contenders: list[tuple[str, Policy, StayPredictor | None]] = [
@@ -307,11 +344,17 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
     if on_progress is not None:
         on_progress("done", done, total)
     oracle = runs["oracle"]
-    schedule, greedy = runs.get("oracle_on_off_schedule"), runs.get("greedy")
-    rows = [summarise(r, oracle, schedule, greedy, timing.get(n)) for n, r in runs.items()]
+    on_off_run, greedy = runs.get("oracle_on_off"), runs.get("greedy")
+    rows = [summarise(r, oracle, on_off_run, greedy, timing.get(n)) for n, r in runs.items()]
     tol = 1e-6 * max(1.0, abs(cont.objective))
     bound = cont.objective
     violations = [n for n, r in runs.items() if n != "oracle" and r.horizon_reward > bound + tol]
     beats = [n for n, r in runs.items() if n != "oracle" and r.total_reward > oracle.total_reward + tol]
-    return CaseEvaluation(case, days, config.seed, config.fleet.n_evs, config.digest(), runs, rows, gap, seconds,
-                          violations, beats)
+    ev = CaseEvaluation(case, days, config.seed, config.fleet.n_evs, config.digest(), runs, rows, gap, seconds,
+                        violations, beats)
+    if sol is not None:
+        ev.on_off_bound = on_off_bound(sol, config)
+        best = sol.objective_bound if sol.objective_bound is not None else sol.objective
+        ev.above_on_off_bound = [n for n, r in runs.items() if n not in ("oracle", "oracle_on_off")
+                                 and r.horizon_reward > best + 1e-6 * max(1.0, abs(best))]
+    return ev

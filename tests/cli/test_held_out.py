@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 
-class _Started(Exception):
+class _StartedError(Exception):
     pass
 
 
@@ -25,7 +25,7 @@ def model(tmp_path_factory):
 @pytest.fixture
 def started(monkeypatch):
     def tripwire(*_a, **_k):
-        raise _Started
+        raise _StartedError
 
     monkeypatch.setattr("common.yardstick.run.evaluate_policies", tripwire)
 
@@ -42,5 +42,5 @@ def test_the_training_seed_at_another_fleet_size_is_refused(model, tmp_path, cli
 @pytest.mark.parametrize("seed", [None, "4"])
 def test_another_seed_runs(model, tmp_path, cli, started, seed) -> None:
     args = ["evaluate", "--case", "load", "--model", model, "--evs", "12", "--days", "1", "--out", tmp_path / "ev"]
-    with pytest.raises(_Started):  # it gets as far as the evaluation
+    with pytest.raises(_StartedError):  # it gets as far as the evaluation
         cli(*args, *(["--seed", seed] if seed else []))

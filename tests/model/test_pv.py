@@ -12,7 +12,15 @@ import pvlib
 import pytest
 
 from common.model.config import Config, parse_config
-from common.model.pv import IRRADIANCE_QUANTUM_W_M2, PVDataError, PVDay, PVSource, clear_sky_kw, make_pv_source, tmy_path
+from common.model.pv import (
+    IRRADIANCE_QUANTUM_W_M2,
+    PVDataError,
+    PVDay,
+    PVSource,
+    clear_sky_kw,
+    make_pv_source,
+    tmy_path,
+)
 
 STEP_H = 10 / 60  # default δs in hours
 LA = "America/Los_Angeles"

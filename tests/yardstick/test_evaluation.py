@@ -31,7 +31,7 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
     policies = {"fqi": FQIPolicy(tiny_model.q_function())} if case is Case.load else {}
     ev = evaluate_policies(cfg, case, 2, policies)
     names = [r.name for r in ev.rows]
-    assert names[:2] == ["oracle", "oracle_on_off_schedule"]
+    assert names[:3] == ["oracle", "oracle_on_off", "oracle_on_off_schedule"]
     assert {"mpc", "greedy", "uncontrolled", "latest", "random"} <= set(names)
     assert ("fqi" in names) == (case is Case.load)
     oracle = ev.runs["oracle"]
@@ -44,6 +44,25 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
         np.testing.assert_allclose(run.signal_kw, oracle.signal_kw)  # the same days for every policy
     assert not ev.bound_violations and not ev.beats_oracle_on_reported_days
     assert ev.oracle_on_off_gap is not None and ev.oracle_on_off_gap >= -tol
+    # The on/off bound: the program's optimum (proved: the LP is integral), its own fleet of P per EV on
+    bound, replay = ev.runs["oracle_on_off"], ev.runs["oracle_on_off_schedule"]
+    assert ev.on_off_bound["mip_gap"] == 0.0 and ev.on_off_bound["status"] == "optimal"
+    assert bound.horizon_reward == ev.on_off_bound["objective"] and not bound.simulated
+    assert bound.horizon_reward == pytest.approx(oracle.horizon_reward - ev.oracle_on_off_gap)
+    assert np.allclose(bound.fleet_kw / cfg.fleet.charge_power_kw, np.round(bound.fleet_kw / cfg.fleet.charge_power_kw))
+    from common.model.rewards import reward
+
+    own = reward(case, bound.fleet_kw, bound.signal_kw).reshape(2, -1).sum(axis=1)
+    np.testing.assert_allclose(bound.reward, own, rtol=1e-9, atol=1e-9)  # its figures, not the replay's
+    loss = ev.on_off_bound["replay"]
+    assert loss["model_reward"] == pytest.approx(bound.total_reward)
+    assert loss["replay_reward"] == pytest.approx(replay.total_reward)
+    differ = np.abs(bound.fleet_kw - replay.fleet_kw) > 1e-9
+    assert loss["short_steps"] == int(differ.sum()) and np.all(bound.fleet_kw[differ] > replay.fleet_kw[differ])
+    best = ev.on_off_bound["objective_bound"]
+    above = [n for n, r in ev.runs.items() if n not in ("oracle", "oracle_on_off") and r.horizon_reward > best + tol]
+    assert ev.above_on_off_bound == above
+    assert ("Above the on/off bound over the horizon: " + ", ".join(above) in format_markdown(ev)) == bool(above)
     rows = {r.name: r for r in ev.rows}
     if case is Case.pv:
         assert rows["oracle"].share_of_oracle == pytest.approx(1.0)
@@ -51,9 +70,12 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
         assert 0.0 <= rows["greedy"].pv_utilisation_mean <= 1.0
         assert all(r.on_off_multiple is None for r in ev.rows)
     else:
-        # the continuous oracle's error is ≈ 0: the multiple is of the on/off schedule's error
+        # the continuous oracle's error is ≈ 0: the multiple is of the on/off bound's error, not the replay's
         assert all(r.share_of_oracle is None for r in ev.rows)
-        assert rows["oracle_on_off_schedule"].on_off_multiple == pytest.approx(1.0)
+        assert rows["oracle_on_off"].on_off_multiple == pytest.approx(1.0)
+        assert rows["greedy"].on_off_multiple == pytest.approx(ev.runs["greedy"].total_reward / bound.total_reward)
+        assert rows["oracle_on_off_schedule"].on_off_multiple == pytest.approx(replay.total_reward /
+                                                                               bound.total_reward)
         assert rows["latest"].on_off_multiple >= rows["greedy"].on_off_multiple
         assert rows["latest"].reward_mean <= rows["greedy"].reward_mean
     # paired against greedy on the same days
@@ -107,7 +129,8 @@ def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_mo
     data = json.loads((out / "results.json").read_text())
     assert data["seed"] == 7
     names = [p["name"] for p in data["policies"]]
-    assert names[:3] == ["oracle", "oracle_on_off_schedule", "fqi"] and "mpc" in names
+    assert names[:4] == ["oracle", "oracle_on_off", "oracle_on_off_schedule", "fqi"] and "mpc" in names
+    assert data["on_off_bound"]["mip_gap"] == 0.0 and data["on_off_bound"]["replay"]["steps"] > 0
     assert (out / "power_day.png").exists() and (out / "soc_ev.png").exists()
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:  # the model's own config and seed: not held out
@@ -117,3 +140,13 @@ def test_cli_evaluate_end_to_end_and_refuses_the_training_days(tmp_path, tiny_mo
     with pytest.raises(SystemExit) as exc:
         main(["evaluate", "--case", "pv", "--model", str(model), "--out", str(out)])
     assert exc.value.code == 2
+
+
+def test_on_a_small_fleet_the_part_steps_beat_the_on_off_bound() -> None:
+    """The on/off bound is of the whole-step program: with 8 EVs, the part-steps that fill a battery track the small
+    reference better than the full steps the program counts, and the replay (and greedy) end above it."""
+    ev = evaluate_policies(TINY.with_overrides(seed=1021), Case.load, 2, {}, baselines=("greedy",), record_soc=False)
+    loss = ev.on_off_bound["replay"]
+    assert loss["replay_reward_short_steps"] > loss["model_reward_short_steps"]  # where they differ, the replay wins
+    assert {"oracle_on_off_schedule", "greedy"} <= set(ev.above_on_off_bound)
+    assert not ev.bound_violations  # the continuous oracle stays the bound

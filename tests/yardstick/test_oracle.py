@@ -196,3 +196,32 @@ def test_the_oracle_refuses_a_horizon_across_a_daylight_saving_switch() -> None:
     build_horizon(cfg, Case.load, 1)  # Oct 31: a 24-hour day
     with pytest.raises(ConfigError, match="daylight-saving"):
         build_horizon(cfg, Case.load, 2)  # Nov 1 has 25 hours
+
+
+def test_the_on_off_bound_is_the_programs_own_and_its_replay_loses_the_partial_step() -> None:
+    """One EV 1.5 steps from full, a reference of 5 kW over two steps: the program counts two full steps (no error,
+    the bound), the simulator's physics gives 5 then 2.5 kW (the replay's error), and nothing else differs."""
+    h = tiny(Case.load, [5.0, 5.0], [CAP - 1.5 * Q], [(0, 0, 2, CAP, 0.0, True)])
+    sol = solve_oracle(CFG, Case.load, 1, on_off=True, horizon=h)
+    assert sol.objective == pytest.approx(0.0, abs=1e-9) and sol.objective_bound == pytest.approx(0.0, abs=1e-9)
+    assert sol.mip_gap == 0.0 and sol.status == "optimal"
+    np.testing.assert_allclose(sol.model_fleet_kw, [5.0, 5.0])
+    np.testing.assert_allclose(sol.model_reward_per_day, [0.0], atol=1e-9)
+    np.testing.assert_allclose(sol.fleet_kw, [5.0, 2.5])
+    assert sol.reward == pytest.approx(-6.25)
+    loss = sol.replay_loss()
+    assert loss == pytest.approx({"steps": 2, "short_steps": 1, "kwh_short": 2.5 * DT, "model_reward": 0.0,
+                                  "replay_reward": -6.25, "model_reward_short_steps": 0.0,
+                                  "replay_reward_short_steps": -6.25})
+    assert solve_oracle(CFG, Case.load, 1, horizon=h).replay_loss() is None  # the continuous program has no replay
+
+
+def test_the_milp_variants_report_their_gap() -> None:
+    h = tiny(Case.load, [5.0, 10.0, 0.0, 5.0], [CAP - 2 * Q, CAP - 2 * Q],
+             [(0, 0, 4, CAP, 0.0, True), (1, 0, 4, CAP, 0.0, True)])
+    held = solve_oracle(CFG, Case.load, 1, on_off=True, hold_control_step=True, horizon=h)
+    free = solve_oracle(CFG, Case.load, 1, on_off=True, horizon=h)
+    assert held.status == "optimal" and held.mip_gap is not None and held.mip_gap <= 1e-6
+    assert held.objective_bound >= held.objective - 1e-9
+    assert held.objective <= free.objective + 1e-9  # holding the count per control step only constrains it
+    assert held.model_reward_per_day.sum() == pytest.approx(held.objective, abs=1e-9)

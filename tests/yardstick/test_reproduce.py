@@ -11,8 +11,8 @@ from common.yardstick.report import TABLE_ROWS, format_tables, table_controllers
 from common.yardstick.reproduce import PAPER_TABLE_II
 from services.cli import main
 
-CONTROLLERS = ("oracle", "oracle_on_off_schedule", "mpc", "greedy", "fqi", "fqi_paper", "fqi_paper_day0",
-               "fqi_paper_day1", "uncontrolled", "latest", "random")
+CONTROLLERS = ("oracle", "oracle_on_off", "oracle_on_off_schedule", "mpc", "greedy", "fqi", "fqi_paper",
+               "fqi_paper_day0", "fqi_paper_day1", "uncontrolled", "latest", "random")
 
 
 @pytest.mark.slow
@@ -41,11 +41,13 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys) -> None:
             assert paper[0] is not None and paper[1] is not None and paper[2] is None, (case, name)
         assert rows["greedy"]["vs_greedy"] == [0.0, 0.0, 0.0]
         if case != "pv":
-            assert rows["oracle_on_off_schedule"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
+            assert rows["oracle_on_off"]["on_off_multiple"] == pytest.approx([1.0, 1.0, 1.0])
         assert len(table_paired(data, case)) == 3
         labels = [r[0] for r in table_controllers(data, case)]
-        assert labels[:4] == ["continuous oracle (bound)", "on/off oracle schedule (realistic bound)",
-                              "MPC (plugged EVs, reference / PV forecast ahead)", "myopic greedy"]
+        assert labels[:5] == ["continuous oracle (bound)", "on/off oracle (bound of an on/off fleet)",
+                              "on/off oracle's schedule, replayed", "MPC (plugged EVs, reference / PV forecast ahead)",
+                              "myopic greedy"]
+        assert [b["mip_gap"] for b in c["on_off_bound"]] == [0.0, 0.0, 0.0]
     assert all(0.0 <= v <= 1.0 + 1e-9 for v in data["cases"]["pv"]["rows"]["fqi"]["measure"])
 
     rows = table_ii(data)
