@@ -115,15 +115,17 @@ def on_off_lines(ev: CaseEvaluation) -> list[str]:
              "own figures on the reported days (every EV on draws P for the step)."]
     r = b.get("replay")
     if r:
-        lines.append(
-            f"Its schedule replayed with the simulator's physics (`oracle_on_off_schedule`, one more row) reaches "
-            f"{_fmt(r['replay_reward'], ',.0f')} against the program's {_fmt(r['model_reward'], ',.0f')} on the "
-            f"reported days: at {r['short_steps']} of {r['steps']} steps an EV's last step to full takes less than "
-            f"the full step the program counts ({_fmt(r['kwh_short'], ',.1f')} kWh short in all), and the schedule "
-            f"puts no other EV on to make it up; on those steps the program has "
-            f"{_fmt(r['model_reward_short_steps'], ',.0f')} and the replay "
-            f"{_fmt(r['replay_reward_short_steps'], ',.0f')}, on every other step they are the same. "
-            "A policy that sees the real draw (MPC, FQI) can beat the replay.")
+        head = (f"Its schedule replayed with the simulator's physics (`oracle_on_off_schedule`, one more row) reaches "
+                f"{_fmt(r['replay_reward'], ',.0f')} against the program's {_fmt(r['model_reward'], ',.0f')} on the "
+                f"reported days: at {r['short_steps']} of {r['steps']} steps an EV's last step to full takes less than "
+                f"the full step the program counts ({_fmt(r['kwh_short'], ',.1f')} kWh short in all)")
+        there = (f"on those steps the program has {_fmt(r['model_reward_short_steps'], ',.0f')} and the replay "
+                 f"{_fmt(r['replay_reward_short_steps'], ',.0f')}, on every other step they are the same")
+        if r["replay_reward"] < r["model_reward"] - 0.5:
+            lines.append(f"{head}, and the schedule puts no other EV on to make it up; {there}. A policy that sees "
+                         "the real draw (MPC, FQI) can beat the replay.")
+        else:
+            lines.append(f"{head}; {there}: here the part-steps cost the replay nothing.")
     if ev.above_on_off_bound:
         lines.append(f"Above the on/off bound over the horizon: {', '.join(ev.above_on_off_bound)}. The bound is of "
                      "the whole-step program; the part-steps that fill a battery lie outside it, and here they pay.")
@@ -263,11 +265,15 @@ def on_off_summary(data: dict, case: str) -> list[str]:
     line = (f"The on/off oracle is the on/off program's optimum over each seed's horizon, MIP gap {gap}; its row is "
             "the program's own figures (every EV on draws P for the step).")
     if replays:
+        days = data["settings"]["eval_days"]
         share = np.mean([r["short_steps"] / r["steps"] for r in replays])
-        kwh = np.mean([r["kwh_short"] / data["settings"]["eval_days"] for r in replays])
+        kwh = np.mean([r["kwh_short"] / days for r in replays])
+        lost = np.mean([(r["model_reward"] - r["replay_reward"]) / days for r in replays])
+        unit = "kW·steps of PV used" if case == "pv" else "kW²"
         line += (f" Its schedule replayed with the simulator's physics is one more row: at {share:.0%} of the steps an "
                  f"EV's last step to full draws less than the full step the program counts ({kwh:,.1f} kWh a day), "
-                 "with no other EV put on to make it up, which policies that see the real draw can beat.")
+                 f"with no other EV put on to make it up; the replay loses {_num(lost)} {unit} a day to the program "
+                 "(mean over the seeds), and policies that see the real draw can beat it.")
     return ["", line]
 
 
