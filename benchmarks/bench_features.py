@@ -121,7 +121,9 @@ def mean_std(xs: list[float], fmt: str) -> str:
     return f"{format(statistics.fmean(xs), fmt)} ± {format(statistics.stdev(xs), fmt.lstrip('+'))}"
 
 
-def summarise(case: Case, rows: list[dict], seeds: list[int], variants: list[str]) -> list[dict]:
+def summarise(case: Case, rows: list[dict], seeds: list[int], variants: list[str],
+              reference: str = "full") -> list[dict]:
+    """Per variant: its figure per seed, paired against `reference` ("minus_full") and greedy on the same days."""
     by = {(r["variant"], r["seed"]): r for r in rows if r["case"] == case.value}
     out = []
     for v in [*variants, "greedy"]:
@@ -129,7 +131,7 @@ def summarise(case: Case, rows: list[dict], seeds: list[int], variants: list[str
         if not sel:
             continue
         vals = {s: metric(case, by[(v, s)]) for s in sel}
-        d_full = {s: vals[s] - metric(case, by[("full", s)]) for s in sel if ("full", s) in by}
+        d_full = {s: vals[s] - metric(case, by[(reference, s)]) for s in sel if (reference, s) in by}
         d_greedy = {s: vals[s] - metric(case, by[("greedy", s)]) for s in sel if ("greedy", s) in by}
         out.append({"case": case.value, "variant": v, "n_features": len(by[(v, sel[0])].get("features", [])),
                     "metric": "pv_utilisation_pct" if case is Case.pv else "reward_per_day",
@@ -142,18 +144,19 @@ def summarise(case: Case, rows: list[dict], seeds: list[int], variants: list[str
     return out
 
 
-def print_summary(case: Case, summary: list[dict], days: int, eval_days: int, seeds: list[int]) -> None:
+def print_summary(case: Case, summary: list[dict], days: int, eval_days: int, seeds: list[int],
+                  reference: str = "full") -> None:
     pv = case is Case.pv
     unit, fmt, dfmt = ("%", ".1f", "+.1f") if pv else ("", ",.0f", "+,.0f")
     what = "PV utilisation (%)" if pv else "reward per day (kW²)"
     print(f"\n{case.value}: {days} training days, seeds {seeds}, {eval_days} held-out days (seed + "
           f"{HELD_OUT_OFFSET}): held-out {what}; Δ in {'percentage points' if pv else 'kW² a day'}, > 0 better")
-    print(f"{'variant':<16} {'feat':>4} {'mean ± std':>20} {'Δ full, per seed':>30} {'Δ full':>16} "
+    print(f"{'variant':<16} {'feat':>4} {'mean ± std':>20} {f'Δ {reference}, per seed':>30} {f'Δ {reference}':>16} "
           f"{'Δ greedy, per seed':>30} {'Δ greedy':>16} {'train s':>8} {'miss':>5}")
     for s in summary:
         per_full = " ".join(format(d, dfmt) for d in s["minus_full"].values())
         per_greedy = " ".join(format(d, dfmt) for d in s["minus_greedy"].values())
-        is_full, is_greedy = s["variant"] == "full", s["variant"] == "greedy"
+        is_full, is_greedy = s["variant"] == reference, s["variant"] == "greedy"
         train_s = "" if s["train_seconds"] is None else f"{s['train_seconds']:.0f}"
         print(f"{s['variant']:<16} {s['n_features'] if not is_greedy else '':>4} "
               f"{mean_std(list(s['per_seed'].values()), fmt) + unit:>20} "
