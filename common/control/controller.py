@@ -20,11 +20,12 @@ from common.control.observation import FleetView
 from common.control.policy import Decision
 from common.control.reference import ReferenceCurve
 from common.control.state import (
+    DUE_WINDOWS_MIN,
     PVHistory,
     all_feature_names,
     block_steps,
     build_state,
-    due_kwh,
+    due_kwh_within,
     fill_under,
     fleet_ahead,
     fleet_sets,
@@ -95,9 +96,10 @@ class Controller:
         self.pv.push(kw)
 
     def reference_steps(self, k: int, n: int) -> np.ndarray:
-        """The purchased kW of absolute steps k … k+n−1; 0 where no schedule covers a step (flagged by the caller)."""
+        """The purchased kW of absolute steps k … k+n−1; 0 where no schedule covers a step (flagged by the caller).
+        Read-only."""
         assert self.reference is not None
-        return np.nan_to_num(self.reference.steps(k, n), nan=0.0)
+        return self.reference.followed(k, n)
 
     def reference_at(self, now_min: int) -> float:
         return float(self.reference_steps(now_min // self.step_min, 1)[0])
@@ -135,14 +137,17 @@ class Controller:
             clear = self.clear_sky_kw()[i:]
             ahead = clear * self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1]
             extra = pv_ahead(self.pv.latest_kw(), clear, self.step_h)
+            due = due_kwh_within(self.view, sets, self.step_min, DUE_WINDOWS_MIN)
         else:
             paper = build_state(self.view, sets, self.config, self.case, minute_of_day=wall)
             signal = self.reference_steps(k, self.spc)
             ahead = self.reference_steps(k, self.spd)  # 24 h of the purchased curve from now
             today = self.reference_steps(k, self.calendar.steps_in_day(day) - i)  # until local midnight
-            extra = tracking_ahead(today, self.step_h, due_kwh(self.view, sets, self.step_min,
-                                                               block_steps(today) * self.step_min))
-        state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min)])
+            # The block's due energy and the fleet's 1, 2 and 4 h ones in one pass.
+            block, *due = due_kwh_within(self.view, sets, self.step_min,
+                                         (block_steps(today) * self.step_min, *DUE_WINDOWS_MIN))
+            extra = tracking_ahead(today, self.step_h, block)
+        state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min, due)])
         if self.beliefs is not None:
             state = np.concatenate([state, self.beliefs.features(self.view, now_min)])
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).

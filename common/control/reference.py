@@ -28,6 +28,7 @@ class ReferenceCurve:
         self.epoch_s, self.step_s = float(epoch_s), float(step_s)
         self._k0 = 0  # absolute step of _v[0]
         self._v = np.zeros(0)
+        self._followed: np.ndarray | None = None  # `_v` with 0 for NaN, made when first read (`followed`)
         self.updates = 0  # schedules applied
 
     def put(self, start_s: float, step_s: float, values_kw: np.ndarray | list[float]) -> int:
@@ -55,6 +56,7 @@ class ReferenceCurve:
         return last - first
 
     def _write(self, k: int, values: np.ndarray) -> None:
+        self._followed = None
         if self._v.size == 0:
             self._k0, self._v = k, values.copy()
             return
@@ -76,6 +78,23 @@ class ReferenceCurve:
             out[lo - k: hi - k] = self._v[lo - self._k0: hi - self._k0]
         return out
 
+    def followed(self, k: int, n: int) -> np.ndarray:
+        """kW of absolute steps k … k+n−1 with 0 where unknown (`np.nan_to_num(steps(k, n), nan=0.0)`): what a
+        controller follows. Read-only, and a view of the curve where it covers the steps: a decision reads
+        three windows of it, and the curve changes once a day or so."""
+        if self._followed is None:
+            self._followed = np.nan_to_num(self._v, nan=0.0)
+            self._followed.flags.writeable = False
+        lo = k - self._k0
+        if lo >= 0 and lo + n <= self._v.size:
+            return self._followed[lo: lo + n]
+        out = np.zeros(max(0, n))
+        a, b = max(k, self._k0), min(k + n, self._k0 + self._v.size)
+        if b > a:
+            out[a - k: b - k] = self._followed[a - self._k0: b - self._k0]
+        out.flags.writeable = False
+        return out
+
     def covers(self, k: int, n: int) -> bool:
         """Whether every step k … k+n−1 is known."""
         return bool(n <= 0 or not np.isnan(self.steps(k, n)).any())
@@ -92,6 +111,7 @@ class ReferenceCurve:
         if k > self._k0 and self._v.size:
             cut = min(k - self._k0, self._v.size)
             self._v, self._k0 = self._v[cut:], self._k0 + cut
+            self._followed = None
 
 
 def _step_means(start_s: float, step_s: float, v: np.ndarray, edges_s: np.ndarray) -> np.ndarray:

@@ -7,8 +7,10 @@ laxity of every EV; `build_state` turns them into the features the learner sees.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -22,6 +24,7 @@ TRACKING_AHEAD: tuple[str, ...] = ("ref_next_h_kwh", "ref_block_kwh", "ref_day_k
 PV_AHEAD: tuple[str, ...] = ("pv_latest_kw", "clear_sky_rest_kwh")
 FLEET_AHEAD: tuple[str, ...] = ("need_kwh", "room_kwh", "due_1h_kwh", "due_2h_kwh", "due_4h_kwh")
 DUE_HOURS: tuple[float, ...] = (1.0, 2.0, 4.0)
+DUE_WINDOWS_MIN: tuple[float, ...] = tuple(h * 60.0 for h in DUE_HOURS)
 _PERCENTILES = (2.0, 5.0, 10.0)
 # A need just above a whole number of steps is float noise, not one step more.
 _STEP_TOL = 1e-6
@@ -85,12 +88,13 @@ class FleetSets:
         """The site limit less the fixed load: what the action's EVs may take (None: no limit)."""
         return None if self.limit_kw is None else max(0.0, self.limit_kw - self.fixed_kw)
 
-    @property
+    # Cached: read many times per decision (bounds, dispatch, the policy), and the sets never change.
+    @cached_property
     def n_min(self) -> int:
         n = int(np.count_nonzero(self.critical))
         return n if self.n_fit is None else min(n, self.n_fit)
 
-    @property
+    @cached_property
     def n_max(self) -> int:
         n = int(np.count_nonzero(self.can_charge))
         return n if self.n_fit is None else min(n, self.n_fit)
@@ -167,6 +171,32 @@ class PVHistory:
         self._samples.clear()
 
 
+def percentiles(x: np.ndarray, q: tuple[float, ...]) -> list[float]:
+    """`np.percentile(x, q).tolist()` (linear), bit for bit, for a 1-D float array: one sort and a few float
+    operations instead of numpy's general machinery (a fifth of a 100-EV decision went there).
+
+    The same steps as numpy's `_quantile` and `_lerp`: virtual index (n − 1)·q/100, its floor and the next
+    index (both the last where the index is at or past it), weight = index − floor, and a + (b − a)·w, or
+    b − (b − a)·(1 − w) when w ≥ ½. An array holding NaN goes to numpy (NaN wherever it is)."""
+    s = np.sort(x)
+    n = s.size
+    if n == 0 or s[-1] != s[-1]:  # NaN sorts last
+        return np.percentile(x, q).tolist()
+    out = []
+    for p in q:
+        v = (n - 1) * (p / 100)  # numpy: true_divide(q, 100), then (n − 1) × it
+        lo = math.floor(v)
+        if v >= n - 1:
+            lo = hi = -1
+        else:
+            hi = lo + 1
+        w = v - lo
+        a, b = float(s[lo]), float(s[hi])
+        d = b - a
+        out.append(b - d * (1 - w) if w >= 0.5 else a + d * w)
+    return out
+
+
 def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
                 pv: PVHistory | None = None, forecast_class: int | None = None,
                 minute_of_day: float | None = None) -> np.ndarray:
@@ -183,12 +213,11 @@ def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
     freedom = freedom[known]
     if freedom.size:
         fr_ave = float(freedom.mean())
-        tails = np.percentile(freedom, _PERCENTILES)
+        tails = percentiles(freedom, _PERCENTILES)
     else:
-        fr_ave, tails = 1.0, np.ones(len(_PERCENTILES))
+        fr_ave, tails = 1.0, [1.0] * len(_PERCENTILES)
     t = float(sets.now_min % MINUTES_PER_DAY) if minute_of_day is None else float(minute_of_day)
-    values = [t, sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave,
-              *tails.tolist()]
+    values = [t, sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave, *tails]
     if case is Case.pv:
         if pv is None or forecast_class is None:
             raise ValueError("the PV case needs the PV history and the day's forecast class")
@@ -226,20 +255,28 @@ def due_kwh(view: FleetView, sets: FleetSets, step_min: int, within_min: float) 
     """Energy the plugged EVs must get within `within_min` for every declared departure to be met: the part
     of each need that charging at full power from then on until the departure could not cover (in
     whole steps, as dispatch charges them). It makes a crunch of deadlines visible before it comes."""
+    return due_kwh_within(view, sets, step_min, (within_min,))[0]
+
+
+def due_kwh_within(view: FleetView, sets: FleetSets, step_min: int, within_min: tuple[float, ...]) -> list[float]:
+    """`due_kwh` for several windows at once: what they share is computed once, the windows as rows of one
+    array (row sums are the 1-D sums bit for bit: each row is contiguous, summed pairwise alike)."""
     need = view.energy_needed_kwh
     v = sets.can_charge & (need > 0)
     if not v.any():
-        return 0.0
+        return [0.0] * len(within_min)
     step_kwh = view.max_power_kw[v] * step_min / 60.0
     steps_needed = np.ceil(need[v] / np.maximum(step_kwh, 1e-12) - _STEP_TOL)
     steps_here = np.floor(np.maximum(sets.available_min[v], 0.0) / step_min + _STEP_TOL)
-    later = np.maximum(0.0, steps_here - within_min / step_min)  # whole steps left after the window
-    return float(np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need[v]).sum())
+    windows = np.array([w / step_min for w in within_min])[:, None]
+    later = np.maximum(0.0, steps_here - windows)  # whole steps left after each window
+    return np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need[v]).sum(axis=1).tolist()
 
 
-def fleet_ahead(view: FleetView, sets: FleetSets, step_min: int) -> list[float]:
+def fleet_ahead(view: FleetView, sets: FleetSets, step_min: int, due: list[float] | None = None) -> list[float]:
     """(need_kwh, room_kwh, due_1h_kwh, due_2h_kwh, due_4h_kwh) of the plugged EVs: the energy they still
-    need for their targets, their room to full, and what of the need is due within 1, 2 and 4 hours."""
+    need for their targets, their room to full, and what of the need is due within 1, 2 and 4 hours (`due`:
+    those three already computed, `due_kwh_within` of `DUE_WINDOWS_MIN`)."""
     plugged = view.plugged & view.known
     out = [float(view.energy_needed_kwh[plugged].sum()), float(view.energy_to_full_kwh[plugged].sum())]
-    return out + [due_kwh(view, sets, step_min, h * 60.0) for h in DUE_HOURS]
+    return out + (due if due is not None else due_kwh_within(view, sets, step_min, DUE_WINDOWS_MIN))
