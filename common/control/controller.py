@@ -24,12 +24,12 @@ from common.control.state import (
     PVHistory,
     all_feature_names,
     block_steps,
-    build_state,
     due_kwh_within,
     fill_under,
     fleet_ahead,
     fleet_sets,
     pv_ahead,
+    state_values,
     tracking_ahead,
 )
 from common.model.config import Case, Config
@@ -131,29 +131,32 @@ class Controller:
         k = now_min // self.step_min
         day, i = self.calendar.day_step(k)
         wall = self.calendar.minute_of_day(now_min)  # t: the site's wall clock (§2), not a fixed offset
+        rest = self.calendar.steps_in_day(day) - i  # steps until local midnight
         if self.case is Case.pv:
-            paper = build_state(self.view, sets, self.config, self.case, self.pv, self.forecast_class, wall)
+            values = state_values(self.view, sets, self.config, self.case, self.pv, self.forecast_class, wall)
             signal = np.full(self.spc, self.pv.latest_kw())
             clear = self.clear_sky_kw()[i:]
             ahead = clear * self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1]
-            extra = pv_ahead(self.pv.latest_kw(), clear, self.step_h)
+            values += pv_ahead(self.pv.latest_kw(), clear, self.step_h)
             due = due_kwh_within(self.view, sets, self.step_min, DUE_WINDOWS_MIN)
         else:
-            paper = build_state(self.view, sets, self.config, self.case, minute_of_day=wall)
+            values = state_values(self.view, sets, self.config, self.case, minute_of_day=wall)
             signal = self.reference_steps(k, self.spc)
             ahead = self.reference_steps(k, self.spd)  # 24 h of the purchased curve from now
-            today = self.reference_steps(k, self.calendar.steps_in_day(day) - i)  # until local midnight
+            today = self.reference_steps(k, rest)
             # The block's due energy and the fleet's 1, 2 and 4 h ones in one pass.
-            block, *due = due_kwh_within(self.view, sets, self.step_min,
-                                         (block_steps(today) * self.step_min, *DUE_WINDOWS_MIN))
-            extra = tracking_ahead(today, self.step_h, block)
-        state = np.concatenate([paper, extra, fleet_ahead(self.view, sets, self.step_min, due)])
+            end = block_steps(today)
+            block, *due = due_kwh_within(self.view, sets, self.step_min, (end * self.step_min, *DUE_WINDOWS_MIN))
+            values += tracking_ahead(today, self.step_h, block, end)
+        values += fleet_ahead(self.view, sets, self.step_min, due)
         if self.beliefs is not None:
-            state = np.concatenate([state, self.beliefs.features(self.view, now_min)])
-        # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4).
-        self.view.target_kw = float(np.mean(signal))
+            values += self.beliefs.features(self.view, now_min)
+        state = np.array(values, dtype=np.float64)
+        # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4); the
+        # mean as np.mean takes it.
+        self.view.target_kw = float(np.add.reduce(signal)) / signal.size
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,
-                        ahead, self.calendar.steps_in_day(day) - i)
+                        ahead, rest)
 
     def command(self, decision: Decision, action: int) -> Commands:
         """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command with its kW limit."""
@@ -178,7 +181,7 @@ class Controller:
         Updates `commands` in place; returns the mask of newly commanded EVs.
         """
         new = self.view.plugged & ~commands.commanded
-        if new.any():
+        if np.count_nonzero(new):
             sets = self._sets(now_min)
             late = new & sets.critical
             limit = self.config.site.max_kw

@@ -18,6 +18,9 @@ from common.control.observation import FleetView
 from common.control.state import FleetSets
 
 
+_NONE = np.zeros(0, dtype=np.intp)
+
+
 class InfeasibleActionError(ValueError):
     """An action outside H_t = {n_min, …, n_max} was asked for."""
 
@@ -71,6 +74,8 @@ def marginal_kw(sets: FleetSets, view: FleetView, order: np.ndarray, target_kw: 
     its max power, or — on a modulating station, not critical, with a target — what is left of the target
     after the fixed load and the j EVs before it at their max, within [min, max]."""
     power = view.max_power_kw[order]
+    if not np.count_nonzero(view.modulating):  # on/off stations only (the paper's fleet): nobody modulates
+        return power
     eligible = view.modulating[order] & ~sets.critical[order]
     limit = sets.free_kw
     if target_kw is not None and sets.fixed_kw:
@@ -131,7 +136,7 @@ def predicted_fleet_kw(sets: FleetSets, view: FleetView, steps: int, step_min: i
     out = np.zeros((order.size + 1, steps))
     np.cumsum(per_ev, axis=0, out=out[1:])
     marginal = marginal_kw(sets, view, order, target_kw)
-    modulated = np.flatnonzero(marginal != power)
+    modulated = _NONE if marginal is power else (marginal != power).nonzero()[0]
     if modulated.size:  # row j+1 is the j EVs before at max (row j) plus EV j at its share
         share = _draw(marginal[modulated], remaining[modulated], departure[modulated], sets.now_min, steps,
                       step_min)

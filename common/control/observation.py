@@ -64,30 +64,47 @@ class FleetView:
 
         Energies and departure of an unplugged EV are kept as last reported.
         """
-        ids = np.arange(self.n) if idx is None else np.asarray(idx)
         p = np.asarray(report.plugged, dtype=bool)
-        began = p & ~(self.plugged[ids] & self.known[ids])
-        self.known[ids] = True
-        self.plugged[ids] = p
-        live = ids[p]
-        self.departure_min[live] = report.departure_min[p]
-        self.declared_min[live] = report.departure_min[p]
-        if began.any():
-            self._begin(ids, began, report, at_min)
-        self.energy_needed_kwh[live] = report.energy_needed_kwh[p]
-        self.energy_to_full_kwh[live] = report.energy_to_full_kwh[p]
-        self.max_power_kw[live] = report.max_power_kw[p]
-        if report.min_power_kw is not None:
-            self.min_power_kw[live] = report.min_power_kw[p]
-        if report.modulating is not None:
-            self.modulating[live] = report.modulating[p]
-        # Flags hold while plugged, as the latest report says; a report without them clears them.
-        self.not_following[ids] = p & report.not_following if report.not_following is not None else False
-        self.not_drawing[ids] = p & report.not_drawing if report.not_drawing is not None else False
-        if report.not_following is not None and report.power_kw is not None:
-            self.fixed_kw[ids] = np.where(self.not_following[ids], report.power_kw, 0.0)
+        if idx is None:  # every slot (the in-process fleet's, each step): whole-array copies, no index lists
+            ids = None
+            began = p & ~(self.plugged & self.known)
+
+            def put(dst: np.ndarray, src: np.ndarray) -> None:  # where plugged
+                np.copyto(dst, src, where=p)
+
+            def put_all(dst: np.ndarray, src: object) -> None:
+                dst[...] = src
         else:
-            self.fixed_kw[ids] = 0.0
+            ids = np.asarray(idx)
+            live = ids[p]
+            began = p & ~(self.plugged[ids] & self.known[ids])
+
+            def put(dst: np.ndarray, src: np.ndarray) -> None:
+                dst[live] = src[p]
+
+            def put_all(dst: np.ndarray, src: object) -> None:
+                dst[ids] = src
+        put_all(self.known, True)
+        put_all(self.plugged, p)
+        put(self.departure_min, report.departure_min)
+        put(self.declared_min, report.departure_min)
+        if began.any():
+            self._begin(np.arange(self.n) if ids is None else ids, began, report, at_min)
+        put(self.energy_needed_kwh, report.energy_needed_kwh)
+        put(self.energy_to_full_kwh, report.energy_to_full_kwh)
+        put(self.max_power_kw, report.max_power_kw)
+        if report.min_power_kw is not None:
+            put(self.min_power_kw, report.min_power_kw)
+        if report.modulating is not None:
+            put(self.modulating, report.modulating)
+        # Flags hold while plugged, as the latest report says; a report without them clears them.
+        put_all(self.not_following, p & report.not_following if report.not_following is not None else False)
+        put_all(self.not_drawing, p & report.not_drawing if report.not_drawing is not None else False)
+        if report.not_following is not None and report.power_kw is not None:
+            following = self.not_following if ids is None else self.not_following[ids]
+            put_all(self.fixed_kw, np.where(following, report.power_kw, 0.0))
+        else:
+            put_all(self.fixed_kw, 0.0)
 
     def _begin(self, ids: np.ndarray, began: np.ndarray, report: Report, at_min: float | np.ndarray | None) -> None:
         """Stays that began with these reports: what is known of them at plug-in."""

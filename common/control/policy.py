@@ -75,7 +75,7 @@ class Decision:
     @cached_property
     def greedy_action(self) -> int:
         """argmax over H_t of `predicted_rewards`; ties to the smallest action."""
-        return self.n_min + int(np.argmax(self.predicted_rewards))
+        return self.n_min + int(self.predicted_rewards.argmax())
 
     def select(self, names: tuple[str, ...]) -> np.ndarray:
         """The state's values of the features `names` (a subset of `features`, in that order)."""

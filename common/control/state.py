@@ -47,11 +47,16 @@ def all_feature_names(case: Case) -> tuple[str, ...]:
 
 
 def whole_steps_min(energy_kwh: np.ndarray, power_kw: np.ndarray, step_min: int) -> np.ndarray:
-    """Minutes to deliver `energy_kwh` at `power_kw`, in whole simulation steps."""
+    """Minutes to deliver `energy_kwh` at `power_kw`, in whole simulation steps (0 where the power is 0)."""
     per_step = power_kw * (step_min / 60.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        steps = np.where(per_step > 0, np.ceil(energy_kwh / per_step - _STEP_TOL), 0.0)
-    return np.maximum(steps, 0.0) * step_min
+    # Divided only where there is power (no warnings to silence); elsewhere ceil(0 − tol) = −0.0, which the
+    # maximum makes 0.0, as 0.0 it was.
+    steps = np.divide(energy_kwh, per_step, out=np.zeros(per_step.shape), where=per_step > 0.0)
+    steps -= _STEP_TOL
+    np.ceil(steps, out=steps)
+    np.maximum(steps, 0.0, out=steps)
+    steps *= step_min
+    return steps
 
 
 @dataclass(frozen=True)
@@ -114,13 +119,15 @@ def fleet_sets(view: FleetView, now_min: int, config: Config,
     t_r = np.where(plugged, whole_steps_min(view.energy_needed_kwh, view.max_power_kw, step), 0.0)
     laxity = t_a - t_r
     rank = None if rank_departure_min is None else np.where(plugged, rank_departure_min - now_min, 0.0) - t_r
-    can = plugged & (view.energy_to_full_kwh > 0) & (view.max_power_kw > 0)
+    can = plugged & (view.energy_to_full_kwh > 0.0) & (view.max_power_kw > 0.0)
     # A station that does not do as told is not counted on (docs/ocpp.md, the closed loop): a non-drawing EV
     # leaves H_t, a non-follower's metered power is a fixed load.
-    deaf = plugged & view.not_following
-    can &= ~(deaf | view.not_drawing)
-    fixed = float(view.fixed_kw[deaf].sum()) if deaf.any() else 0.0
-    critical = can & (view.energy_needed_kwh > 0) & (laxity <= control)
+    fixed = 0.0
+    if np.count_nonzero(view.not_following) or np.count_nonzero(view.not_drawing):
+        deaf = plugged & view.not_following
+        can &= ~(deaf | view.not_drawing)
+        fixed = float(view.fixed_kw[deaf].sum()) if np.count_nonzero(deaf) else 0.0
+    critical = can & (view.energy_needed_kwh > 0.0) & (laxity <= control)
     limit = config.site.max_kw
     if limit is None:
         return FleetSets(now_min, can, critical, t_a, t_r, laxity, rank_laxity_min=rank, fixed_kw=fixed)
@@ -202,27 +209,37 @@ def build_state(view: FleetView, sets: FleetSets, config: Config, case: Case,
                 minute_of_day: float | None = None) -> np.ndarray:
     """The state s_t = (t, n_min, n_max, T, Fr_ave, Fr_2, Fr_5, Fr_10[, I1, I2]); `t` is `minute_of_day` (the
     site's wall clock, docs/design.md §2), by default the minutes since the last multiple of 24 h."""
+    return np.asarray(state_values(view, sets, config, case, pv, forecast_class, minute_of_day), dtype=np.float64)
+
+
+def state_values(view: FleetView, sets: FleetSets, config: Config, case: Case, pv: PVHistory | None = None,
+                 forecast_class: int | None = None, minute_of_day: float | None = None) -> list[float]:
+    """`build_state` as a list of floats (the controller appends the foresight features before making one array)."""
     known = view.known
     step = config.time.sim_step_min
-    to_full_min = whole_steps_min(view.energy_to_full_kwh[known], view.max_power_kw[known], step)
+    every = np.count_nonzero(known) == view.n  # the in-process fleet's view, after its first report
+    to_full, max_kw = (view.energy_to_full_kwh, view.max_power_kw) if every else (
+        view.energy_to_full_kwh[known], view.max_power_kw[known])
+    to_full_min = whole_steps_min(to_full, max_kw, step)
     freedom = np.ones(view.n)
     v = sets.can_charge
     # t_a < one step happens only with a late driver still plugged; one step keeps Fr finite.
     t_a = np.maximum(sets.available_min[v], step)
     freedom[v] = (t_a - sets.required_min[v]) / t_a
-    freedom = freedom[known]
+    if not every:
+        freedom = freedom[known]
     if freedom.size:
-        fr_ave = float(freedom.mean())
+        fr_ave = float(np.add.reduce(freedom)) / freedom.size  # = freedom.mean(), bit for bit
         tails = percentiles(freedom, _PERCENTILES)
     else:
         fr_ave, tails = 1.0, [1.0] * len(_PERCENTILES)
     t = float(sets.now_min % MINUTES_PER_DAY) if minute_of_day is None else float(minute_of_day)
-    values = [t, sets.n_min, sets.n_max, float(to_full_min.sum()), fr_ave, *tails]
+    values = [t, sets.n_min, sets.n_max, float(np.add.reduce(to_full_min)), fr_ave, *tails]
     if case is Case.pv:
         if pv is None or forecast_class is None:
             raise ValueError("the PV case needs the PV history and the day's forecast class")
         values += [pv.past_hour_kwh(), float(forecast_class)]
-    return np.asarray(values, dtype=np.float64)
+    return values
 
 
 def block_steps(reference_ahead_kw: np.ndarray) -> int:
@@ -232,16 +249,17 @@ def block_steps(reference_ahead_kw: np.ndarray) -> int:
     return int(changes[0]) if changes.size else int(ref.size)
 
 
-def tracking_ahead(reference_ahead_kw: np.ndarray, step_h: float, due_block_kwh: float) -> list[float]:
+def tracking_ahead(reference_ahead_kw: np.ndarray, step_h: float, due_block_kwh: float,
+                   block: int | None = None) -> list[float]:
     """(ref_next_h_kwh, ref_block_kwh, ref_day_kwh, due_block_kwh) from the reference of today's steps from now on.
 
     `reference_ahead_kw[0]` is the current step and the last entry the day's last step. The block is
-    the run of steps at the current level (`block_steps`): the energy still to come before the
-    reference changes, beside the energy the EVs must get before then (`due_kwh` over the block).
+    the run of steps at the current level (`block_steps`, or `block` when known): the energy still to come
+    before the reference changes, beside the energy the EVs must get before then (`due_kwh` over the block).
     """
     ref = np.asarray(reference_ahead_kw, dtype=np.float64)
     hour = max(1, round(1.0 / step_h))
-    end = block_steps(ref)
+    end = block_steps(ref) if block is None else block
     return [float(ref[:hour].sum() * step_h), float(ref[:end].sum() * step_h), float(ref.sum() * step_h),
             float(due_block_kwh)]
 

@@ -7,6 +7,7 @@ report (`Fleet.report()` → `common.control.observation.FleetView`), exactly as
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +35,34 @@ class Departures:
     shortfall_kwh: float  # energy they lacked, summed
     left_early: int = 0  # left below target before their declared departure (recorded sessions: the driver's doing)
     left_early_kwh: float = 0.0  # what those lacked
+
+
+NO_DEPARTURES = Departures(0, 0, 0.0, 0, 0.0)
+_PLUGGED = np.array([True, False, True, False])  # by location: HOME, TO_WORK, WORK, TO_HOME
+_NOBODY = np.zeros(0, dtype=np.int64)
+
+
+class Events(NamedTuple):
+    """The EVs (ascending indices) whose schedule has each kind of event at one minute."""
+
+    home_departure: np.ndarray = _NOBODY
+    work_arrival: np.ndarray = _NOBODY
+    work_departure: np.ndarray = _NOBODY
+    home_arrival: np.ndarray = _NOBODY
+
+
+def events_by_minute(s: DaySchedule) -> dict[int, Events]:
+    """A day's schedule as the minutes at which anything happens, each with who is due then (once per day, so a
+    step finds its events by one look-up and touches only those EVs)."""
+    kinds = ("home_departure", "work_arrival", "work_departure", "home_arrival")
+    per_minute: dict[int, dict[str, np.ndarray]] = {}
+    for kind in kinds:
+        times = np.asarray(getattr(s, kind))
+        order = np.argsort(times, kind="stable")  # ascending EV index within a minute
+        minutes, first = np.unique(times[order], return_index=True)
+        for m, idx in zip(minutes.tolist(), np.split(order, first[1:]), strict=True):
+            per_minute.setdefault(m, {})[kind] = idx
+    return {m: Events(**kw) for m, kw in per_minute.items()}
 
 
 def draw_chargers(config: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,7 +95,12 @@ class Fleet:
         self.calendar = config.time.calendar()
         self._work_target = work_target_soc(config, self.params)
         self._max_power, self._min_power, self._modulating = draw_chargers(config)
+        self._any_modulating = bool(self._modulating.any())
+        self._max_step_kwh = self._max_power * self.dt_h  # what an on/off station gives in a step
         self._schedules: dict[int, DaySchedule] = {}
+        self._events: dict[int, dict[int, Events]] = {}  # per schedule: who leaves or arrives at each minute
+        self._none = np.zeros(self.n, dtype=bool)
+        self._none.flags.writeable = False
         self.reset()
 
     @property
@@ -96,7 +130,9 @@ class Fleet:
             # Keep only what can still be asked for: today and tomorrow.
             for old in [d for d in self._schedules if d < day - 1]:
                 del self._schedules[old]
+                del self._events[old]
             sched = self._schedules[day] = self._local(draw_day(self.config, self.params, day))
+            self._events[day] = events_by_minute(sched)
         return sched
 
     def _local(self, s: DaySchedule) -> DaySchedule:
@@ -112,7 +148,7 @@ class Fleet:
 
     @property
     def plugged(self) -> np.ndarray:
-        return (self.location == HOME) | (self.location == WORK)
+        return _PLUGGED[self.location]
 
     def advance_events(self) -> tuple[Departures, np.ndarray]:
         """Apply the departures and arrivals due at `self.now`.
@@ -122,33 +158,47 @@ class Fleet:
         t = self.now
         day = self.calendar.day_of_min(t)
         s = self._schedule(day)
-        leave = ((s.home_departure == t) & (self.location == HOME)) | (
-            (s.work_departure == t) & (self.location == WORK)
-        )
-        short = np.where(leave, np.maximum(self.target - self.soc, 0.0) * self.capacity, 0.0)
-        lacked = leave & (short > ENERGY_EPS_KWH)
-        early = lacked & (t < self.departure)  # before the declared departure: the driver's (commute.declared_error)
+        ev = self._events[day].get(t)
+        if ev is None:  # most steps: nobody leaves or arrives (100 EVs: about half the day)
+            return NO_DEPARTURES, self._none
+        # Who is due now (index lists, ascending), of those where the event finds them: the same EVs, values and
+        # sums as masks over the fleet would give, for the few due instead of every EV.
+        loc = self.location
+        from_home = ev.home_departure[loc[ev.home_departure] == HOME]
+        from_work = ev.work_departure[loc[ev.work_departure] == WORK]
+        leave = from_home if not from_work.size else from_work if not from_home.size else np.sort(
+            np.concatenate([from_home, from_work]))
+        short = np.maximum(self.target[leave] - self.soc[leave], 0.0) * self.capacity
+        lacked = short > ENERGY_EPS_KWH
+        early = lacked & (t < self.departure[leave])  # before the declared departure: the driver's (declared_error)
         missed = lacked & ~early
-        self.left_need_kwh[leave] = np.where(lacked[leave], short[leave], 0.0)
-        self.location[leave & (self.location == HOME)] = TO_WORK
-        self.location[leave & (self.location == WORK)] = TO_HOME
+        self.left_need_kwh[leave] = np.where(lacked, short, 0.0)
+        loc[from_home] = TO_WORK
+        loc[from_work] = TO_HOME
 
-        at_work = (s.work_arrival == t) & (self.location == TO_WORK)
-        at_home = (s.home_arrival == t) & (self.location == TO_HOME)
-        if at_work.any():
+        at_work = ev.work_arrival[loc[ev.work_arrival] == TO_WORK]
+        at_home = ev.home_arrival[loc[ev.home_arrival] == TO_HOME]
+        arrived = self._none
+        if at_work.size:
             self.soc[at_work] = np.maximum(0.0, self.soc[at_work] - s.to_work_kwh[at_work] / self.capacity)
-            self.location[at_work] = WORK
+            loc[at_work] = WORK
             self.departure[at_work] = s.declared[at_work]
             self.target[at_work] = self._work_target[at_work]
-        if at_home.any():
+        if at_home.size:
             tomorrow = self._schedule(day + 1)
             self.soc[at_home] = np.maximum(0.0, self.soc[at_home] - s.to_home_kwh[at_home] / self.capacity)
-            self.location[at_home] = HOME
+            loc[at_home] = HOME
             self.departure[at_home] = tomorrow.home_departure[at_home]
             self.target[at_home] = self.config.commute.home_target_soc
-        departed = Departures(int(leave.sum()), int(missed.sum()), float(short[missed].sum()), int(early.sum()),
-                              float(short[early].sum()))
-        return departed, at_work | at_home
+        if at_work.size or at_home.size:
+            arrived = np.zeros(self.n, dtype=bool)
+            arrived[at_work] = True
+            arrived[at_home] = True
+        if not leave.size:
+            return NO_DEPARTURES, arrived
+        departed = Departures(int(leave.size), int(np.count_nonzero(missed)), float(short[missed].sum()),
+                              int(np.count_nonzero(early)), float(short[early].sum()))
+        return departed, arrived
 
     def report(self) -> Report:
         plugged = self.plugged
@@ -174,10 +224,11 @@ class Fleet:
         within [min, max]. An EV near full takes only what fits: energy = power × Δt, clipped at 100%.
         """
         on = on & self.plugged
-        power = self._max_power
-        if limit_kw is not None and self._modulating.any():
-            power = np.where(self._modulating, np.clip(limit_kw, self._min_power, self._max_power), power)
-        energy = np.where(on, np.minimum(power * self.dt_h, (1.0 - self.soc) * self.capacity), 0.0)
+        step_kwh = self._max_step_kwh
+        if limit_kw is not None and self._any_modulating:
+            power = np.where(self._modulating, np.clip(limit_kw, self._min_power, self._max_power), self._max_power)
+            step_kwh = power * self.dt_h
+        energy = np.where(on, np.minimum(step_kwh, (1.0 - self.soc) * self.capacity), 0.0)
         energy[energy < ENERGY_EPS_KWH] = 0.0
         self.soc += energy / self.capacity
         np.minimum(self.soc, 1.0, out=self.soc)

@@ -44,3 +44,13 @@ def reward(case: Case, fleet_kw: np.ndarray | float, signal_kw: np.ndarray | flo
     if case is Case.pv:
         return np.minimum(signal_kw, fleet)
     return -np.square(np.asarray(signal_kw) - fleet)
+
+
+def step_reward(case: Case, fleet_kw: float, signal_kw: float) -> float:
+    """`float(reward(case, fleet_kw, signal_kw))` of one step, in Python floats (the same IEEE operations, without
+    building arrays: the simulator takes one per simulation step)."""
+    fleet, signal = float(fleet_kw), float(signal_kw)
+    if case is Case.pv:  # np.minimum: the signal where it is smaller or NaN, else the fleet (so ±0 as numpy has it)
+        return signal if signal < fleet or signal != signal else fleet
+    d = signal - fleet
+    return -(d * d)

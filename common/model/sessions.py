@@ -48,7 +48,7 @@ import numpy as np
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.model.config import Config, ConfigError, parse_config
-from common.model.fleet import WORK, Departures, Fleet
+from common.model.fleet import NO_DEPARTURES, WORK, Departures, Fleet
 from common.model.history import SessionTable
 from common.model.report import ENERGY_EPS_KWH, Report
 
@@ -479,6 +479,10 @@ class SessionFleet:
         self.capacity = float(self.replay.request_kwh.max()) if self.replay.n_sessions else 0.0
         self.power = config.fleet.charge_power_kw
         self.calendar = config.time.calendar()
+        self._min_power, self._modulating = np.zeros(self.n), np.zeros(self.n, dtype=bool)
+        for a in (self._min_power, self._modulating):
+            a.flags.writeable = False
+        self._named = any(u is not None for u in self.replay.user_id)  # the file names its drivers (ACN's userID)
         self.reset()
 
     @property
@@ -487,11 +491,11 @@ class SessionFleet:
 
     @property
     def min_power_kw(self) -> np.ndarray:
-        return np.zeros(self.n)
+        return self._min_power
 
     @property
     def modulating(self) -> np.ndarray:
-        return np.zeros(self.n, dtype=bool)
+        return self._modulating
 
     def reset(self) -> None:
         r = self.replay
@@ -505,6 +509,8 @@ class SessionFleet:
         self.location = np.full(self.n, WORK, dtype=np.int8)  # every station is the workplace's
         self.delivered_kwh = np.zeros(r.n_sessions)  # per session, in this run
         self.left_min = np.full(r.n_sessions, -1, dtype=np.int64)  # when it left (-1: not yet)
+        self._next_event = 0  # no session leaves or arrives before this minute (`advance_events`)
+        self._drivers: list[str | None] | None = None  # the report's driver ids while nobody plugs in or leaves
 
     @property
     def plugged(self) -> np.ndarray:
@@ -517,8 +523,9 @@ class SessionFleet:
 
     def advance_events(self) -> tuple[Departures, np.ndarray]:
         r, t = self.replay, self.now
-        if not r.n_sessions:  # a window with no session in it: nothing ever happens
-            return Departures(0, 0, 0.0), np.zeros(self.n, dtype=bool)
+        if not r.n_sessions or t < self._next_event:  # nothing happens now (most steps)
+            return NO_DEPARTURES, np.zeros(self.n, dtype=bool)
+        self._drivers = None
         cur = self.current
         leave = (cur >= 0) & (r.depart_min[np.maximum(cur, 0)] <= t)
         short = np.where(leave, self.remaining, 0.0)
@@ -537,6 +544,12 @@ class SessionFleet:
             self.remaining[arrive] = r.request_kwh[s]
             self.departure[arrive] = r.declared_min[s]
             nxt[arrive] += 1
+        # The next minute anything can happen: a plugged session's departure, or a free slot's next arrival (a
+        # taken slot's next one waits for the departure, itself an event).
+        plugged = cur >= 0
+        waiting = ~plugged & (nxt < r.end)
+        soonest = [r.depart_min[cur[plugged]], r.arrive_min[nxt[waiting]]]
+        self._next_event = min((int(a.min()) for a in soonest if a.size), default=np.iinfo(np.int64).max)
         departed = Departures(int(leave.sum()), int(missed.sum()), float(short[missed].sum()),
                               int(early.sum()), float(short[early].sum()))
         return departed, arrive
@@ -546,10 +559,12 @@ class SessionFleet:
         left = np.where(plugged, self.remaining, 0.0)
         left[left < ENERGY_EPS_KWH] = 0.0
         needed = np.where(plugged, left, self.left_need_kwh)
-        users = self.replay.user_id
         drivers = None
-        if any(u is not None for u in users):  # the file names its drivers (ACN's userID)
-            drivers = [users[c] if c >= 0 else None for c in self.current.tolist()]
+        if self._named:  # the file names its drivers (ACN's userID): the same list until someone comes or goes
+            if self._drivers is None:
+                users = self.replay.user_id
+                self._drivers = [users[c] if c >= 0 else None for c in self.current.tolist()]
+            drivers = self._drivers
         return Report(plugged=plugged, departure_min=self.departure.astype(np.float64), energy_needed_kwh=needed,
                       energy_to_full_kwh=left.copy(), max_power_kw=self.replay.max_kw, soc=self.soc,
                       min_power_kw=self.min_power_kw, modulating=self.modulating, station_id=self.replay.stations,

@@ -28,7 +28,7 @@ from common.model import dayahead
 from common.model.commute import draw_ev_params
 from common.model.config import Case, Config
 from common.model.fleet import Fleet
-from common.model.rewards import reference_kw, reward
+from common.model.rewards import reference_kw, step_reward
 from common.model.sessions import SessionFleet, build_replay, make_fleet
 from common.sim.records import DaySummary, RunRecorder, SimResult
 
@@ -132,6 +132,7 @@ class FleetSim:
 
     def reset(self) -> Decision:
         self.fleet.reset()
+        self._modulating = bool(np.count_nonzero(self.fleet.modulating))  # a fleet's stations are what they are
         if self.reference is not None:
             self.curve = ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
         beliefs = None
@@ -183,13 +184,13 @@ class FleetSim:
 
     def _charge_step(self, commands: Commands, d: Decision, action: int) -> float:
         k = self._k
-        plugged = self.fleet.plugged
+        fleet = self.fleet
+        plugged = fleet.plugged
         # On/off stations charge at their max whatever the limit; only modulating ones read it.
-        modulating = self.fleet.modulating.any()
-        fleet_kw = self.fleet.charge(commands.on, commands.power_kw) if modulating else self.fleet.charge(commands.on)
-        charging = self.fleet.power_kw > 0
+        fleet_kw = fleet.charge(commands.on, commands.power_kw) if self._modulating else fleet.charge(commands.on)
+        charging = fleet.power_kw > 0.0
         signal = self._pv_today[k] if self.case is Case.pv else self._ref_today[k]
-        r = float(reward(self.case, fleet_kw, signal))
+        r = step_reward(self.case, fleet_kw, signal)
         self.records.record_step(k, fleet_kw=fleet_kw, signal_kw=signal, reward=r, n_min=d.n_min, n_max=d.n_max,
                                  action=action, forced=int(np.count_nonzero(charging & commands.forced)),
                                  n_plugged=int(np.count_nonzero(plugged)),
