@@ -17,7 +17,6 @@ import numpy as np
 from common.control.observation import FleetView
 from common.control.state import FleetSets
 
-
 _NONE = np.zeros(0, dtype=np.intp)
 
 
@@ -109,9 +108,10 @@ def _draw(power: np.ndarray, remaining: np.ndarray, departure: np.ndarray, now_m
     dt_h = step_min / 60.0
     remaining = remaining.copy()
     per_ev = np.empty((power.size, steps))
+    step_kwh = power * dt_h
     for s in range(steps):
         here = departure > now_min + s * step_min
-        energy = np.where(here, np.minimum(power * dt_h, remaining), 0.0)
+        energy = np.where(here, np.minimum(step_kwh, remaining), 0.0)
         remaining -= energy
         per_ev[:, s] = energy / dt_h
     return per_ev

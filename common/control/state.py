@@ -280,15 +280,16 @@ def due_kwh_within(view: FleetView, sets: FleetSets, step_min: int, within_min: 
     """`due_kwh` for several windows at once: what they share is computed once, the windows as rows of one
     array (row sums are the 1-D sums bit for bit: each row is contiguous, summed pairwise alike)."""
     need = view.energy_needed_kwh
-    v = sets.can_charge & (need > 0)
-    if not v.any():
+    v = (sets.can_charge & (need > 0.0)).nonzero()[0]  # indices: four reads of the same EVs
+    if not v.size:
         return [0.0] * len(within_min)
+    need = need[v]
     step_kwh = view.max_power_kw[v] * step_min / 60.0
-    steps_needed = np.ceil(need[v] / np.maximum(step_kwh, 1e-12) - _STEP_TOL)
+    steps_needed = np.ceil(need / np.maximum(step_kwh, 1e-12) - _STEP_TOL)
     steps_here = np.floor(np.maximum(sets.available_min[v], 0.0) / step_min + _STEP_TOL)
     windows = np.array([w / step_min for w in within_min])[:, None]
     later = np.maximum(0.0, steps_here - windows)  # whole steps left after each window
-    return np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need[v]).sum(axis=1).tolist()
+    return np.add.reduce(np.minimum(np.maximum(0.0, steps_needed - later) * step_kwh, need), axis=1).tolist()
 
 
 def fleet_ahead(view: FleetView, sets: FleetSets, step_min: int, due: list[float] | None = None) -> list[float]:

@@ -91,6 +91,12 @@ class EVFleetEnv(gym.Env):
         self._t = 0
         self._seeded = False
 
+    @property
+    def decision(self):  # -> Decision | None
+        """The simulator's decision behind the current observation (its feasible set, the observation, what greedy
+        would do: `decision.greedy_action`); None before `reset`. Live: read it before the next `step`."""
+        return self._decision
+
     def _obs(self) -> np.ndarray:
         return np.asarray(self._decision.select(self.features), dtype=np.float64)
 
