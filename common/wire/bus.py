@@ -31,8 +31,9 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
+from common.wire.fast import ROW_DECODERS, decode
 from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
-from common.wire.messages import ROW_DECODERS, Message, MessageError, Rows, decode, encode, unpack_maps
+from common.wire.messages import Message, MessageError, Rows, encode
 
 DEFAULT_PORT = 7447
 ROOT = "evfleet"
@@ -451,19 +452,25 @@ class Inbox:
         """The order check and the flood cap of one decoded message; a rejection is counted and logged."""
         reason = self.guard.order(key, seq, t)
         if reason is not None:
-            self.reject(reason, key, f"seq {seq} at time {t:.0f}")
+            self.reject(reason, key, self._order_detail(seq, t))
             return False
         if not self.guard.count_valid(key):
-            self.reject("flood", key, f"more than {self.guard.flood_limit} messages in one step")
+            self.reject("flood", key, self._flood_detail())
             return False
         return True
+
+    @staticmethod
+    def _order_detail(seq: int, t: float) -> str:
+        return f"seq {seq} at time {t:.0f}"
+
+    def _flood_detail(self) -> str:
+        return f"more than {self.guard.flood_limit} messages in one step"
 
     def admit_rows(self, keys: list[str], datas: list[bytes], tag: str, model: type[Message]) -> None:
         """Per-EV messages received together, admitted as `Rows` (one item `<tag>_rows` in `_ready`) when all of
         them pass `ROW_DECODERS[model]`; otherwise one by one, as `admit` does (the same counts either way)."""
-        counted = [self.guard.count(k) for k in keys]
-        raws = unpack_maps(datas) if all(counted) else None
-        rows = ROW_DECODERS[model](keys, raws) if raws is not None else None
+        counted = self.guard.count_many(keys)
+        rows = ROW_DECODERS[model](keys, datas) if all(counted) else None
         if rows is None:
             for key, data, ok in zip(keys, datas, counted, strict=True):
                 if not ok:
@@ -471,11 +478,16 @@ class Inbox:
                 elif (msg := self._admit_counted(key, data, model)) is not None:
                     self._ready.append((tag, key, msg))
             return
-        ok = [self._in_order(k, q, t) for k, q, t in zip(keys, rows.seq, rows.time.tolist(), strict=True)]
-        n = sum(ok)
+        times = rows.time.tolist()
+        reasons = self.guard.admit_many(keys, rows.seq, times)
+        bad = [i for i, r in enumerate(reasons) if r is not None]
+        for i in bad:
+            r = reasons[i]
+            self.reject(r, keys[i], self._flood_detail() if r == "flood" else self._order_detail(rows.seq[i], times[i]))
+        n = len(keys) - len(bad)
         self.accepted += n
         if n:
-            self._ready.append((tag + ROWS, "", rows if n == len(ok) else rows.take(np.array(ok))))
+            self._ready.append((tag + ROWS, "", rows if not bad else rows.take(np.array([r is None for r in reasons]))))
 
     def handler(self, model: type[Message] | tuple[type[Message], ...], tag: str) -> Callable[[zenoh.Sample], None]:
         admit, put = self.admit, self.q.put

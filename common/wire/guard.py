@@ -128,23 +128,51 @@ class SourceGuard:
     def order(self, source: str, seq: int, t: float) -> str | None:
         """None when (seq, time) is new for `source` (and remember it), else the rejection reason."""
         with self._lock:
-            last = self._last.get(source)
-            now = self.now
-            # Ahead of what we know of time — the loop's clock or this source's own last stamp, so a
-            # consumer that lags behind its queue (a PV feed outside the lockstep) rejects nothing real.
-            ref = max(now if now is not None else -math.inf, last[1] if last is not None else -math.inf)
-            if ref > -math.inf and t > ref + self.horizon_s:  # nothing known yet: nothing to compare with
-                return "future"
-            if last is not None and seq <= last[0]:
-                if seq == last[0] and t == last[1]:
-                    return "duplicate"
-                if t <= last[2]:
-                    return "duplicate" if seq == last[0] else "out_of_order"
-                self.restarts += 1
-            # A stamp ahead of our clock is not trusted as the bar later messages must clear.
-            trusted = t if now is None else min(t, now + self.lead_s)
-            self._last[source] = (seq, t, trusted)
-            return None
+            return self._order(source, seq, t)
+
+    def _order(self, source: str, seq: int, t: float) -> str | None:
+        last = self._last.get(source)
+        now = self.now
+        # Ahead of what we know of time — the loop's clock or this source's own last stamp, so a
+        # consumer that lags behind its queue (a PV feed outside the lockstep) rejects nothing real.
+        ref = max(now if now is not None else -math.inf, last[1] if last is not None else -math.inf)
+        if ref > -math.inf and t > ref + self.horizon_s:  # nothing known yet: nothing to compare with
+            return "future"
+        if last is not None and seq <= last[0]:
+            if seq == last[0] and t == last[1]:
+                return "duplicate"
+            if t <= last[2]:
+                return "duplicate" if seq == last[0] else "out_of_order"
+            self.restarts += 1
+        # A stamp ahead of our clock is not trusted as the bar later messages must clear.
+        trusted = t if now is None else min(t, now + self.lead_s)
+        self._last[source] = (seq, t, trusted)
+        return None
+
+    def count_many(self, sources: list[str]) -> list[bool]:
+        """`count` of each of `sources`, in order (a drain's per-EV samples: one call for thousands)."""
+        w, limit, out = self._raw, self.raw_limit, []
+        for source in sources:
+            n = w.get(source, 0) + 1
+            w[source] = n
+            out.append(n <= limit)
+        return out
+
+    def admit_many(self, sources: list[str], seqs: list[int], times: list[float]) -> list[str | None]:
+        """`order`, then `count_valid` where in order, of each message, in order: None where admitted, else the
+        reason (`flood` past `flood_limit`)."""
+        out: list[str | None] = []
+        w, limit, order = self._valid, self.flood_limit, self._order
+        with self._lock:
+            for source, seq, t in zip(sources, seqs, times, strict=True):
+                reason = order(source, seq, t)
+                if reason is None:
+                    n = w.get(source, 0) + 1
+                    w[source] = n
+                    if n > limit:
+                        reason = "flood"
+                out.append(reason)
+        return out
 
     def resync(self) -> None:
         """Forget the clock and every source's stamps: the next message of each is taken as new. For a lockstep

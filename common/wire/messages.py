@@ -572,7 +572,8 @@ class ChargeCommandColumns(Message):
 
 @dataclass(frozen=True)
 class Rows:
-    """Per-EV messages of one type that arrived together, checked as columns (`ROW_DECODERS`); null is NaN.
+    """Per-EV messages of one type that arrived together, checked as columns (`common.wire.fast.ROW_DECODERS`);
+    null is NaN.
 
     Not a wire message: how a receiver holds a step's worth of per-EV statuses or commands without a
     model object each (10,000 EVs send one each per step). Row i arrived on `keys[i]`.
@@ -618,114 +619,6 @@ class CommandRows(Rows):
     forced: np.ndarray
     valid_until: np.ndarray
 
-
-_STATUS_KEYS = frozenset(EVStatus.model_fields)  # every field present: the fast path (a simulator, most gateways)
-_COMMAND_KEYS = frozenset(ChargeCommand.model_fields)
-_NUM = {int, float}
-_NULLABLE_NUM = {int, float, type(None)}
-
-
-def _num_column(rows: list[dict], name: str, high: float, nullable: bool = False) -> np.ndarray | None:
-    """A number column as float64 (null: NaN) when every value passes `EVStatus`'s strict check, else None."""
-    col = [r[name] for r in rows]
-    types = set(map(type, col))  # bool is its own type: True is no number here, as in the strict model
-    if not types <= (_NULLABLE_NUM if nullable else _NUM):
-        return None
-    null = None
-    if type(None) in types:
-        null = np.fromiter((x is None for x in col), dtype=bool, count=len(col))
-        col = [0.0 if x is None else x for x in col]
-    try:
-        a = np.array(col, dtype=np.float64)
-    except OverflowError:  # an integer beyond float64: out of range anyway, the model names it
-        return None
-    if not bool(np.all((a >= 0) & (a <= high))):  # NaN and ±inf fail too
-        return None
-    if null is not None:
-        a[null] = np.nan
-    return a
-
-
-def _flag_column(rows: list[dict], name: str) -> np.ndarray | None:
-    col = [r[name] for r in rows]
-    return np.array(col, dtype=bool) if set(map(type, col)) == {bool} else None
-
-
-def _id_column(rows: list[dict], name: str) -> list[str] | None:
-    col = [r[name] for r in rows]
-    return col if set(map(type, col)) == {str} and all(map(_ID_RE.fullmatch, col)) else None
-
-
-def status_rows(keys: list[str], rows: list[Any]) -> StatusRows | None:
-    """Decoded msgpack maps of per-EV statuses as columns, when every one of them is a valid `EVStatus` with
-    every field present; None otherwise (the caller then decodes them one by one, which names what is wrong).
-
-    The checks are `EVStatus`'s, strict as `decode`'s (tests/wire/test_status_rows.py holds the two
-    equal on generated maps): this path only accepts, it never explains.
-    """
-    seq = _common_columns(rows, _STATUS_KEYS)
-    if seq is None:
-        return None
-    ev_id, station_id = _id_column(rows, "ev_id"), _id_column(rows, "station_id")
-    plugged, modulating = _flag_column(rows, "plugged"), _flag_column(rows, "modulating")
-    if ev_id is None or station_id is None or plugged is None or modulating is None:
-        return None
-    nums = {}
-    for name, high, nullable in (("time", MAX_TIME_S, False), ("departure", MAX_TIME_S, True),
-                                 ("energy_needed_kwh", MAX_EV_KWH, False), ("energy_to_full_kwh", MAX_EV_KWH, True),
-                                 ("power_kw", MAX_EV_KW, False), ("max_power_kw", MAX_EV_KW, False),
-                                 ("min_power_kw", MAX_EV_KW, False), ("soc", 1.0, True)):
-        a = _num_column(rows, name, high, nullable)
-        if a is None:
-            return None
-        nums[name] = a
-    if bool(np.any(nums["min_power_kw"] > nums["max_power_kw"])):
-        return None
-    if bool(np.any(plugged & (nums["energy_needed_kwh"] > nums["energy_to_full_kwh"] + ENERGY_TOL_KWH))):
-        return None  # NaN (not known): no check, as in the model
-    return StatusRows(keys=keys, ev_id=ev_id, station_id=station_id, seq=seq, plugged=plugged, modulating=modulating,
-                      **nums)
-
-
-def _common_columns(rows: list[Any], keys: frozenset[str]) -> list[int] | None:
-    """The `seq` column when every row is a map of exactly `keys` with a valid `v` and `seq`, else None."""
-    if not rows or not all(type(r) is dict and r.keys() == keys for r in rows):
-        return None
-    if not all(type(r["v"]) is int and r["v"] == SCHEMA_VERSION for r in rows):
-        return None
-    seq = [r["seq"] for r in rows]
-    if set(map(type, seq)) != {int} or min(seq) < 0 or max(seq) > INT64_MAX:
-        return None
-    return seq
-
-
-def command_rows(keys: list[str], rows: list[Any]) -> CommandRows | None:
-    """`status_rows` for `ChargeCommand`: the rows as columns when every one is a valid command with every field
-    present, else None (tests/wire/test_status_rows.py holds it to the model)."""
-    seq = _common_columns(rows, _COMMAND_KEYS)
-    if seq is None:
-        return None
-    ev_id, forced = _id_column(rows, "ev_id"), _flag_column(rows, "forced")
-    t = _num_column(rows, "time", MAX_TIME_S)
-    kw = _num_column(rows, "power_kw", MAX_EV_KW)
-    until = _num_column(rows, "valid_until", MAX_TIME_S)
-    if ev_id is None or forced is None or t is None or kw is None or until is None or bool(np.any(until < t)):
-        return None
-    return CommandRows(keys=keys, seq=seq, time=t, ev_id=ev_id, power_kw=kw, forced=forced, valid_until=until)
-
-
-def unpack_maps(payloads: list[bytes]) -> list[Any] | None:
-    """msgpack objects of many payloads, or None when any of them is not msgpack (each is then decoded alone)."""
-    try:
-        return [msgpack.unpackb(d, raw=False, strict_map_key=True) for d in payloads]
-    except Exception:  # msgpack raises several unrelated types on garbage
-        return None
-
-
-# The per-EV messages a receiver may take many at a time as rows (common.wire.bus.Inbox).
-ROW_DECODERS: dict[type[Message], Callable[[list[str], list[Any]], Rows | None]] = {
-    EVStatus: status_rows, ChargeCommand: command_rows,
-}
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch, EVStatusColumns,

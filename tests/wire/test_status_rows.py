@@ -1,6 +1,6 @@
-"""Per-EV statuses admitted together as columns (`status_rows`, `Inbox.admit_rows`) hold to what one-by-one
-decoding with the strict model does: the fast path only accepts what the model accepts, with the same values,
-and an inbox counts the same accepted and rejected messages either way (common/wire/bus.py)."""
+"""Per-EV statuses admitted together as columns (`common.wire.fast.status_rows`, `Inbox.admit_rows`) hold to what
+one-by-one decoding with the strict model does: the fast path only accepts what the model accepts, with the same
+values, and an inbox counts the same accepted and rejected messages either way (common/wire/bus.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
+from common.wire import fast
 from common.wire.bus import ROWS, Inbox
 from common.wire.messages import (
     ChargeCommand,
@@ -19,11 +20,9 @@ from common.wire.messages import (
     EVStatus,
     MessageError,
     StatusRows,
-    command_rows,
     decode,
     encode,
     pack,
-    status_rows,
 )
 from tests.wire.test_codec_fuzz import FUZZ, _scalars, charge_commands, ev_statuses
 
@@ -31,6 +30,15 @@ FIELDS = list(EVStatus.model_fields)
 NUMS = ["time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
         "min_power_kw", "soc"]
 B = "evfleet/t"
+
+
+def status_rows(keys: list[str], raws: list[dict]) -> StatusRows | None:
+    """`fast.status_rows` of these field maps as their payloads."""
+    return fast.status_rows(keys, [msgpack.packb(r, use_bin_type=True) for r in raws])
+
+
+def command_rows(keys: list[str], raws: list[dict]) -> CommandRows | None:
+    return fast.command_rows(keys, [msgpack.packb(r, use_bin_type=True) for r in raws])
 
 
 def _model(raw: dict, model: type = EVStatus) -> EVStatus | None:
@@ -61,7 +69,7 @@ def _raw(msg: EVStatus) -> dict:
 @given(msgs=st.lists(ev_statuses(), min_size=1, max_size=6))
 def test_valid_statuses_take_the_fast_path_with_the_models_values(msgs: list[EVStatus]) -> None:
     rows = status_rows([""] * len(msgs), [_raw(m) for m in msgs])
-    assert rows is not None  # every field present and valid: the fast path, or it would never be used
+    assert rows is not None  # valid: the fast path, or it would never be used
     for i, m in enumerate(msgs):
         assert _same(rows, i, m)
 
@@ -78,19 +86,23 @@ def test_a_field_set_to_anything_is_accepted_only_where_the_model_accepts_it(msg
     if rows is not None:  # accepted here: the model accepts it too, with the same values
         assert model is not None, (name, raw[name])
         assert _same(rows, 0, model)
-    else:  # and what the model takes with every field present, the fast path takes too (or it would seldom run)
+    else:  # and what the model takes, the fast path takes too (or it would seldom run)
         assert model is None, (name, raw[name])
 
 
 @FUZZ
 @given(msg=ev_statuses(), data=st.data())
-def test_a_missing_or_unknown_key_leaves_the_fast_path(msg: EVStatus, data: st.DataObject) -> None:
+def test_a_missing_or_unknown_key_is_a_row_exactly_where_the_model_takes_it(msg: EVStatus,
+                                                                           data: st.DataObject) -> None:
     raw = _raw(msg)
-    if data.draw(st.booleans()):
+    if data.draw(st.booleans()):  # a required key (refused), or an optional one (its default, in both)
         del raw[data.draw(st.sampled_from(FIELDS))]
     else:
         raw[data.draw(st.text(min_size=1, max_size=8).filter(lambda k: k not in FIELDS))] = 1
-    assert status_rows([""], [raw]) is None
+    rows, model = status_rows([""], [raw]), _model(raw)
+    assert (rows is None) == (model is None), raw
+    if rows is not None:
+        assert _same(rows, 0, model)
 
 
 def test_integers_for_numbers_are_taken_as_the_model_takes_them() -> None:

@@ -1,0 +1,201 @@
+"""Typed msgspec decoders of the hot per-EV messages: `EVStatus` and `ChargeCommand`, one by one or many as rows.
+
+A site of 10,000 EVs sends 10,000 statuses per simulation step and receives as many commands. The pydantic
+models of `common.wire.messages` stay the contract and the source of the JSON Schema; the structs here accept
+exactly what the models accept in strict mode — the same types (an integer passes for a number, nothing else
+converts), ranges, unknown and missing keys, defaults and the models' own checks — and decode msgpack into
+typed values in C. tests/wire/test_fast.py draws valid and invalid messages and holds the two paths to the same
+verdict and the same values.
+
+They only accept; they never explain. Bytes they refuse go to the model (`common.wire.messages.decode`), which
+names the field and the reason (`REASONS`): so a rejection reads the same whichever path saw it first, and a
+broken sender costs what it always did.
+
+Ids are checked apart from the structs: msgspec checks a `pattern` through Python's `re` string by string, which
+cost more than decoding the rest of a status; one expression over a drain's ids joined does it for all
+(`valid_ids`).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from operator import attrgetter
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+import numpy as np
+
+from common.wire.messages import (
+    ENERGY_TOL_KWH,
+    INT64_MAX,
+    MAX_EV_KW,
+    MAX_EV_KWH,
+    MAX_TIME_S,
+    ChargeCommand,
+    CommandRows,
+    EVStatus,
+    Message,
+    Rows,
+    StatusRows,
+    valid_id,
+)
+from common.wire.messages import decode as messages_decode
+
+# The models' bounds (`Count`, `Epoch`, `EVPower`, `EVEnergy`, `soc`): NaN and ±inf fail them as there.
+_Count = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
+_Epoch = Annotated[float, msgspec.Meta(ge=0, le=MAX_TIME_S)]
+_Power = Annotated[float, msgspec.Meta(ge=0, le=MAX_EV_KW)]
+_Energy = Annotated[float, msgspec.Meta(ge=0, le=MAX_EV_KWH)]
+_Soc = Annotated[float, msgspec.Meta(ge=0, le=1)]
+
+
+class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """`EVStatus` as msgspec decodes it, its fields in the model's order (ids unchecked: `valid_ids`). `v` is
+    required, as `decode` requires it."""
+
+    v: Literal[1]
+    seq: _Count
+    time: _Epoch
+    ev_id: str
+    station_id: str
+    plugged: bool
+    departure: _Epoch | None = None
+    energy_needed_kwh: _Energy
+    energy_to_full_kwh: _Energy | None
+    power_kw: _Power
+    max_power_kw: _Power
+    min_power_kw: _Power = 0.0
+    modulating: bool = False
+    soc: _Soc | None = None
+
+
+class CommandFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """`ChargeCommand` as msgspec decodes it."""
+
+    v: Literal[1]
+    seq: _Count
+    time: _Epoch
+    ev_id: str
+    power_kw: _Power
+    forced: bool
+    valid_until: _Epoch
+
+
+_ID_CLASS = "[A-Za-z0-9_.:@+=-]{1,128}"  # `common.wire.messages._ID_PATTERN` without its anchors
+# Ids joined by a newline (no id holds one): every id one chunk of 1–128 allowed characters.
+_IDS_RE = re.compile(f"{_ID_CLASS}(?:\n{_ID_CLASS})*")
+
+
+def valid_ids(ids: list[str]) -> bool:
+    """Whether every one of `ids` is a valid id (`common.wire.messages.valid_id`), in one pass over them all."""
+    return bool(ids) and _IDS_RE.fullmatch("\n".join(ids)) is not None
+
+
+M = TypeVar("M", bound=Message)
+
+
+def _model(model: type[M], struct: msgspec.Struct) -> M:
+    """The pydantic model of checked values, built as `model_construct` builds one (without validating them
+    again; every field counted as set), at a fifth of its cost."""
+    m = model.__new__(model)
+    object.__setattr__(m, "__dict__", msgspec.structs.asdict(struct))
+    object.__setattr__(m, "__pydantic_fields_set__", set(model.model_fields))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+_STATUS = msgspec.msgpack.Decoder(StatusFields)
+_COMMAND = msgspec.msgpack.Decoder(CommandFields)
+
+
+def _status_ok(s: StatusFields) -> bool:
+    """`EVStatus`'s own checks beyond its fields' (its ids, `_check_powers`, `_check_stay`)."""
+    return (valid_id(s.ev_id) and valid_id(s.station_id) and s.min_power_kw <= s.max_power_kw
+            and not (s.plugged and s.energy_to_full_kwh is not None
+                     and s.energy_needed_kwh > s.energy_to_full_kwh + ENERGY_TOL_KWH))
+
+
+def status(data: bytes | bytearray | memoryview) -> EVStatus | None:
+    """The `EVStatus` in `data`, or None when the model would refuse it (`decode` then says why)."""
+    try:
+        s = _STATUS.decode(data)
+    except msgspec.MsgspecError:
+        return None
+    return _model(EVStatus, s) if _status_ok(s) else None
+
+
+def command(data: bytes | bytearray | memoryview) -> ChargeCommand | None:
+    """The `ChargeCommand` in `data`, or None when the model would refuse it."""
+    try:
+        c = _COMMAND.decode(data)
+    except msgspec.MsgspecError:
+        return None
+    return _model(ChargeCommand, c) if valid_id(c.ev_id) and c.valid_until >= c.time else None
+
+
+# -- rows: the per-EV messages of a drain, together -------------------------------------------------------------
+
+_STATUS_NUMS = ("time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
+                "min_power_kw", "soc")
+_STATUS_COLS = ("seq", "ev_id", "station_id", "plugged", "modulating", *_STATUS_NUMS)
+_status_cols = attrgetter(*_STATUS_COLS)
+_COMMAND_COLS = ("seq", "time", "ev_id", "power_kw", "forced", "valid_until")
+_command_cols = attrgetter(*_COMMAND_COLS)
+
+
+def _columns(decoder: msgspec.msgpack.Decoder, get: attrgetter, names: tuple[str, ...],
+             datas: list[bytes]) -> dict[str, tuple] | None:
+    """The payloads decoded one by one (each its own msgpack object, as the one-by-one path takes them), as
+    columns; None when any is not valid."""
+    try:
+        structs = list(map(decoder.decode, datas))
+    except msgspec.MsgspecError:
+        return None
+    return dict(zip(names, zip(*map(get, structs), strict=True), strict=True)) if structs else None
+
+
+def status_rows(keys: list[str], datas: list[bytes]) -> StatusRows | None:
+    """Per-EV status payloads as columns when every one of them is a valid `EVStatus`; None otherwise (the caller
+    then decodes them one by one, which names what is wrong). Null is NaN."""
+    c = _columns(_STATUS, _status_cols, _STATUS_COLS, datas)
+    if c is None or not (valid_ids(ev_id := list(c["ev_id"])) and valid_ids(station := list(c["station_id"]))):
+        return None
+    nums = {name: np.array(c[name], dtype=np.float64) for name in _STATUS_NUMS}  # None → NaN
+    plugged = np.array(c["plugged"], dtype=bool)
+    if np.count_nonzero(nums["min_power_kw"] > nums["max_power_kw"]):
+        return None
+    if np.count_nonzero(plugged & (nums["energy_needed_kwh"] > nums["energy_to_full_kwh"] + ENERGY_TOL_KWH)):
+        return None  # NaN (not known): no check, as in the model
+    return StatusRows(keys=keys, seq=list(c["seq"]), ev_id=ev_id, station_id=station, plugged=plugged,
+                      modulating=np.array(c["modulating"], dtype=bool), **nums)
+
+
+def command_rows(keys: list[str], datas: list[bytes]) -> CommandRows | None:
+    """`status_rows` for `ChargeCommand`."""
+    c = _columns(_COMMAND, _command_cols, _COMMAND_COLS, datas)
+    if c is None or not valid_ids(ev_id := list(c["ev_id"])):
+        return None
+    t, until = np.array(c["time"], dtype=np.float64), np.array(c["valid_until"], dtype=np.float64)
+    if np.count_nonzero(until < t):
+        return None
+    return CommandRows(keys=keys, seq=list(c["seq"]), time=t, ev_id=ev_id,
+                       power_kw=np.array(c["power_kw"], dtype=np.float64),
+                       forced=np.array(c["forced"], dtype=bool), valid_until=until)
+
+
+# The per-EV messages a receiver may take many at a time as rows (common.wire.bus.Inbox), and one at a time.
+ROW_DECODERS: dict[type[Message], Callable[[list[str], list[bytes]], Rows | None]] = {
+    EVStatus: status_rows, ChargeCommand: command_rows,
+}
+DECODERS: dict[type[Message], Callable[[Any], Message | None]] = {EVStatus: status, ChargeCommand: command}
+
+
+def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Message], ...]) -> M:
+    """`common.wire.messages.decode`, through the typed decoder where `model` has one: the same message, or the
+    same `MessageError` (the model's, which explains)."""
+    fast = DECODERS.get(model)  # type: ignore[arg-type]
+    if fast is not None and (msg := fast(data)) is not None:
+        return msg  # type: ignore[return-value]
+    return messages_decode(data, model)
