@@ -50,7 +50,7 @@ _Energy = Annotated[float, msgspec.Meta(ge=0, le=MAX_EV_KWH)]
 _Soc = Annotated[float, msgspec.Meta(ge=0, le=1)]
 
 
-class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
     """`EVStatus` as msgspec decodes it, its fields in the model's order (ids unchecked: `valid_ids`). `v` is
     required, as `decode` requires it."""
 
@@ -70,7 +70,7 @@ class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     soc: _Soc | None = None
 
 
-class CommandFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class CommandFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
     """`ChargeCommand` as msgspec decodes it."""
 
     v: Literal[1]

@@ -160,12 +160,21 @@ class SourceGuard:
 
     def admit_many(self, sources: list[str], seqs: list[int], times: list[float]) -> list[str | None]:
         """`order`, then `count_valid` where in order, of each message, in order: None where admitted, else the
-        reason (`flood` past `flood_limit`)."""
+        reason (`flood` past `flood_limit`). The plain case — a source seen before, a later seq, a stamp within the
+        horizon — is `order`'s outcome inline (a drain holds thousands); anything else goes through `order`."""
         out: list[str | None] = []
-        w, limit, order = self._valid, self.flood_limit, self._order
+        last, w, limit, order = self._last, self._valid, self.flood_limit, self._order
         with self._lock:
+            now, horizon = self.now, self.horizon_s
+            floor = -math.inf if now is None else now
+            cap = math.inf if now is None else now + self.lead_s
             for source, seq, t in zip(sources, seqs, times, strict=True):
-                reason = order(source, seq, t)
+                p = last.get(source)
+                if p is None or seq <= p[0] or t > (floor if floor > p[1] else p[1]) + horizon:
+                    reason = order(source, seq, t)
+                else:
+                    last[source] = (seq, t, t if t <= cap else cap)  # = min(t, cap), as `_order` keeps it
+                    reason = None
                 if reason is None:
                     n = w.get(source, 0) + 1
                     w[source] = n

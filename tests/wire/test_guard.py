@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 
 import msgpack
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.wire.bus import Inbox
 from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
@@ -131,3 +133,24 @@ def test_lockstep_stamps_a_step_ahead_keep_the_order_check_strict():
     assert g.order(KEY, 5, 1600.0) is None
     assert g.order(KEY, 4, 1600.0) == "out_of_order" and g.order(KEY, 5, 1600.0) == "duplicate"
     assert g.order(KEY, 0, 2200.0) is None and g.restarts == 1  # a restarted simulator, a step later
+
+
+@settings(deadline=None, max_examples=300, derandomize=True)
+@given(now=st.none() | st.sampled_from([0.0, 600.0, 1200.0]),
+       rounds=st.lists(st.lists(st.tuples(st.sampled_from(["a", "b", "c"]), st.integers(0, 6),
+                                          st.sampled_from([0.0, -0.0, 600.0, 1200.0, 1800.0, 4000.0, 9000.0])),
+                                max_size=8), max_size=4))
+def test_a_drain_admitted_at_once_is_admitted_as_one_by_one(now, rounds) -> None:
+    """`SourceGuard.admit_many` (a drain's rows) = `order` then `count_valid` of each, in order, state and all."""
+    one, many = SourceGuard(flood_limit=3, lead_s=600.0), SourceGuard(flood_limit=3, lead_s=600.0)
+    for r, batch in enumerate(rounds):
+        for g in (one, many):
+            g.now = None if now is None else now + 600.0 * r
+            g.new_window()
+        expected = []
+        for source, seq, t in batch:
+            reason = one.order(source, seq, t)
+            expected.append(reason if reason is not None or one.count_valid(source) else "flood")
+        got = many.admit_many([b[0] for b in batch], [b[1] for b in batch], [b[2] for b in batch])
+        assert got == expected
+        assert many._last == one._last and many._valid == one._valid and many.restarts == one.restarts
