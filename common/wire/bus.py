@@ -181,6 +181,16 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
         session.close()
 
 
+def settle_heap() -> None:
+    """For a service about to enter its loop: what it has built so far (imports, models, configuration) is kept
+    out of the garbage collector's walks from now on (`gc.freeze`). A step of 10,000 per-EV messages makes enough
+    short-lived objects to start a full collection every few steps, which otherwise walks the whole heap again."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 # -- key expressions (DESIGN.md §8) ---------------------------------------------------------
 
 

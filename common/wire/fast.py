@@ -41,6 +41,7 @@ from common.wire.messages import (
     valid_id,
 )
 from common.wire.messages import decode as messages_decode
+from common.wire.messages import pack as messages_pack
 
 # The models' bounds (`Count`, `Epoch`, `EVPower`, `EVEnergy`, `soc`): NaN and ±inf fail them as there.
 _Count = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
@@ -70,8 +71,9 @@ class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=
     soc: _Soc | None = None
 
 
-class CommandFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
-    """`ChargeCommand` as msgspec decodes it."""
+class CommandFields(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    """`ChargeCommand` as msgspec decodes it; positional too, in the model's order, so that a sender encodes one
+    from its own tuple (`command_payload`)."""
 
     v: Literal[1]
     seq: _Count
@@ -117,6 +119,19 @@ def _status_ok(s: StatusFields) -> bool:
                      and s.energy_needed_kwh > s.energy_to_full_kwh + ENERGY_TOL_KWH))
 
 
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def command_payload(*fields: Any) -> bytes:
+    """The msgpack map of a `ChargeCommand` from its field values in the model's order (v, seq, time, ev_id,
+    power_kw, forced, valid_until), built by trusted code: the bytes `pack` makes of the same map, without the
+    map (tests/wire/test_fast.py)."""
+    try:
+        return _ENCODER.encode(CommandFields(*fields))
+    except TypeError:  # a value msgspec does not encode (a numpy scalar): the map, as `pack` takes it
+        return messages_pack(dict(zip(CommandFields.__struct_fields__, fields, strict=True)))
+
+
 def status(data: bytes | bytearray | memoryview) -> EVStatus | None:
     """The `EVStatus` in `data`, or None when the model would refuse it (`decode` then says why)."""
     try:
@@ -140,27 +155,25 @@ def command(data: bytes | bytearray | memoryview) -> ChargeCommand | None:
 _STATUS_NUMS = ("time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
                 "min_power_kw", "soc")
 _STATUS_COLS = ("seq", "ev_id", "station_id", "plugged", "modulating", *_STATUS_NUMS)
-_status_cols = attrgetter(*_STATUS_COLS)
 _COMMAND_COLS = ("seq", "time", "ev_id", "power_kw", "forced", "valid_until")
-_command_cols = attrgetter(*_COMMAND_COLS)
 
 
-def _columns(decoder: msgspec.msgpack.Decoder, get: attrgetter, names: tuple[str, ...],
-             datas: list[bytes]) -> dict[str, tuple] | None:
+def _columns(decoder: msgspec.msgpack.Decoder, names: tuple[str, ...], datas: list[bytes]) -> dict[str, list] | None:
     """The payloads decoded one by one (each its own msgpack object, as the one-by-one path takes them), as
-    columns; None when any is not valid."""
+    columns; None when any is not valid. A list per column, not a tuple per row: thousands of short-lived rows
+    would wake the garbage collector, which then walks the service's whole heap."""
     try:
         structs = list(map(decoder.decode, datas))
     except msgspec.MsgspecError:
         return None
-    return dict(zip(names, zip(*map(get, structs), strict=True), strict=True)) if structs else None
+    return {name: list(map(attrgetter(name), structs)) for name in names} if structs else None
 
 
 def status_rows(keys: list[str], datas: list[bytes]) -> StatusRows | None:
     """Per-EV status payloads as columns when every one of them is a valid `EVStatus`; None otherwise (the caller
     then decodes them one by one, which names what is wrong). Null is NaN."""
-    c = _columns(_STATUS, _status_cols, _STATUS_COLS, datas)
-    if c is None or not (valid_ids(ev_id := list(c["ev_id"])) and valid_ids(station := list(c["station_id"]))):
+    c = _columns(_STATUS, _STATUS_COLS, datas)
+    if c is None or not (valid_ids(ev_id := c["ev_id"]) and valid_ids(station := c["station_id"])):
         return None
     nums = {name: np.array(c[name], dtype=np.float64) for name in _STATUS_NUMS}  # None → NaN
     plugged = np.array(c["plugged"], dtype=bool)
@@ -168,19 +181,19 @@ def status_rows(keys: list[str], datas: list[bytes]) -> StatusRows | None:
         return None
     if np.count_nonzero(plugged & (nums["energy_needed_kwh"] > nums["energy_to_full_kwh"] + ENERGY_TOL_KWH)):
         return None  # NaN (not known): no check, as in the model
-    return StatusRows(keys=keys, seq=list(c["seq"]), ev_id=ev_id, station_id=station, plugged=plugged,
+    return StatusRows(keys=keys, seq=c["seq"], ev_id=ev_id, station_id=station, plugged=plugged,
                       modulating=np.array(c["modulating"], dtype=bool), **nums)
 
 
 def command_rows(keys: list[str], datas: list[bytes]) -> CommandRows | None:
     """`status_rows` for `ChargeCommand`."""
-    c = _columns(_COMMAND, _command_cols, _COMMAND_COLS, datas)
-    if c is None or not valid_ids(ev_id := list(c["ev_id"])):
+    c = _columns(_COMMAND, _COMMAND_COLS, datas)
+    if c is None or not valid_ids(ev_id := c["ev_id"]):
         return None
     t, until = np.array(c["time"], dtype=np.float64), np.array(c["valid_until"], dtype=np.float64)
     if np.count_nonzero(until < t):
         return None
-    return CommandRows(keys=keys, seq=list(c["seq"]), time=t, ev_id=ev_id,
+    return CommandRows(keys=keys, seq=c["seq"], time=t, ev_id=ev_id,
                        power_kw=np.array(c["power_kw"], dtype=np.float64),
                        forced=np.array(c["forced"], dtype=bool), valid_until=until)
 

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 from pydantic_core import PydanticCustomError
@@ -629,16 +630,23 @@ M = TypeVar("M", bound=Message)
 
 def encode(message: Message) -> bytes:
     """A message as msgpack bytes (a map of its fields)."""
-    return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+    return pack(message.model_dump(mode="python"))
+
+
+_PACK = msgspec.msgpack.Encoder()
 
 
 def pack(fields: dict[str, Any]) -> bytes:
     """msgpack of a field map built by trusted code (the simulator's hot path skips the model).
 
     Only for maps produced from already-valid data; everything received is still decoded with
-    `decode`, which validates.
+    `decode`, which validates. msgspec's encoder, five times msgpack's speed for the same bytes
+    (tests/wire/test_fast.py); msgpack's for what msgspec does not take (a numpy scalar).
     """
-    return msgpack.packb(fields, use_bin_type=True)
+    try:
+        return _PACK.encode(fields)
+    except TypeError:
+        return msgpack.packb(fields, use_bin_type=True)
 
 
 def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Message], ...]) -> M:

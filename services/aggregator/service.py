@@ -31,8 +31,10 @@ from common.wire.bus import (
     publisher,
     put,
     rows_on_own_keys,
+    settle_heap,
     subscribe,
 )
+from common.wire.fast import command_payload
 from common.wire.messages import (
     EVStatus,
     EVStatusBatch,
@@ -173,7 +175,7 @@ def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, pubs: Outbound
     batches: dict[str, list[Command]] = {}
     for gateway, cmd in out.commands:
         if gateway is None:
-            put(session, keys.cmd(cmd.ev_id), pack(cmd._asdict()))
+            put(session, keys.cmd(cmd.ev_id), command_payload(*cmd))
         else:
             batches.setdefault(gateway, []).append(cmd)
     for gateway, cmds in batches.items():
@@ -222,6 +224,7 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
             short_since: float | None = None  # when the pending tick was found short of statuses
             recovered_at: float | None = None  # the instant whose statuses were asked of the stations
             asked_reference: float | None = None  # the instant for which the reference feed was asked
+            settle_heap()
             while True:
                 wait = timeout
                 if pv_wait_since is not None:

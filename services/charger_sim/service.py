@@ -43,6 +43,7 @@ from common.wire.bus import (
     publisher,
     put,
     rows_on_own_keys,
+    settle_heap,
     subscribe,
     wait_alive,
 )
@@ -270,6 +271,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 reference.publish(*simulated_reference(config, case, 0, opts.days + REFERENCE_DAYS_AHEAD),
                                   now_s=st.clock.step_epoch(0))
             latencies: list[float] = []  # tick out → ack in, seconds, of every acked step
+            settle_heap()
             for k in range(total + 1):
                 departed, _ = st.fleet.advance_events()
                 stats["departures"] += departed.count

@@ -24,6 +24,7 @@ from common.wire.messages import (
     Message,
     MessageError,
     encode,
+    pack,
 )
 from common.wire.messages import decode as model_decode
 from tests.wire.test_codec_fuzz import FUZZ, _packable_ints, _scalars, charge_commands, ev_statuses, msgpack_objects
@@ -195,3 +196,27 @@ def test_the_models_own_checks_at_their_edges_in_both_paths(change: dict) -> Non
     assert (fast.status(data) is None) == (not isinstance(expected, Message))
     rows = fast.status_rows(["a", "b"], [msgpack.packb(_GOOD), data])
     assert (rows is None) == (not isinstance(expected, Message))
+
+
+@FUZZ
+@given(obj=msgpack_objects | st.dictionaries(st.text(max_size=40), msgpack_objects | st.floats().map(np.float64),
+                                             max_size=6))
+def test_pack_makes_msgpacks_bytes(obj: Any) -> None:
+    """`pack` (msgspec's encoder) sends what `msgpack.packb` would: the same bytes, so nothing on the wire moves."""
+    try:
+        expected = msgpack.packb(obj, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError):
+        return
+    assert pack(obj) == expected
+
+
+@FUZZ
+@given(cmd=charge_commands())
+def test_a_command_payload_is_the_bytes_of_its_map(cmd: ChargeCommand) -> None:
+    from services.aggregator.core import Command
+
+    fields = cmd.model_dump()
+    assert list(Command._fields) == list(fields)  # the aggregator's tuple is the model's order
+    payload = fast.command_payload(*Command(**fields))
+    assert payload == pack(fields) == msgpack.packb(fields, use_bin_type=True)
+    assert fast.command(payload) == cmd
