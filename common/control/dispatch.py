@@ -32,15 +32,16 @@ def feasible_actions(n_min: int, n_max: int) -> np.ndarray:
 def priority_order(sets: FleetSets, view: FleetView) -> np.ndarray:
     """Slots of V, most urgent first: critical before the rest, then laxity (`FleetSets.rank`), then id.
 
-    Read-only, and kept with the sets (a decision's dispatch, its kW limits and its prediction all read it): the
-    sets of a decision are made, read and dropped within one step of the loop, while the view stands still."""
+    Read-only, and kept with the sets for the same view and tie ranks (a decision's dispatch, its kW limits and its
+    prediction all read it): the sets of a decision are made, read and dropped within one step of the loop, while
+    the view stands still."""
     cached = sets.__dict__.get("_priority")
-    if cached is not None and cached[0] is view:
-        return cached[1]
+    if cached is not None and cached[0] is view and cached[1] is view.tie_rank:
+        return cached[2]
     idx = np.flatnonzero(sets.can_charge)
     order = idx[np.lexsort((view.tie_rank[idx], sets.rank[idx], ~sets.critical[idx]))]
     order.flags.writeable = False
-    sets.__dict__["_priority"] = (view, order)  # a frozen dataclass: its fields stay as made
+    sets.__dict__["_priority"] = (view, view.tie_rank, order)  # a frozen dataclass: its fields stay as made
     return order
 
 
