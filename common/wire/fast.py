@@ -132,11 +132,15 @@ def command_payload(*fields: Any) -> bytes:
         return messages_pack(dict(zip(CommandFields.__struct_fields__, fields, strict=True)))
 
 
+# What msgspec raises on bytes it refuses: its own errors, and UnicodeDecodeError for a string that is not UTF-8.
+REFUSED = (msgspec.MsgspecError, ValueError)
+
+
 def status(data: bytes | bytearray | memoryview) -> EVStatus | None:
     """The `EVStatus` in `data`, or None when the model would refuse it (`decode` then says why)."""
     try:
         s = _STATUS.decode(data)
-    except msgspec.MsgspecError:
+    except REFUSED:
         return None
     return _model(EVStatus, s) if _status_ok(s) else None
 
@@ -145,7 +149,7 @@ def command(data: bytes | bytearray | memoryview) -> ChargeCommand | None:
     """The `ChargeCommand` in `data`, or None when the model would refuse it."""
     try:
         c = _COMMAND.decode(data)
-    except msgspec.MsgspecError:
+    except REFUSED:
         return None
     return _model(ChargeCommand, c) if valid_id(c.ev_id) and c.valid_until >= c.time else None
 
@@ -164,7 +168,7 @@ def _columns(decoder: msgspec.msgpack.Decoder, names: tuple[str, ...], datas: li
     would wake the garbage collector, which then walks the service's whole heap."""
     try:
         structs = list(map(decoder.decode, datas))
-    except msgspec.MsgspecError:
+    except REFUSED:
         return None
     return {name: list(map(attrgetter(name), structs)) for name in names} if structs else None
 

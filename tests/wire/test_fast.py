@@ -77,7 +77,13 @@ def payloads(draw: st.DrawFn, model: type[Message]) -> bytes:
     raw: dict[str, Any] = msgpack.unpackb(encode(msg))
     names = list(model.model_fields)
     how = draw(st.sampled_from(["valid", "edge", "edge", "edge", "edge", "value", "values", "delete", "unknown",
-                                "duplicate", "bytes", "object", "truncated", "trailing", "cross", "cross"]))
+                                "duplicate", "bytes", "object", "truncated", "trailing", "cross", "cross", "utf8"]))
+    if how == "utf8":  # a string field (or key) whose bytes are not UTF-8: msgpack's str, with a bad byte in it
+        name = draw(st.sampled_from(["ev_id", "station_id" if model is EVStatus else "ev_id"]))
+        raw[name] = "\ufffe" + draw(st.sampled_from(["", "x"]))
+        data = msgpack.packb(raw, use_bin_type=True)
+        bad = draw(st.sampled_from([b"\xca", b"\xff", b"\xc0"]))
+        return data.replace("\ufffe".encode(), b"\xe2" + bad + b"\x80", 1)
     if how == "edge":  # one field at one of its edges: where a bound or a type rule of the two paths could part
         name = draw(st.sampled_from(names))
         raw[name] = draw(_edges(name))
