@@ -379,6 +379,8 @@ def put(session: zenoh.Session, key: str, payload: bytes | Message) -> None:
 # zenoh's callback thread: each sample would take the GIL from the loop and wake it. Measured on 10,000 statuses
 # (benchmarks/bench_inbox.py, 2 cores): 32–41 µs of CPU a status that way, 19–20 drained from a channel by the
 # loop, 15–17 with a drain's statuses checked as columns (`StatusRows`), 0.42–0.47x; under a busy loop the gap is wider.
+# With the typed msgspec decoders (common/wire/fast.py) the rows path took 3.6–4.1 µs against 5.6–7.2 before, in
+# paired runs of 2026-12-24, of which ~2.1–2.5 µs is zenoh's receiving (a drain that decodes nothing).
 # They wait in a zenoh FIFO channel, outside Python, until the loop drains it. The channel is bounded so that a
 # flood cannot take the memory; when it is full zenoh holds the sender back (reliable, BLOCK), nothing is lost.
 BULK_CAPACITY = 1 << 20  # samples: 100 steps of a 10,000-EV site's statuses
