@@ -1,4 +1,5 @@
-"""Typed msgspec decoders of the hot per-EV messages: `EVStatus` and `ChargeCommand`, one by one or many as rows.
+"""Typed msgspec decoders of the hot per-EV messages: `EVStatus` and `ChargeCommand`, one by one, many as rows, and
+a gateway's list batches of them (`EVStatusBatch`, `ChargeCommandBatch`).
 
 A site of 10,000 EVs sends 10,000 statuses per simulation step and receives as many commands. The pydantic
 models of `common.wire.messages` stay the contract and the source of the JSON Schema; the structs here accept
@@ -29,12 +30,15 @@ import numpy as np
 from common.wire.messages import (
     ENERGY_TOL_KWH,
     INT64_MAX,
+    MAX_BATCH,
     MAX_EV_KW,
     MAX_EV_KWH,
     MAX_TIME_S,
     ChargeCommand,
+    ChargeCommandBatch,
     CommandRows,
     EVStatus,
+    EVStatusBatch,
     Message,
     Rows,
     StatusRows,
@@ -82,6 +86,49 @@ class CommandFields(msgspec.Struct, forbid_unknown_fields=True, gc=False):
     power_kw: _Power
     forced: bool
     valid_until: _Epoch
+
+
+# `v` of an item inside a list batch: the model's `Literal[1]` there takes 1, 1.0 and true (the outer `v` is checked
+# as an integer by `decode`), may be left out, and is stored as 1 (`_batch`).
+_ItemV = int | float | bool
+
+
+class BatchStatusFields(StatusFields, kw_only=True, gc=False):
+    """An `EVStatus` inside an `EVStatusBatch` (its `v`: `_ItemV`)."""
+
+    v: _ItemV = 1
+
+
+class BatchCommandFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
+    """A `ChargeCommand` inside a `ChargeCommandBatch` (its `v`: `_ItemV`)."""
+
+    v: _ItemV = 1
+    seq: _Count
+    time: _Epoch
+    ev_id: str
+    power_kw: _Power
+    forced: bool
+    valid_until: _Epoch
+
+
+class StatusBatchFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
+    """`EVStatusBatch`."""
+
+    v: Literal[1]
+    seq: _Count
+    time: _Epoch
+    gateway_id: str
+    statuses: Annotated[list[BatchStatusFields], msgspec.Meta(max_length=MAX_BATCH)]
+
+
+class CommandBatchFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=False):
+    """`ChargeCommandBatch`."""
+
+    v: Literal[1]
+    seq: _Count
+    time: _Epoch
+    gateway_id: str
+    commands: Annotated[list[BatchCommandFields], msgspec.Meta(max_length=MAX_BATCH)]
 
 
 _ID_CLASS = "[A-Za-z0-9_.:@+=-]{1,128}"  # `common.wire.messages._ID_PATTERN` without its anchors
@@ -136,6 +183,11 @@ def command_payload(*fields: Any) -> bytes:
 REFUSED = (msgspec.MsgspecError, ValueError)
 
 
+def _command_ok(c: CommandFields | BatchCommandFields) -> bool:
+    """`ChargeCommand`'s own checks beyond its fields' (its id, `_check_validity`)."""
+    return valid_id(c.ev_id) and c.valid_until >= c.time
+
+
 def status(data: bytes | bytearray | memoryview) -> EVStatus | None:
     """The `EVStatus` in `data`, or None when the model would refuse it (`decode` then says why)."""
     try:
@@ -151,7 +203,46 @@ def command(data: bytes | bytearray | memoryview) -> ChargeCommand | None:
         c = _COMMAND.decode(data)
     except REFUSED:
         return None
-    return _model(ChargeCommand, c) if valid_id(c.ev_id) and c.valid_until >= c.time else None
+    return _model(ChargeCommand, c) if _command_ok(c) else None
+
+
+_STATUS_BATCH = msgspec.msgpack.Decoder(StatusBatchFields)
+_COMMAND_BATCH = msgspec.msgpack.Decoder(CommandBatchFields)
+
+
+def _batch(model: type[M], item: type[Message], decoder: msgspec.msgpack.Decoder, name: str,
+           item_ok: Callable[[Any], bool], data: bytes | bytearray | memoryview) -> M | None:
+    """A gateway's list batch and its items as models, or None when the model would refuse it: each item
+    checked as its model, the gateway's id, each EV at most once."""
+    try:
+        b = decoder.decode(data)
+    except REFUSED:
+        return None
+    items = getattr(b, name)
+    ids = [x.ev_id for x in items]
+    if (not valid_id(b.gateway_id) or not all(x.v == 1 for x in items) or not all(map(item_ok, items))
+            or len(set(ids)) != len(ids)):
+        return None
+    for x in items:
+        x.v = 1
+    m = model.__new__(model)
+    values = msgspec.structs.asdict(b)
+    values[name] = [_model(item, x) for x in items]
+    object.__setattr__(m, "__dict__", values)
+    object.__setattr__(m, "__pydantic_fields_set__", set(model.model_fields))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+def status_batch(data: bytes | bytearray | memoryview) -> EVStatusBatch | None:
+    """The `EVStatusBatch` in `data`, or None when the model would refuse it."""
+    return _batch(EVStatusBatch, EVStatus, _STATUS_BATCH, "statuses", _status_ok, data)
+
+
+def command_batch(data: bytes | bytearray | memoryview) -> ChargeCommandBatch | None:
+    """The `ChargeCommandBatch` in `data`, or None when the model would refuse it."""
+    return _batch(ChargeCommandBatch, ChargeCommand, _COMMAND_BATCH, "commands", _command_ok, data)
 
 
 # -- rows: the per-EV messages of a drain, together -------------------------------------------------------------
@@ -206,13 +297,17 @@ def command_rows(keys: list[str], datas: list[bytes]) -> CommandRows | None:
 ROW_DECODERS: dict[type[Message], Callable[[list[str], list[bytes]], Rows | None]] = {
     EVStatus: status_rows, ChargeCommand: command_rows,
 }
-DECODERS: dict[type[Message], Callable[[Any], Message | None]] = {EVStatus: status, ChargeCommand: command}
+DECODERS: dict[type[Message], Callable[[Any], Message | None]] = {
+    EVStatus: status, ChargeCommand: command, EVStatusBatch: status_batch, ChargeCommandBatch: command_batch,
+}
 
 
 def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Message], ...]) -> M:
     """`common.wire.messages.decode`, through the typed decoder where `model` has one: the same message, or the
     same `MessageError` (the model's, which explains)."""
-    fast = DECODERS.get(model)  # type: ignore[arg-type]
+    # A gateway's key takes its list batch or its columns (`decode` picks by the map's keys): a list batch the
+    # struct takes has only the batch's keys, which `decode` would pick too.
+    fast = DECODERS.get(model[0] if isinstance(model, tuple) else model)  # type: ignore[arg-type]
     if fast is not None and (msg := fast(data)) is not None:
         return msg  # type: ignore[return-value]
     return messages_decode(data, model)

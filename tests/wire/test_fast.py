@@ -20,7 +20,11 @@ from common.wire.messages import (
     MAX_EV_KWH,
     MAX_TIME_S,
     ChargeCommand,
+    ChargeCommandBatch,
+    ChargeCommandColumns,
     EVStatus,
+    EVStatusBatch,
+    EVStatusColumns,
     Message,
     MessageError,
     encode,
@@ -226,3 +230,62 @@ def test_a_command_payload_is_the_bytes_of_its_map(cmd: ChargeCommand) -> None:
     payload = fast.command_payload(*Command(**fields))
     assert payload == pack(fields) == msgpack.packb(fields, use_bin_type=True)
     assert fast.command(payload) == cmd
+
+
+@st.composite
+def batch_payloads(draw: st.DrawFn, model: type[Message]) -> bytes:
+    """A valid list batch, or one broken at the top or in one item (an item's `v` may be left out: valid)."""
+    from tests.wire.test_codec_fuzz import command_batches, status_batches
+
+    msg = draw(status_batches() if model is EVStatusBatch else command_batches())
+    raw: dict[str, Any] = msgpack.unpackb(encode(msg))
+    name, item = ("statuses", EVStatus) if model is EVStatusBatch else ("commands", ChargeCommand)
+    items = raw[name]
+    how = draw(st.sampled_from(["valid", "item_v", "item_edge", "item_edge", "item_unknown", "twice", "gateway",
+                                "top_edge", "not_a_list", "unknown"]))
+    if how == "item_v" and items:  # left out, or what the model's Literal[1] makes of look-alikes
+        i, v = draw(st.integers(0, len(items) - 1)), draw(st.sampled_from([None, True, False, 1.0, 2, "1", 1.5]))
+        if v is None:
+            del items[i]["v"]
+        else:
+            items[i]["v"] = v
+    elif how == "item_edge" and items:
+        i, field = draw(st.integers(0, len(items) - 1)), draw(st.sampled_from(list(item.model_fields)))
+        items[i][field] = draw(_edges(field))
+    elif how == "item_unknown" and items:
+        items[0]["extra"] = 1
+    elif how == "twice" and items:
+        items.append(dict(items[0]))
+    elif how == "gateway":
+        raw["gateway_id"] = draw(_bad_ids)
+    elif how == "top_edge":
+        field = draw(st.sampled_from(["v", "seq", "time"]))
+        raw[field] = draw(_edges(field))
+    elif how == "not_a_list":
+        raw[name] = draw(_scalars)
+    elif how == "unknown":
+        raw["ev_id"] = ["a"]  # a columnar batch's key: the pair's rule picks the columns, which refuse it
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+@pytest.mark.parametrize(("model", "pair"), [(EVStatusBatch, (EVStatusBatch, EVStatusColumns)),
+                                             (ChargeCommandBatch, (ChargeCommandBatch, ChargeCommandColumns))])
+@MANY
+@given(data=st.data())
+def test_a_list_batch_gets_the_models_verdict_values_and_reason(model: type[Message], pair: tuple,
+                                                                data: st.DataObject) -> None:
+    payload = data.draw(batch_payloads(model))
+    for target in (model, pair):  # alone, and on a gateway's key as the services subscribe
+        try:
+            expected: Message | tuple[str, str] = model_decode(payload, target)
+        except MessageError as exc:
+            expected = (exc.reason, str(exc))
+        try:
+            got: Message | tuple[str, str] = fast.decode(payload, target)
+        except MessageError as exc:
+            got = (exc.reason, str(exc))
+        assert got == expected
+        if isinstance(expected, Message):
+            assert type(got) is type(expected) and encode(got) == encode(expected)  # type: ignore[arg-type]
+    verdict = fast.DECODERS[model](payload)
+    assert (verdict is None) == (not isinstance(_verdict(payload, model), Message))
