@@ -17,6 +17,8 @@ import numpy as np
 from common.control.observation import FleetView
 from common.control.state import FleetSets
 
+_NONE = np.zeros(0, dtype=np.intp)
+
 
 class InfeasibleActionError(ValueError):
     """An action outside H_t = {n_min, …, n_max} was asked for."""
@@ -28,10 +30,19 @@ def feasible_actions(n_min: int, n_max: int) -> np.ndarray:
 
 
 def priority_order(sets: FleetSets, view: FleetView) -> np.ndarray:
-    """Slots of V, most urgent first: critical before the rest, then laxity (`FleetSets.rank`), then id."""
+    """Slots of V, most urgent first: critical before the rest, then laxity (`FleetSets.rank`), then id.
+
+    Read-only, and kept with the sets for the same view and tie ranks (a decision's dispatch, its kW limits and its
+    prediction all read it): the sets of a decision are made, read and dropped within one step of the loop, while
+    the view stands still."""
+    cached = sets.__dict__.get("_priority")
+    if cached is not None and cached[0] is view and cached[1] is view.tie_rank:
+        return cached[2]
     idx = np.flatnonzero(sets.can_charge)
-    order = np.lexsort((view.tie_rank[idx], sets.rank[idx], ~sets.critical[idx]))
-    return idx[order]
+    order = idx[np.lexsort((view.tie_rank[idx], sets.rank[idx], ~sets.critical[idx]))]
+    order.flags.writeable = False
+    sets.__dict__["_priority"] = (view, view.tie_rank, order)  # a frozen dataclass: its fields stay as made
+    return order
 
 
 def dispatch(sets: FleetSets, view: FleetView, action: int) -> np.ndarray:
@@ -63,6 +74,8 @@ def marginal_kw(sets: FleetSets, view: FleetView, order: np.ndarray, target_kw: 
     its max power, or — on a modulating station, not critical, with a target — what is left of the target
     after the fixed load and the j EVs before it at their max, within [min, max]."""
     power = view.max_power_kw[order]
+    if not np.count_nonzero(view.modulating):  # on/off stations only (the paper's fleet): nobody modulates
+        return power
     eligible = view.modulating[order] & ~sets.critical[order]
     limit = sets.free_kw
     if target_kw is not None and sets.fixed_kw:
@@ -96,9 +109,10 @@ def _draw(power: np.ndarray, remaining: np.ndarray, departure: np.ndarray, now_m
     dt_h = step_min / 60.0
     remaining = remaining.copy()
     per_ev = np.empty((power.size, steps))
+    step_kwh = power * dt_h
     for s in range(steps):
         here = departure > now_min + s * step_min
-        energy = np.where(here, np.minimum(power * dt_h, remaining), 0.0)
+        energy = np.where(here, np.minimum(step_kwh, remaining), 0.0)
         remaining -= energy
         per_ev[:, s] = energy / dt_h
     return per_ev
@@ -123,7 +137,7 @@ def predicted_fleet_kw(sets: FleetSets, view: FleetView, steps: int, step_min: i
     out = np.zeros((order.size + 1, steps))
     np.cumsum(per_ev, axis=0, out=out[1:])
     marginal = marginal_kw(sets, view, order, target_kw)
-    modulated = np.flatnonzero(marginal != power)
+    modulated = _NONE if marginal is power else (marginal != power).nonzero()[0]
     if modulated.size:  # row j+1 is the j EVs before at max (row j) plus EV j at its share
         share = _draw(marginal[modulated], remaining[modulated], departure[modulated], sets.now_min, steps,
                       step_min)
