@@ -75,6 +75,15 @@ class Controller:
         self.step_h = self.step_min / 60.0
         self._clear_sky: tuple[int, np.ndarray] | None = None  # (day, the plant's clear-sky kW per step)
 
+    def set_beliefs(self, beliefs: DepartureBeliefs | None) -> None:
+        """Plan with another driver model's departures from the next decision on (None: the declared ones); the
+        state carries `DRIVER_FEATURES` exactly while there is one. The new beliefs predict every plugged stay at
+        the next decision, from what was known at its plug-in."""
+        if beliefs is not None:
+            beliefs.grow(self.view.n)
+        self.beliefs = beliefs
+        self.features = all_feature_names(self.case) + (DRIVER_FEATURES if beliefs is not None else ())
+
     def begin_day(self, day: int, forecast_class: int | None = None) -> None:
         self.day, self.forecast_class = day, forecast_class
 

@@ -121,6 +121,15 @@ class Experience:
         out._nc, out.n = self._nc, self.n
         return out
 
+    def with_rewards(self, rewards: np.ndarray) -> Experience:
+        """A copy whose rewards are `rewards` (one per transition): a drill's deliberately bad learning."""
+        r = np.asarray(rewards, dtype=np.float64)
+        if r.shape != (self.n,):
+            raise ValueError(f"{r.size} rewards for {self.n} transitions")
+        out = self.copy()
+        out._r[: self.n] = r
+        return out
+
     @property
     def states(self) -> np.ndarray:
         return self._s[: self.n]

@@ -457,7 +457,12 @@ class FQIPolicy(Policy):
             if self.q is None or (self.epsilon > 0 and self.generator.random() < self.epsilon):
                 return int(self.generator.integers(lo, hi + 1))
             return self.q.best(decision)
-        a = self.incumbent(decision)
+        return self.around(self.incumbent(decision), lo, hi)
+
+    def around(self, a: int, lo: int, hi: int) -> int:
+        """`a`, or ε of the time `a` moved by 1 … `explore_width` EVs either way, clipped into [lo, hi] = H_t: the
+        incumbent-relative window. H_t holds every critical EV in every action (n_min, dispatch serves them
+        first), so exploring never takes their power."""
         if self.epsilon > 0 and self.generator.random() < self.epsilon and hi > lo:
             w = max(1, int(self.explore_width))
             offset = int(self.generator.integers(1, w + 1)) * (1 if self.generator.random() < 0.5 else -1)

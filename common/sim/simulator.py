@@ -28,6 +28,7 @@ from common.model import dayahead
 from common.model.commute import draw_ev_params
 from common.model.config import Case, Config
 from common.model.fleet import Fleet
+from common.model.recorded import RecordedSignals
 from common.model.rewards import reference_kw, reward
 from common.model.sessions import SessionFleet, build_replay, make_fleet
 from common.sim.records import DaySummary, RunRecorder, SimResult
@@ -83,11 +84,13 @@ class FleetSim:
     """One fleet, one case, simulated step by step under any policy."""
 
     def __init__(self, config: Config, case: Case | None = None, fleet: Fleet | SessionFleet | None = None,
-                 drivers: StayPredictor | None = None) -> None:
+                 drivers: StayPredictor | None = None, signals: RecordedSignals | None = None) -> None:
         """`fleet` replaces the default `make_fleet(config)`: the commute's `Fleet` or a sessions replay
         (`fleet.source`), or an instrumented one. `drivers`: a driver model the controller plans departures with
-        (`config.drivers.quantile`, docs/design.md §9.7); None: the declared departures."""
+        (`config.drivers.quantile`, docs/design.md §9.7); None: the declared departures. `signals`: the purchased
+        curve and PV a site really had (`common.model.recorded`, §9.8) instead of the simulated ones."""
         self.config = config
+        self.signals = signals
         self.drivers = drivers
         self.case = Case(case) if case is not None else config.case
         self.features = feature_names(self.case)
@@ -108,7 +111,7 @@ class FleetSim:
         if self.case is Case.pv:
             from common.model.pv import make_pv_source
 
-            self._pv_source = make_pv_source(config)
+            self._pv_source = signals if signals is not None else make_pv_source(config)
         self.records = RunRecorder(self.case, self.steps_per_day, self.step_min,
                                    limited=config.site.max_kw is not None)
 
@@ -214,8 +217,9 @@ class FleetSim:
             weather, forecast = pv_day.weather_class, pv_day.forecast_class
         if self.curve is not None:
             # The simulator side hands out the purchased curve a day or two ahead, as a feed would.
-            self.curve.put(*simulated_reference(self.config, self.case, day, REFERENCE_DAYS_AHEAD + 1,
-                                                self.expected_daily_kwh))
+            self.curve.put(*(simulated_reference(self.config, self.case, day, REFERENCE_DAYS_AHEAD + 1,
+                                                 self.expected_daily_kwh) if self.signals is None
+                             else self.signals.reference(day, REFERENCE_DAYS_AHEAD + 1)))
             self.curve.forget_before(self.calendar.day_start_step(max(0, day - 1)))
             start = self.calendar.day_start_step(day)
             self._ref_today = self.curve.steps(start, self._steps_today)

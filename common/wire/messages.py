@@ -329,6 +329,11 @@ class Telemetry(Message):
                                   "nothing under a positive limit while it needs energy: out of H_t.")
     fixed_kw: NonNeg = Field(default=0.0, le=MAX_SITE_KW, description="What the non-followers draw, whatever the "
                              "action.")
+    # The site's own learning (`aggregator --live --learn`, docs/services.md): which model drives, the last gate.
+    learning: dict[Text, Text] = Field(
+        default_factory=dict, max_length=MAX_ENTRIES,
+        description="The learning loop's state: model (the one driving, or greedy), explore, refit, gate (the last "
+                    "decision: candidate, promoted or refused, why) → one line each; empty without --learn.")
 
 
 class ReferenceSchedule(Message):

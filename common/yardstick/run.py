@@ -45,6 +45,7 @@ from common.control.beliefs import StayPredictor
 from common.control.policy import Policy
 from common.control.registry import make_policy
 from common.model.config import Case, Config
+from common.model.recorded import RecordedSignals
 from common.sim.records import TRACE_COLUMNS
 from common.sim.simulator import FleetSim, control_steps
 from common.yardstick.oracle import OracleSolution, solve_oracle
@@ -83,25 +84,27 @@ class PolicyRun:
 
 
 def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str | None = None,
-               record_soc: bool = True, drivers: StayPredictor | None = None) -> PolicyRun:
-    """Run `policy` for WARMUP_DAYS + `days` days in a `FleetSim`, reading per-EV SOC every control step; with
-    `drivers` it plans with the departures they predict (docs/design.md §9.7)."""
+               record_soc: bool = True, drivers: StayPredictor | None = None, warmup_days: int = WARMUP_DAYS,
+               signals: RecordedSignals | None = None) -> PolicyRun:
+    """Run `policy` for `warmup_days` + `days` days in a `FleetSim`, reading per-EV SOC every control step; with
+    `drivers` it plans with the departures they predict (docs/design.md §9.7); with `signals` against the curve
+    and PV a site really had (a site's gate, §9.8)."""
     case = Case(case)
-    sim = FleetSim(config, case, drivers=drivers)
+    sim = FleetSim(config, case, drivers=drivers, signals=signals)
     policy.reset(config, case)
     decision = sim.reset()
-    warmup = control_steps(config, WARMUP_DAYS)
+    warmup = control_steps(config, warmup_days)
     socs: list[np.ndarray] = []
-    for k in range(control_steps(config, WARMUP_DAYS + days)):
+    for k in range(control_steps(config, warmup_days + days)):
         if record_soc and k >= warmup:
             socs.append(sim.fleet.soc.copy())
         decision, _, _ = sim.step(policy.act(decision))
-    kept = sim.days[WARMUP_DAYS:]
-    trace = {c: np.concatenate([t[c] for t in sim.traces[WARMUP_DAYS:]]) for c in TRACE_COLUMNS}
+    kept = sim.days[warmup_days:]
+    trace = {c: np.concatenate([t[c] for t in sim.traces[warmup_days:]]) for c in TRACE_COLUMNS}
     p = config.fleet.charge_power_kw
     drivers = None
     if config.fleet.source == "sessions":
-        drivers = fleet_drivers(sim.fleet, config, WARMUP_DAYS, WARMUP_DAYS + days)
+        drivers = fleet_drivers(sim.fleet, config, warmup_days, warmup_days + days)
         drivers["forced_per_day"] = float(np.mean([d.forced for d in kept]))
     return PolicyRun(
         name=name or policy.name, case=case,
