@@ -41,3 +41,44 @@ class Pacer:
         delay = self.t0 + step * self.period - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+
+
+class SiteClock:
+    """The site's wall clock, optionally sped up: `speed`× the real one, reading `origin_site_s` at the real
+    instant `origin_wall_s` (both epoch s).
+
+    A real site runs at speed 1 (the real clock). A simulated site on the wall clock (`charger-sim --live`, the
+    tests) runs fast so that days pass in seconds; its stations and its aggregator share one clock by being given
+    the same speed and origin (`--clock-speed`, `--clock-origin`)."""
+
+    def __init__(self, speed: float = 1.0, origin_wall_s: float | None = None,
+                 origin_site_s: float | None = None) -> None:
+        if not speed > 0:
+            raise ValueError(f"a clock speed must be positive, not {speed}")
+        self.speed = float(speed)
+        wall = time.time() if origin_wall_s is None else float(origin_wall_s)
+        self.origin_wall_s = wall
+        self.origin_site_s = wall if origin_site_s is None else float(origin_site_s)
+
+    @property
+    def real(self) -> bool:
+        return self.speed == 1.0 and self.origin_site_s == self.origin_wall_s
+
+    def now(self) -> float:
+        return self.origin_site_s + (time.time() - self.origin_wall_s) * self.speed
+
+    def wall_seconds(self, site_s: float) -> float:
+        """Real seconds that `site_s` seconds of the site's clock take."""
+        return site_s / self.speed
+
+    def wait_until(self, site_s: float, stop: object = None) -> bool:
+        """Sleep until the site's clock reads `site_s`; False when `stop` (a threading.Event) was set first."""
+        while True:
+            left = (site_s - self.now()) / self.speed
+            if left <= 0:
+                return True
+            if stop is not None:
+                if stop.wait(min(left, 0.5)):  # type: ignore[attr-defined]
+                    return False
+            else:
+                time.sleep(min(left, 0.5))

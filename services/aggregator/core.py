@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -92,6 +92,15 @@ class Transition:
     next_state: Observed
 
 
+class SiteObserver(Protocol):
+    """What the site's history is told of the inputs as they are applied (`services.aggregator.history`)."""
+
+    def statuses(self, core: AggregatorCore, idx: np.ndarray, was_plugged: np.ndarray, at_min: np.ndarray,
+                 needed: np.ndarray) -> None: ...
+
+    def pv(self, core: AggregatorCore, msg: PVSample) -> None: ...
+
+
 class AggregatorCore:
     """Fleet view from statuses, state, policy, dispatch and the run's records."""
 
@@ -109,11 +118,8 @@ class AggregatorCore:
         self.step_min, self.spc, self.spd = t.sim_step_min, t.steps_per_control, t.steps_per_day
         self.reference = None if self.case is Case.pv else ReferenceCurve(self.calendar.epoch_s, self.step_min * 60.0)
         self.price: ReferenceCurve | None = None  # the energy price a feed sent (currency/kWh), if any
-        beliefs = None
-        if drivers is not None:
-            d = config.drivers
-            beliefs = DepartureBeliefs(drivers, d.quantile, self.calendar, n, d.priority_quantile)
-        self.control = Controller(config, self.case, n, self.reference, beliefs)
+        self.control = Controller(config, self.case, n, self.reference)
+        self.use_drivers(drivers)
         self.stays = Stays(config, n)
         self.dt_h = self.step_min / 60.0
         self.validity_min = t.control_step_min + self.step_min / 2  # a little more than a control step
@@ -155,6 +161,8 @@ class AggregatorCore:
         self.on_transition: Callable[[Transition], None] | None = None
         # What the learner keeps of a decision, taken when it is made (the view behind it moves on).
         self.observe: Callable[[Decision], Observed] | None = None
+        self.history: SiteObserver | None = None  # the site's history (services.aggregator.history): stays, PV
+        self.learning: dict[str, str] = {}  # the learning loop's state, into every telemetry (docs/services.md)
 
     @property
     def view(self) -> FleetView:
@@ -236,6 +244,8 @@ class AggregatorCore:
 
     def on_pv(self, msg: PVSample) -> None:
         self.pv[self.clock.step_of(msg.time)] = msg
+        if self.history is not None:
+            self.history.pv(self, msg)
 
     def on_reference(self, msg: ReferenceSchedule) -> None:
         """A purchased schedule (tracking cases): it replaces the curve where it covers it."""
@@ -393,6 +403,8 @@ class AggregatorCore:
                           not_following=None if loop is None else loop[0],
                           not_drawing=None if loop is None else loop[1]), idx, at_min)
         self.power[idx] = power
+        if self.history is not None:
+            self.history.statuses(self, idx, was, at_min, needed)
 
     # -- the tick -------------------------------------------------------------------------------
 
@@ -499,6 +511,17 @@ class AggregatorCore:
         """Live: a PV sample is history as soon as it arrives (feeds publish an interval once it has ended)."""
         self.control.observe_pv(msg.power_kw)
         self._live_pv = msg
+        if self.history is not None:
+            self.history.pv(self, msg)
+
+    def use_drivers(self, drivers: StayPredictor | None) -> None:
+        """Plan departures with another driver model from the next decision on (None: the declared ones): a
+        model promoted while the site runs brings its own (`services.aggregator.autonomy`)."""
+        beliefs = None
+        if drivers is not None:
+            d = self.config.drivers
+            beliefs = DepartureBeliefs(drivers, d.quantile, self.calendar, self.view.n, d.priority_quantile)
+        self.control.set_beliefs(beliefs)
 
     def _live_day(self, now_min: int) -> None:
         """Live: the local day and its forecast class, and the plant the PV features assume."""
@@ -590,7 +613,7 @@ class AggregatorCore:
             capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
             headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
             band_max_kw=self._flex[1], not_following=self._flagged(self.view.not_following),
-            not_drawing=self._flagged(self.view.not_drawing), fixed_kw=d.sets.fixed_kw,
+            not_drawing=self._flagged(self.view.not_drawing), fixed_kw=d.sets.fixed_kw, learning=dict(self.learning),
         )
 
     def _flagged(self, flag: np.ndarray) -> list[str]:

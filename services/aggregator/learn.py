@@ -32,21 +32,9 @@ from common.learn.fqi import FittedQIteration
 from common.learn.training import OnlineTrainer
 from common.model.config import Case, Config
 from services.aggregator.core import Transition
+from services.aggregator.history import EXPERIENCE_SCHEMA as SCHEMA  # noqa: F401  (the site file's tables)
+from services.aggregator.history import connect
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS runs (
-    run TEXT PRIMARY KEY, case_name TEXT NOT NULL, features TEXT NOT NULL, config_digest TEXT NOT NULL
-);
-CREATE TABLE IF NOT EXISTS transitions (
-    run TEXT NOT NULL, day INTEGER NOT NULL, step INTEGER NOT NULL,
-    state BLOB NOT NULL, n_min INTEGER NOT NULL, n_max INTEGER NOT NULL, rhat BLOB NOT NULL, energy BLOB NOT NULL,
-    action INTEGER NOT NULL, reward REAL NOT NULL,
-    next_state BLOB NOT NULL, next_n_min INTEGER NOT NULL, next_n_max INTEGER NOT NULL, next_rhat BLOB NOT NULL,
-    next_energy BLOB NOT NULL,
-    recorded_at REAL NOT NULL,
-    PRIMARY KEY (run, day, step)
-) WITHOUT ROWID;
-"""
 # r̂ and the energy over H of s and s' (the residual learner's inputs, docs/design.md §7.6) came with this layout.
 COLUMNS = ("run", "day", "step", "state", "n_min", "n_max", "rhat", "energy", "action", "reward", "next_state",
            "next_n_min", "next_n_max", "next_rhat", "next_energy", "recorded_at")
@@ -67,13 +55,14 @@ class StoreError(RuntimeError):
 class ExperienceStore:
     """Durable transitions of one run (site) in SQLite; safe to reopen and append to."""
 
-    def __init__(self, path: Path, run: str, config: Config, case: Case, features: tuple[str, ...]) -> None:
+    def __init__(self, path: Path, run: str, config: Config, case: Case, features: tuple[str, ...],
+                 db: sqlite3.Connection | None = None) -> None:
+        """`db`: a connection to share (the site's history, `services.aggregator.history`: one file per site)."""
         self.path, self.run, self.n_features, self.features = Path(path), run, len(features), tuple(features)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(self.path, timeout=30.0)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: a commit survives a crash of the process
-        self.db.executescript(SCHEMA)
+        self.shared = db is not None
+        if db is None:
+            db = connect(self.path)  # the site's file: its history tables beside the transitions
+        self.db = db
         cols = tuple(r[1] for r in self.db.execute("PRAGMA table_info(transitions)"))
         if cols != COLUMNS:
             raise StoreError(f"{self.path} was written by an older evfleet (its transitions lack r̂, which the "
@@ -89,16 +78,24 @@ class ExperienceStore:
             raise StoreError(f"{self.path}: run {run!r} was recorded with another configuration "
                              f"(digest {row[2][:12]}…, this one {config.digest()[:12]}…)")
 
-    def add(self, t: Transition) -> bool:
-        """Record one transition; False when (run, day, step) is already there (a replay)."""
+    def add(self, t: Transition, commit: bool = True) -> bool:
+        """Record one transition; False when (run, day, step) is already there (a replay). `commit` False: inside
+        the caller's transaction (a live step writes its transition with the rest of its history)."""
         s, s2 = t.state, t.next_state
+        row = (self.run, t.day, t.step, _f8(s.state), s.n_min, s.n_max, _f8(s.rhat), _f8(s.energy), int(t.action),
+               float(t.reward), _f8(s2.state), s2.n_min, s2.n_max, _f8(s2.rhat), _f8(s2.energy), time.time())
+        sql = f"INSERT OR IGNORE INTO transitions VALUES ({', '.join('?' * len(COLUMNS))})"
+        if not commit:
+            return self.db.execute(sql, row).rowcount == 1
         with self.db:
-            cur = self.db.execute(
-                f"INSERT OR IGNORE INTO transitions VALUES ({', '.join('?' * len(COLUMNS))})",
-                (self.run, t.day, t.step, _f8(s.state), s.n_min, s.n_max, _f8(s.rhat), _f8(s.energy), int(t.action),
-                 float(t.reward), _f8(s2.state), s2.n_min, s2.n_max, _f8(s2.rhat), _f8(s2.energy), time.time()),
-            )
+            cur = self.db.execute(sql, row)
         return cur.rowcount == 1
+
+    def set_reward(self, day: int, step: int, reward: float) -> None:
+        """Revise a transition's reward (inside the caller's transaction): live, a step's last metering
+        interval may come after the decision that closed it."""
+        self.db.execute("UPDATE transitions SET reward = ? WHERE run = ? AND day = ? AND step = ?",
+                        (float(reward), self.run, day, step))
 
     def count(self) -> int:
         return int(self.db.execute("SELECT COUNT(*) FROM transitions WHERE run = ?", (self.run,)).fetchone()[0])
@@ -107,18 +104,21 @@ class ExperienceStore:
         return [tuple(r) for r in self.db.execute(
             "SELECT day, step FROM transitions WHERE run = ? ORDER BY day, step", (self.run,))]
 
-    def load(self) -> Experience:
-        """All transitions of the run, in (day, step) order."""
+    def load(self, until_day: int | None = None) -> Experience:
+        """All transitions of the run (those of days up to `until_day`), in (day, step) order."""
         exp = Experience(self.n_features, features=self.features)
+        last = until_day if until_day is not None else 2**62
         for s, lo, hi, rh, e, a, r, s2, lo2, hi2, rh2, e2 in self.db.execute(
                 "SELECT state, n_min, n_max, rhat, energy, action, reward, next_state, next_n_min, next_n_max, "
-                "next_rhat, next_energy FROM transitions WHERE run = ? ORDER BY day, step", (self.run,)):
+                "next_rhat, next_energy FROM transitions WHERE run = ? AND day <= ? ORDER BY day, step",
+                (self.run, last)):
             exp.add_observed(Observed(_array(s), lo, hi, _array(rh), _array(e)), a, r,
                              Observed(_array(s2), lo2, hi2, _array(rh2), _array(e2)))
         return exp
 
     def close(self) -> None:
-        self.db.close()
+        if not self.shared:
+            self.db.close()
 
 
 class Refitter:

@@ -76,6 +76,11 @@ class LiveOptions:
     validity_s: float | None = None  # commands' validity in the clock's seconds (default: 1.25 periods)
     query_timeout_s: float = 2.0  # how long the start-up and rejoin queries wait for replies
     drivers: StayPredictor | None = None  # a driver model to plan departures with (docs/design.md §9.7)
+    clock_speed: float = 1.0  # the clock's seconds per wall second (a simulated site sped up; 1: a real one)
+    # After every control step's commands are out: (core, how late it started, how long it took), wall s; the
+    # site's history (services.aggregator.autonomy) records it there.
+    on_control: Callable[[AggregatorCore, float, float], None] | None = None
+    core_hook: Callable[[AggregatorCore], None] | None = None  # called with the core before anything reaches it
 
 
 def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: LiveOptions,
@@ -83,13 +88,18 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
     """Control on the wall clock until stopped (Ctrl-C, `opts.stop`, `opts.max_steps`); return the steps run."""
     core = AggregatorCore(config, case, policy, drivers=opts.drivers)
     core.flags.update(opts.flags)
+    if opts.core_hook is not None:
+        opts.core_hook(core)
     control_s = config.time.control_step_min * 60.0
-    period = opts.period_s or control_s
-    validity_s = opts.validity_s or period * core.validity_min / config.time.control_step_min
+    period = opts.period_s or control_s / opts.clock_speed
+    validity_s = opts.validity_s or period * opts.clock_speed * core.validity_min / config.time.control_step_min
     align = opts.align if opts.align is not None else opts.period_s is None
     stop = opts.stop or threading.Event()
     keys = Keys(bus.site)
-    inbox = Inbox(SERVICE, rejected=core.rejected, skew_s=config.clock_skew_s())  # one rejection count in telemetry
+    # One rejection count in telemetry. The inbox's clock is set once a live window (a wall second): a clock sped
+    # up moves on by `clock_speed` seconds meanwhile, which a message's stamp may then be ahead of.
+    inbox = Inbox(SERVICE, rejected=core.rejected,
+                  skew_s=max(config.clock_skew_s(), 2.0 * LIVE_WINDOW_S * opts.clock_speed))
     feeder = CurveFeeder(opts.reference, config.time.calendar()) if opts.reference is not None else None
     steps = 0
 
@@ -116,7 +126,8 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
         try:
             feed_file()
             first = now()
-            wait0 = (math.ceil(first / period) * period - first) if align else period
+            grid = period * opts.clock_speed  # the control period on the clock
+            wait0 = (math.ceil(first / grid) * grid - first) / opts.clock_speed if align else period
             t_next = time.monotonic() + wait0
             if recover():  # a (re)started aggregator with EVs to serve decides now, not at the next step
                 _drain(core, opts, inbox)
@@ -142,12 +153,15 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                         _publish(session, keys, core.admit_live(now(), validity_s), pubs)  # plugged in just now
                 if stop.is_set():
                     break
+                started = time.monotonic()
                 _drain(core, opts, inbox)  # whatever has arrived by now is "the latest status"
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
                 feed_file()
                 _publish(session, keys, core.control_live(now(), validity_s), pubs)
                 steps += 1
+                if opts.on_control is not None:
+                    opts.on_control(core, started - t_next, time.monotonic() - started)
                 if on_step is not None:
                     on_step(core)
                 t_next += period

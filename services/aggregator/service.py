@@ -190,7 +190,8 @@ def _publish(session: zenoh.Session, keys: Keys, out: StepOutput, pubs: Outbound
 
 def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: AggregatorOptions,
                    core_hook: Callable[[AggregatorCore], None] | None = None,
-                   on_day_end: Callable[[DaySummary], None] | None = None) -> SimResult:
+                   on_day_end: Callable[[DaySummary], None] | None = None,
+                   on_tick: Callable[[AggregatorCore, Tick, StepOutput], None] | None = None) -> SimResult:
     """Serve one lockstep run (until the simulator's closing tick); return its records.
 
     Started while a run is going on (a restart), it joins at the next tick: the statuses of that step
@@ -289,6 +290,8 @@ def run_aggregator(config: Config, bus: BusConfig, case: Case, policy: Policy, o
                 out = core.on_tick(tick)
                 first = False
                 n = _publish(session, keys, out, pubs)
+                if on_tick is not None:  # the site's history: the step is recorded before the stations go on
+                    on_tick(core, tick, out)
                 seq += 1
                 ack.put(Tick(seq=seq, time=tick.time, step=tick.step, end=tick.end, commands=n))
                 inbox.new_window(tick.time)

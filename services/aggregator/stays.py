@@ -48,6 +48,14 @@ class Ended:
     shortfall_kwh: float  # of the deadline misses
 
 
+def outcome(short_kwh: np.ndarray, at_min: np.ndarray, planned_min: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(deadline miss, left early) of stays that ended at `at_min` lacking `short_kwh`, planned to `planned_min`
+    (module docstring)."""
+    missed = short_kwh > ENERGY_EPS_KWH
+    early = missed & (at_min < planned_min)
+    return missed & ~early, early
+
+
 class Stays:
     """Per EV slot: when its stay began, the departure it declared, whether it overstays; and the totals."""
 
@@ -105,12 +113,7 @@ class Stays:
         slots = idx[ended]
         order = np.argsort(rank[ended], kind="stable")
         slots, short = slots[order], lacked[ended][order]
-        at = at_min[ended][order]
-        planned = np.where(np.isnan(self.declared_min[slots]), self.began_min[slots] + self.default_stay_min,
-                           self.declared_min[slots])
-        missed = short > ENERGY_EPS_KWH
-        early = missed & (at < planned)
-        miss = missed & ~early
+        miss, early = outcome(short, at_min[ended][order], self.planned_min(slots))
         t = self.total
         t.departures += int(slots.size)
         t.deadline_misses += int(np.count_nonzero(miss))
@@ -120,6 +123,11 @@ class Stays:
         t.left_early_kwh += float(short[early].sum())
         self.overstaying[slots] = False
         return Ended(int(slots.size), int(np.count_nonzero(miss)), shortfall)
+
+    def planned_min(self, slots: np.ndarray) -> np.ndarray:
+        """The departure the controller planned the slots' stays with: declared, or the site's default stay."""
+        declared = self.declared_min[slots]
+        return np.where(np.isnan(declared), self.began_min[slots] + self.default_stay_min, declared)
 
     def fallbacks(self, plugged: np.ndarray) -> dict[str, int]:
         """Plugged EVs on each fallback now (telemetry)."""
