@@ -251,7 +251,16 @@ def format_line(t: Telemetry, zone: ZoneInfo) -> str:
     rejected = f"  rejected {sum(t.rejected.values())}" if t.rejected else ""
     return (f"{when} d{t.day:<3} fleet {t.fleet_kw:7.1f} kW  {name} {signal_kw:7.1f} kW  "
             f"H [{t.n_min:>4},{t.n_max:>4}] a {t.action:>4} forced {t.forced:>3}  r {t.reward:>11.2f}  "
-            f"{''.join(bar)} {t.policy}{rejected}{deviants(t)}")
+            f"{''.join(bar)} {t.policy}{rejected}{deviants(t)}{learning(t)}")
+
+
+def learning(t: Telemetry) -> str:
+    """A learning site's state (`aggregator --live --learn`): its refit, and the gate's last word."""
+    ln = t.learning
+    if not ln:
+        return ""
+    parts = [f"refit {ln['refit']}" if ln.get("refit", "idle") != "idle" else "", ln.get("gate", "")]
+    return "".join(f"  {p}" for p in parts if p)
 
 
 def deviants(t: Telemetry, most: int = 5) -> str:

@@ -2,8 +2,8 @@
 
 Every command takes `--config FILE` (TOML or JSON). A bad argument, option or file exits 2 with
 one readable line on stderr — never a traceback. The commands live in `offline` (simulate, train,
-calibrate, config), `evaluate` (evaluate, reproduce) and `bus` (the services, `up`, `monitor`,
-`schema`, `secure-profile`); what they share is in `helpers`.
+calibrate, config), `evaluate` (evaluate, reproduce), `bus` (the services, `up`, `monitor`,
+`schema`, `secure-profile`) and `model` (a site's models and history); what they share is in `helpers`.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ bus.register(app)
 monitor.register(app)
 __import__("services.cli.ocpp", fromlist=["register"]).register(app)  # evfleet ocpp-gateway
 __import__("services.cli.openadr", fromlist=["register"]).register(app)  # evfleet openadr-ven, openadr-vtn
+__import__("services.cli.model", fromlist=["register"]).register(app)  # evfleet model …, evfleet history export
 
 
 def main(argv: list[str] | None = None) -> None:

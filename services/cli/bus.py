@@ -27,6 +27,7 @@ from services.cli.helpers import (
     replay_days,
     resolve_drivers,
 )
+from services.cli.site import ClockOriginOpt, ClockSpeedOpt, open_site, remove_history, site_clock, site_db
 
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
 ConnectOpt = Annotated[
@@ -56,6 +57,7 @@ NotDrawingOpt = Annotated[int, typer.Option(min=0, help="OCPP stations: the N EV
 def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, regressor, trees, iterations, gamma):
     """`--learn`: the store, trainer and refitter (services.aggregator.learn), or a one-line UserError."""
     from common.learn.fqi import REGRESSORS, FittedQIteration
+    from services.aggregator.history import SITE_DB
     from services.aggregator.learn import Learning, StoreError
 
     if model is not None or policy not in (None, "random", "fqi"):
@@ -65,7 +67,7 @@ def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, re
         raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
     if store is None and out_dir is None:
         raise UserError("--learn needs --out DIR or --store FILE")
-    store = store or out_dir / "experience.sqlite"
+    store = store or out_dir / SITE_DB
     model_out = model_out or (out_dir or store.parent) / "model.npz"
     learner = FittedQIteration(regressor=regressor, n_estimators=trees, gamma=gamma, n_iterations=iterations,
                                random_state=cfg.seed)
@@ -177,6 +179,14 @@ def _service_policy(policy: str | None, model: Path | None, config, case):
         return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
 
 
+def _write_stats(path: Path | None, stats: dict) -> None:
+    if path is not None:
+        import json
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
 def _terminate_on_sigterm() -> None:
     # SIGTERM (docker stop, `evfleet up` stopping us) unwinds like Ctrl-C, so sessions close in
     # `finally` and the process never hangs on exit.
@@ -225,8 +235,10 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
     except ConfigError as exc:
         raise UserError(f"--sites-file: {exc}" if sites_file is not None else str(exc)) from None
     for site in mesh.sites:  # fail fast, before any process starts
-        if site.opts.learn is not None and (site.opts.out / "experience.sqlite").exists():
-            raise UserError(f"--out: {site.opts.out / 'experience.sqlite'} holds an earlier run; remove it or "
+        from services.aggregator.history import SITE_DB
+
+        if site.opts.learn is not None and (site.opts.out / SITE_DB).exists():
+            raise UserError(f"--out: {site.opts.out / SITE_DB} holds an earlier run; remove it or "
                             "choose another --out")
         if site.opts.learn is None:
             try:
@@ -359,6 +371,11 @@ def register(app: typer.Typer) -> None:
         reference: Annotated[bool, typer.Option("--reference/--no-reference", help="Publish the simulated case's "
                                                 "purchased curve (off: another feed does, e.g. an openadr-ven).")]
         = True,
+        live: Annotated[bool, typer.Option("--live", help="On the site's wall clock, for `aggregator --live`: no "
+                                           "tick, no ack; commands applied as they come (the fail-safe when they "
+                                           "lapse).")] = False,
+        clock_speed: ClockSpeedOpt = 1.0,
+        clock_origin: ClockOriginOpt = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -395,6 +412,21 @@ def register(app: typer.Typer) -> None:
             except ValueError as exc:
                 raise UserError(f"--a-only/--not-following/--not-drawing: {exc}") from None
         bus = _bus(site, connect, mode)
+        if live:
+            if ocpp is not None or batch or speed:
+                raise UserError("--live: the simulated stations on the bus (--protocol zenoh), per-EV statuses, and "
+                                "the pace of --clock-speed (no --batch, no --speed)")
+            from services.charger_sim.live import LiveStationOptions, run_live_stations
+
+            lopts = LiveStationOptions(days=days, clock=site_clock(cfg, clock_speed, clock_origin),
+                                       reference_case=case if reference else Case.pv, sessions_out=sessions_out)
+            stats = _service_errors(lambda: run_live_stations(cfg, bus, lopts))
+            typer.echo(f"charger_sim: {stats['steps']} steps (live), {stats['statuses']} statuses out, "
+                       f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures", err=True)
+            _write_stats(stats_out, stats)
+            return
+        if clock_speed != 1.0 or clock_origin is not None:
+            raise UserError("--clock-speed, --clock-origin: --live only")
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
                           start_timeout_s=start_timeout,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()),
@@ -409,11 +441,7 @@ def register(app: typer.Typer) -> None:
                    f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
                    f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures, "
                    f"rejected {stats['rejected']}", err=True)
-        if stats_out is not None:
-            import json
-
-            stats_out.parent.mkdir(parents=True, exist_ok=True)
-            stats_out.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        _write_stats(stats_out, stats)
 
     @app.command("pv-feed")
     def pv_feed(
@@ -512,8 +540,10 @@ def register(app: typer.Typer) -> None:
         out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
         feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
         learn: LearnOpt = False,
-        store: Annotated[Path | None, typer.Option(help="--learn: the SQLite experience store "
-                                                   "(default OUT/experience.sqlite).")] = None,
+        store: Annotated[Path | None, typer.Option(help="The site's SQLite file: its history (stays, signals, "
+                                                   "steps) and, --learn, its transitions, models and gate "
+                                                   "decisions (default OUT/site.sqlite; none without --out).")]
+        = None,
         model_out: Annotated[Path | None, typer.Option(help="--learn: where each refit's model is saved "
                                                        "(default OUT/model.npz).")] = None,
         run: Annotated[str | None, typer.Option(help="--learn: the run's key in the store (default: the site).")]
@@ -534,6 +564,15 @@ def register(app: typer.Typer) -> None:
         reference: Annotated[Path | None, typer.Option("--reference", help="The purchased curve from a file (CSV or "
                                                        "JSON, as `reference-feed --file`), besides any on the bus.")]
         = None,
+        explore: Annotated[float, typer.Option(min=0, max=1, help="--live --learn: the chance a control step "
+                                               "explores, within the learner's window around the incumbent's "
+                                               "action (critical EVs always charge); 0: never.")] = 0.1,
+        gate_days: Annotated[int, typer.Option(min=1, max=366, help="--live --learn: the site's last recorded days "
+                                               "the gate replays a candidate on.")] = 3,
+        clock_speed: ClockSpeedOpt = 1.0,
+        clock_origin: ClockOriginOpt = None,
+        bad_night: Annotated[list[int] | None, typer.Option(hidden=True, help="A drill: fit night N's candidate "
+                                                            "on shuffled rewards (the gate must refuse it).")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -555,38 +594,71 @@ def register(app: typer.Typer) -> None:
         curve = load_curve(reference, cfg.time.calendar().zone) if reference is not None else None
         if curve is not None and case is Case.pv:
             raise UserError("--reference: the pv case follows PV, not a purchased curve")
+        db = site_db(store, out_dir)
         if live:
-            if learn:
-                raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
             from services.aggregator.live import LiveOptions, run_live
 
-            # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
-            pol, flags = _service_policy(policy, model, cfg, case)
+            clock = site_clock(cfg, clock_speed, clock_origin)
+            history = None
+            if learn:
+                if model is not None or policy not in (None, "greedy", "fqi"):
+                    raise UserError("--live --learn drives with the models its gate promotes (greedy until then): "
+                                    "give no --model or --policy")
+                if db is None:
+                    raise UserError("--live --learn needs --out DIR or --store FILE (the site's history)")
+                history = open_site(db, site, cfg, case, {
+                    "regressor": regressor, "trees": trees, "iterations": iterations, "gamma": gamma,
+                    "explore": explore, "gate_days": gate_days, "bad_nights": bad_night or (),
+                    "drivers": _drivers_for(drivers, None, cfg, None) if drivers is not None else None})
+                pol, flags, planned = history.policy, {}, history.start_drivers
+            else:
+                # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
+                pol, flags = _service_policy(policy, model, cfg, case)
+                planned = _drivers_for(drivers, pol, cfg, model)
+                history = open_site(db, site, cfg, case) if db is not None else None
             opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
-                               reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
-            n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
+                               reference=curve, drivers=planned, clock_speed=clock.speed,
+                               core_hook=None if history is None else history.attach,
+                               on_control=None if history is None else history.on_step)
+            try:
+                n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts, now=clock.now))
+            finally:
+                if history is not None:
+                    history.close()
             typer.echo(f"aggregator: {n} control steps (live)", err=True)
             return
+        if clock_speed != 1.0 or clock_origin is not None:
+            raise UserError("--clock-speed, --clock-origin: --live only (in lockstep the simulator's ticks are the "
+                            "clock)")
         learning = None
         if learn:
-            learning = _learning(cfg, case, policy, model, out_dir, store, model_out, run or site, sync_refit,
+            learning = _learning(cfg, case, policy, model, out_dir, db, model_out, run or site, sync_refit,
                                  regressor, trees, iterations, gamma)
             pol = learning.policy
             flags = {}
         else:
             pol, flags = _service_policy(policy, model, cfg, case)
+        history = open_site(db, site, cfg, case) if db is not None else None
         from common.sim.simulator import simulated_daily_kwh
 
         # Sim mode: the summary names the simulated fleet's expected energy, a figure of the simulator's side; the
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
                                      reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
+        def attach(core) -> None:
+            for part in (learning, history):
+                if part is not None:
+                    part.attach(core)
+
         try:
             result = _service_errors(lambda: run_aggregator(
-                cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
+                cfg, bus, case, pol, agg_opts, core_hook=attach,
+                on_tick=None if history is None else history.on_tick))
         finally:
             if learning is not None:
                 learning.close()
+            if history is not None:
+                history.close()
         if learning is not None:
             typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
                        f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
@@ -675,11 +747,14 @@ def register(app: typer.Typer) -> None:
                                 "and --policy random or none")
             if regressor not in REGRESSORS:
                 raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
-            if (out_dir / "experience.sqlite").exists():  # `up` starts at day 0: an old store would swallow it
-                raise UserError(f"--out: {out_dir / 'experience.sqlite'} holds an earlier run; remove it or "
+            from services.aggregator.history import SITE_DB
+
+            if (out_dir / SITE_DB).exists():  # `up` starts at day 0: an old store would swallow it
+                raise UserError(f"--out: {out_dir / SITE_DB} holds an earlier run; remove it or "
                                 "choose another --out")
             policy = "random"
         else:
+            remove_history(out_dir)  # a run from day 0 again: its history is its own, as its summary.json is
             # Fail fast, before any process starts: the policy, and the driver model it plans with (fitted here
             # once and handed to the aggregator as a file, so that it starts at once).
             fitted = _drivers_for(drivers, _policy(policy, model, cfg, case), cfg, model)

@@ -248,6 +248,16 @@
       li.appendChild(document.createTextNode(t.flags[k]));
       flags.appendChild(li);
     }
+    const learning = $("learning"); // a learning site: who drives, the refit, the gate's last word
+    learning.replaceChildren();
+    const lk = Object.keys(t.learning || {});
+    if (!lk.length) learning.appendChild(el("li", { class: "muted" }, "not learning"));
+    for (const k of lk) {
+      const li = el("li", { "data-learning": k });
+      li.appendChild(el("b", {}, k));
+      li.appendChild(document.createTextNode(t.learning[k]));
+      learning.appendChild(li);
+    }
     const rej = $("rejected");
     rej.replaceChildren();
     const a = (S.counters && S.counters.rejected) || {}, m = (S.counters && S.counters.monitor_rejected) || {};
