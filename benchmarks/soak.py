@@ -145,7 +145,7 @@ def soak(evs: int, days: int, garbage: float, kill_at: int | None, outage_s: flo
     agg_log = (out / "aggregator.2.log").read_text()
     m = re.search(r"aggregator: (\d+) messages accepted, rejected (\{.*\})", agg_log)
     agg_accepted, agg_rejected = (int(m.group(1)), json.loads(m.group(2))) if m else (0, {})
-    db = sqlite3.connect(out / "agg" / "experience.sqlite")
+    db = sqlite3.connect(out / "agg" / "site.sqlite")
     rows = db.execute("SELECT day, step FROM transitions WHERE run = ?", (SITE,)).fetchall()
     db.close()
     expected = lived_keys(acks, total, spd, spc)

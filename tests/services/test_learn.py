@@ -117,7 +117,7 @@ def test_up_learn_in_lockstep_is_train(tmp_path, case, days, evs):
         capture_output=True, text=True, timeout=150,
     )
     assert proc.returncode == 0, proc.stderr + proc.stdout
-    db = sqlite3.connect(out / "experience.sqlite")
+    db = sqlite3.connect(out / "site.sqlite")
     try:
         rows = db.execute("SELECT day, step, action, reward, state, next_state, next_n_min, next_n_max, rhat, "
                           "next_rhat FROM transitions ORDER BY day, step").fetchall()

@@ -114,7 +114,7 @@ def test_a_killed_router_fails_over_the_sites_that_list_another_and_pauses_the_o
     assert max(k for _, _, k in acks["beta"]) >= total - 1
 
     for s in ("alpha", "beta"):
-        db = sqlite3.connect(tmp_path / "mesh" / s / "experience.sqlite")
+        db = sqlite3.connect(tmp_path / "mesh" / s / "site.sqlite")
         rows = db.execute("SELECT day, step FROM transitions WHERE run = ?", (s,)).fetchall()
         db.close()
         stored = {tuple(r) for r in rows}

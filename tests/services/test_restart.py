@@ -99,7 +99,7 @@ def test_kill_9_aggregator_mid_learning_run_loses_and_duplicates_nothing(tmp_pat
     assert stats["orphan_steps"] >= 10  # the outage was real: steps ran with no aggregator
     assert stats["steps"] == total
 
-    db = sqlite3.connect(tmp_path / "agg" / "experience.sqlite")
+    db = sqlite3.connect(tmp_path / "agg" / "site.sqlite")
     rows = db.execute("SELECT day, step FROM transitions WHERE run = ?", (SITE,)).fetchall()
     db.close()
     stored = {tuple(r) for r in rows}

@@ -131,6 +131,6 @@ def test_up_with_batched_messages_and_pv_csv(tmp_path):
 
 
 def test_up_learn_refuses_an_earlier_run_in_its_out_dir(tmp_path):
-    (tmp_path / "experience.sqlite").write_bytes(b"")
+    (tmp_path / "site.sqlite").write_bytes(b"")
     proc = evfleet("up", "--case", "load", "--learn", "--days", "1", "--out", str(tmp_path))
     assert proc.returncode == 2 and "holds an earlier run" in proc.stderr, proc.stderr

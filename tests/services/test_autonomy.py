@@ -1,0 +1,253 @@
+"""Issue 23 end to end: `aggregator --live --learn` on a sped-up site clock against the simulated stations
+replaying recorded sessions (`charger-sim --live`), real processes on a loopback router.
+
+Three local days: a model is refit every night, one night is made bad on purpose (it learns the wrong objective) and the
+gate refuses it with its figures, a candidate is promoted and drives, `model rollback` steps back, control
+steps are not late while a refit runs (measured), and the exported history replays as the stays the stations
+produced. And kill -9 mid-day: the history loses at most the step in flight, learning resumes, and the model
+that was driving drives again.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from datetime import datetime
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.wire.bus import BusConfig, free_port, open_session
+from tests.conftest import kill_all, start_service
+
+pytestmark = pytest.mark.slow
+
+SITE = "auto"
+SESSIONS = "common/model/data/acn_caltech_2020-02-01_2020-05-31.csv.gz"
+START = "2020-02-25"  # Tue–Thu: on these days greedy leaves room that a night of learning finds
+SPEED = 7200.0  # 20 simulated minutes in 1/6 s: a local day in 12 s
+PERIOD_S = 20 * 60 / SPEED
+
+
+class Telemetry:
+    """Every telemetry of the site, as a plain subscriber gets it."""
+
+    def __init__(self, z) -> None:
+        self.items: list[dict] = []
+        self._lock = threading.Lock()
+        self.sub = z.declare_subscriber(f"evfleet/{SITE}/telemetry", self._on)
+
+    def _on(self, sample) -> None:
+        with self._lock:
+            self.items.append(msgpack.unpackb(sample.payload.to_bytes()))
+
+    def wait(self, until, timeout: float) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                hit = next((t for t in reversed(self.items) if until(t)), None)
+            if hit is not None:
+                return hit
+            time.sleep(0.05)
+        raise AssertionError(f"no such telemetry in {timeout:g} s; last: {self.items[-1:] if self.items else None}")
+
+
+def _evfleet(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _site(ep: str, origin: float) -> list[str]:
+    return ["--site", SITE, "--connect", ep, "--sessions", SESSIONS, "--start", START, "--clock-speed", repr(SPEED),
+            "--clock-origin", repr(origin)]
+
+
+def _nights(db_path, n: int, timeout: float) -> list[tuple]:
+    """The gate's decisions once `n` nights are written down."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if db_path.exists():
+            db = sqlite3.connect(db_path, timeout=30)
+            try:
+                rows = db.execute("SELECT night, candidate, promoted, reason, figures FROM decisions ORDER BY night, "
+                                  "id").fetchall()
+            except sqlite3.OperationalError:
+                rows = []
+            finally:
+                db.close()
+            if len(rows) >= n:
+                return rows
+        time.sleep(0.2)
+    raise AssertionError(f"fewer than {n} nights written down in {timeout:g} s")
+
+
+def test_three_days_of_a_site_learning_by_itself(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    origin = time.time() + 10.0  # the site's clock reads the replay's first midnight then
+    db_path = tmp_path / "agg" / "site.sqlite"
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
+        time.sleep(0.5)
+        with open_session(BusConfig(site=SITE, connect=(ep,))) as z:
+            tel = Telemetry(z)
+            agg = start_service("aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg",
+                                "--trees", "20", "--iterations", "20", "--bad-night", "1", *_site(ep, origin),
+                                log=tmp_path / "agg.log")
+            procs.append(agg)
+            sim = start_service("charger-sim", "--live", "--days", "3", "--case", "load", "--sessions-out",
+                                tmp_path / "sim", "--stats", tmp_path / "sim.json", *_site(ep, origin),
+                                log=tmp_path / "sim.log")
+            procs.append(sim)
+            assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
+            nights = _nights(db_path, 3, 60)
+            promoted = [r for r in nights if r[2]]
+            assert promoted, (tmp_path / "agg.log").read_text()
+            last = f"m{promoted[-1][1]}"
+            tel.wait(lambda t: t["policy"] == f"fqi {last}", 10)  # the promoted model drives
+            rb = _evfleet("model", "rollback", db_path)
+            assert rb.returncode == 0, rb.stderr
+            back = "greedy" if len(promoted) == 1 else f"m{promoted[-2][1]}"
+            assert f"{back} drives again (was {last})" in rb.stdout
+            seen = tel.wait(lambda t: t["policy"] == ("greedy" if back == "greedy" else f"fqi {back}"), 10)
+            assert seen["learning"]["model"].startswith(f"{back} (rollback from {last}")
+            agg.send_signal(signal.SIGTERM)
+            assert agg.wait(30) == 130
+            tel.sub.undeclare()
+    finally:
+        kill_all(procs)
+    log = (tmp_path / "agg.log").read_text()
+    # A model was refit every night; the bad one was refused with its figures.
+    assert [r[0] for r in nights] == [0, 1, 2], log
+    bad = json.loads(nights[1][4])
+    assert not nights[1][2] and nights[1][3].startswith("refused:"), nights[1]
+    assert min(bad["vs_incumbent"], bad["vs_greedy"]) < 0 and len(bad["per_day"]) == 2
+    db = sqlite3.connect(db_path)
+    note = db.execute("SELECT note FROM models WHERE id = ?", (nights[1][1],)).fetchone()[0]
+    assert note.startswith("the wrong objective")
+    good = json.loads(promoted[-1][4])
+    assert good["vs_incumbent"] > 0 and good["vs_greedy"] > 0 and good["controller_misses"]["candidate"] == 0
+    assert any(t["learning"].get("gate", "").startswith(f"night {promoted[-1][0]}: {last} promoted")
+               for t in tel.items)
+    # No control step late because of a refit: the steps' timing, with a refit running and without.
+    rows = db.execute("SELECT refit, compute_ms, late_ms FROM steps").fetchall()
+    during = np.array([r[1:] for r in rows if r[0]])
+    without = np.array([r[1:] for r in rows if not r[0]])
+    assert len(during) >= 20 and len(without) >= 100
+    p99 = {k: np.percentile(v[:, 0], 99) for k, v in (("during", during), ("without", without))}
+    print(f"control step p99: {p99['during']:.1f} ms during a refit ({len(during)} steps), {p99['without']:.1f} ms "
+          f"without ({len(without)}); latest start {during[:, 1].max():.1f} ms late during, "
+          f"{without[:, 1].max():.1f} ms without")
+    assert p99["during"] <= max(2.0 * p99["without"], p99["without"] + 20.0)
+    assert during[:, 1].max() < 1000.0 * PERIOD_S / 2  # never half a period late
+    db.close()
+    # The history, exported, is the stays the stations produced ...
+    export = tmp_path / "export.csv"
+    out = _evfleet("history", "export", db_path, "--out", export)
+    assert out.returncode == 0, out.stderr
+    with export.open() as f:
+        mine = sorted((r["station_id"], datetime.fromisoformat(r["arrival"]), datetime.fromisoformat(r["departure"]),
+                       float(r["requested_energy (kWh)"]), float(r["delivered_energy (kWh)"]))
+                      for r in csv.DictReader(f))
+    with (tmp_path / "sim" / "sessions.csv").open() as f:
+        theirs = sorted((r["station_id"], datetime.fromisoformat(r["arrival"]), datetime.fromisoformat(r["departure"]),
+                         float(r["requested_kwh"]), float(r["delivered_kwh"])) for r in csv.DictReader(f))
+    assert len(mine) == len(theirs) > 50
+    assert [m[:3] for m in mine] == [t[:3] for t in theirs]
+    assert np.allclose([m[3:] for m in mine], [t[3:] for t in theirs], atol=1e-4)
+    # ... and `evaluate --sessions` of it replays those stays: count, energy, departures, per reported day.
+    ev = _evfleet("evaluate", "--sessions", export, "--start", START, "--days", "2", "--no-on-off", "--out",
+                  tmp_path / "ev", timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    got = json.loads((tmp_path / "ev" / "results.json").read_text())["drivers"]["greedy"]
+    ran = json.loads((tmp_path / "sim" / "sessions.json").read_text())["per_day"][1:3]
+    assert got["sessions"] == sum(d["sessions"] for d in ran)
+    assert got["requested_kwh"] == pytest.approx(sum(d["requested_kwh"] for d in ran), abs=1e-3)
+    assert got["real_site_delivered_kwh"] == pytest.approx(sum(d["delivered_kwh"] for d in ran), abs=1e-3)
+    assert got["drivers_left_early"] == sum(d["drivers_left_early"] for d in ran)
+    assert got["overstays"] == sum(d["overstays"] for d in ran)
+    assert "refit started" in log and "driving: " in log
+
+
+def test_kill_9_mid_day_and_restart(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    origin = time.time() + 10.0
+    db_path = tmp_path / "agg" / "site.sqlite"
+    agg_args = ["aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg", "--trees", "10",
+                "--iterations", "10", *_site(ep, origin)]
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
+        time.sleep(0.5)
+        with open_session(BusConfig(site=SITE, connect=(ep,))) as z:
+            tel = Telemetry(z)
+            first = start_service(*agg_args, log=tmp_path / "agg1.log")
+            procs.append(first)
+            sim = start_service("charger-sim", "--live", "--days", "2", "--case", "load", "--sessions-out",
+                                tmp_path / "sim", *_site(ep, origin), log=tmp_path / "sim.log")
+            procs.append(sim)
+            (night0,) = _nights(db_path, 1, 60)
+            if not night0[2]:  # the gate kept greedy: an operator makes the candidate drive, so that one does
+                assert _evfleet("model", "promote", db_path, f"m{night0[1]}").returncode == 0
+            driving = f"fqi m{night0[1]}"
+            t_drive = tel.wait(lambda t: t["policy"] == driving, 10)["time"]
+            tel.wait(lambda t: t["time"] >= t_drive + 4 * 3600, 10)  # mid-day 1, a model driving
+            os.kill(first.pid, signal.SIGKILL)
+            first.wait(10)
+            killed_at = max(t["time"] for t in tel.items)
+            time.sleep(1.0)  # the stations go on (their commands lapse: the fail-safe)
+            second = start_service(*agg_args, log=tmp_path / "agg2.log")
+            procs.append(second)
+            assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
+            nights = _nights(db_path, 2, 60)
+            second.send_signal(signal.SIGTERM)
+            assert second.wait(30) == 130
+            tel.sub.undeclare()
+    finally:
+        kill_all(procs)
+    after = [t for t in tel.items if t["time"] > killed_at]
+    assert after and after[0]["policy"] == driving  # the model that was driving drives again, from its first step
+    back = after[0]["time"]
+    epoch = datetime.fromisoformat(f"{START}T00:00:00-08:00").timestamp()
+    db = sqlite3.connect(db_path)
+    # Every control step whose commands went out is in the history, but for the one in flight at the kill (and the
+    # restarted aggregator's decision at once, before its first step on the grid: no step of the grid).
+    steps = {round(r[0] / 600) for r in db.execute("SELECT time_s FROM steps")}
+    went_out = {round((t["time"] - t["time"] % 600) / 600) for t in tel.items
+                if t is not after[0] and t["time"] >= epoch}
+    lost = sorted(went_out - steps)
+    assert len(lost) <= 1 and all(abs(k * 600 - killed_at) <= 1200 for k in lost), lost
+    assert max(steps) * 600 > back  # the restarted one records on
+    # Learning resumed: transitions after the kill, and the night after it refit on everything up to it.
+    assert db.execute("SELECT COUNT(*) FROM transitions WHERE day = 1 AND recorded_at > ?",
+                      (time.time() - 120,)).fetchone()[0] > 0 and [n[0] for n in nights] == [0, 1]
+    n1 = db.execute("SELECT n_transitions FROM models WHERE night = 1").fetchone()[0]
+    assert n1 == db.execute("SELECT COUNT(*) FROM transitions WHERE day <= 1").fetchone()[0]
+    # The stays: none twice; a stay whose plug-in was written down goes on from it, whoever saw it end; a stay that
+    # began in the step in flight or later is seen by the restarted aggregator if it is still there, from when it
+    # first saw it (its first statuses, from the stations' queryable, may be up to a step older than its first
+    # decision `back`); one that began and ended while nobody watched is not there.
+    stays = {(st, p): unseen for st, p, unseen in db.execute("SELECT station_id, plugged_s, closed_unseen FROM stays")}
+    with (tmp_path / "sim" / "sessions.csv").open() as f:
+        produced = [(r["station_id"], datetime.fromisoformat(r["arrival"]).timestamp(),
+                     datetime.fromisoformat(r["departure"]).timestamp()) for r in csv.DictReader(f)]
+    committed = max(t for (t,) in db.execute("SELECT time_s FROM steps WHERE time_s <= ?", (killed_at,)))
+    written = [p for p in produced if p[1] < committed]
+    later = [p for p in produced if p[1] >= committed]
+    sure = [p for p in later if p[2] > back]
+    maybe = [p for p in later if p[2] <= back and (p[2] >= back - 600 or p[1] == committed)]
+    assert len(written) + len(sure) <= len(stays) <= len(written) + len(sure) + len(maybe)
+    for station, arrival, _ in written:
+        assert (station, arrival) in stays
+    gone = [p for p in written if committed < p[2]]  # open when written down, ended before the restart saw it?
+    assert len([p for p in gone if p[2] < back - 600]) <= sum(stays.values()) <= len([p for p in gone if p[2] <= back])
+    assert "driving: m" in (tmp_path / "agg2.log").read_text()
+    db.close()
