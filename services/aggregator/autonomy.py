@@ -89,9 +89,10 @@ class SiteLog:
         self.steps += 1
 
     def on_tick(self, core: AggregatorCore, tick, out) -> None:
-        """Lockstep (`evfleet up`): the step the tick closed and the decision it made, a transaction a tick."""
-        self.recorder.tick(core, tick, out)
-        self.recorder.commit()
+        """Lockstep (`evfleet up`): the step the tick closed and the decision it made, a transaction a control
+        step."""
+        if self.recorder.tick(core, tick, out):
+            self.recorder.commit()
 
     def close(self) -> None:
         self.db.close()

@@ -55,6 +55,9 @@ CREATE TABLE IF NOT EXISTS transitions (
 ) WITHOUT ROWID;
 """
 SITE_DB = "site.sqlite"  # the default name, in the aggregator's --out
+# An open stay's latest need and status are written this often (site s): what a restart closes it with when it
+# ended unseen and the EV is not seen unplugged (rare: it came back into another stay meanwhile).
+PROGRESS_S = 6 * 3600.0
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS stays (
@@ -196,7 +199,7 @@ class SiteRecorder:
                 "FROM stays WHERE unplugged_s IS NULL")}
         self._inserts: list[tuple] = []
         self._closes: list[tuple] = []
-        self._open_updates: dict[int, tuple[float, float]] = {}
+        self._progress_at = -math.inf  # when the open stays' progress was last written (site s)
         self._signals: dict[float, dict[str, float | int | None]] = {}
         self._steps: list[tuple] = []
         self.stays_recorded = 0
@@ -213,6 +216,8 @@ class SiteRecorder:
     # -- inputs, as the core applies them
 
     def statuses(self, core, idx: np.ndarray, was: np.ndarray, at_min: np.ndarray, needed: np.ndarray) -> None:
+        if not len(idx):
+            return
         view = core.view
         self._grow(view.n)
         epoch = self.clock_epoch_s
@@ -225,13 +230,10 @@ class SiteRecorder:
             self._began(core, idx[began], at_s[began])
         if ended.any():
             self._ended(core, idx[ended], at_s[ended], np.asarray(needed)[ended])
-        if still.any():
+        if still.any():  # kept in memory; written now and then (`PROGRESS_S`), for a stay a restart closes unseen
             s = idx[still]
             self.last_need[s] = view.energy_needed_kwh[s]
             self.last_seen[s] = at_s[still]
-            for slot, sid in zip(s.tolist(), self.stay[s].tolist(), strict=True):
-                if sid:
-                    self._open_updates[sid] = (float(self.last_seen[slot]), float(self.last_need[slot]))
         gone = ~plugged & ~was  # an EV first seen unplugged (a restart): a stay of it still open has ended unseen
         if gone.any() and self.orphans:
             for slot, t, need in zip(idx[gone].tolist(), at_s[gone].tolist(), np.asarray(needed)[gone].tolist(),
@@ -261,7 +263,7 @@ class SiteRecorder:
                     view.first_need_kwh[slot] = o_req
                     self.last_need[slot], self.last_seen[slot] = view.energy_needed_kwh[slot], t
                     continue
-                self._close_orphan(orphan, o_seen, o_need)
+                self._close_orphan(orphan, max(o_seen, t - self.step_s), o_need)  # it left before this stay began
             sid = self.next_id
             self.next_id += 1
             self.stay[slot] = sid
@@ -288,7 +290,6 @@ class SiteRecorder:
                         and not core.stays.assumed_departure[slot])
             self._closes.append((float(at_s[j]), max(0.0, float(self.requested[slot]) - short), short, kind, int(over),
                                  0, sid))
-            self._open_updates.pop(sid, None)
             self.stay[slot] = 0
 
     def _close_orphan(self, orphan: tuple, at_s: float, lacked: float) -> None:
@@ -343,8 +344,9 @@ class SiteRecorder:
                             None if compute_s is None else 1000.0 * compute_s, int(refit), time.time()))
         return day, index
 
-    def tick(self, core, tick, out) -> None:
-        """Lockstep: the step the tick closed (its telemetry: metered power, signal) and the decision it made."""
+    def tick(self, core, tick, out) -> bool:
+        """Lockstep: the step the tick closed (its telemetry: metered power, signal) and the decision it made;
+        whether the tick made a decision (or ended the run): the loop commits then, a transaction a control step."""
         t = out.telemetry
         if t is not None:
             row = self._signal(t.step)
@@ -355,8 +357,10 @@ class SiteRecorder:
                 row["pv_kw"] = float(t.pv_kw)
             if core.control.forecast_class is not None:
                 row["forecast_class"] = int(core.control.forecast_class)
-        if not tick.end and tick.step % self.spc == 0 and core.decision is not None:
+        decided = not tick.end and tick.step % self.spc == 0 and core.decision is not None
+        if decided:
             self.control_step(core, tick.time)
+        return decided or tick.end
 
     def reward_of(self, day: int, index: int) -> float | None:
         """The reward of a control step from the signals recorded (and pending) for its simulation steps, the
@@ -392,9 +396,13 @@ class SiteRecorder:
                            "requested_kwh, to_full_kwh, max_kw, last_seen_s, last_need_kwh) "
                            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", self._inserts)
             self.stays_recorded += len(self._inserts)
-        if self._open_updates:
+        now = float(self.last_seen.max()) if self.last_seen.size else 0.0
+        if now >= self._progress_at + PROGRESS_S:
+            self._progress_at = now
+            open_ = np.flatnonzero(self.stay > 0)
             db.executemany("UPDATE stays SET last_seen_s = ?, last_need_kwh = ? WHERE id = ?",
-                           [(t, n, sid) for sid, (t, n) in self._open_updates.items()])
+                           zip(self.last_seen[open_].tolist(), self.last_need[open_].tolist(),
+                               self.stay[open_].tolist(), strict=True))
         if self._closes:
             db.executemany("UPDATE stays SET unplugged_s = ?, delivered_kwh = ?, short_kwh = ?, outcome = ?, "
                            "overstay = ?, closed_unseen = ?, last_seen_s = ? WHERE id = ?",
@@ -409,7 +417,7 @@ class SiteRecorder:
         if self._steps:
             db.executemany("INSERT OR REPLACE INTO steps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                            self._steps)
-        self._inserts, self._closes, self._open_updates, self._steps = [], [], {}, []
+        self._inserts, self._closes, self._steps = [], [], []
         self._signals = {}
 
 

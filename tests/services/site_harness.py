@@ -72,3 +72,38 @@ def run_site(config: Config, case: Case, days: int, site, policy, from_step: int
 
 def column(db, sql: str, *args) -> np.ndarray:
     return np.array([r[0] for r in db.execute(sql, args)])
+
+
+def produced_sessions(sessions_csv) -> list[tuple]:
+    """(station, arrival, departure, requested kWh, delivered kWh) of the sessions the stations produced (the
+    `sessions.csv` of `--sessions-out`), sorted."""
+    import csv
+    from datetime import datetime
+
+    with open(sessions_csv, newline="") as f:
+        return sorted((r["station_id"], datetime.fromisoformat(r["arrival"]).timestamp(),
+                       datetime.fromisoformat(r["departure"]).timestamp(), float(r["requested_kwh"]),
+                       float(r["delivered_kwh"])) for r in csv.DictReader(f))
+
+
+def recorded_sessions(db_path) -> list[tuple]:
+    """The same of the stays a site history recorded (what `evfleet history export` writes), sorted."""
+    from services.aggregator.history import closed_stays, connect
+
+    db = connect(db_path, create=False)
+    try:
+        return sorted((s.station_id, s.plugged_s, s.unplugged_s, s.requested_kwh, s.delivered_kwh)
+                      for s in closed_stays(db))
+    finally:
+        db.close()
+
+
+def same_sessions(mine: list[tuple], theirs: list[tuple], stations: bool = True) -> None:
+    """`stations` False: the aggregator knows the stations by other ids (the OCPP charge points' of `up --stations
+    ocpp`): compared without them."""
+    if not stations:
+        mine, theirs = sorted(m[1:] for m in mine), sorted(t[1:] for t in theirs)
+    assert len(mine) == len(theirs)
+    k = 3 if stations else 2
+    assert [m[:k] for m in mine] == [t[:k] for t in theirs]
+    assert np.allclose([m[k:] for m in mine], [t[k:] for t in theirs], atol=1e-4)

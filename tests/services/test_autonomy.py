@@ -27,6 +27,7 @@ import pytest
 
 from common.wire.bus import BusConfig, free_port, open_session
 from tests.conftest import kill_all, start_service
+from tests.services.site_harness import produced_sessions, same_sessions
 
 pytestmark = pytest.mark.slow
 
@@ -154,15 +155,12 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
     out = _evfleet("history", "export", db_path, "--out", export)
     assert out.returncode == 0, out.stderr
     with export.open() as f:
-        mine = sorted((r["station_id"], datetime.fromisoformat(r["arrival"]), datetime.fromisoformat(r["departure"]),
-                       float(r["requested_energy (kWh)"]), float(r["delivered_energy (kWh)"]))
-                      for r in csv.DictReader(f))
-    with (tmp_path / "sim" / "sessions.csv").open() as f:
-        theirs = sorted((r["station_id"], datetime.fromisoformat(r["arrival"]), datetime.fromisoformat(r["departure"]),
-                         float(r["requested_kwh"]), float(r["delivered_kwh"])) for r in csv.DictReader(f))
-    assert len(mine) == len(theirs) > 50
-    assert [m[:3] for m in mine] == [t[:3] for t in theirs]
-    assert np.allclose([m[3:] for m in mine], [t[3:] for t in theirs], atol=1e-4)
+        mine = sorted((r["station_id"], datetime.fromisoformat(r["arrival"]).timestamp(),
+                       datetime.fromisoformat(r["departure"]).timestamp(), float(r["requested_energy (kWh)"]),
+                       float(r["delivered_energy (kWh)"])) for r in csv.DictReader(f))
+    theirs = produced_sessions(tmp_path / "sim" / "sessions.csv")
+    assert len(theirs) > 50
+    same_sessions(mine, theirs)
     # ... and `evaluate --sessions` of it replays those stays: count, energy, departures, per reported day.
     ev = _evfleet("evaluate", "--sessions", export, "--start", START, "--days", "2", "--no-on-off", "--out",
                   tmp_path / "ev", timeout=300)
@@ -236,9 +234,7 @@ def test_kill_9_mid_day_and_restart(tmp_path):
     # first saw it (its first statuses, from the stations' queryable, may be up to a step older than its first
     # decision `back`); one that began and ended while nobody watched is not there.
     stays = {(st, p): unseen for st, p, unseen in db.execute("SELECT station_id, plugged_s, closed_unseen FROM stays")}
-    with (tmp_path / "sim" / "sessions.csv").open() as f:
-        produced = [(r["station_id"], datetime.fromisoformat(r["arrival"]).timestamp(),
-                     datetime.fromisoformat(r["departure"]).timestamp()) for r in csv.DictReader(f)]
+    produced = [p[:3] for p in produced_sessions(tmp_path / "sim" / "sessions.csv")]
     committed = max(t for (t,) in db.execute("SELECT time_s FROM steps WHERE time_s <= ?", (killed_at,)))
     written = [p for p in produced if p[1] < committed]
     later = [p for p in produced if p[1] >= committed]

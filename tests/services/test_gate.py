@@ -104,7 +104,7 @@ def test_a_night_refits_q_and_the_driver_model_gates_and_writes_down_and_an_oper
     assert code == 0 and "m2 drives" in text
     again = Nights(db, "t", cfg, Case.load, FittedQIteration(**LEARNER, driver_features=True), drivers=drivers,
                    log=lambda m: None)
-    st, core = run_site(cfg, Case.load, 2, again, again.policy, steps=2)
+    _, core = run_site(cfg, Case.load, 2, again, again.policy, steps=2)
     assert again.policy.model == 2 and core.policy.name == "fqi m2" and core.learning["model"].startswith("m2")
     assert core.control.beliefs is not None  # ... planning with m2's driver model
     again.close()

@@ -11,6 +11,7 @@ from datetime import datetime
 
 import pytest
 
+from tests.services.site_harness import produced_sessions, recorded_sessions, same_sessions
 from tests.sessions_data import LA, generate, write_csv, write_json
 
 pytestmark = pytest.mark.slow
@@ -40,6 +41,8 @@ def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
     # The run has what makes real drivers differ from the commute: early leavers and overstays.
     assert block["drivers_left_early"] > 0 and block["overstays"] > 0 and block["sessions"] > 10
     assert summary["total"]["departures"] == block["sessions"]
+    # The aggregator's own history of the run: the stays the stations produced (issue 23).
+    same_sessions(recorded_sessions(up / "site.sqlite"), produced_sessions(up / "sessions.csv"), stations == "sim")
 
 
 def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):

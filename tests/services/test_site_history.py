@@ -4,10 +4,8 @@ what the live path records is what the site lived, the file survives kill -9, ni
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -62,7 +60,7 @@ def test_the_live_path_records_the_transitions_and_stays_an_in_process_run_lives
     transition is the simulator's (state, action, reward) bit for bit, and the stays are the replay's."""
     cfg = sessions_config()
     site = _learning(tmp_path, cfg)
-    st, core = run_site(cfg, Case.load, 1, site, site.policy)
+    st, _ = run_site(cfg, Case.load, 1, site, site.policy)
     sim = FleetSim(cfg, Case.load)
     greedy = make_policy("greedy")
     greedy.reset(cfg, Case.load)
