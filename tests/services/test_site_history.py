@@ -229,6 +229,8 @@ def test_nights_fall_on_local_midnights_and_a_dst_day_has_its_own_steps(tmp_path
     # The transitions follow the day's own steps: none across the missing hour, none twice.
     keys = site.db.execute("SELECT day, step FROM transitions ORDER BY day, step").fetchall()
     assert [k for k in keys if k[0] == 1] == [(1, i) for i in range(69)]
+    steps = site.db.execute("SELECT day, step FROM steps ORDER BY time_s").fetchall()
+    assert steps == [(d, i) for d, n in ((0, 72), (1, 69), (2, 72)) for i in range(n)]  # each day's own index
     site.close()
 
 
