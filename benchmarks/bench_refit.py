@@ -25,16 +25,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.control.registry import make_policy  # noqa: E402
-from common.learn.fqi import FittedQIteration  # noqa: E402
-from common.model.config import Case  # noqa: E402
-from common.sim.simulator import REFERENCE_DAYS_AHEAD, simulated_reference  # noqa: E402
-from common.wire.messages import ChargeCommand, EVStatus, ReferenceSchedule  # noqa: E402
-from services.aggregator.autonomy import SiteLearning, SiteLog  # noqa: E402
-from services.aggregator.core import AggregatorCore  # noqa: E402
-from services.aggregator.nightly import run_night  # noqa: E402
-from services.charger_sim.service import Stations  # noqa: E402
-from tests.services.site_harness import run_site, sessions_config  # noqa: E402
+from common.control.registry import make_policy
+from common.learn.fqi import FittedQIteration
+from common.model.config import Case
+from common.sim.simulator import REFERENCE_DAYS_AHEAD, simulated_reference
+from common.wire.messages import ChargeCommand, EVStatus, ReferenceSchedule
+from services.aggregator.autonomy import SiteLearning, SiteLog
+from services.aggregator.core import AggregatorCore
+from services.aggregator.nightly import run_night
+from services.charger_sim.service import Stations
+from tests.services.site_harness import run_site, sessions_config
 
 
 class _NoNights(SiteLearning):
