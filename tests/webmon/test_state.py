@@ -241,3 +241,19 @@ def test_presence_of_services_and_stations() -> None:
     c = st.counters()
     assert c["services"] == {"aggregator": {"up": True, "since": 5.0}}
     assert c["stations"]["present"] == ["wb-1"] and c["stations"]["absent"] == {"wb-2": 8.0}
+
+
+def test_a_learning_site_s_model_refit_and_gate_reach_the_page_and_the_terminal() -> None:
+    from services.monitor import format_line
+
+    st = state()
+    learning = {"model": "m3 (gate, night 2)", "explore": "0.1 within ±2 EV(s) of the incumbent",
+                "refit": "night 3 running", "gate": "night 3: m4 refused: -12,521 kW² a day against m3"}
+    tel = telemetry(0, 15.0, reference=16.0, pv=None, policy="fqi m3", learning=learning)
+    st.apply(event("telemetry", tel))
+    assert st.snapshot()["latest"]["learning"] == learning  # the page's Learning card (monitor.js) shows these
+    line = format_line(tel, Config().time.calendar().zone)
+    assert "fqi m3" in line
+    assert line.endswith("refit night 3 running  night 3: m4 refused: -12,521 kW² a day against m3")
+    assert "refit" not in format_line(telemetry(1, 15.0, learning={"refit": "idle", "model": "greedy"}),
+                                      Config().time.calendar().zone)
