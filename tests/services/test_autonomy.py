@@ -10,6 +10,7 @@ that was driving drives again.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -90,41 +91,51 @@ def _nights(db_path, n: int, timeout: float) -> list[tuple]:
     raise AssertionError(f"fewer than {n} nights written down in {timeout:g} s")
 
 
-def test_three_days_of_a_site_learning_by_itself(tmp_path):
+@contextlib.contextmanager
+def _bus(tmp_path):
+    """A loopback router and a subscriber of the site's telemetry; the processes started meanwhile are killed
+    at the end, whatever happened."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    origin = time.time() + 10.0  # the site's clock reads the replay's first midnight then
-    db_path = tmp_path / "agg" / "site.sqlite"
     procs: list[subprocess.Popen] = []
     try:
         procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
         time.sleep(0.5)
         with open_session(BusConfig(site=SITE, connect=(ep,))) as z:
             tel = Telemetry(z)
-            agg = start_service("aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg",
-                                "--trees", "20", "--iterations", "20", "--bad-night", "1", *_site(ep, origin),
-                                log=tmp_path / "agg.log")
-            procs.append(agg)
-            sim = start_service("charger-sim", "--live", "--days", "3", "--case", "load", "--sessions-out",
-                                tmp_path / "sim", "--stats", tmp_path / "sim.json", *_site(ep, origin),
-                                log=tmp_path / "sim.log")
-            procs.append(sim)
-            assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
-            nights = _nights(db_path, 3, 60)
-            promoted = [r for r in nights if r[2]]
-            assert promoted, (tmp_path / "agg.log").read_text()
-            last = f"m{promoted[-1][1]}"
-            tel.wait(lambda t: t["policy"] == f"fqi {last}", 10)  # the promoted model drives
-            rb = _evfleet("model", "rollback", db_path)
-            assert rb.returncode == 0, rb.stderr
-            back = "greedy" if len(promoted) == 1 else f"m{promoted[-2][1]}"
-            assert f"{back} drives again (was {last})" in rb.stdout
-            seen = tel.wait(lambda t: t["policy"] == ("greedy" if back == "greedy" else f"fqi {back}"), 10)
-            assert seen["learning"]["model"].startswith(f"{back} (rollback from {last}")
-            agg.send_signal(signal.SIGTERM)
-            assert agg.wait(30) == 130
-            tel.sub.undeclare()
+            try:
+                yield ep, procs, tel
+            finally:
+                tel.sub.undeclare()
     finally:
         kill_all(procs)
+
+
+def test_three_days_of_a_site_learning_by_itself(tmp_path):
+    db_path = tmp_path / "agg" / "site.sqlite"
+    with _bus(tmp_path) as (ep, procs, tel):
+        origin = time.time() + 10.0  # the site's clock reads the replay's first midnight then
+        agg = start_service("aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg",
+                            "--trees", "20", "--iterations", "20", "--bad-night", "1", *_site(ep, origin),
+                            log=tmp_path / "agg.log")
+        procs.append(agg)
+        sim = start_service("charger-sim", "--live", "--days", "3", "--case", "load", "--sessions-out",
+                            tmp_path / "sim", "--stats", tmp_path / "sim.json", *_site(ep, origin),
+                            log=tmp_path / "sim.log")
+        procs.append(sim)
+        assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
+        nights = _nights(db_path, 3, 60)
+        promoted = [r for r in nights if r[2]]
+        assert promoted, (tmp_path / "agg.log").read_text()
+        last = f"m{promoted[-1][1]}"
+        tel.wait(lambda t: t["policy"] == f"fqi {last}", 10)  # the promoted model drives
+        rb = _evfleet("model", "rollback", db_path)
+        assert rb.returncode == 0, rb.stderr
+        back = "greedy" if len(promoted) == 1 else f"m{promoted[-2][1]}"
+        assert f"{back} drives again (was {last})" in rb.stdout
+        seen = tel.wait(lambda t: t["policy"] == ("greedy" if back == "greedy" else f"fqi {back}"), 10)
+        assert seen["learning"]["model"].startswith(f"{back} (rollback from {last}")
+        agg.send_signal(signal.SIGTERM)
+        assert agg.wait(30) == 130
     log = (tmp_path / "agg.log").read_text()
     # A model was refit every night; the bad one was refused with its figures.
     assert [r[0] for r in nights] == [0, 1, 2], log
@@ -176,41 +187,32 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
 
 
 def test_kill_9_mid_day_and_restart(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    origin = time.time() + 10.0
     db_path = tmp_path / "agg" / "site.sqlite"
-    agg_args = ["aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg", "--trees", "10",
-                "--iterations", "10", *_site(ep, origin)]
-    procs: list[subprocess.Popen] = []
-    try:
-        procs.append(start_service("router", "--listen", ep, log=tmp_path / "router.log"))
-        time.sleep(0.5)
-        with open_session(BusConfig(site=SITE, connect=(ep,))) as z:
-            tel = Telemetry(z)
-            first = start_service(*agg_args, log=tmp_path / "agg1.log")
-            procs.append(first)
-            sim = start_service("charger-sim", "--live", "--days", "2", "--case", "load", "--sessions-out",
-                                tmp_path / "sim", *_site(ep, origin), log=tmp_path / "sim.log")
-            procs.append(sim)
-            (night0,) = _nights(db_path, 1, 60)
-            if not night0[2]:  # the gate kept greedy: an operator makes the candidate drive, so that one does
-                assert _evfleet("model", "promote", db_path, f"m{night0[1]}").returncode == 0
-            driving = f"fqi m{night0[1]}"
-            t_drive = tel.wait(lambda t: t["policy"] == driving, 10)["time"]
-            tel.wait(lambda t: t["time"] >= t_drive + 4 * 3600, 10)  # mid-day 1, a model driving
-            os.kill(first.pid, signal.SIGKILL)
-            first.wait(10)
-            killed_at = max(t["time"] for t in tel.items)
-            time.sleep(1.0)  # the stations go on (their commands lapse: the fail-safe)
-            second = start_service(*agg_args, log=tmp_path / "agg2.log")
-            procs.append(second)
-            assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
-            nights = _nights(db_path, 2, 60)
-            second.send_signal(signal.SIGTERM)
-            assert second.wait(30) == 130
-            tel.sub.undeclare()
-    finally:
-        kill_all(procs)
+    with _bus(tmp_path) as (ep, procs, tel):
+        origin = time.time() + 10.0
+        agg_args = ["aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg", "--trees", "10",
+                    "--iterations", "10", *_site(ep, origin)]
+        first = start_service(*agg_args, log=tmp_path / "agg1.log")
+        procs.append(first)
+        sim = start_service("charger-sim", "--live", "--days", "2", "--case", "load", "--sessions-out",
+                            tmp_path / "sim", *_site(ep, origin), log=tmp_path / "sim.log")
+        procs.append(sim)
+        (night0,) = _nights(db_path, 1, 60)
+        if not night0[2]:  # the gate kept greedy: an operator makes the candidate drive, so that one does
+            assert _evfleet("model", "promote", db_path, f"m{night0[1]}").returncode == 0
+        driving = f"fqi m{night0[1]}"
+        t_drive = tel.wait(lambda t: t["policy"] == driving, 10)["time"]
+        tel.wait(lambda t: t["time"] >= t_drive + 4 * 3600, 10)  # mid-day 1, a model driving
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait(10)
+        killed_at = max(t["time"] for t in tel.items)
+        time.sleep(1.0)  # the stations go on (their commands lapse: the fail-safe)
+        second = start_service(*agg_args, log=tmp_path / "agg2.log")
+        procs.append(second)
+        assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()
+        nights = _nights(db_path, 2, 60)
+        second.send_signal(signal.SIGTERM)
+        assert second.wait(30) == 130
     after = [t for t in tel.items if t["time"] > killed_at]
     assert after and after[0]["policy"] == driving  # the model that was driving drives again, from its first step
     back = after[0]["time"]
@@ -243,7 +245,7 @@ def test_kill_9_mid_day_and_restart(tmp_path):
     assert len(written) + len(sure) <= len(stays) <= len(written) + len(sure) + len(maybe)
     for station, arrival, _ in written:
         assert (station, arrival) in stays
-    gone = [p for p in written if committed < p[2]]  # open when written down, ended before the restart saw it?
+    gone = [p for p in written if committed <= p[2]]  # open when written down, ended before the restart saw it?
     assert len([p for p in gone if p[2] < back - 600]) <= sum(stays.values()) <= len([p for p in gone if p[2] <= back])
     assert "driving: m" in (tmp_path / "agg2.log").read_text()
     db.close()
