@@ -245,6 +245,7 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
                 _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
             except UserError as exc:
                 raise UserError(f"site {site.name!r}: {exc}") from None
+            remove_history(site.opts.out)  # a run from day 0 again, as `up` of one site
     typer.echo(f"watch it live: evfleet monitor --connect {mesh.endpoint(0)} --site '*'", err=True)
     try:
         mesh.run()

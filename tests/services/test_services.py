@@ -30,6 +30,12 @@ def evfleet(*args: str) -> subprocess.CompletedProcess:
     ["aggregator", "--live", "--learn", "--policy", "random", "--out", "x"],
     ["aggregator", "--learn", "--policy", "random"],
     ["aggregator", "--policy", "typo", "--model", "missing.npz"],  # a request to fix: no greedy fallback
+    ["aggregator", "--live", "--learn"],  # no file to learn in
+    ["aggregator", "--policy", "greedy", "--clock-speed", "10"],  # lockstep: the ticks are the clock
+    ["charger-sim", "--live", "--batch"],
+    ["model", "list", "/nonexistent.sqlite"],
+    ["model", "promote", "/nonexistent.sqlite", "mx"],
+    ["history", "export", "/nonexistent.sqlite", "--format", "xml"],
 ])
 def test_bad_arguments_exit_2_with_one_line(args):
     proc = evfleet(*args)
