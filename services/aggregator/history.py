@@ -191,6 +191,7 @@ class SiteRecorder:
         self.requested = np.zeros(n)
         self.last_need = np.zeros(n)
         self.last_seen = np.zeros(n)
+        self.open: dict[int, tuple] = {}  # per core slot with an open stay: (id, station, declared_s, plugged_s)
         self.next_id = int(db.execute("SELECT COALESCE(MAX(id), 0) FROM stays").fetchone()[0]) + 1
         # Open stays of an earlier aggregator, by EV id: (id, station, declared_s, plugged_s, last_need, last_seen).
         self.orphans: dict[str, tuple] = {
@@ -234,11 +235,16 @@ class SiteRecorder:
             s = idx[still]
             self.last_need[s] = view.energy_needed_kwh[s]
             self.last_seen[s] = at_s[still]
-        gone = ~plugged & ~was  # an EV first seen unplugged (a restart): a stay of it still open has ended unseen
-        if gone.any() and self.orphans:
+        # An EV seen unplugged that the view did not hold plugged (a restart, or its station back after presence took
+        # it out): a stay of it still open ended while nobody watched.
+        gone = ~plugged & ~was
+        if gone.any() and (self.orphans or self.open):
             for slot, t, need in zip(idx[gone].tolist(), at_s[gone].tolist(), np.asarray(needed)[gone].tolist(),
                                      strict=True):
                 orphan = self.orphans.pop(core.ids[slot], None)
+                if orphan is None and slot in self.open:
+                    orphan = (*self.open.pop(slot), 0.0, t, float(self.requested[slot]))
+                    self.stay[slot] = 0
                 if orphan is not None:
                     self._close_orphan(orphan, t, need)
         # The fleet's metered power of the step the statuses' interval ended in (EVStatus.power_kw).
@@ -251,12 +257,16 @@ class SiteRecorder:
             ev, station = core.ids[slot], view.station_id[slot] or core.source[slot] or ""
             declared = None if stays.assumed_departure[slot] else self.clock_epoch_s + view.declared_min[slot] * 60.0
             orphan = self.orphans.pop(ev, None)
+            if orphan is None and self.stay[slot]:  # still open here: its station went quiet (presence), is back
+                orphan = (*self.open.pop(slot), float(self.last_need[slot]), float(self.last_seen[slot]),
+                          float(self.requested[slot]))
             if orphan is not None:
                 sid, o_station, o_declared, o_plugged, o_need, o_seen, o_req = orphan
                 same = o_station == station and ((o_declared is None) == (declared is None)) and (
                     declared is None or abs(o_declared - declared) < self.step_s)
-                if same:  # the stay an earlier aggregator saw begin: it goes on, from its own plug-in
+                if same:  # the stay an earlier aggregator (or this one) saw begin: it goes on, from its own plug-in
                     self.stay[slot], self.requested[slot] = sid, o_req
+                    self.open[slot] = (sid, o_station, o_declared, o_plugged)
                     began_min = (o_plugged - self.clock_epoch_s) / 60.0
                     stays.began_min[slot] = began_min
                     view.arrived_min[slot] = began_min
@@ -267,6 +277,7 @@ class SiteRecorder:
             sid = self.next_id
             self.next_id += 1
             self.stay[slot] = sid
+            self.open[slot] = (sid, station, declared, t)
             req = float(view.first_need_kwh[slot])
             self.requested[slot] = req
             self.last_need[slot], self.last_seen[slot] = req, t
@@ -291,6 +302,7 @@ class SiteRecorder:
             self._closes.append((float(at_s[j]), max(0.0, float(self.requested[slot]) - short), short, kind, int(over),
                                  0, sid))
             self.stay[slot] = 0
+            self.open.pop(slot, None)
 
     def _close_orphan(self, orphan: tuple, at_s: float, lacked: float) -> None:
         sid, _, declared, _, _, _, req = orphan

@@ -215,6 +215,33 @@ def test_a_restarted_recorder_goes_on_with_the_stays_still_open(tmp_path):
     assert core.stays.began_min[core.slot_of["a"]] == (t0 - core.clock.epoch_s) / 60.0  # its plug-in, restored
 
 
+def test_a_station_that_went_quiet_and_came_back_keeps_its_stays(tmp_path):
+    """Presence takes a silent station's EVs out (`drop_sources`); when it reports again, a stay it still holds is
+    the same stay, and one that ended meanwhile is closed unseen."""
+    cfg = sessions_config()
+    t0 = cfg.time.local_epoch().timestamp() + 8 * 3600
+    db = connect(tmp_path / "site.sqlite")
+    core = AggregatorCore(cfg, Case.load, make_policy("greedy"))
+    rec = SiteRecorder(db, cfg, Case.load)
+    core.history = rec
+
+    def status(ev: str, t: float, plugged: bool, need: float) -> EVStatus:
+        return EVStatus(seq=int(t), time=t, ev_id=ev, station_id="wb", plugged=plugged,
+                        departure=t0 + 4 * 3600 if plugged else None, energy_needed_kwh=need,
+                        energy_to_full_kwh=20.0 if plugged else None, power_kw=0.0, max_power_kw=7.0)
+
+    for ev in ("c", "d"):
+        core.on_status(status(ev, t0, True, 10.0))
+    core.control_live(t0, 90.0)
+    assert core.drop_sources({"wb"}) == 2
+    core.on_status(status("c", t0 + 1200, True, 9.0))
+    core.on_status(status("d", t0 + 1200, False, 2.0))
+    core.control_live(t0 + 1200, 90.0)
+    rec.commit()
+    rows = {r[0]: r[1:] for r in db.execute("SELECT ev_id, plugged_s, unplugged_s, outcome, closed_unseen FROM stays")}
+    assert rows == {"c": (t0, None, "open", 0), "d": (t0, t0 + 1200, "left_early", 1)}
+
+
 def test_nights_fall_on_local_midnights_and_a_dst_day_has_its_own_steps(tmp_path):
     """2020-03-08 in Los Angeles has 23 hours: 69 control steps, and its night starts at the next local midnight."""
     cfg = sessions_config("2020-03-07")
