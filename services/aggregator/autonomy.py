@@ -34,7 +34,7 @@ from common.learn.qmodel import QModel
 from common.model.config import Case, Config, ConfigError
 from services.aggregator.core import AggregatorCore, Transition
 from services.aggregator.history import SiteRecorder, connect, write_meta
-from services.aggregator.learn import ExperienceStore
+from services.aggregator.learn import ExperienceStore, StoreError
 from services.aggregator.nightly import DEFAULT_GATE_DAYS, incumbent, model_name
 
 
@@ -59,16 +59,31 @@ class SitePolicy(FQIPolicy):
 
 
 class SiteLog:
-    """The site's history from the live loop (its `on_step`): stays, signals and steps, a transaction a step."""
+    """The site's history from the live loop (its `on_step`): stays, signals, steps and each control step's
+    transition, a transaction a step (module docstring). `features`: what a transition keeps of a state (the
+    learner's; default the default learner's, so that a site that runs a model now can learn from it later).
+
+    In lockstep (`evfleet up`, `on_tick`) transitions are `--learn`'s (`services.aggregator.learn`)."""
 
     def __init__(self, path: Path, site: str, config: Config, case: Case, learner: dict | None = None,
-                 learning: dict | None = None, log=print) -> None:
+                 learning: dict | None = None, log=print, features: tuple[str, ...] | None = None) -> None:
         self.path, self.site, self.config, self.case = Path(path), site, config, Case(case)
         self.log = log
         self.db = connect(self.path)
         write_meta(self.db, site, self.case, config, learner, learning)
         self.recorder = SiteRecorder(self.db, config, self.case)
-        self.steps = 0
+        self.features = features or FittedQIteration().feature_names(self.case)
+        self.store: ExperienceStore | None = None
+        try:
+            self.store = ExperienceStore(self.path, site, config, self.case, self.features, db=self.db)
+        except StoreError as exc:
+            if learning is not None:
+                raise
+            self.log(f"transitions not recorded: {exc}")  # the rest of the history is
+        self.steps = self.recorded = 0
+        self.control_s = config.time.control_step_min * 60.0
+        self._prev: tuple[int, int, float, Observed, int] | None = None  # (day, index, time, s, a)
+        self._revise: tuple[int, int] | None = None  # the transition before, whose reward may still move
 
     def attach(self, core: AggregatorCore) -> None:
         core.history = self.recorder
@@ -81,12 +96,40 @@ class SiteLog:
         """A step before the configuration's epoch: a simulated site whose clock has not started (not recorded)."""
         return core.decision is None or core.decision.now_min < 0
 
-    def on_step(self, core: AggregatorCore, late_s: float | None = None, compute_s: float | None = None) -> None:
+    def on_step(self, core: AggregatorCore, late_s: float | None = None, compute_s: float | None = None,
+                model: int | None = None, explored: bool = False, refit: bool = False) -> tuple[int, int] | None:
+        """Record the control step just decided (live) and the transition it closes; its (day, index), or None
+        before the epoch."""
         if self.before_epoch(core):
-            return
-        self.recorder.control_step(core, self.now_s(core), late_s=late_s, compute_s=compute_s)
-        self.recorder.commit()
+            return None
+        d = core.decision
+        assert d is not None
+        now = self.now_s(core)
+        day, index = self.recorder.control_step(core, now, model=model, explored=explored, late_s=late_s,
+                                                compute_s=compute_s, refit=refit)
+        s = Observed.of(d, self.features)
+        with self.db:
+            self.recorder.flush()
+            if self.store is not None:
+                self._transition(now, s)
+        self._prev = (day, index, now, s, core.action)
         self.steps += 1
+        return day, index
+
+    def _transition(self, now: float, s: Observed) -> None:
+        """Inside the step's transaction: the transition the step closes, and the revision of the one before."""
+        assert self.store is not None
+        if self._revise is not None:
+            r = self.recorder.reward_of(*self._revise)
+            if r is not None:
+                self.store.set_reward(*self._revise, r)
+            self._revise = None
+        prev = self._prev
+        if prev is not None and 0.5 * self.control_s <= now - prev[2] <= 1.5 * self.control_s:
+            r = self.recorder.reward_of(prev[0], prev[1])
+            if r is not None and self.store.add(Transition(prev[0], prev[1], prev[3], prev[4], r, s), commit=False):
+                self.recorded += 1
+                self._revise = (prev[0], prev[1])
 
     def on_tick(self, core: AggregatorCore, tick, out) -> None:
         """Lockstep (`evfleet up`): the step the tick closed and the decision it made, a transaction a control
@@ -107,9 +150,8 @@ class SiteLearning(SiteLog):
         if not 0.0 <= explore <= 1.0:
             raise ValueError(f"explore must be in [0, 1], not {explore}")
         super().__init__(path, site, config, case, learner.get_params(),
-                         {"drivers": drivers is not None, "explore": explore, "gate_days": gate_days}, log)
-        self.features = learner.feature_names(self.case)
-        self.store = ExperienceStore(self.path, site, config, self.case, self.features, db=self.db)
+                         {"drivers": drivers is not None, "explore": explore, "gate_days": gate_days}, log,
+                         learner.feature_names(Case(case)))
         self.policy = SitePolicy(explore, learner.explore_width)
         self.explore, self.width, self.gate_days = explore, learner.explore_width, gate_days
         self.start_drivers, self.bad_nights = drivers, bad_nights
@@ -119,11 +161,7 @@ class SiteLearning(SiteLog):
         self.pending: int | None = None
         self._incumbent_row: int | None = None  # the `incumbents` row in force (-1: none yet)
         self._decision_row = -1
-        self._prev: tuple[int, int, float, Observed, int] | None = None  # (day, index, time, s, a)
-        self._revise: tuple[int, int] | None = None  # the transition before, whose reward may still move
         self._day: int | None = None
-        self.recorded = 0
-        self.control_s = config.time.control_step_min * 60.0
 
     def attach(self, core: AggregatorCore) -> None:
         super().attach(core)
@@ -200,32 +238,12 @@ class SiteLearning(SiteLog):
 
     # -- the step
 
-    def on_step(self, core: AggregatorCore, late_s: float | None = None, compute_s: float | None = None) -> None:
-        if self.before_epoch(core):
-            return
-        d = core.decision
-        assert d is not None
-        now = self.now_s(core)
-        refit = self._running()
-        day, index = self.recorder.control_step(core, now, model=self.policy.model, explored=self.policy.explored,
-                                                late_s=late_s, compute_s=compute_s, refit=refit)
-        s = Observed.of(d, self.features)
-        with self.db:
-            self.recorder.flush()
-            if self._revise is not None:
-                r = self.recorder.reward_of(*self._revise)
-                if r is not None:
-                    self.store.set_reward(*self._revise, r)
-                self._revise = None
-            prev = self._prev
-            if prev is not None and 0.5 * self.control_s <= now - prev[2] <= 1.5 * self.control_s:
-                r = self.recorder.reward_of(prev[0], prev[1])
-                if r is not None and self.store.add(Transition(prev[0], prev[1], prev[3], prev[4], r, s),
-                                                    commit=False):
-                    self.recorded += 1
-                    self._revise = (prev[0], prev[1])
-        self._prev = (day, index, now, s, core.action)
-        self.steps += 1
+    def on_step(self, core: AggregatorCore, late_s: float | None = None, compute_s: float | None = None,
+                model: int | None = None, explored: bool = False, refit: bool = False) -> tuple[int, int] | None:
+        key = super().on_step(core, late_s, compute_s, self.policy.model, self.policy.explored, self._running())
+        if key is None:
+            return None
+        day = key[0]
         if self._day is None:
             missed = self._unfinished_night(day)
             if missed is not None:
@@ -238,6 +256,7 @@ class SiteLearning(SiteLog):
         core.learning["explore"] = (f"{self.explore:g} within ±{self.width} EV(s) of the incumbent"
                                     if self.explore > 0 else "off")
         core.learning["refit"] = f"night {self.child_day} running" if self._running() else "idle"
+        return key
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the night's process if one runs (its night is started again by the next aggregator)."""

@@ -99,6 +99,8 @@ def test_the_export_reads_back_as_the_same_sessions(tmp_path, fmt):
     cfg = sessions_config()
     site = SiteLog(tmp_path / "site.sqlite", "t", cfg, Case.load, log=lambda m: None)
     run_site(cfg, Case.load, 1, site, make_policy("greedy"))
+    # A site that does not learn records its transitions all the same (to learn from later).
+    assert site.db.execute("SELECT COUNT(*) FROM transitions").fetchone()[0] == control_steps(cfg, 1) - 1
     stays = closed_stays(site.db)
     records = session_records(stays, cfg, "t")
     path = write_sessions(tmp_path / ("s.csv" if fmt == "acn-csv" else "s.json"), records, fmt)
