@@ -262,8 +262,12 @@ class SiteRecorder:
                           float(self.requested[slot]))
             if orphan is not None:
                 sid, o_station, o_declared, o_plugged, o_need, o_seen, o_req = orphan
+                # The same stay: the same station and declared departure, and no more energy needed than when last
+                # written (a stay's need only goes down). A car that left and came back like that while nobody
+                # watched is taken for the same stay: statuses carry no session id to tell.
                 same = o_station == station and ((o_declared is None) == (declared is None)) and (
-                    declared is None or abs(o_declared - declared) < self.step_s)
+                    declared is None or abs(o_declared - declared) < self.step_s) and (
+                    view.energy_needed_kwh[slot] <= o_need + ENERGY_EPS_KWH)
                 if same:  # the stay an earlier aggregator (or this one) saw begin: it goes on, from its own plug-in
                     self.stay[slot], self.requested[slot] = sid, o_req
                     self.open[slot] = (sid, o_station, o_declared, o_plugged)

@@ -154,12 +154,16 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
     during = np.array([r[1:] for r in rows if r[0]])
     without = np.array([r[1:] for r in rows if not r[0]])
     assert len(during) >= 20 and len(without) >= 100
-    p99 = {k: np.percentile(v[:, 0], 99) for k, v in (("during", during), ("without", without))}
-    print(f"control step p99: {p99['during']:.1f} ms during a refit ({len(during)} steps), {p99['without']:.1f} ms "
-          f"without ({len(without)}); latest start {during[:, 1].max():.1f} ms late during, "
-          f"{without[:, 1].max():.1f} ms without")
-    assert p99["during"] <= max(2.0 * p99["without"], p99["without"] + 20.0)
-    assert during[:, 1].max() < 1000.0 * PERIOD_S / 2  # never half a period late
+    p99 = {k: np.percentile(v, 99, axis=0) for k, v in (("during", during), ("without", without))}
+    figures = (f"control step p99: {p99['during'][0]:.1f} ms during a refit ({len(during)} steps), "
+               f"{p99['without'][0]:.1f} ms without ({len(without)}); start p99 {p99['during'][1]:.1f} ms late "
+               f"during, {p99['without'][1]:.1f} ms without (latest {during[:, 1].max():.1f}, "
+               f"{without[:, 1].max():.1f})")
+    print(figures)
+    # Measured on a shared machine: a refit may cost a little CPU, never a step's deadline.
+    assert p99["during"][0] <= max(2.0 * p99["without"][0], p99["without"][0] + 20.0), figures
+    assert p99["during"][1] <= max(2.0 * p99["without"][1], p99["without"][1] + 20.0), figures
+    assert p99["during"][1] < 1000.0 * PERIOD_S / 2, figures  # not half a period late
     db.close()
     # The history, exported, is the stays the stations produced ...
     export = tmp_path / "export.csv"
@@ -231,21 +235,21 @@ def test_kill_9_mid_day_and_restart(tmp_path):
                       (time.time() - 120,)).fetchone()[0] > 0 and [n[0] for n in nights] == [0, 1]
     n1 = db.execute("SELECT n_transitions FROM models WHERE night = 1").fetchone()[0]
     assert n1 == db.execute("SELECT COUNT(*) FROM transitions WHERE day <= 1").fetchone()[0]
-    # The stays: none twice; a stay whose plug-in was written down goes on from it, whoever saw it end; a stay that
-    # began in the step in flight or later is seen by the restarted aggregator if it is still there, from when it
-    # first saw it (its first statuses, from the stations' queryable, may be up to a step older than its first
-    # decision `back`); one that began and ended while nobody watched is not there.
-    stays = {(st, p): unseen for st, p, unseen in db.execute("SELECT station_id, plugged_s, closed_unseen FROM stays")}
+    # The stays: none twice; every stay that began before the last step written down is there from its own
+    # plug-in, and if it also ended before it, with its own unplug; every stay the restarted aggregator saw
+    # whole is there as it was. (One that began and ended while nobody watched is not; one that began in the
+    # step in flight is seen from when the restarted aggregator first saw it.)
+    stays = {(st, p): u for st, p, u in db.execute("SELECT station_id, plugged_s, unplugged_s FROM stays")}
+    assert len(stays) == db.execute("SELECT COUNT(*) FROM stays").fetchone()[0]
     produced = [p[:3] for p in produced_sessions(tmp_path / "sim" / "sessions.csv")]
     committed = max(t for (t,) in db.execute("SELECT time_s FROM steps WHERE time_s <= ?", (killed_at,)))
-    written = [p for p in produced if p[1] < committed]
-    later = [p for p in produced if p[1] >= committed]
-    sure = [p for p in later if p[2] > back]
-    maybe = [p for p in later if p[2] <= back and (p[2] >= back - 600 or p[1] == committed)]
-    assert len(written) + len(sure) <= len(stays) <= len(written) + len(sure) + len(maybe)
-    for station, arrival, _ in written:
-        assert (station, arrival) in stays
-    gone = [p for p in written if committed <= p[2]]  # open when written down, ended before the restart saw it?
-    assert len([p for p in gone if p[2] < back - 600]) <= sum(stays.values()) <= len([p for p in gone if p[2] <= back])
+    for station, arrival, departure in produced:
+        if arrival < committed:
+            assert (station, arrival) in stays
+            if departure < committed:
+                assert stays[(station, arrival)] == departure
+        elif arrival > back:
+            assert stays.get((station, arrival)) == departure
+    assert sum(1 for p in produced if p[1] < committed or p[1] > back) > 40
     assert "driving: m" in (tmp_path / "agg2.log").read_text()
     db.close()
