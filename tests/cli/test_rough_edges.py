@@ -86,7 +86,7 @@ def test_the_aggregator_falls_back_to_greedy_naming_a_text_model_once(tmp_path, 
     text.write_text("hello\n")
     seen: dict = {}
 
-    def fake_run(cfg, bus, case, pol, opts, core_hook=None):
+    def fake_run(cfg, bus, case, pol, opts, core_hook=None, on_tick=None):
         seen.update(policy=pol.name, flags=dict(opts.flags))
         raise KeyboardInterrupt  # stop here: the service would now join the bus
 

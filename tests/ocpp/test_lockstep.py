@@ -43,7 +43,8 @@ def test_up_over_ocpp_equals_simulate(tmp_path, stations):
     write_trace(ref, tmp_path / "trace.csv")
     assert (out / "trace.csv").read_text() == (tmp_path / "trace.csv").read_text()
     assert (out / "summary.json").read_text() == (tmp_path / "summary.json").read_text()
-    assert sorted(p.name for p in out.iterdir()) == ["logs", "power_last_day.png", "summary.json", "trace.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["logs", "power_last_day.png", "site.sqlite", "summary.json",
+                                                     "trace.csv"]  # site.sqlite: the aggregator's own history
     stats = json.loads((out / "logs" / "ocpp_gateway_stats.json").read_text())
     # Every command became a profile the simulated (conformant) stations accepted, or an unchanged one not sent.
     assert stats["profiles_failed"] == {} and stats["rejected"] == {}
