@@ -77,6 +77,8 @@ class LiveOptions:
     query_timeout_s: float = 2.0  # how long the start-up and rejoin queries wait for replies
     drivers: StayPredictor | None = None  # a driver model to plan departures with (docs/design.md §9.7)
     clock_speed: float = 1.0  # the clock's seconds per wall second (a simulated site sped up; 1: a real one)
+    # Wall s an aligned step waits after its instant for that instant's statuses (then decides as of the instant).
+    settle_s: float = 0.0
     # After every control step's commands are out: (core, how late it started, how long it took), wall s; the
     # site's history (services.aggregator.autonomy) records it there.
     on_control: Callable[[AggregatorCore, float, float], None] | None = None
@@ -128,7 +130,10 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
             first = now()
             grid = period * opts.clock_speed  # the control period on the clock
             wait0 = (math.ceil(first / grid) * grid - first) / opts.clock_speed if align else period
-            t_next = time.monotonic() + wait0
+            # With a settle time, an aligned step decides as of its instant on the grid, once the statuses of that
+            # instant had `settle_s` to arrive (stations metering on the same grid publish just after it).
+            t_grid = math.ceil(first / grid) * grid if align and opts.settle_s > 0 else None
+            t_next = time.monotonic() + wait0 + opts.settle_s
             if recover():  # a (re)started aggregator with EVs to serve decides now, not at the next step
                 _drain(core, opts, inbox)
                 watch.apply(core, presence, time.monotonic())
@@ -158,15 +163,18 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
                 feed_file()
-                _publish(session, keys, core.control_live(now(), validity_s), pubs)
+                _publish(session, keys, core.control_live(now() if t_grid is None else t_grid, validity_s), pubs)
                 steps += 1
                 if opts.on_control is not None:
                     opts.on_control(core, started - t_next, time.monotonic() - started)
                 if on_step is not None:
                     on_step(core)
                 t_next += period
+                if t_grid is not None:
+                    t_grid += grid
                 if t_next < time.monotonic():  # overran (a stalled machine): skip, never burst
                     t_next = time.monotonic() + period
+                    t_grid = None  # off the grid from here: each step decides as of its own instant
         finally:
             token.undeclare()
             presence.close()

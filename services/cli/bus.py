@@ -562,6 +562,10 @@ def register(app: typer.Typer) -> None:
                                                      "the config's control step).")] = None,
         presence_grace: Annotated[float, typer.Option(min=0, help="--live: seconds a station's liveliness token may "
                                                       "be gone before its EVs count as unavailable.")] = 30.0,
+        settle: Annotated[float, typer.Option(min=0, max=60, help="--live: wall seconds a control step on the grid "
+                                              "waits for the statuses of its instant (stations metering on the same "
+                                              "grid publish just after it), then decides as of that instant.")]
+        = 0.0,
         reference: Annotated[Path | None, typer.Option("--reference", help="The purchased curve from a file (CSV or "
                                                        "JSON, as `reference-feed --file`), besides any on the bus.")]
         = None,
@@ -618,7 +622,7 @@ def register(app: typer.Typer) -> None:
                 planned = _drivers_for(drivers, pol, cfg, model)
                 history = open_site(db, site, cfg, case) if db is not None else None
             opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
-                               reference=curve, drivers=planned, clock_speed=clock.speed,
+                               reference=curve, drivers=planned, clock_speed=clock.speed, settle_s=settle,
                                core_hook=None if history is None else history.attach,
                                on_control=None if history is None else history.on_step)
             try:

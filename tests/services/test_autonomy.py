@@ -72,6 +72,9 @@ def _site(ep: str, origin: float) -> list[str]:
             "--clock-origin", repr(origin)]
 
 
+SETTLE = ["--settle", "0.03"]  # the aggregator decides once the stations' statuses of the instant are in
+
+
 def _nights(db_path, n: int, timeout: float) -> list[tuple]:
     """The gate's decisions once `n` nights are written down."""
     deadline = time.monotonic() + timeout
@@ -113,9 +116,9 @@ def _bus(tmp_path):
 def test_three_days_of_a_site_learning_by_itself(tmp_path):
     db_path = tmp_path / "agg" / "site.sqlite"
     with _bus(tmp_path) as (ep, procs, tel):
-        origin = time.time() + 10.0  # the site's clock reads the replay's first midnight then
+        origin = time.time() + 8.0  # the site's clock reads the replay's first midnight then
         agg = start_service("aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg",
-                            "--trees", "20", "--iterations", "20", "--bad-night", "1", *_site(ep, origin),
+                            "--trees", "20", "--iterations", "20", "--bad-night", "1", *SETTLE, *_site(ep, origin),
                             log=tmp_path / "agg.log")
         procs.append(agg)
         sim = start_service("charger-sim", "--live", "--days", "3", "--case", "load", "--sessions-out",
@@ -193,13 +196,14 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
 def test_kill_9_mid_day_and_restart(tmp_path):
     db_path = tmp_path / "agg" / "site.sqlite"
     with _bus(tmp_path) as (ep, procs, tel):
-        origin = time.time() + 10.0
+        origin = time.time() + 8.0
+        site = _site(ep, origin)
         agg_args = ["aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg", "--trees", "10",
-                    "--iterations", "10", *_site(ep, origin)]
+                    "--iterations", "10", *SETTLE, *site]
         first = start_service(*agg_args, log=tmp_path / "agg1.log")
         procs.append(first)
         sim = start_service("charger-sim", "--live", "--days", "2", "--case", "load", "--sessions-out",
-                            tmp_path / "sim", *_site(ep, origin), log=tmp_path / "sim.log")
+                            tmp_path / "sim", *site, log=tmp_path / "sim.log")
         procs.append(sim)
         (night0,) = _nights(db_path, 1, 60)
         if not night0[2]:  # the gate kept greedy: an operator makes the candidate drive, so that one does
