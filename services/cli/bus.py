@@ -26,6 +26,7 @@ from services.cli.helpers import (
     replay_days,
     resolve_drivers,
 )
+from services.cli.site import ClockOriginOpt, ClockSpeedOpt, open_site, remove_history, site_clock, site_db
 
 
 def _policy_help() -> str:
@@ -63,6 +64,7 @@ NotDrawingOpt = Annotated[int, typer.Option(min=0, help="OCPP stations: the N EV
 def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, regressor, trees, iterations, gamma):
     """`--learn`: the store, trainer and refitter (services.aggregator.learn), or a one-line UserError."""
     from common.learn.fqi import REGRESSORS, FittedQIteration
+    from services.aggregator.history import SITE_DB
     from services.aggregator.learn import Learning, StoreError
 
     if model is not None or policy not in (None, "random", "fqi"):
@@ -72,7 +74,7 @@ def _learning(cfg, case, policy, model, out_dir, store, model_out, run, sync, re
         raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
     if store is None and out_dir is None:
         raise UserError("--learn needs --out DIR or --store FILE")
-    store = store or out_dir / "experience.sqlite"
+    store = store or out_dir / SITE_DB
     model_out = model_out or (out_dir or store.parent) / "model.npz"
     learner = FittedQIteration(regressor=regressor, n_estimators=trees, gamma=gamma, n_iterations=iterations,
                                random_state=cfg.seed)
@@ -187,6 +189,14 @@ def _service_policy(policy: str | None, model: Path | None, config, case):
         return make_policy("greedy"), {"policy": f"greedy fallback: {exc}"}
 
 
+def _write_stats(path: Path | None, stats: dict) -> None:
+    if path is not None:
+        import json
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
 def _service_errors(fn):
     """Run a service body; a lost peer is one line and exit 1, Ctrl-C (SIGTERM, SIGHUP) is 130."""
     from common.wire.bus import BusTimeoutError
@@ -227,14 +237,17 @@ def _up_mesh(cfg, n_sites, n_routers, sites_file, stations, port, learn, base) -
     except ConfigError as exc:
         raise UserError(f"--sites-file: {exc}" if sites_file is not None else str(exc)) from None
     for site in mesh.sites:  # fail fast, before any process starts
-        if site.opts.learn is not None and (site.opts.out / "experience.sqlite").exists():
-            raise UserError(f"--out: {site.opts.out / 'experience.sqlite'} holds an earlier run; remove it or "
+        from services.aggregator.history import SITE_DB
+
+        if site.opts.learn is not None and (site.opts.out / SITE_DB).exists():
+            raise UserError(f"--out: {site.opts.out / SITE_DB} holds an earlier run; remove it or "
                             "choose another --out")
         if site.opts.learn is None:
             try:
                 _policy(site.opts.policy, site.opts.model, site.config, site.opts.case)
             except UserError as exc:
                 raise UserError(f"site {site.name!r}: {exc}") from None
+            remove_history(site.opts.out)  # a run from day 0 again, as `up` of one site
     hint = WatchHint("'*'", mesh.ports[0], lambda line: typer.echo(line, err=True))
     try:
         mesh.run(on_poll=hint.poll)
@@ -363,6 +376,11 @@ def register(app: typer.Typer) -> None:
         reference: Annotated[bool, typer.Option("--reference/--no-reference", help="Publish the simulated case's "
                                                 "purchased curve (off: another feed does, e.g. an openadr-ven).")]
         = True,
+        live: Annotated[bool, typer.Option("--live", help="On the site's wall clock, for `aggregator --live`: no "
+                                           "tick, no ack; commands applied as they come (the fail-safe when they "
+                                           "lapse).")] = False,
+        clock_speed: ClockSpeedOpt = 1.0,
+        clock_origin: ClockOriginOpt = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -399,6 +417,21 @@ def register(app: typer.Typer) -> None:
             except ValueError as exc:
                 raise UserError(f"--a-only/--not-following/--not-drawing: {exc}") from None
         bus = _bus(site, connect, mode)
+        if live:
+            if ocpp is not None or batch or speed:
+                raise UserError("--live: the simulated stations on the bus (--protocol zenoh), per-EV statuses, and "
+                                "the pace of --clock-speed (no --batch, no --speed)")
+            from services.charger_sim.live import LiveStationOptions, run_live_stations
+
+            lopts = LiveStationOptions(days=days, clock=site_clock(cfg, clock_speed, clock_origin),
+                                       reference_case=case if reference else Case.pv, sessions_out=sessions_out)
+            stats = _service_errors(lambda: run_live_stations(cfg, bus, lopts))
+            typer.echo(f"charger_sim: {stats['steps']} steps (live), {stats['statuses']} statuses out, "
+                       f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures", err=True)
+            _write_stats(stats_out, stats)
+            return
+        if clock_speed != 1.0 or clock_origin is not None:
+            raise UserError("--clock-speed, --clock-origin: --live only")
         opts = SimOptions(days=days, speed=speed, batch=batch, ack_timeout_s=ack_timeout, absent_step_s=absent_step,
                           start_timeout_s=start_timeout,
                           wait_for=tuple(s.strip() for s in wait_for.split(",") if s.strip()),
@@ -413,11 +446,7 @@ def register(app: typer.Typer) -> None:
                    f"{stats['statuses']} statuses out, {stats['commands']} commands in, "
                    f"{stats['deadline_misses']} deadline misses in {stats['departures']} departures, "
                    f"rejected {stats['rejected']}", err=True)
-        if stats_out is not None:
-            import json
-
-            stats_out.parent.mkdir(parents=True, exist_ok=True)
-            stats_out.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        _write_stats(stats_out, stats)
 
     @app.command("pv-feed")
     def pv_feed(
@@ -516,8 +545,10 @@ def register(app: typer.Typer) -> None:
         out_dir: Annotated[Path | None, typer.Option("--out", help="Write summary.json and trace.csv here.")] = None,
         feed_id: Annotated[str, typer.Option(help="The PV feed to follow.")] = "site",
         learn: LearnOpt = False,
-        store: Annotated[Path | None, typer.Option(help="--learn: the SQLite experience store "
-                                                   "(default OUT/experience.sqlite).")] = None,
+        store: Annotated[Path | None, typer.Option(help="The site's SQLite file: its history (stays, signals, "
+                                                   "steps) and, --learn, its transitions, models and gate "
+                                                   "decisions (default OUT/site.sqlite; none without --out).")]
+        = None,
         model_out: Annotated[Path | None, typer.Option(help="--learn: where each refit's model is saved "
                                                        "(default OUT/model.npz).")] = None,
         run: Annotated[str | None, typer.Option(help="--learn: the run's key in the store (default: the site).")]
@@ -535,9 +566,22 @@ def register(app: typer.Typer) -> None:
                                                      "the config's control step).")] = None,
         presence_grace: Annotated[float, typer.Option(min=0, help="--live: seconds a station's liveliness token may "
                                                       "be gone before its EVs count as unavailable.")] = 30.0,
+        settle: Annotated[float, typer.Option(min=0, max=60, help="--live: wall seconds a control step on the grid "
+                                              "waits for the statuses of its instant (stations metering on the same "
+                                              "grid publish just after it), then decides as of that instant.")]
+        = 0.0,
         reference: Annotated[Path | None, typer.Option("--reference", help="The purchased curve from a file (CSV or "
                                                        "JSON, as `reference-feed --file`), besides any on the bus.")]
         = None,
+        explore: Annotated[float, typer.Option(min=0, max=1, help="--live --learn: the chance a control step "
+                                               "explores, within the learner's window around the incumbent's "
+                                               "action (critical EVs always charge); 0: never.")] = 0.1,
+        gate_days: Annotated[int, typer.Option(min=1, max=366, help="--live --learn: the site's last recorded days "
+                                               "the gate replays a candidate on.")] = 3,
+        clock_speed: ClockSpeedOpt = 1.0,
+        clock_origin: ClockOriginOpt = None,
+        bad_night: Annotated[list[int] | None, typer.Option(hidden=True, help="A drill: fit night N's candidate "
+                                                            "on shuffled rewards (the gate must refuse it).")] = None,
         seed: SeedOpt = None,
         evs: EvsOpt = None,
         site: SiteOpt = "demo",
@@ -559,42 +603,75 @@ def register(app: typer.Typer) -> None:
         curve = load_curve(reference, cfg.time.calendar().zone) if reference is not None else None
         if curve is not None and case is Case.pv:
             raise UserError("--reference: the pv case follows PV, not a purchased curve")
+        db = site_db(store, out_dir)
         if live:
-            if learn:
-                raise UserError("--live --learn is not supported yet (rewards of wall-clock steps); use one of them")
             from services.aggregator.live import LiveOptions, run_live
 
-            # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
-            pol, flags = _service_policy(policy, model, cfg, case)
+            clock = site_clock(cfg, clock_speed, clock_origin)
+            history = None
+            if learn:
+                if model is not None or policy not in (None, "greedy", "fqi"):
+                    raise UserError("--live --learn drives with the models its gate promotes (greedy until then): "
+                                    "give no --model or --policy")
+                if db is None:
+                    raise UserError("--live --learn needs --out DIR or --store FILE (the site's history)")
+                history = open_site(db, site, cfg, case, {
+                    "regressor": regressor, "trees": trees, "iterations": iterations, "gamma": gamma,
+                    "explore": explore, "gate_days": gate_days, "bad_nights": bad_night or (),
+                    "drivers": _drivers_for(drivers, None, cfg, None) if drivers is not None else None})
+                pol, flags, planned = history.policy, {}, history.start_drivers
+            else:
+                # A real site: the purchased curve comes from the bus or --reference, never from the simulated fleet.
+                pol, flags = _service_policy(policy, model, cfg, case)
+                planned = _drivers_for(drivers, pol, cfg, model)
+                history = open_site(db, site, cfg, case) if db is not None else None
             opts = LiveOptions(feed_id=feed_id, period_s=period, presence_grace_s=presence_grace, flags=flags,
-                               reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
-            n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts))
+                               reference=curve, drivers=planned, clock_speed=clock.speed, settle_s=settle,
+                               core_hook=None if history is None else history.attach,
+                               on_control=None if history is None else history.on_step)
+            try:
+                n = _service_errors(lambda: run_live(cfg, bus, case, pol, opts, now=clock.now))
+            finally:
+                if history is not None:
+                    history.close()
             typer.echo(f"aggregator: {n} control steps (live)", err=True)
             return
+        if clock_speed != 1.0 or clock_origin is not None:
+            raise UserError("--clock-speed, --clock-origin: --live only (in lockstep the simulator's ticks are the "
+                            "clock)")
         learning = None
         if learn:
-            learning = _learning(cfg, case, policy, model, out_dir, store, model_out, run or site, sync_refit,
+            learning = _learning(cfg, case, policy, model, out_dir, db, model_out, run or site, sync_refit,
                                  regressor, trees, iterations, gamma)
             pol = learning.policy
             flags = {}
         else:
             pol, flags = _service_policy(policy, model, cfg, case)
+        history = open_site(db, site, cfg, case) if db is not None else None
         from common.sim.simulator import simulated_daily_kwh
 
         # Sim mode: the summary names the simulated fleet's expected energy, a figure of the simulator's side; the
         # purchased curve itself comes from the bus (the simulator publishes it) or --reference.
         agg_opts = AggregatorOptions(feed_id=feed_id, flags=flags, expected_daily_kwh=simulated_daily_kwh(cfg),
                                      reference=curve, drivers=_drivers_for(drivers, pol, cfg, model))
+        def attach(core) -> None:
+            for part in (learning, history):
+                if part is not None:
+                    part.attach(core)
+
         finished = False
         try:
             result = _service_errors(lambda: run_aggregator(
-                cfg, bus, case, pol, agg_opts, core_hook=None if learning is None else learning.attach))
+                cfg, bus, case, pol, agg_opts, core_hook=attach,
+                on_tick=None if history is None else history.on_tick))
             finished = True
         finally:
             if learning is not None:
                 # Stopped: a refit under way is not waited for long (its transitions are stored: the next run
                 # refits them); it runs in a daemon thread, which dies with the process.
                 learning.close(None if finished else STOPPED_REFIT_S)
+            if history is not None:
+                history.close()
         if learning is not None:
             typer.echo(f"aggregator: {learning.recorded} transitions recorded ({learning.replayed} already stored) "
                        f"in {learning.store.path}; model {learning.refitter.model_path}", err=True)
@@ -685,11 +762,14 @@ def register(app: typer.Typer) -> None:
                                 "and --policy random or none")
             if regressor not in REGRESSORS:
                 raise UserError(f"--regressor: choose one of {', '.join(REGRESSORS)}")
-            if (out_dir / "experience.sqlite").exists():  # `up` starts at day 0: an old store would swallow it
-                raise UserError(f"--out: {out_dir / 'experience.sqlite'} holds an earlier run; remove it or "
+            from services.aggregator.history import SITE_DB
+
+            if (out_dir / SITE_DB).exists():  # `up` starts at day 0: an old store would swallow it
+                raise UserError(f"--out: {out_dir / SITE_DB} holds an earlier run; remove it or "
                                 "choose another --out")
             policy = "random"
         else:
+            remove_history(out_dir)  # a run from day 0 again: its history is its own, as its summary.json is
             # Fail fast, before any process starts: the policy, and the driver model it plans with (fitted here
             # once and handed to the aggregator as a file, so that it starts at once).
             fitted = _drivers_for(drivers, _policy(policy, model, cfg, case), cfg, model)

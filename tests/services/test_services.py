@@ -30,6 +30,12 @@ def evfleet(*args: str) -> subprocess.CompletedProcess:
     ["aggregator", "--live", "--learn", "--policy", "random", "--out", "x"],
     ["aggregator", "--learn", "--policy", "random"],
     ["aggregator", "--policy", "typo", "--model", "missing.npz"],  # a request to fix: no greedy fallback
+    ["aggregator", "--live", "--learn"],  # no file to learn in
+    ["aggregator", "--policy", "greedy", "--clock-speed", "10"],  # lockstep: the ticks are the clock
+    ["charger-sim", "--live", "--batch"],
+    ["model", "list", "/nonexistent.sqlite"],
+    ["model", "promote", "/nonexistent.sqlite", "mx"],
+    ["history", "export", "/nonexistent.sqlite", "--format", "xml"],
 ])
 def test_bad_arguments_exit_2_with_one_line(args):
     proc = evfleet(*args)
@@ -131,6 +137,6 @@ def test_up_with_batched_messages_and_pv_csv(tmp_path):
 
 
 def test_up_learn_refuses_an_earlier_run_in_its_out_dir(tmp_path):
-    (tmp_path / "experience.sqlite").write_bytes(b"")
+    (tmp_path / "site.sqlite").write_bytes(b"")
     proc = evfleet("up", "--case", "load", "--learn", "--days", "1", "--out", str(tmp_path))
     assert proc.returncode == 2 and "holds an earlier run" in proc.stderr, proc.stderr
