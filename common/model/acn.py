@@ -9,7 +9,7 @@
   `stationID`, `sessionID`, `userID` and `userInputs` (one input: `kWhRequested`, `requestedDeparture`;
   null without one); times as RFC 1123 in GMT, as the ACN-Data API gives them.
 
-What is written reads back as the same sessions (`tests/services/test_history.py`).
+What is written reads back as the same sessions (`tests/services/test_site_history.py`).
 """
 
 from __future__ import annotations

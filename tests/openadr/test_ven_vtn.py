@@ -195,7 +195,8 @@ def test_tls_with_signed_messages_and_the_vtns_fingerprint(bus, ven, tmp_path):
         ven.stop.clear()
         ven.lines.clear()
         ven.start(vt.vtn.url, OpenADRConfig(retry_s=0.2, security=wrong))
-        ven.wait(lambda: any("fingerprint" in line for line in ven.lines), what="the foreign fingerprint refused")
+        # the fault's own line ("VTN …: fingerprint: …"), not the start-up line that shows our certificate's
+        ven.wait(lambda: any(": fingerprint: " in line for line in ven.lines), what="the foreign fingerprint refused")
     counts = ven.finish()
     assert counts["fingerprint"] >= 1 and "opt_in" not in counts
 
