@@ -55,7 +55,7 @@ def run_learner(case: Case, days: int, seed: int, learner: FittedQIteration, lab
     held = evaluate(cfg.with_overrides(seed=seed + HELD_OUT_OFFSET), case, result.model, eval_days)
     fit = sum(e.fit_seconds for e in result.log)
     return {"case": case.value, "seed": seed, "learner": label, "regressor": learner.regressor,
-            "params": learner.get_params(), "days": days, "train_seconds": seconds, "fit_seconds": fit,
+            "params": learner.model_params(), "days": days, "train_seconds": seconds, "fit_seconds": fit,
             "act_sim_seconds": seconds - fit, "transitions": result.log[-1].n_transitions,
             "last_training_day_reward": result.log[-1].reward, **held_out_figures(held)}
 

@@ -1,9 +1,13 @@
 """Fitted Q-iteration over tree ensembles (docs/design.md §6 and §7.6; the paper's Algorithm 1).
 
-The learner follows scikit-learn's conventions: parameters in `__init__`, `fit(experience)`,
-seeded, no hidden globals. Q takes the state features and the action (a number of EVs) as one
-input row. Targets maximise over the exact feasible set H' stored with each transition:
-infeasible actions are never evaluated, so never used in a target.
+The learner follows scikit-learn's conventions: parameters in `__init__` (`get_params`,
+`set_params`), `fit(experience)` returns the learner, fitted attributes (`forest_`, `n_fits_`,
+`fit_report_`) exist only after a fit; seeded, no hidden globals. Unlike a scikit-learn estimator a
+fit continues from the last one (the warm start of Algorithm 1's daily refit), so a fresh learner is
+a fresh start. Q takes the state features and the action (a number of EVs) as one input row.
+Targets maximise over the feasible set H' stored with each transition, cut to greedy's action
+± `action_window` EVs (all of H' with `action_window=None`, the paper's): infeasible actions are
+never evaluated, so never used in a target.
 
 **What is learned.** The paper's learner (`residual=False`) fits Q itself:
 `y = r + γ max_{a'∈H'} Q(s', a')`. evfleet's learner (`residual=True`, the default) learns only
@@ -23,7 +27,9 @@ regressor also sees `a − a_greedy(s)`, so "one EV more than greedy" is one spl
   regrowing would give for that structure; the max over H' for all transitions is one sparse
   product followed by a segmented max.
 
-**Acting and exploring** (`FQIPolicy`): the exact argmax over H_t; ε of the time it explores,
+**Acting and exploring** (`FQIPolicy`): the argmax of Q over H_t ∩ [greedy's action ± `action_window`]
+(the same window as the targets'; all of H_t for the paper's), kept at greedy's action unless the best
+beats it by more than `deviation_margin`; ε of the time it explores,
 either uniformly over H_t (the paper's) or around the incumbent, the action the current Q would
 take plus a small random offset (evfleet's: most data lands near good actions).
 """
@@ -203,8 +209,7 @@ class FittedQIteration:
         self.random_state = random_state
         self.n_jobs = n_jobs
         self.driver_features = driver_features
-        self.forest_: FlatForest | None = None
-        self.n_fits_ = 0
+        # Fitted attributes (`forest_`, `n_fits_`, `fit_report_`) appear at the first `fit`, as scikit-learn's do.
         self._model: ExtraTreesRegressor | RandomForestRegressor | None = None
         self._frozen: _Frozen | None = None
         self._best = np.zeros(0)  # max over H' of the current Q, per transition fitted on
@@ -223,7 +228,24 @@ class FittedQIteration:
                "deviation_margin", "post_decision", "features", "explore", "explore_width", "epsilon_start",
                "epsilon_floor", "epsilon_decay", "random_state")
 
-    def get_params(self) -> dict:
+    def get_params(self, deep: bool = True) -> dict:
+        """Every `__init__` parameter (scikit-learn's `get_params`; nothing here is itself an estimator)."""
+        return {k: getattr(self, k) for k in (*self._PARAMS, "n_jobs", "driver_features")}
+
+    def set_params(self, **params: object) -> FittedQIteration:
+        """Set `__init__` parameters by name (scikit-learn's `set_params`); an unknown name is a ValueError."""
+        known = self.get_params()
+        unknown = sorted(set(params) - set(known))
+        if unknown:
+            raise ValueError(f"FittedQIteration has no parameter {', '.join(map(repr, unknown))}; "
+                             f"it has {', '.join(known)}")
+        for k, v in params.items():
+            setattr(self, k, v)
+        return self
+
+    def model_params(self) -> dict:
+        """The parameters a saved model records (docs/design.md §6): `n_jobs` is how it ran, not what it is, and
+        `driver_features` is written only when set, so models trained without it keep their metadata."""
         params = {k: getattr(self, k) for k in self._PARAMS}
         if self.driver_features:  # recorded only when set: models trained without it keep their metadata
             params["driver_features"] = True
@@ -287,10 +309,13 @@ class FittedQIteration:
             return x, experience.rewards.copy(), cand, starts, np.zeros(cand.shape[0])
         return x, experience.rewards - experience.predicted, cand, starts, experience.next_predicted[idx]
 
-    def fit(self, experience: Experience) -> FitReport:
-        """Refit Q on all experience so far (the end-of-day step of Algorithm 1)."""
+    def fit(self, experience: Experience) -> FittedQIteration:
+        """Refit Q on all experience so far (the end-of-day step of Algorithm 1); the fit's figures are
+        `fit_report_`. Each fit after the first continues from the last (warm start, `regrow_days`): a fresh
+        learner starts from Q⁰ = 0."""
         t0 = time.perf_counter()
         x, base, cand, starts, cand_base = self._inputs(experience)
+        self.n_fits_ = getattr(self, "n_fits_", 0)
         seed = self.random_state + self.n_fits_
         report = FitReport(self.n_iterations, n_transitions=base.size, n_candidates=cand.shape[0])
         if self.exact:
@@ -299,7 +324,8 @@ class FittedQIteration:
             self._fit_fast(x, base, cand, starts, cand_base, seed, report)
         self.n_fits_ += 1
         report.seconds = time.perf_counter() - t0
-        return report
+        self.fit_report_ = report
+        return self
 
     def _log(self, report: FitReport, best: np.ndarray) -> None:
         q = float(best.mean())
@@ -391,7 +417,7 @@ class FittedQIteration:
 
     def q_function(self, case: Case) -> QFunction:
         """The fitted Q-function (its forest is the learner's own: copy it to keep a snapshot)."""
-        if self.forest_ is None:
+        if not hasattr(self, "forest_"):
             raise RuntimeError("FittedQIteration is not fitted")
         return QFunction(self.forest_, self.feature_names(case), self.residual, self.relative_action,
                          self.action_window, margin_for(self.deviation_margin, case), self.post_decision)
@@ -399,7 +425,7 @@ class FittedQIteration:
     def q_values(self, state: np.ndarray, n_min: int, n_max: int, rhat: np.ndarray | None = None,
                  greedy: int | None = None) -> np.ndarray:
         """Q(s, a) for a = n_min … n_max, all of them (for a residual learner, with r̂ of those actions)."""
-        if self.forest_ is None:
+        if not hasattr(self, "forest_"):
             raise RuntimeError("FittedQIteration is not fitted")
         q = QFunction(self.forest_, (), self.residual, self.relative_action)
         if self.residual and rhat is None:

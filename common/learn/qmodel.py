@@ -88,7 +88,7 @@ class QModel:
             raise ValueError("the learner is not fitted")
         # Copy: the learner refits its own forest in place tomorrow; a snapshot must not move.
         frozen = FlatForest(**{k: v.copy() for k, v in forest.arrays().items()}, n_features=forest.n_features)
-        return cls(frozen, case, tuple(features), config.digest(), learner.get_params(),  # type: ignore[attr-defined]
+        return cls(frozen, case, tuple(features), config.digest(), learner.model_params(),  # type: ignore[attr-defined]
                    trained_days, _versions())
 
     @property

@@ -88,7 +88,7 @@ class OnlineTrainer:
 
     def fit(self, trained_days: int, experience: Experience | None = None) -> tuple[FitReport, QModel]:
         """Refit on `experience` (default: all recorded); the acting Q is not touched (see `install`)."""
-        report = self.learner.fit(self.experience if experience is None else experience)
+        report = self.learner.fit(self.experience if experience is None else experience).fit_report_
         model = QModel.from_learner(self.learner, self.config, self.case, self.features, trained_days=trained_days)
         return report, model
 

@@ -149,7 +149,7 @@ class SiteLearning(SiteLog):
                  bad_nights: frozenset[int] = frozenset(), log=print) -> None:
         if not 0.0 <= explore <= 1.0:
             raise ValueError(f"explore must be in [0, 1], not {explore}")
-        super().__init__(path, site, config, case, learner.get_params(),
+        super().__init__(path, site, config, case, learner.model_params(),
                          {"drivers": drivers is not None, "explore": explore, "gate_days": gate_days}, log,
                          learner.feature_names(Case(case)))
         self.policy = SitePolicy(explore, learner.explore_width)

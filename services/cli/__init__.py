@@ -16,7 +16,7 @@ import typer
 from typer.exceptions import TyperException
 
 from common.model.config import ConfigError
-from services.cli import bus, evaluate, monitor, offline
+from services.cli import aggregator_cmd, evaluate, monitor, offline, service_cmds, up_cmd
 from services.cli.helpers import UserError
 
 app = typer.Typer(
@@ -52,7 +52,10 @@ def _root(
 
 offline.register(app)
 evaluate.register(app)
-bus.register(app)
+service_cmds.register(app)
+aggregator_cmd.register(app)
+up_cmd.register(app)
+__import__("services.security", fromlist=["register"]).register(app)  # evfleet secure-profile
 monitor.register(app)
 __import__("services.cli.ocpp", fromlist=["register"]).register(app)  # evfleet ocpp-gateway
 __import__("services.cli.openadr", fromlist=["register"]).register(app)  # evfleet openadr-ven, openadr-vtn

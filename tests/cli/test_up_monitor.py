@@ -48,7 +48,7 @@ def test_the_up_bar_counts_the_simulated_steps(tmp_path, monkeypatch, cli) -> No
         bars.append(_Bar())
         return bars[-1]
 
-    monkeypatch.setattr("services.cli.bus.progress", make)
+    monkeypatch.setattr("services.cli.up_cmd.progress", make)
     t0 = time.monotonic()
     r = cli("up", *SMALL, "--speed", SPEED, "--out", tmp_path / "up")
     assert r.code == 0, r.err

@@ -48,12 +48,30 @@ def test_converges_to_the_hand_solved_q(exact, regressor) -> None:
     # The fast learner grows its trees once per fit, on targets from the Q it starts with; the
     # first fit's trees only see r, so it needs a few fits (days) to settle on the structure of Q*.
     for _ in range(1 if exact else 4):
-        report = fqi.fit(_chain())
+        report = fqi.fit(_chain()).fit_report_
     for (s, a), q in Q_STAR.items():
         assert fqi.q_values(np.array([float(s)]), a, a)[0] == pytest.approx(q, abs=1e-6)
     assert greedy_action(fqi.forest_, np.array([0.0]), 0, 1) == 0
     assert greedy_action(fqi.forest_, np.array([1.0]), 0, 1) == 1
     assert report.convergence[-1] < 1e-12 and len(report.mean_best_q) >= 60
+
+
+def test_scikit_learn_conventions_fit_returns_self_params_round_trip_fitted_attributes_after_fit() -> None:
+    from sklearn.base import clone
+    from sklearn.utils.estimator_checks import check_no_attributes_set_in_init
+
+    fqi = FittedQIteration(n_estimators=3, gamma=GAMMA, n_iterations=4, random_state=2, **PLAIN)
+    check_no_attributes_set_in_init("FittedQIteration", fqi)  # scikit-learn's own check: only parameters in __init__
+    assert not hasattr(fqi, "forest_") and not hasattr(fqi, "fit_report_")
+    with pytest.raises(RuntimeError, match="not fitted"):
+        fqi.q_values(np.array([0.0]), 0, 1)
+    twin = clone(fqi)  # a new learner from get_params alone
+    assert twin.get_params() == fqi.get_params() and twin is not fqi
+    assert fqi.set_params(n_iterations=6, gamma=0.4) is fqi and (fqi.n_iterations, fqi.gamma) == (6, 0.4)
+    with pytest.raises(ValueError, match="no parameter 'trees'"):
+        fqi.set_params(trees=5)
+    assert fqi.fit(_chain()) is fqi and fqi.n_fits_ == 1 and fqi.fit_report_.n_transitions == 5 * 30
+    assert set(fqi.model_params()) <= set(fqi.get_params()) and "n_jobs" not in fqi.model_params()
 
 
 def test_warm_start_reaches_the_same_fixed_point_in_fewer_iterations() -> None:

@@ -27,7 +27,7 @@ def test_a_bad_value_is_one_line_and_exit_2(args, says, capsys, tmp_path, monkey
     def started(*_: object, **__: object) -> None:
         raise AssertionError("the bad value was let through: the services were started")
 
-    monkeypatch.setattr("services.cli.bus._bus", started)
+    monkeypatch.setattr("services.cli.service_cmds._bus", started)
     monkeypatch.setattr("services.runner.run_services", started)
     if args[0] == "up":
         args = [*args, "--out", str(tmp_path / "up")]
