@@ -39,7 +39,8 @@ sys.path.insert(0, str(ROOT))
 
 from common.model.config import Config  # noqa: E402
 from common.wire.bus import BusConfig, Keys, free_port, open_session, publisher, router_config  # noqa: E402
-from common.wire.messages import EVStatusColumns, Tick, decode  # noqa: E402
+from common.wire.columns import EVStatusColumns  # noqa: E402
+from common.wire.messages import Tick, decode  # noqa: E402
 from services.clock import SimClock  # noqa: E402
 from services.ocpp_gateway.site import format_time  # noqa: E402
 

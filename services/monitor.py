@@ -34,18 +34,9 @@ from common.wire.bus import (
     open_session,
     sliced_get,
 )
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns
 from common.wire.guard import Rejections
-from common.wire.messages import (
-    ChargeCommand,
-    ChargeCommandBatch,
-    ChargeCommandColumns,
-    EVStatus,
-    EVStatusBatch,
-    EVStatusColumns,
-    Message,
-    Telemetry,
-    Tick,
-)
+from common.wire.messages import ChargeCommand, ChargeCommandBatch, EVStatus, EVStatusBatch, Message, Telemetry, Tick
 
 # A monitor's flood window: a step (one telemetry) or a wall second, whichever comes first. Live
 # stations may publish every second while telemetry comes every control step (20 min), far too long

@@ -39,7 +39,8 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, m
 
 from common.wire.fast import ROW_DECODERS, decode
 from common.wire.guard import RateLimitedLog, Rejections, SourceGuard
-from common.wire.messages import Message, MessageError, Rows, encode
+from common.wire.messages import Message, MessageError, encode
+from common.wire.rows import Rows
 
 DEFAULT_PORT = 7447
 ROOT = "evfleet"

@@ -36,16 +36,14 @@ from common.wire.messages import (
     MAX_TIME_S,
     ChargeCommand,
     ChargeCommandBatch,
-    CommandRows,
     EVStatus,
     EVStatusBatch,
     Message,
-    Rows,
-    StatusRows,
     valid_id,
 )
 from common.wire.messages import decode as messages_decode
 from common.wire.messages import pack as messages_pack
+from common.wire.rows import CommandRows, Rows, StatusRows
 
 # The models' bounds (`Count`, `Epoch`, `EVPower`, `EVEnergy`, `soc`): NaN and ±inf fail them as there.
 _Count = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]

@@ -1,10 +1,12 @@
-"""The wire contract of docs/design.md §8: pydantic models, a msgpack codec and the JSON Schema export.
+"""The wire contract of docs/design.md §8: the per-EV and batch messages, their bounds and a msgpack codec.
 
 Every message is a msgpack map with `v` (schema version), `seq` (per publisher, increasing) and
 `time` (epoch seconds; simulated time in sim mode). The field names are the contract a station
 gateway in any language codes against; `evfleet schema --out DIR` writes one JSON Schema per
-message. Decoding bytes that are not a valid message raises `MessageError`, always with a reason
-from `REASONS` (the bucket telemetry counts) and a human message naming the field.
+message (`common.wire.schema`). Decoding bytes that are not a valid message raises `MessageError`,
+always with a reason from `REASONS` (the bucket telemetry counts) and a human message naming the field.
+The columnar batches of large gateways are in `common.wire.columns`; a receiver's rows of per-EV
+messages in `common.wire.rows`.
 
 Time stamps (*our choice*, the same for every interval quantity):
 
@@ -27,16 +29,12 @@ declared departure (the site's default stay applies), `energy_to_full_kwh` (the 
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable
-from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
 import msgspec
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 from pydantic_core import PydanticCustomError
 
@@ -108,7 +106,7 @@ def _reason(error_type: str) -> str:
     return "invalid_value"
 
 
-def _error(reason: str, detail: str) -> PydanticCustomError:
+def invalid(reason: str, detail: str) -> PydanticCustomError:
     """A validation error whose pydantic type is our reason (the detail goes through the context so
     that braces in it are not read as a template)."""
     assert reason in REASONS, reason
@@ -150,21 +148,17 @@ class Message(BaseModel):
     time: Epoch = Field(description="Epoch seconds (simulated time in sim mode).")
 
 
-def _first(mask: np.ndarray) -> int:
-    return int(np.flatnonzero(mask)[0])
-
-
-def _check_unique(ids: list[str], name: str) -> None:
+def check_unique(ids: list[str], name: str) -> None:
     if len(set(ids)) == len(ids):  # the common case: one C-speed pass
         return
     seen: set[str] = set()
     for e in ids:
         if e in seen:
-            raise _error("duplicate_id", f"{name}: {e!r} more than once")
+            raise invalid("duplicate_id", f"{name}: {e!r} more than once")
         seen.add(e)
 
 
-def _check_stay(needed: float, to_full: float | None, at: str = "") -> None:
+def check_stay(needed: float, to_full: float | None, at: str = "") -> None:
     """What a plugged EV must not claim: a need that does not fit the battery (where the battery is known).
 
     Why reject rather than repair: which of the two numbers is wrong cannot be told, and either
@@ -172,12 +166,12 @@ def _check_stay(needed: float, to_full: float | None, at: str = "") -> None:
     energy to full is not an error but an unknown: the aggregator applies the site's fallbacks.
     """
     if to_full is not None and needed > to_full + ENERGY_TOL_KWH:
-        raise _error("inconsistent", f"energy_needed_kwh{at}: {needed!r} > energy_to_full_kwh {to_full!r}")
+        raise invalid("inconsistent", f"energy_needed_kwh{at}: {needed!r} > energy_to_full_kwh {to_full!r}")
 
 
-def _check_powers(low: float, high: float, at: str = "") -> None:
+def check_powers(low: float, high: float, at: str = "") -> None:
     if low > high:
-        raise _error("inconsistent", f"min_power_kw{at}: {low!r} > max_power_kw {high!r}")
+        raise invalid("inconsistent", f"min_power_kw{at}: {low!r} > max_power_kw {high!r}")
 
 
 class EVStatus(Message):
@@ -213,9 +207,9 @@ class EVStatus(Message):
 
     @model_validator(mode="after")
     def _check_plugged(self) -> EVStatus:
-        _check_powers(self.min_power_kw, self.max_power_kw)
+        check_powers(self.min_power_kw, self.max_power_kw)
         if self.plugged:
-            _check_stay(self.energy_needed_kwh, self.energy_to_full_kwh)
+            check_stay(self.energy_needed_kwh, self.energy_to_full_kwh)
         return self
 
 
@@ -251,7 +245,7 @@ class ChargeCommand(Message):
     @model_validator(mode="after")
     def _check_validity(self) -> ChargeCommand:
         if self.valid_until < self.time:
-            raise _error("expired", f"valid_until: {self.valid_until!r} is before time {self.time!r}")
+            raise invalid("expired", f"valid_until: {self.valid_until!r} is before time {self.time!r}")
         return self
 
 
@@ -365,9 +359,9 @@ class ReferenceSchedule(Message):
     def _check_end(self) -> ReferenceSchedule:
         end = self.start + len(self.values_kw) * self.step_s
         if end > MAX_TIME_S:
-            raise _error("out_of_range", f"the schedule ends at {end:g}, beyond {MAX_TIME_S:g}")
+            raise invalid("out_of_range", f"the schedule ends at {end:g}, beyond {MAX_TIME_S:g}")
         if self.price is not None and len(self.price) != len(self.values_kw):
-            raise _error("inconsistent", f"{len(self.price)} prices for {len(self.values_kw)} values")
+            raise invalid("inconsistent", f"{len(self.price)} prices for {len(self.values_kw)} values")
         return self
 
     @model_serializer(mode="wrap")
@@ -390,7 +384,7 @@ class EVStatusBatch(Message):
 
     @model_validator(mode="after")
     def _check_ids(self) -> EVStatusBatch:
-        _check_unique([s.ev_id for s in self.statuses], "statuses.ev_id")
+        check_unique([s.ev_id for s in self.statuses], "statuses.ev_id")
         return self
 
 
@@ -404,234 +398,10 @@ class ChargeCommandBatch(Message):
 
     @model_validator(mode="after")
     def _check_ids(self) -> ChargeCommandBatch:
-        _check_unique([c.ev_id for c in self.commands], "commands.ev_id")
+        check_unique([c.ev_id for c in self.commands], "commands.ev_id")
         return self
 
 
-# -- columnar batches: the fast path for large gateways -------------------------------------------
-#
-# One message carries many EVs column by column: ids as lists of strings, numbers as msgpack `bin`
-# holding n little-endian float64 (or n uint8 for booleans), NaN where the per-EV message has null.
-# Validation is vectorised and checks what the per-EV models check, with the same reasons: no
-# per-EV model is built on either side.
-
-F64 = np.dtype("<f8")
-
-
-def f64_bytes(values: np.ndarray) -> bytes:
-    """A column as the wire's n little-endian float64."""
-    return np.ascontiguousarray(values, dtype=F64).tobytes()
-
-
-def u8_bytes(values: np.ndarray) -> bytes:
-    return np.ascontiguousarray(values, dtype=np.uint8).tobytes()
-
-
-def _column(data: bytes, dtype: np.dtype, n: int, name: str) -> np.ndarray:
-    size = np.dtype(dtype).itemsize
-    if len(data) != n * size:
-        raise _error("column_length", f"{name}: {len(data)} bytes for {n} EVs (expected {n} × {size})")
-    return np.frombuffer(data, dtype=dtype)
-
-
-def _bool_column(data: bytes, n: int, name: str) -> np.ndarray:
-    col = _column(data, np.uint8, n, name)
-    bad = col > 1
-    if bad.any():
-        i = _first(bad)
-        raise _error("wrong_type", f"{name}[{i}]: {int(col[i])} is not 0 or 1")
-    return col.astype(bool)
-
-
-def _bounded_column(data: bytes, n: int, name: str, high: float, nullable: bool = False) -> np.ndarray:
-    """A float64 column of finite numbers in [0, high] (NaN too, for null, when `nullable`)."""
-    col = _column(data, F64, n, name)
-    bad = ~((col >= 0) & (col <= high))  # NaN compares false: rejected too, unless it means null
-    if nullable:
-        bad &= ~np.isnan(col)
-    if bad.any():
-        i = _first(bad)
-        raise _error("out_of_range", f"{name}[{i}]: {float(col[i])!r} is not a number in [0, {high:g}]")
-    return col
-
-
-def _check_lengths(ids: list[str], other: list[str], name: str) -> None:
-    if len(other) != len(ids):
-        raise _error("column_length", f"{name}: {len(other)} ids for {len(ids)} EVs")
-
-
-_F64_DOC = "n little-endian float64 as msgpack bin"
-_KW_DOC = f", kW in [0, {MAX_EV_KW:g}]"
-_KWH_DOC = f", kWh in [0, {MAX_EV_KWH:g}]"
-
-
-class EVStatusColumns(Message):
-    """Gateway → aggregator: the statuses of n EVs at one instant, column by column (`EVStatus` per index).
-
-    Numbers are msgpack `bin` of n little-endian float64 (`plugged`, `modulating`: n uint8, 0 or 1); NaN
-    stands for null (a departure not declared, an energy to full or SOC a station cannot read). Each EV
-    at most once; the checks of `EVStatus` hold per index. `min_power_kw` and `modulating` may be left
-    out (0 kW, on/off). A gateway that sends these receives `ChargeCommandColumns`.
-    """
-
-    kind: ClassVar[str] = "ev_status_columns"
-
-    gateway_id: Id
-    ev_id: list[Id] = Field(max_length=MAX_BATCH, description="The EVs, one per index of every column.")
-    station_id: list[Id] = Field(max_length=MAX_BATCH)
-    plugged: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
-    departure: bytes = Field(description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], or NaN (not declared).")
-    energy_needed_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ", at most `energy_to_full_kwh` when plugged.")
-    energy_to_full_kwh: bytes = Field(description=_F64_DOC + _KWH_DOC + ", or NaN (not known).")
-    power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
-    max_power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
-    soc: bytes = Field(description=_F64_DOC + ", 0–1 or NaN.")
-    min_power_kw: bytes | None = Field(default=None, description=_F64_DOC + _KW_DOC + ", at most `max_power_kw`; "
-                                       "absent: 0.")
-    modulating: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin; absent: all on/off.")
-    # The gateway's closed loop (docs/ocpp.md): what a station does against the limit it holds. Absent: all 0.
-    not_following: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin: the station draws "
-                                        "beyond the limit in force (its power_kw is a load the aggregator cannot "
-                                        "move); absent: all 0.")
-    not_drawing: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin: the EV takes nothing "
-                                      "under a positive limit while it still needs energy (SuspendedEV); absent: "
-                                      "all 0.")
-
-    @model_validator(mode="after")
-    def _check_columns(self) -> EVStatusColumns:
-        ids = self.ev_id
-        n = len(ids)
-        _check_lengths(ids, self.station_id, "station_id")
-        _check_unique(ids, "ev_id")
-        plugged = _bool_column(self.plugged, n, "plugged")
-        needed = _bounded_column(self.energy_needed_kwh, n, "energy_needed_kwh", MAX_EV_KWH)
-        to_full = _bounded_column(self.energy_to_full_kwh, n, "energy_to_full_kwh", MAX_EV_KWH, nullable=True)
-        _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
-        high = _bounded_column(self.max_power_kw, n, "max_power_kw", MAX_EV_KW)
-        for name in ("modulating", "not_following", "not_drawing"):
-            if getattr(self, name) is not None:
-                _bool_column(getattr(self, name), n, name)
-        if self.min_power_kw is not None:
-            low = _bounded_column(self.min_power_kw, n, "min_power_kw", MAX_EV_KW)
-            bad = low > high
-            if bad.any():
-                i = _first(bad)
-                _check_powers(float(low[i]), float(high[i]), f"[{i}] ({ids[i]!r})")
-        soc = _column(self.soc, F64, n, "soc")
-        bad = (soc < 0) | (soc > 1)  # NaN (null) compares false; ±inf is caught
-        if bad.any():
-            i = _first(bad)
-            raise _error("out_of_range", f"soc[{i}] ({ids[i]!r}): {float(soc[i])!r} is outside 0–1")
-        dep = _column(self.departure, F64, n, "departure")
-        null = np.isnan(dep)
-        bad = ~null & ~((dep >= 0) & (dep <= MAX_TIME_S))
-        if bad.any():
-            i = _first(bad)
-            raise _error("out_of_range", f"departure[{i}] ({ids[i]!r}): {float(dep[i])!r} is not an epoch in range")
-        # The per-EV check of a plugged EV, vectorised; the first offender is named (NaN: unknown, no check).
-        over = plugged & (needed > to_full + ENERGY_TOL_KWH)
-        if over.any():
-            i = _first(over)
-            _check_stay(float(needed[i]), float(to_full[i]), f"[{i}] ({ids[i]!r})")
-        return self
-
-    def column(self, name: str) -> np.ndarray:
-        """A numeric column as a read-only numpy array (bool for `plugged`, `modulating` and the closed loop's
-        flags); an optional column left out reads as its default (0 kW, on/off, 0)."""
-        n = len(self.ev_id)
-        if name in ("plugged", "modulating", "not_following", "not_drawing"):
-            data = getattr(self, name)
-            return np.zeros(n, dtype=bool) if data is None else _column(data, np.uint8, n, name).astype(bool)
-        data = getattr(self, name)
-        return np.zeros(n) if data is None else _column(data, F64, n, name)
-
-
-class ChargeCommandColumns(Message):
-    """Aggregator → gateway: the commands of n of its EVs for one step, column by column."""
-
-    kind: ClassVar[str] = "charge_command_columns"
-
-    gateway_id: Id
-    ev_id: list[Id] = Field(max_length=MAX_BATCH)
-    power_kw: bytes = Field(description=_F64_DOC + _KW_DOC + ".")
-    forced: bytes = Field(description="n uint8 (0/1) as msgpack bin.")
-    valid_until: bytes = Field(description=_F64_DOC + f"; epoch s in [0, {MAX_TIME_S:g}], not before `time`.")
-
-    @model_validator(mode="after")
-    def _check_columns(self) -> ChargeCommandColumns:
-        ids = self.ev_id
-        n = len(ids)
-        _check_unique(ids, "ev_id")
-        _bounded_column(self.power_kw, n, "power_kw", MAX_EV_KW)
-        _bool_column(self.forced, n, "forced")
-        until = _bounded_column(self.valid_until, n, "valid_until", MAX_TIME_S)
-        expired = until < self.time
-        if expired.any():
-            i = _first(expired)
-            raise _error("expired", f"valid_until[{i}] ({ids[i]!r}): {float(until[i])!r} is before time {self.time!r}")
-        return self
-
-    def column(self, name: str) -> np.ndarray:
-        n = len(self.ev_id)
-        if name == "forced":
-            return _column(self.forced, np.uint8, n, name).astype(bool)
-        return _column(getattr(self, name), F64, n, name)
-
-
-@dataclass(frozen=True)
-class Rows:
-    """Per-EV messages of one type that arrived together, checked as columns (`common.wire.fast.ROW_DECODERS`);
-    null is NaN.
-
-    Not a wire message: how a receiver holds a step's worth of per-EV statuses or commands without a
-    model object each (10,000 EVs send one each per step). Row i arrived on `keys[i]`.
-    """
-
-    keys: list[str]
-    seq: list[int]
-    time: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    def take(self, mask: np.ndarray) -> Rows:
-        """The rows where `mask` holds."""
-        idx = np.flatnonzero(mask).tolist()
-        return type(self)(**{f.name: ([v[i] for i in idx] if isinstance(v := getattr(self, f.name), list)
-                                      else v[mask]) for f in fields(self)})
-
-
-@dataclass(frozen=True)
-class StatusRows(Rows):
-    """`EVStatus` messages as rows (`status_rows`)."""
-
-    ev_id: list[str]
-    station_id: list[str]
-    plugged: np.ndarray
-    departure: np.ndarray
-    energy_needed_kwh: np.ndarray
-    energy_to_full_kwh: np.ndarray
-    power_kw: np.ndarray
-    max_power_kw: np.ndarray
-    min_power_kw: np.ndarray
-    modulating: np.ndarray
-    soc: np.ndarray
-
-
-@dataclass(frozen=True)
-class CommandRows(Rows):
-    """`ChargeCommand` messages as rows (`command_rows`)."""
-
-    ev_id: list[str]
-    power_kw: np.ndarray
-    forced: np.ndarray
-    valid_until: np.ndarray
-
-
-MESSAGE_TYPES: tuple[type[Message], ...] = (
-    EVStatus, PVSample, ChargeCommand, Tick, Telemetry, EVStatusBatch, ChargeCommandBatch, EVStatusColumns,
-    ChargeCommandColumns, ReferenceSchedule,
-)
 M = TypeVar("M", bound=Message)
 
 
@@ -687,33 +457,3 @@ def decode(data: bytes | bytearray | memoryview, model: type[M] | tuple[type[Mes
 
 def valid_id(text: str) -> bool:
     return bool(_ID_RE.fullmatch(text))  # fullmatch: `$` alone would let a trailing newline through
-
-
-def json_schemas() -> dict[str, dict]:
-    """The JSON Schema of every message, by kind.
-
-    `v` is required (`const` 1, no default), as `decode` requires it: the Python models default it
-    so that code never passes it, but a message on the wire without it is refused (`version`).
-    Messages nested in a batch (`$defs`) keep it optional, as the decoder accepts them without it.
-    """
-    out = {}
-    for model in MESSAGE_TYPES:
-        schema = model.model_json_schema(mode="validation")
-        schema["properties"]["v"].pop("default", None)
-        schema["required"] = ["v", *(f for f in schema.get("required", []) if f != "v")]
-        schema["$id"] = f"https://evfleet.dev/schema/v{SCHEMA_VERSION}/{model.kind}.json"
-        schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-        schema["x-encoding"] = "msgpack map of the properties"
-        out[model.kind] = schema
-    return out
-
-
-def write_schemas(out_dir: Path) -> list[Path]:
-    """Write `<kind>.schema.json` for every message into `out_dir`; return the paths."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for kind, schema in json_schemas().items():
-        path = out_dir / f"{kind}.schema.json"
-        path.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        paths.append(path)
-    return paths

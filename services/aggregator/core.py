@@ -33,19 +33,10 @@ from common.model.config import Case, Config
 from common.model.report import Report
 from common.model.rewards import reward
 from common.sim.records import DaySummary, RunRecorder, SimResult
+from common.wire.columns import EVStatusColumns, f64_bytes, u8_bytes
 from common.wire.guard import Rejections
-from common.wire.messages import (
-    MAX_ENTRIES,
-    EVStatus,
-    EVStatusColumns,
-    PVSample,
-    ReferenceSchedule,
-    StatusRows,
-    Telemetry,
-    Tick,
-    f64_bytes,
-    u8_bytes,
-)
+from common.wire.messages import MAX_ENTRIES, EVStatus, PVSample, ReferenceSchedule, Telemetry, Tick
+from common.wire.rows import StatusRows
 from services.aggregator.stays import Stays
 from services.clock import SimClock
 

@@ -34,19 +34,10 @@ from common.wire.bus import (
     settle_heap,
     subscribe,
 )
+from common.wire.columns import EVStatusColumns
 from common.wire.fast import command_payload
-from common.wire.messages import (
-    EVStatus,
-    EVStatusBatch,
-    EVStatusColumns,
-    MessageError,
-    PVSample,
-    ReferenceSchedule,
-    StatusRows,
-    Tick,
-    decode,
-    pack,
-)
+from common.wire.messages import EVStatus, EVStatusBatch, MessageError, PVSample, ReferenceSchedule, Tick, decode, pack
+from common.wire.rows import StatusRows
 from services.aggregator.core import AggregatorCore, Command, StepOutput
 from services.reference_feed.curve import Curve, CurveFeeder
 

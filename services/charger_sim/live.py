@@ -17,7 +17,8 @@ from pathlib import Path
 
 from common.model.config import Case, Config
 from common.wire.bus import BusConfig, Inbox, Keys, open_session, put, subscribe
-from common.wire.messages import ChargeCommand, ChargeCommandBatch, ChargeCommandColumns, pack
+from common.wire.columns import ChargeCommandColumns
+from common.wire.messages import ChargeCommand, ChargeCommandBatch, pack
 from services.charger_sim.service import SERVICE, LastStatuses, Stations, _drain
 from services.clock import SiteClock
 from services.reference_feed.service import ReferencePublisher

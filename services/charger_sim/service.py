@@ -47,17 +47,10 @@ from common.wire.bus import (
     subscribe,
     wait_alive,
 )
+from common.wire.columns import ChargeCommandColumns, f64_bytes, u8_bytes
 from common.wire.guard import Rejections
-from common.wire.messages import (
-    ChargeCommand,
-    ChargeCommandBatch,
-    ChargeCommandColumns,
-    CommandRows,
-    Tick,
-    f64_bytes,
-    pack,
-    u8_bytes,
-)
+from common.wire.messages import ChargeCommand, ChargeCommandBatch, Tick, pack
+from common.wire.rows import CommandRows
 from services.clock import Pacer, SimClock
 from services.reference_feed.service import ReferencePublisher
 

@@ -286,7 +286,7 @@ def register(app: typer.Typer) -> None:
     def schema(out_dir: Annotated[Path, typer.Option("--out", help="Directory for <message>.schema.json.")] = Path(
         "out/schema")) -> None:
         """Write the JSON Schema of every bus message (the contract a gateway codes against)."""
-        from common.wire.messages import write_schemas
+        from common.wire.schema import write_schemas
 
         check_out_dir(out_dir)
         for p in write_schemas(out_dir):

@@ -54,8 +54,9 @@ from ocpp.v201.enums import Action
 from websockets.asyncio.server import ServerConnection, serve
 
 from common.wire.bus import BusConfig, Inbox, Keys, open_session, publisher, put
+from common.wire.columns import ChargeCommandColumns
 from common.wire.guard import RateLimitedLog, Rejections
-from common.wire.messages import ChargeCommandBatch, ChargeCommandColumns, Tick, pack
+from common.wire.messages import ChargeCommandBatch, Tick, pack
 from services.ocpp_gateway import v16 as ocpp16
 from services.ocpp_gateway.config import CredentialsFile, GatewayConfig
 from services.ocpp_gateway.site import Evse, RefusedError, Site, Station, format_time, tx_payload

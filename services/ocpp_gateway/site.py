@@ -28,7 +28,8 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, f64_bytes, u8_bytes, valid_id
+from common.wire.columns import f64_bytes, u8_bytes
+from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, valid_id
 from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, StationEntry
 from services.ocpp_gateway.follow import Loop
 

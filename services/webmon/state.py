@@ -35,16 +35,8 @@ import numpy as np
 from common.control.state import whole_steps_min
 from common.model.config import Case, Config
 from common.sim.records import day_summary
-from common.wire.messages import (
-    ChargeCommand,
-    ChargeCommandBatch,
-    ChargeCommandColumns,
-    EVStatus,
-    EVStatusBatch,
-    EVStatusColumns,
-    Telemetry,
-    Tick,
-)
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns
+from common.wire.messages import ChargeCommand, ChargeCommandBatch, EVStatus, EVStatusBatch, Telemetry, Tick
 from services.monitor import QUIET_GAPS, BusEvent, quiet_after_s
 
 LATENCY_KEPT = 500  # latencies the percentiles are taken over

@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
     "calibrate": (("calibrate", "--days", "2"), "common.yardstick.calibration.calibrate"),
     "evaluate": (("evaluate", "--days", "1", *TINY), "common.yardstick.run.solve_oracle"),
     "reproduce": (("reproduce", "--quick", "--no-dqn"), "common.yardstick.reproduce.reproduce"),
-    "schema": (("schema",), "common.wire.messages.write_schemas"),
+    "schema": (("schema",), "common.wire.schema.write_schemas"),
     "up": (("up", "--policy", "greedy", "--days", "1", *TINY), "services.runner.run_services"),
     "aggregator": (("aggregator", "--policy", "greedy", "--connect", "tcp/127.0.0.1:9", *TINY),
                    "services.aggregator.service.run_aggregator"),

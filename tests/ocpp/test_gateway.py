@@ -18,7 +18,8 @@ import pytest
 import websockets
 
 from common.wire.bus import BusConfig, free_port, open_session, router_config
-from common.wire.messages import EVStatusColumns, decode, f64_bytes, u8_bytes
+from common.wire.columns import EVStatusColumns, f64_bytes, u8_bytes
+from common.wire.messages import decode
 from services.ocpp_gateway.config import GatewayConfig, StationEntry, load_credentials
 from services.ocpp_gateway.service import Gateway, GatewayOptions, quiet_ocpp_logging
 from tests.conftest import plain_session

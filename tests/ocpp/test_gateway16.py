@@ -15,7 +15,7 @@ import pytest
 import websockets
 
 from common.wire.bus import free_port, open_session, router_config
-from common.wire.messages import f64_bytes, u8_bytes
+from common.wire.columns import f64_bytes, u8_bytes
 from services.ocpp_gateway.config import GatewayConfig, StationEntry, load_credentials
 from tests.conftest import plain_session
 from tests.ocpp.test_gateway import SITE, Raw, batches, running, wait_row
@@ -198,7 +198,8 @@ def test_a_charge_point_without_smart_charging_is_a_fixed_load():
 
 
 def _loop_row(sample) -> tuple[bool, float]:
-    from common.wire.messages import EVStatusColumns, decode
+    from common.wire.columns import EVStatusColumns
+    from common.wire.messages import decode
 
     b = decode(sample.payload.to_bytes(), EVStatusColumns)
     if "ev-9" not in b.ev_id:

@@ -12,7 +12,8 @@ import pytest
 from ocpp.charge_point import camel_to_snake_case, remove_nones, serialize_as_dict, snake_to_camel_case
 
 from common.model.config import Config
-from common.wire.messages import EVStatusColumns, decode, pack
+from common.wire.columns import EVStatusColumns
+from common.wire.messages import decode, pack
 from services.charger_sim.ocpp import OcppFleet, OcppSimOptions
 from services.charger_sim.service import Stations
 from services.ocpp_gateway import v16

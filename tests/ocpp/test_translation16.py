@@ -10,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from common.wire.messages import EVStatusColumns, decode, pack
+from common.wire.columns import EVStatusColumns
+from common.wire.messages import decode, pack
 from services.ocpp_gateway import v16
 from services.ocpp_gateway.config import ClosedLoop, GatewayConfig, StationEntry
 from services.ocpp_gateway.site import RefusedError, Site, format_time

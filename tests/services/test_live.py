@@ -130,7 +130,8 @@ def test_the_closed_loops_flags_reach_the_view_the_commands_and_telemetry():
 
     from common.control.registry import make_policy
     from common.model.config import Case, Config
-    from common.wire.messages import EVStatusColumns, ReferenceSchedule, f64_bytes, u8_bytes
+    from common.wire.columns import EVStatusColumns, f64_bytes, u8_bytes
+    from common.wire.messages import ReferenceSchedule
     from services.aggregator.core import AggregatorCore
 
     core = AggregatorCore(Config(), Case.load, make_policy("greedy"), None)

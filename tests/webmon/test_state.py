@@ -10,16 +10,8 @@ import numpy as np
 import pytest
 
 from common.model.config import Config
-from common.wire.messages import (
-    ChargeCommand,
-    ChargeCommandColumns,
-    EVStatus,
-    EVStatusBatch,
-    EVStatusColumns,
-    Tick,
-    f64_bytes,
-    u8_bytes,
-)
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns, f64_bytes, u8_bytes
+from common.wire.messages import ChargeCommand, EVStatus, EVStatusBatch, Tick
 from services.monitor import BusEvent
 from services.webmon.state import MonitorState
 from tests.webmon.conftest import EPOCH, event, telemetry

@@ -19,20 +19,18 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns, f64_bytes, u8_bytes
 from common.wire.messages import (
     INT64_MAX,
     MAX_EV_KW,
     MAX_EV_KWH,
     MAX_SITE_KW,
     MAX_TIME_S,
-    MESSAGE_TYPES,
     REASONS,
     ChargeCommand,
     ChargeCommandBatch,
-    ChargeCommandColumns,
     EVStatus,
     EVStatusBatch,
-    EVStatusColumns,
     Message,
     MessageError,
     PVSample,
@@ -41,9 +39,8 @@ from common.wire.messages import (
     Tick,
     decode,
     encode,
-    f64_bytes,
-    u8_bytes,
 )
+from common.wire.schema import MESSAGE_TYPES
 
 _EXPLORE = os.environ.get("EVFLEET_FUZZ_EXAMPLES")
 FUZZ = settings(

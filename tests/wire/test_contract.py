@@ -42,7 +42,7 @@ def test_plain_station_and_subscriber(tmp_path):
     from common.model.config import Case, Config
     from common.sim.simulator import simulated_daily_kwh
     from common.wire.bus import BusConfig, free_port, open_session, router_config
-    from common.wire.messages import write_schemas
+    from common.wire.schema import write_schemas
     from services.aggregator.service import AggregatorOptions, run_aggregator
 
     write_schemas(tmp_path)

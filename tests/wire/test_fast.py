@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.wire import fast
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns
 from common.wire.messages import (
     INT64_MAX,
     MAX_EV_KW,
@@ -21,10 +22,8 @@ from common.wire.messages import (
     MAX_TIME_S,
     ChargeCommand,
     ChargeCommandBatch,
-    ChargeCommandColumns,
     EVStatus,
     EVStatusBatch,
-    EVStatusColumns,
     Message,
     MessageError,
     encode,

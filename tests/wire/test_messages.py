@@ -7,34 +7,29 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from common.wire.columns import ChargeCommandColumns, EVStatusColumns, f64_bytes, u8_bytes
 from common.wire.messages import (
     MAX_BATCH,
     MAX_ENTRIES,
     MAX_EV_KW,
     MAX_TEXT,
-    MESSAGE_TYPES,
     REASONS,
     ChargeCommand,
     ChargeCommandBatch,
-    ChargeCommandColumns,
     EVStatus,
     EVStatusBatch,
-    EVStatusColumns,
     MessageError,
     PVSample,
     ReferenceSchedule,
     Telemetry,
     Tick,
-    _reason,  # private: the pydantic type → reason map, for its fallback
+    _reason,
     decode,
     encode,
-    f64_bytes,
-    json_schemas,
     pack,
-    u8_bytes,
     valid_id,
-    write_schemas,
 )
+from common.wire.schema import MESSAGE_TYPES, json_schemas, write_schemas
 
 STATUS = dict(seq=3, time=1585724400.0, ev_id="ev-00001", station_id="home-ev-00001", plugged=True,
               departure=1585751400.0, energy_needed_kwh=2.5, energy_to_full_kwh=4.0, power_kw=5.0,

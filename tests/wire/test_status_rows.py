@@ -14,16 +14,8 @@ from hypothesis import strategies as st
 
 from common.wire import fast
 from common.wire.bus import ROWS, Inbox
-from common.wire.messages import (
-    ChargeCommand,
-    CommandRows,
-    EVStatus,
-    MessageError,
-    StatusRows,
-    decode,
-    encode,
-    pack,
-)
+from common.wire.messages import ChargeCommand, EVStatus, MessageError, decode, encode, pack
+from common.wire.rows import CommandRows, StatusRows
 from tests.wire.test_codec_fuzz import FUZZ, _scalars, charge_commands, ev_statuses
 
 FIELDS = list(EVStatus.model_fields)
