@@ -9,7 +9,7 @@ import pytest
 
 from common.control.observation import FleetView
 from common.model.config import Config
-from common.model.report import Report
+from common.model.station_report import Report
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.model.report import Report
+from common.model.station_report import Report
 
 
 class FleetView:

@@ -20,8 +20,8 @@ from common.model.commute import (
     work_target_soc,
 )
 from common.model.config import MINUTES_PER_DAY, Config
-from common.model.report import ENERGY_EPS_KWH, Report
 from common.model.rng import stream
+from common.model.station_report import ENERGY_EPS_KWH, Report
 
 HOME, TO_WORK, WORK, TO_HOME = 0, 1, 2, 3
 

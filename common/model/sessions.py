@@ -50,7 +50,7 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationErro
 from common.model.config import Config, ConfigError, parse_config
 from common.model.fleet import NO_DEPARTURES, WORK, Departures, Fleet
 from common.model.history import SessionTable
-from common.model.report import ENERGY_EPS_KWH, Report
+from common.model.station_report import ENERGY_EPS_KWH, Report
 
 CSV_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "delivered_energy (kWh)", "station_id",
                "session_id", "estimated_departure", "claimed")

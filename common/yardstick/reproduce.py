@@ -5,7 +5,7 @@ algorithm as published (`fqi_paper`: `FittedQIteration.paper()`, random forest, 
 every day, uniform exploration; its Q after day 0 and day 36 as Table II's rows) and the DQN (with
 the `drl` extra), then evaluates all of them with the oracles, the MPC and the baselines on the
 same held-out days (seed + 1000). The tables, figures and JSON are written by
-`common.yardstick.report`; seed 0's full evaluations and figures go to `out/<case>/`.
+`common.yardstick.tables`; seed 0's full evaluations and figures go to `out/<case>/`.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 
 from common.control.policy import Policy
 from common.model.config import Case, Config
-from common.yardstick.report import write_evaluation, write_tables
 from common.yardstick.run import BASELINES, EVAL_SEED_OFFSET, CaseEvaluation, evaluate_policies, measure
+from common.yardstick.tables import write_evaluation, write_tables
 
 # The paper's values (bayani-2020, Tables II and III): reward per day (cases 0, 1), PV utilisation (case 2).
 PAPER_TABLE_II: dict[str, dict[str, float]] = {
@@ -100,7 +100,7 @@ def _row_figures(ev: CaseEvaluation) -> dict[str, dict[str, float | None]]:
 
 def reproduce(settings: ReproduceSettings, base: Config | None = None, out: Path | None = None,
               log: Callable[[str], None] | None = None) -> dict:
-    """Train and evaluate every case on every seed; return the tables' data (see `common.yardstick.report`)."""
+    """Train and evaluate every case on every seed; return the tables' data (see `common.yardstick.tables`)."""
     from common.learn import dqn as dqn_mod
     from common.learn.fqi import FittedQIteration, FQIPolicy
     from common.learn.training import train

@@ -30,8 +30,8 @@ from common.control.policy import Decision, Policy
 from common.control.reference import ReferenceCurve
 from common.learn.experience import Observed
 from common.model.config import Case, Config
-from common.model.report import Report
 from common.model.rewards import reward
+from common.model.station_report import Report
 from common.sim.records import DaySummary, RunRecorder, SimResult
 from common.wire.columns import EVStatusColumns, f64_bytes, u8_bytes
 from common.wire.guard import Rejections

@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from common.model.config import Case, Config, parse_config
-from common.model.report import ENERGY_EPS_KWH
 from common.model.rewards import reward
 from common.model.sessions import SessionRecord
+from common.model.station_report import ENERGY_EPS_KWH
 from common.wire.messages import PVSample
 from services.aggregator.stays import outcome
 

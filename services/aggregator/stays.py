@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.model.config import Config
-from common.model.report import ENERGY_EPS_KWH
+from common.model.station_report import ENERGY_EPS_KWH
 
 
 @dataclass

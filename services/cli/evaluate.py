@@ -67,8 +67,8 @@ def register(app: typer.Typer) -> None:
         from common.learn import dqn as dqn_mod
         from common.learn.fqi import FQIPolicy
         from common.learn.qmodel import QModel
-        from common.yardstick.report import format_markdown, write_evaluation
         from common.yardstick.run import EVAL_SEED_OFFSET, WITH_DRIVERS, evaluate_policies
+        from common.yardstick.tables import format_markdown, write_evaluation
 
         opts = validated(EvaluateOptions, case=case, days=days, seed=seed, evs=evs, dqn_days=dqn_days, out=out_dir)
         check_out_dir(opts.out)
@@ -161,9 +161,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Every controller on the same held-out days (3 seeds, 3 cases), and the paper's Tables II and III."""
         from common.learn import dqn as dqn_mod
-        from common.yardstick.report import format_tables
         from common.yardstick.reproduce import ReproduceSettings
         from common.yardstick.reproduce import reproduce as run_reproduce
+        from common.yardstick.tables import format_tables
 
         settings = ReproduceSettings.quick_settings(dqn=dqn, paper=paper) if quick else ReproduceSettings(
             dqn=dqn, paper=paper)

@@ -95,7 +95,7 @@ def register(app: typer.Typer) -> None:
                                                       "RUN_DIR/report.html).")] = None,
     ) -> None:
         """Render a finished run as one self-contained HTML file: the live page's chart, tiles and day table."""
-        from services.webmon.report import ReportError, report_data, write_html
+        from services.webmon.run_report import ReportError, report_data, write_html
 
         try:
             data = report_data(run_dir)  # the run is checked before --out is touched

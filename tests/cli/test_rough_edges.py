@@ -19,9 +19,9 @@ from common.learn.qmodel import ModelError, QModel
 from common.model.config import Case, Config
 from common.wire.bus import BusConfig, Keys, free_port, open_session
 from common.wire.messages import Tick, encode
-from common.yardstick.report import format_markdown, format_tables
 from common.yardstick.reproduce import PAPER_TABLE_II, PAPER_TABLE_III, ReproduceSettings
 from common.yardstick.run import CaseEvaluation
+from common.yardstick.tables import format_markdown, format_tables
 from services.cli import app
 from services.runner import TickWatch, UpOptions, local_endpoint, service_commands
 

@@ -12,8 +12,8 @@ from common.control.observation import FleetView
 from common.control.registry import make_policy
 from common.learn.drivers import fit_site_model
 from common.model.config import Case, parse_config
-from common.model.report import Report
 from common.model.sessions import SessionFleet, build_replay
+from common.model.station_report import Report
 from common.sim.simulator import FleetSim, control_steps
 from common.yardstick.sessions import fleet_drivers
 from tests.drivers_data import habits_config

@@ -12,7 +12,7 @@ from common.control.dispatch import band_kw, commanded_kw, predicted_fleet_kw
 from common.control.mpc import MPC
 from common.control.state import fleet_sets
 from common.model.config import Case, Config, parse_config
-from common.model.report import Report
+from common.model.station_report import Report
 
 NOW = 600
 FLAT = np.full(2, 16.0)  # the reference over the control step: 16 kW

@@ -12,7 +12,7 @@ from common.control.mpc import MPC
 from common.control.registry import make_policy
 from common.control.state import fleet_sets
 from common.model.config import Case, Config, parse_config
-from common.model.report import Report
+from common.model.station_report import Report
 from common.sim.simulator import simulate
 from common.yardstick.oracle import OracleError, solve_oracle
 

@@ -17,7 +17,7 @@ from common.control.registry import make_policy
 from common.control.state import build_state, fleet_sets
 from common.model.config import Case, Config
 from common.model.fleet import TO_HOME, Fleet
-from common.model.report import Report
+from common.model.station_report import Report
 from common.sim.records import TRACE_COLUMNS
 from common.sim.simulator import FleetSim, simulate
 

@@ -9,7 +9,7 @@ import socket
 
 import pytest
 
-from services.webmon.report import report_data
+from services.webmon.run_report import report_data
 
 pytestmark = pytest.mark.usefixtures("no_token")
 

@@ -12,8 +12,8 @@ from common.control.registry import make_policy
 from common.learn.fqi import FittedQIteration, FQIPolicy
 from common.learn.training import train
 from common.model.config import Case, Config
-from common.yardstick.report import format_markdown, write_evaluation
 from common.yardstick.run import WARMUP_DAYS, evaluate_policies, on_off_multiple, run_policy, share_of_oracle
+from common.yardstick.tables import format_markdown, write_evaluation
 from services.cli import main
 
 TINY = Config(seed=21).with_fleet_size(8)

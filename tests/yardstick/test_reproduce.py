@@ -7,8 +7,8 @@ import json
 import pytest
 
 from common.learn import dqn
-from common.yardstick.report import TABLE_ROWS, format_tables, table_controllers, table_ii, table_iii, table_paired
 from common.yardstick.reproduce import PAPER_TABLE_II
+from common.yardstick.tables import TABLE_ROWS, format_tables, table_controllers, table_ii, table_iii, table_paired
 from services.cli import main
 
 CONTROLLERS = ("oracle", "oracle_on_off", "oracle_on_off_schedule", "mpc", "greedy", "fqi", "fqi_paper",
