@@ -92,7 +92,7 @@ CA_DAYS = 3650
 LEAF_DAYS = 825  # the longest validity browsers accept for a server certificate; rotate before
 
 
-class StationEntry(BaseModel):
+class StationUser(BaseModel):
     """One station (or gateway): its user name and the EVs it reports for."""
 
     model_config = ConfigDict(extra="forbid")
@@ -147,7 +147,7 @@ class StationsFile(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    stations: list[StationEntry] = Field(default_factory=list)
+    stations: list[StationUser] = Field(default_factory=list)
     ocpp_gateways: list[OcppGatewayEntry] = Field(default_factory=list)
 
     @model_validator(mode="after")

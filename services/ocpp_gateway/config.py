@@ -62,7 +62,7 @@ class IdTokenEntry(Assumptions):
     ev_id: Id | None = Field(default=None, description="The EV id on the bus (default: the token itself).")
 
 
-class StationEntry(Assumptions):
+class OcppStation(Assumptions):
     """A charging station allowed to connect, and what the gateway must know of it."""
 
     id: StationId
@@ -106,10 +106,10 @@ class GatewayConfig(_Model):
     gateway_id: Id = Field(default="ocpp", description="The gateway's id on the bus: gateway/<id>/status, …/cmd.")
     timezone: str = Field(default=DEFAULT_TIMEZONE, description="The site's IANA zone: `departure` HH:MM defaults "
                           "are on its wall clock.")
-    stations: list[StationEntry] = Field(default_factory=list, description="The stations allowed to connect.")
+    stations: list[OcppStation] = Field(default_factory=list, description="The stations allowed to connect.")
     allow_unknown: bool = Field(default=False, description="Accept station ids not listed (with `station` "
                                 "defaults); off: refused with HTTP 404.")
-    station: StationEntry = Field(default_factory=lambda: StationEntry(id="default"),
+    station: OcppStation = Field(default_factory=lambda: OcppStation(id="default"),
                                   description="What an unlisted station (allow_unknown) is taken to be.")
     id_tokens: dict[str, IdTokenEntry] = Field(default_factory=dict, description="Per idToken value.")
     defaults: Assumptions = Field(default_factory=lambda: Assumptions(energy_kwh=10.0),
@@ -171,7 +171,7 @@ class GatewayConfig(_Model):
             raise ValueError("security_profile 2 needs tls_cert and tls_key")
         return self
 
-    def station_entry(self, station_id: str) -> StationEntry | None:
+    def station_entry(self, station_id: str) -> OcppStation | None:
         """The station's entry; an unlisted one is the `station` template when unknown ids are allowed."""
         for s in self.stations:
             if s.id == station_id:

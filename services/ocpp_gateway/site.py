@@ -30,7 +30,7 @@ import numpy as np
 
 from common.wire.columns import f64_bytes, u8_bytes
 from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, valid_id
-from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, StationEntry
+from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, OcppStation
 from services.ocpp_gateway.follow import Loop
 
 VENDOR = "org.evfleet"
@@ -87,7 +87,7 @@ _PHASES = {"L1", "L2", "L3", "L1-N", "L2-N", "L3-N"}  # per-phase values summed 
 
 
 def reduce_samples(samples: list[tuple[str, str | None, object, str | None, int]],
-                   entry: StationEntry) -> dict[str, float]:
+                   entry: OcppStation) -> dict[str, float]:
     """The measurands evfleet reads (the latest sample of each), from (measurand, phase, value, unit,
     multiplier) of either OCPP version: `power_kw`, `register_kwh`, `soc` (0–1).
 
@@ -129,7 +129,7 @@ def reduce_samples(samples: list[tuple[str, str | None, object, str | None, int]
     return out
 
 
-def read_samples(meter_value: object, entry: StationEntry) -> dict[str, float]:
+def read_samples(meter_value: object, entry: OcppStation) -> dict[str, float]:
     """`meterValue[].sampledValue[]` of either version: 2.0.1's numbers with `unitOfMeasure` (a power-of-ten
     `multiplier`), 1.6's strings with `unit` in the sample (signed data skipped)."""
     if not isinstance(meter_value, list):
@@ -242,7 +242,7 @@ class Evse:
 class Station:
     """A charging station the gateway knows (connected or not)."""
 
-    entry: StationEntry
+    entry: OcppStation
     evses: dict[int, Evse] = field(default_factory=dict)
     connected: bool = False
     booted: bool = False
@@ -692,7 +692,7 @@ def tx_payload(e: Evse, power_kw: float, valid_until: float) -> dict:
         "charging_schedule": [schedule(e.station.entry, power_kw, e.evse_id, e.station.rate_unit)]}}
 
 
-def limit_of(entry: StationEntry, power_kw: float, unit: str | None = None) -> float:
+def limit_of(entry: OcppStation, power_kw: float, unit: str | None = None) -> float:
     """A kW limit in `unit` (default the entry's, else W), at most one decimal (W; or A per phase:
     kW / (V × phases))."""
     if (unit or entry.rate_unit or "W") == "W":
@@ -700,14 +700,14 @@ def limit_of(entry: StationEntry, power_kw: float, unit: str | None = None) -> f
     return round(power_kw * 1000.0 / (entry.voltage_v * entry.phases), 1)
 
 
-def kw_of(entry: StationEntry, limit: float, unit: str | None = None) -> float:
+def kw_of(entry: OcppStation, limit: float, unit: str | None = None) -> float:
     """The kW of a limit in the station's unit (or `unit`): `limit_of` undone."""
     if (unit or entry.rate_unit or "W") == "W":
         return limit / 1000.0
     return limit * entry.voltage_v * entry.phases / 1000.0
 
 
-def period(entry: StationEntry, power_kw: float, unit: str) -> dict:
+def period(entry: OcppStation, power_kw: float, unit: str) -> dict:
     """The one schedule period of a profile (both versions): from 0, the limit, and A's phases."""
     out: dict = {"start_period": 0, "limit": limit_of(entry, power_kw, unit)}
     if unit == "A":
@@ -715,7 +715,7 @@ def period(entry: StationEntry, power_kw: float, unit: str) -> dict:
     return out
 
 
-def schedule(entry: StationEntry, power_kw: float, schedule_id: int, unit: str | None = None) -> dict:
+def schedule(entry: OcppStation, power_kw: float, schedule_id: int, unit: str | None = None) -> dict:
     """An OCPP 2.0.1 chargingSchedule of one period."""
     unit = unit or entry.rate_unit or "W"
     return {"id": schedule_id, "charging_rate_unit": unit, "charging_schedule_period": [period(entry, power_kw, unit)]}

@@ -22,7 +22,7 @@ import json
 from ocpp.charge_point import camel_to_snake_case
 
 from common.wire.messages import MAX_TIME_S
-from services.ocpp_gateway.config import StationEntry
+from services.ocpp_gateway.config import OcppStation
 from services.ocpp_gateway.site import (
     OUT_OF_SERVICE,
     TX_DEFAULT_ID,
@@ -170,7 +170,7 @@ def data_transfer(site: Site, st: Station, vendor_id: object, message_id: object
 # -- out ---------------------------------------------------------------------------------------------
 
 
-def _schedule(entry: StationEntry, power_kw: float, unit: str) -> dict:
+def _schedule(entry: OcppStation, power_kw: float, unit: str) -> dict:
     return {"charging_rate_unit": unit, "charging_schedule_period": [period(entry, power_kw, unit)]}
 
 

@@ -19,7 +19,7 @@ import websockets
 
 from common.wire.bus import free_port, open_session, router_config
 from common.wire.messages import Telemetry, decode
-from services.ocpp_gateway.config import GatewayConfig, IdTokenEntry, StationEntry
+from services.ocpp_gateway.config import GatewayConfig, IdTokenEntry, OcppStation
 from tests.conftest import kill_all, plain_session, start_service
 from tests.ocpp.test_gateway import SITE, running
 
@@ -123,7 +123,7 @@ class ChargePoint:
 @pytest.mark.slow
 def test_non_followers_and_suspended_evs_are_not_counted_on_and_the_others_make_up(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    stations = [StationEntry(id=f"CP-{i}", max_power_kw=11.0, min_power_kw=4.1) for i in (1, 2, 3)]
+    stations = [OcppStation(id=f"CP-{i}", max_power_kw=11.0, min_power_kw=4.1) for i in (1, 2, 3)]
     # No ISO 15118 in 1.6: each driver's card says how long it stays and what it needs (the laxity order 1, 2, 3).
     tokens = {f"CARD-{i}": IdTokenEntry(ev_id=f"ev-{i}", stay_h=1.0 + 2 * i, energy_kwh=20.0) for i in (1, 2, 3)}
     cfg = GatewayConfig(gateway_id="loop", stations=stations, id_tokens=tokens, batch_s=0.05, full_batch_s=1.0)

@@ -20,7 +20,7 @@ import websockets
 from common.wire.bus import BusConfig, free_port, open_session, router_config
 from common.wire.columns import EVStatusColumns, f64_bytes, u8_bytes
 from common.wire.messages import decode
-from services.ocpp_gateway.config import GatewayConfig, StationEntry, load_credentials
+from services.ocpp_gateway.config import GatewayConfig, OcppStation, load_credentials
 from services.ocpp_gateway.service import Gateway, GatewayOptions, quiet_ocpp_logging
 from tests.conftest import plain_session
 
@@ -121,7 +121,7 @@ def tokens(z) -> set[str]:
 
 def test_bad_input_is_answered_by_the_spec_counted_and_kept_off_the_bus():
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="gw1", stations=[StationEntry(id="CS-1")], rate_per_s=5, burst=20, batch_s=0.05)
+    cfg = GatewayConfig(gateway_id="gw1", stations=[OcppStation(id="CS-1")], rate_per_s=5, burst=20, batch_s=0.05)
     with open_session(router_config(ep)), plain_session(ep) as z, running(cfg, ep) as (gw, port):
         out = batches(z, "gw1")
 
@@ -176,7 +176,7 @@ def test_a_station_that_drops_is_taken_out_after_the_grace_resumes_and_outlives_
     from services.charger_sim.ocpp import SimStation
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="gw2", stations=[StationEntry(id="CS-1", fail_safe_kw=7.0)], batch_s=0.05,
+    cfg = GatewayConfig(gateway_id="gw2", stations=[OcppStation(id="CS-1", fail_safe_kw=7.0)], batch_s=0.05,
                         full_batch_s=0.2, presence_grace_s=0.5)
     port = free_port()
     with open_session(router_config(ep)), plain_session(ep) as z:
@@ -246,7 +246,7 @@ def test_security_profile_1_credentials_from_secure_profile(tmp_path):
     assert f"{b}/alive/station/CS-2" in role.tokens and not any("/ev/" in k for k in role.put + role.receive)
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="depot-ocpp", stations=[StationEntry(id="CS-1"), StationEntry(id="CS-2")],
+    cfg = GatewayConfig(gateway_id="depot-ocpp", stations=[OcppStation(id="CS-1"), OcppStation(id="CS-2")],
                         security_profile=1, credentials=base / "credentials.json")
     with open_session(router_config(ep)), running(cfg, ep, creds=load_credentials(base / "credentials.json")) \
             as (gw, port):

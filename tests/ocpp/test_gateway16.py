@@ -16,7 +16,7 @@ import websockets
 
 from common.wire.bus import free_port, open_session, router_config
 from common.wire.columns import f64_bytes, u8_bytes
-from services.ocpp_gateway.config import GatewayConfig, StationEntry, load_credentials
+from services.ocpp_gateway.config import GatewayConfig, OcppStation, load_credentials
 from tests.conftest import plain_session
 from tests.ocpp.test_gateway import SITE, Raw, batches, running, wait_row
 
@@ -70,9 +70,9 @@ def connect(port: int, sid: str, **kw):
 
 def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_versions():
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="gw16", stations=[StationEntry(id="CP-W", station_limit_kw=22.0),
-                                                      StationEntry(id="CP-A", fail_safe_kw=7.0),
-                                                      StationEntry(id="CS-2")], batch_s=0.05, meter_interval_s=30)
+    cfg = GatewayConfig(gateway_id="gw16", stations=[OcppStation(id="CP-W", station_limit_kw=22.0),
+                                                      OcppStation(id="CP-A", fail_safe_kw=7.0),
+                                                      OcppStation(id="CS-2")], batch_s=0.05, meter_interval_s=30)
     with open_session(router_config(ep)), plain_session(ep) as z, running(cfg, ep) as (gw, port):
         out = batches(z, "gw16")
 
@@ -155,7 +155,7 @@ def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_vers
 
 def test_refusals_are_counted_per_station_and_reason():
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="gw16r", stations=[StationEntry(id="CP-R")], response_timeout_s=2)
+    cfg = GatewayConfig(gateway_id="gw16r", stations=[OcppStation(id="CP-R")], response_timeout_s=2)
     with open_session(router_config(ep)), running(cfg, ep) as (gw, port):
         async def scenario() -> None:
             async with connect(port, "CP-R") as ws:
@@ -171,7 +171,7 @@ def test_refusals_are_counted_per_station_and_reason():
 
 def test_a_charge_point_without_smart_charging_is_a_fixed_load():
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="gw16n", stations=[StationEntry(id="CP-N")], batch_s=0.05)
+    cfg = GatewayConfig(gateway_id="gw16n", stations=[OcppStation(id="CP-N")], batch_s=0.05)
     with open_session(router_config(ep)), plain_session(ep) as z, running(cfg, ep) as (gw, port):
         seen: list[tuple[bool, float]] = []
         z.declare_subscriber(f"evfleet/{SITE}/gateway/gw16n/status", lambda s: seen.append(_loop_row(s)))
@@ -219,7 +219,7 @@ def test_basic_auth_for_16_charge_points(tmp_path):
     password = settings["AuthorizationKey"]  # the 1.6 security whitepaper's key, beside 2.0.1's
     assert settings["SecurityProfile"] == "1" and password == settings["SecurityCtrlr.BasicAuthPassword"]
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = GatewayConfig(gateway_id="depot", stations=[StationEntry(id="CP-1")], security_profile=1,
+    cfg = GatewayConfig(gateway_id="depot", stations=[OcppStation(id="CP-1")], security_profile=1,
                         credentials=base / "credentials.json")
     with open_session(router_config(ep)), running(cfg, ep, creds=load_credentials(base / "credentials.json")) \
             as (gw, port):

@@ -17,7 +17,7 @@ from common.wire.messages import decode, pack
 from services.charger_sim.ocpp import OcppFleet, OcppSimOptions
 from services.charger_sim.service import Stations
 from services.ocpp_gateway import v16
-from services.ocpp_gateway.config import GatewayConfig, StationEntry
+from services.ocpp_gateway.config import GatewayConfig, OcppStation
 from services.ocpp_gateway.site import RefusedError, Site, format_time, kw_of, limit_of, parse_time
 
 HANDLERS = {"StatusNotification": "status_notification", "TransactionEvent": "transaction_event",
@@ -48,7 +48,7 @@ def run_day(exact: bool, evs: int = 12, seed: int = 3, steps: int = 144, version
     fleet = OcppFleet(st, OcppSimOptions(exact=exact, version=version))
     for sid in fleet.station_ids():
         fleet.add_station(sid, None)  # no socket: the calls are handed over directly
-    site = Site(GatewayConfig(allow_unknown=True, station=StationEntry(id="default", modulating=False)))
+    site = Site(GatewayConfig(allow_unknown=True, station=OcppStation(id="default", modulating=False)))
     for k in range(steps):
         st.fleet.advance_events()
         for msgs in fleet.messages():
@@ -109,7 +109,7 @@ def test_without_it_the_standard_fields_give_all_but_the_energies_exactly():
 
 
 def test_limits_times_and_refusals():
-    w, a = StationEntry(id="w"), StationEntry(id="a", rate_unit="A", phases=3)
+    w, a = OcppStation(id="w"), OcppStation(id="a", rate_unit="A", phases=3)
     assert limit_of(w, 5.0) == 5000.0 and kw_of(w, 5000.0) == 5.0
     assert limit_of(a, 11.04) == 16.0 and kw_of(a, 16.0) == pytest.approx(11.04)
     assert limit_of(w, 3.33333) == 3333.3  # one decimal at most

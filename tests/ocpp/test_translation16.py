@@ -13,7 +13,7 @@ import pytest
 from common.wire.columns import EVStatusColumns
 from common.wire.messages import decode, pack
 from services.ocpp_gateway import v16
-from services.ocpp_gateway.config import ClosedLoop, GatewayConfig, StationEntry
+from services.ocpp_gateway.config import ClosedLoop, GatewayConfig, OcppStation
 from services.ocpp_gateway.site import RefusedError, Site, format_time
 
 T0 = 1585724400.0  # 2020-04-01T07:00:00Z
@@ -22,7 +22,7 @@ W_EVERY = 60.0  # the tests' metering interval
 
 def plugged_station(rule: ClosedLoop | None = None, need_kwh: float = 20.0, **entry: object) -> tuple[Site, object]:
     """A 1.6 charge point with one transaction (11 kW max, A limits), the default 11 kW accepted at boot."""
-    site = Site(GatewayConfig(stations=[StationEntry(id="cs", **entry)], closed_loop=rule or ClosedLoop(),
+    site = Site(GatewayConfig(stations=[OcppStation(id="cs", **entry)], closed_loop=rule or ClosedLoop(),
                               defaults={"energy_kwh": need_kwh}))
     st = site.station("cs")
     st.version, st.connected, st.allowed_units = "1.6", True, frozenset({"A"})
@@ -151,7 +151,7 @@ def test_the_payloads_a_16_charge_point_is_sent():
         "charging_schedule_period"] == [{"start_period": 0, "limit": 7000.0}]
     st.allowed_units = v16.allowed_units("Current")
     assert st.rate_unit == "A"
-    assert v16.max_profile(site.station("cs").__class__(StationEntry(id="x"))) is None
+    assert v16.max_profile(site.station("cs").__class__(OcppStation(id="x"))) is None
     # The station's own limit caps what the aggregator is told the connector can take.
     b = decode(pack(site.columns(1, T0, "gw")), EVStatusColumns)
     assert float(b.column("max_power_kw")[0]) == 11.0
