@@ -58,6 +58,43 @@ def test_wire_is_a_plain_msgpack_map_with_version():
     assert raw["v"] == 1 and raw["ev_id"] == "ev-00001" and raw["soc"] == 0.76
 
 
+# The bytes of three messages as the code before the split of messages.py encoded them. A round trip cannot see a
+# change that both sides share (big-endian columns, a reordered field): a gateway in another language would.
+PINNED = {
+    "EVStatus": "8ea17601a373657107a474696d65cb41d954fc40000000a565765f6964a465762d31aa73746174696f6e5f6964a463732d31"
+                "a7706c7567676564c3a9646570617274757265cb41d954ffc4000000b1656e657267795f6e65656465645f6b7768cb4025"
+                "000000000000b2656e657267795f746f5f66756c6c5f6b7768cb4034000000000000a8706f7765725f6b77cb401d999999"
+                "99999aac6d61785f706f7765725f6b77cb4026000000000000ac6d696e5f706f7765725f6b77cb0000000000000000aa6d"
+                "6f64756c6174696e67c2a3736f63c0",
+    "EVStatusColumns": "de0011a17601a373657108a474696d65cb41d954fc40000000aa676174657761795f6964a26777a565765f6964"
+                       "92a161a162aa73746174696f6e5f696492a27331a27332a7706c7567676564c4020100a9646570617274757265"
+                       "c4100000004ffc54d941000000000000f87fb1656e657267795f6e65656465645f6b7768c410000000000000f83f"
+                       "0000000000000000b2656e657267795f746f5f66756c6c5f6b7768c4100000000000000040000000000000f87f"
+                       "a8706f7765725f6b77c4109a99999999990d400000000000000000ac6d61785f706f7765725f6b77c41000000000"
+                       "000026409a99999999991d40a3736f63c410000000000000e03f000000000000f87fac6d696e5f706f7765725f6b"
+                       "77c0aa6d6f64756c6174696e67c0ad6e6f745f666f6c6c6f77696e67c0ab6e6f745f64726177696e67c0",
+    "ChargeCommandColumns": "88a17601a373657109a474696d65cb41d954fc40000000aa676174657761795f6964a26777a565765f6964"
+                            "92a161a162a8706f7765725f6b77c41000000000000026400000000000000000a6666f72636564c402000"
+                            "1ab76616c69645f756e74696cc4100000006cfd54d9410000006cfd54d941",
+}
+
+
+def test_the_wire_bytes_are_pinned():
+    t = 1.7e9
+    status = EVStatus(seq=7, time=t, ev_id="ev-1", station_id="cs-1", plugged=True, departure=t + 3600,
+                      energy_needed_kwh=10.5, energy_to_full_kwh=20.0, power_kw=7.4, max_power_kw=11.0)
+    cols = EVStatusColumns(
+        seq=8, time=t, gateway_id="gw", ev_id=["a", "b"], station_id=["s1", "s2"], plugged=u8_bytes(np.array([1, 0])),
+        departure=f64_bytes(np.array([t + 60, np.nan])), energy_needed_kwh=f64_bytes(np.array([1.5, 0.0])),
+        energy_to_full_kwh=f64_bytes(np.array([2.0, np.nan])), power_kw=f64_bytes(np.array([3.7, 0.0])),
+        max_power_kw=f64_bytes(np.array([11.0, 7.4])), soc=f64_bytes(np.array([0.5, np.nan])))
+    cmds = ChargeCommandColumns(seq=9, time=t, gateway_id="gw", ev_id=["a", "b"],
+                                power_kw=f64_bytes(np.array([11.0, 0.0])), forced=u8_bytes(np.array([0, 1])),
+                                valid_until=f64_bytes(np.array([t + 1200, t + 1200])))
+    for msg in (status, cols, cmds):
+        assert encode(msg).hex() == PINNED[type(msg).__name__], type(msg).__name__
+
+
 def test_pack_hot_path_decodes_like_encode():
     assert decode(pack({"v": 1, **STATUS}), EVStatus) == SAMPLES[0]
 
