@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import logging
 import sys
 import threading
 import time
@@ -28,6 +29,21 @@ KW = dataclasses.replace(enums.MEASUREMENTS.REAL_POWER, scale="k")  # kW: the sc
 
 def _at(t: float) -> datetime:
     return datetime.fromtimestamp(t, UTC)
+
+
+@contextlib.contextmanager
+def _quiet_ven_lookup_advice():
+    """openleadr advises a `ven_lookup` at every server built without one; ours is set on the server's services
+    just after (below), so the advice would be wrong."""
+    def drop(record: logging.LogRecord) -> bool:
+        return "ven_lookup" not in record.getMessage()
+
+    log = logging.getLogger("openleadr")
+    log.addFilter(drop)
+    try:
+        yield
+    finally:
+        log.removeFilter(drop)
 
 
 @dataclass
@@ -49,9 +65,10 @@ class LabVtn:
     forgotten: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
-        self.server = OpenADRServer(vtn_id=self.vtn_id, http_host=self.host, http_port=self.port,
-                                    requested_poll_freq=timedelta(seconds=self.poll_s), show_fingerprint=False,
-                                    **self.tls)
+        with _quiet_ven_lookup_advice():
+            self.server = OpenADRServer(vtn_id=self.vtn_id, http_host=self.host, http_port=self.port,
+                                        requested_poll_freq=timedelta(seconds=self.poll_s), show_fingerprint=False,
+                                        **self.tls)
         # openleadr keeps a `ven_lookup` given to its constructor on the VTNService *class*: every later server in
         # the process would ask a dead lab's lookup and send its VENs re-registration requests. Ours goes on this
         # server's own services. Over TLS without fingerprints there is none (openleadr would refuse every VEN).
