@@ -12,17 +12,11 @@ import typer
 
 from services.cli.helpers import (
     UserError,
+    policy_help,
     resolve_drivers,
 )
 
-
-def _policy_help() -> str:
-    from common.control.registry import policy_names
-
-    return f"A policy by name: {', '.join(policy_names())} (fqi from --model)."
-
-
-PolicyOpt = Annotated[str | None, typer.Option(help=_policy_help())]
+PolicyOpt = Annotated[str | None, typer.Option(help=policy_help())]
 SiteOpt = Annotated[str, typer.Option("--site", envvar="EVFLEET_SITE", help="Deployment name in every key.")]
 ConnectOpt = Annotated[
     list[str] | None,

@@ -62,7 +62,8 @@ def register(app: typer.Typer) -> None:
         drivers: DriversOpt = None,
         config: ConfigOpt = None,
     ) -> None:
-        """Every policy (oracles, fqi, dqn, greedy, uncontrolled, latest, random) on the same held-out days."""
+        """Every policy (the continuous and on/off oracles, fqi, dqn, mpc, greedy, uncontrolled, latest, random; on a
+        sessions replay each also with the driver model) on the same held-out days."""
         from common.control.policy import Policy
         from common.learn import dqn as dqn_mod
         from common.learn.fqi import FQIPolicy

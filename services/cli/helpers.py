@@ -257,3 +257,10 @@ def resolve_drivers(option: str | None, cfg: Config, model: Path | None = None, 
             err.print(f"note: no driver model: too few stays left before {cfg.fleet.sessions_start}")
         return drivers
     return DriverModel.load(option)
+
+
+def policy_help() -> str:
+    """The --policy help: every policy by name, from the registry (one list, never a copy)."""
+    from common.control.registry import policy_names
+
+    return f"A policy by name: {', '.join(policy_names())} (fqi from --model)."

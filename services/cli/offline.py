@@ -23,6 +23,7 @@ from services.cli.helpers import (
     load_cli_config,
     note_sessions,
     out,
+    policy_help,
     print_day_table,
     print_drivers_table,
     progress,
@@ -79,7 +80,7 @@ def config_cmd(config: ConfigOpt = None) -> None:
 
 def simulate(
     case: Annotated[Case, typer.Option(help="Objective: load following, ramp service or PV.")] = Case.load,
-    policy: Annotated[str, typer.Option(help="uncontrolled, latest, random, greedy; fqi with --model.")] = "greedy",
+    policy: Annotated[str, typer.Option(help=policy_help())] = "greedy",
     model: Annotated[Path | None, typer.Option(help="A model from `evfleet train` (implies --policy fqi).")] = None,
     days: Annotated[int | None, typer.Option(help="Days to simulate (default 3; a sessions replay: the "
                                              "file's days from --start).")] = None,

@@ -199,6 +199,11 @@ def test_h_is_help_everywhere(cli) -> None:
     for name in names:
         r = cli(name, "-h")
         assert r.code == 0 and f"Usage: evfleet {name}" in r.out, (name, r)
+    from common.control.registry import policy_names
+
+    for name in ("evaluate", "up", "simulate"):  # every policy a command can run is named in its help
+        text = " ".join(cli(name, "-h").out.replace("│", " ").split())
+        assert all(p in text for p in policy_names()), (name, [p for p in policy_names() if p not in text])
 
 
 # -- 8. progress: the callbacks behind the bars ----------------------------------------------------------
