@@ -46,11 +46,12 @@ from common.wire.messages import (
     f64_bytes,
     u8_bytes,
 )
+from services.aggregator.intake import StatusIntake
+from services.aggregator.pv_hold import PV_HOLD_MIN, held_pv_kw
 from services.aggregator.stays import Stays
 from services.clock import SimClock
 
 LIVE_DEFAULT_CLASS = 2  # PV case without any forecast: the middle weather class (our choice)
-PV_HOLD_MIN = 60.0  # PV feed silent: hold its last value this long (minutes), then 0 kW (our choice)
 
 
 class Command(NamedTuple):
@@ -124,18 +125,8 @@ class AggregatorCore:
         self.dt_h = self.step_min / 60.0
         self.validity_min = t.control_step_min + self.step_min / 2  # a little more than a control step
         self.clock = SimClock(config)
-        self.ids: list[str] = []
-        self.slot_of: dict[str, int] = {}
-        self.gateway: list[str | None] = []
-        self.source: list[str] = []  # presence id of each slot: the station_id, or the gateway_id of its batches
-        self.power = np.zeros(n)
-        self.col_gw = np.full(n, -1, dtype=np.int64)  # columnar gateway of each slot (index into col_names), −1 none
-        self.col_names: list[str] = []
-        self._col_slots: dict[str, tuple[list[str], np.ndarray]] = {}  # gateway → (its last id list, slots)
-        self._pending: dict[int, EVStatus] = {}
-        self._pending_rows: list[tuple[np.ndarray, StatusRows]] = []  # applied before `_pending` (later ones win)
-        self._pending_cols: list[tuple[np.ndarray, EVStatusColumns]] = []
-        self._station_of: dict[int, str] = {}  # slot → station id, of the slots a closed loop ever flagged
+        self.power = np.zeros(n)  # each slot's latest reported power (kW)
+        self.intake = StatusIntake(n, self._grow)  # slots per EV id, statuses held until the step applies them
         self.pv: dict[int, PVSample] = {}
         self.rejected = Rejections()  # shared with the service's Inbox: one count for telemetry
         self.flags: dict[str, str] = {}  # degraded conditions in force, into every telemetry message
@@ -147,7 +138,6 @@ class AggregatorCore:
         self.action = 0
         self._row: dict[str, int] = {}
         self._columns: list[dict] = []
-        self._ranks_stale = False
         self._live_pv: PVSample | None = None  # live: the latest PV sample
         self._seq = 0
         self._day = -1
@@ -168,58 +158,16 @@ class AggregatorCore:
     def view(self) -> FleetView:
         return self.control.view
 
-    def reject(self, reason: str) -> None:
-        self.rejected.add(reason)
-
     # -- inputs ------------------------------------------------------------------------------
 
     def on_status(self, msg: EVStatus, gateway: str | None = None) -> None:
-        slot = self.slot_of.get(msg.ev_id)
-        if slot is None:
-            slot = self._new_slot(msg.ev_id)
-        self.gateway[slot] = gateway
-        self.source[slot] = gateway if gateway is not None else msg.station_id
-        self.col_gw[slot] = -1
-        self._pending[slot] = msg  # the latest status of the step wins
+        self.intake.on_status(msg, gateway)
 
     def on_status_rows(self, rows: StatusRows) -> None:
-        """Per-EV statuses drained together (`common.wire.bus.Inbox`): `on_status` of each row, folded at the
-        tick as columns. A later row of the same EV wins, as a later message does."""
-        get = self.slot_of.get
-        new = [e for e in dict.fromkeys(rows.ev_id) if get(e) is None]
-        if new:
-            self._new_slots(new)
-        slot_of = self.slot_of
-        idx = np.fromiter((slot_of[e] for e in rows.ev_id), dtype=np.int64, count=len(rows))
-        gateway, source, pending = self.gateway, self.source, self._pending
-        for s, station in zip(idx.tolist(), rows.station_id, strict=True):
-            gateway[s] = None
-            source[s] = station
-            if pending:
-                pending.pop(s, None)  # an earlier message of the same EV this step: this row wins
-        self.col_gw[idx] = -1
-        self._pending_rows.append((idx, rows))
+        self.intake.on_status_rows(rows)
 
     def on_status_columns(self, msg: EVStatusColumns) -> None:
-        """A columnar batch: slots resolved once per id list (a gateway sends the same list every step)."""
-        gw = msg.gateway_id
-        cached = self._col_slots.get(gw)
-        if cached is not None and cached[0] == msg.ev_id:
-            idx = cached[1]
-        else:
-            new = [e for e in dict.fromkeys(msg.ev_id) if e not in self.slot_of]
-            if new:
-                self._new_slots(new)
-            idx = np.fromiter((self.slot_of[e] for e in msg.ev_id), dtype=np.int64, count=len(msg.ev_id))
-            if gw not in self.col_names:
-                self.col_names.append(gw)
-            code = self.col_names.index(gw)
-            for s in idx.tolist():
-                self.gateway[s] = None
-                self.source[s] = gw
-            self.col_gw[idx] = code
-            self._col_slots[gw] = (list(msg.ev_id), idx)
-        self._pending_cols.append((idx, msg))
+        self.intake.on_status_columns(msg)
 
     def drop_sources(self, source_ids: set[str] | frozenset[str]) -> int:
         """Stations or gateways that are gone (presence): their EVs count as unplugged until they report again.
@@ -229,14 +177,9 @@ class AggregatorCore:
         """
         if not source_ids:
             return 0
-        slots = np.array([s for s, src in enumerate(self.source) if src in source_ids], dtype=np.int64)
+        slots = self.intake.drop_sources(source_ids)
         if slots.size == 0:
             return 0
-        for s in slots.tolist():
-            self._pending.pop(s, None)
-        self._pending_rows = [(idx[keep], rows.take(keep)) for idx, rows in self._pending_rows
-                              if (keep := ~np.isin(idx, slots)).any()]
-        self._pending_cols = [(idx, m) for idx, m in self._pending_cols if m.gateway_id not in source_ids]
         n = int(np.count_nonzero(self.view.plugged[slots]))
         self.view.plugged[slots] = False
         self.power[slots] = 0.0
@@ -275,41 +218,11 @@ class AggregatorCore:
             self.flags["reference"] = ("no purchased curve for this control step: following 0 kW" if until == k else
                                        "the purchased curve ends within this control step: 0 kW after it")
 
-    def _new_slot(self, ev_id: str) -> int:
-        self._new_slots([ev_id])
-        return self.slot_of[ev_id]
-
-    def _new_slots(self, ev_ids: list[str]) -> None:
-        """Slots for EVs never seen, in the given order; the tie ranks are recomputed once."""
-        need = len(self.ids) + len(ev_ids)
-        if need > self.view.n:
-            n = max(16, self.view.n)
-            while n < need:
-                n *= 2
-            self._grow(n)
-        for ev_id in ev_ids:
-            self.slot_of[ev_id] = len(self.ids)
-            self.ids.append(ev_id)
-            self.gateway.append(None)
-            self.source.append("")
-        self._ranks_stale = True  # recomputed once before the view is used (10,000 new EVs: one sort)
-
-    def _rank_ids(self) -> None:
-        # "Ties by id": the rank of every known id in sorted order (ids are zero-padded in the sim).
-        self._ranks_stale = False
-        known = len(self.ids)
-        order = sorted(range(known), key=self.ids.__getitem__)
-        rank = np.empty(known, dtype=np.int64)
-        rank[order] = np.arange(known)
-        self.view.tie_rank[:known] = rank
-        self.view.tie_rank[known:] = np.arange(known, self.view.n)
-
     def _grow(self, n: int) -> None:
         m = self.view.n
         self.control.view = self.view.grown(n)
         self.stays.grow(n)
         self.power = np.concatenate([self.power, np.zeros(n - m)])
-        self.col_gw = np.concatenate([self.col_gw, np.full(n - m, -1, dtype=np.int64)])
         if self.commands is not None:
             for name in ("on", "forced", "commanded", "power_kw", "capped"):
                 old = getattr(self.commands, name)
@@ -319,65 +232,7 @@ class AggregatorCore:
     def _apply_pending(self, keep_power: bool = False) -> None:
         if not keep_power:  # lockstep: an EV that does not report this step draws nothing
             self.power[:] = 0.0
-        self._apply_pending_rows()
-        self._apply_pending_statuses()
-        if self._ranks_stale:
-            self._rank_ids()
-        for idx, msg in self._pending_cols:
-            n = len(msg.ev_id)
-            loop = None
-            if msg.not_following is not None or msg.not_drawing is not None:  # a gateway's closed loop speaks
-                loop = (msg.column("not_following"), msg.column("not_drawing"))
-                for i in np.flatnonzero(loop[0] | loop[1]).tolist():
-                    self._station_of[int(idx[i])] = msg.station_id[i]
-            self._take(idx, np.full(n, msg.time), msg.column("plugged"), msg.column("departure"),
-                       msg.column("energy_needed_kwh"), msg.column("energy_to_full_kwh"), msg.column("power_kw"),
-                       msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
-                       msg.column("soc"), msg.station_id, loop)
-        self._pending_cols = []
-
-    def _apply_pending_rows(self) -> None:
-        if not self._pending_rows:
-            return
-        batches, self._pending_rows = self._pending_rows, []
-        idx = np.concatenate([i for i, _ in batches])
-        cols = {name: np.concatenate([getattr(r, name) for _, r in batches]) for name in (
-            "time", "plugged", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
-            "min_power_kw", "modulating", "soc")}
-        stations = [s for _, r in batches for s in r.station_id]
-        # The latest row of each EV (unique over the reversed order keeps the last occurrence), unless a message
-        # of its own came after it (still in `_pending`: an earlier one was dropped as the row came).
-        _, first = np.unique(idx[::-1], return_index=True)
-        last = np.sort(idx.size - 1 - first)
-        if self._pending:
-            last = last[~np.isin(idx[last], np.fromiter(self._pending, dtype=np.int64, count=len(self._pending)))]
-        if last.size < idx.size:
-            idx = idx[last]
-            cols = {k: v[last] for k, v in cols.items()}
-            stations = [stations[i] for i in last.tolist()]
-        self._take(idx, cols["time"], cols["plugged"], cols["departure"], cols["energy_needed_kwh"],
-                   cols["energy_to_full_kwh"], cols["power_kw"], cols["max_power_kw"], cols["min_power_kw"],
-                   cols["modulating"], cols["soc"], stations)
-
-    def _apply_pending_statuses(self) -> None:
-        if not self._pending:
-            return
-        idx = np.fromiter(self._pending.keys(), dtype=np.int64, count=len(self._pending))
-        msgs = list(self._pending.values())
-        self._pending = {}
-        nan = np.nan
-        self._take(
-            idx, np.array([m.time for m in msgs], dtype=np.float64), np.array([m.plugged for m in msgs], dtype=bool),
-            np.array([nan if m.departure is None else m.departure for m in msgs], dtype=np.float64),
-            np.array([m.energy_needed_kwh for m in msgs], dtype=np.float64),
-            np.array([nan if m.energy_to_full_kwh is None else m.energy_to_full_kwh for m in msgs], dtype=np.float64),
-            np.array([m.power_kw for m in msgs], dtype=np.float64),
-            np.array([m.max_power_kw for m in msgs], dtype=np.float64),
-            np.array([m.min_power_kw for m in msgs], dtype=np.float64),
-            np.array([m.modulating for m in msgs], dtype=bool),
-            np.array([nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
-            [m.station_id for m in msgs],
-        )
+        self.intake.apply(self.view.tie_rank, self._take)
 
     def _take(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
               needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
@@ -386,8 +241,6 @@ class AggregatorCore:
         """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied;
         `station`: their stations' ids; `loop`: the closed loop's (not_following, not_drawing), None where the
         sender has none."""
-        if self._ranks_stale:
-            self._rank_ids()
         epoch = self.clock.epoch_s
         view = self.view
         was = view.plugged[idx] & view.known[idx]
@@ -482,7 +335,8 @@ class AggregatorCore:
             until = self.clock.epoch(self.decision.now_min + self.validity_min)
         on, forced, kw = self.commands.on, self.commands.forced, self.commands.power_kw
         out = []
-        codes = self.col_gw[slots]
+        intake = self.intake
+        codes = intake.col_gw[slots]
         columnar = codes >= 0
         now = self.clock.epoch(self.decision.now_min) if now_s is None else now_s
         if columnar.any():
@@ -490,13 +344,13 @@ class AggregatorCore:
                 sel = slots[codes == code]
                 self._seq += 1
                 self._columns.append({
-                    "v": 1, "seq": self._seq, "time": now, "gateway_id": self.col_names[code],
-                    "ev_id": [self.ids[s] for s in sel.tolist()],
+                    "v": 1, "seq": self._seq, "time": now, "gateway_id": intake.col_names[code],
+                    "ev_id": [intake.ids[s] for s in sel.tolist()],
                     "power_kw": f64_bytes(np.where(on[sel], kw[sel], 0.0)), "forced": u8_bytes(forced[sel]),
                     "valid_until": f64_bytes(np.full(sel.size, until)),
                 })
             slots = slots[~columnar]
-        ids, gateway = self.ids, self.gateway
+        ids, gateway = intake.ids, intake.gateway
         seq = self._seq
         for s, is_on, is_forced, p in zip(slots.tolist(), on[slots].tolist(), forced[slots].tolist(),
                                          kw[slots].tolist(), strict=True):
@@ -534,7 +388,7 @@ class AggregatorCore:
             # The site's plant: the configured size, else per EV of those the stations report, never the
             # simulated fleet's size.
             pv_cfg = self.config.pv
-            kwp = pv_cfg.plant_kwp if pv_cfg.plant_kwp is not None else pv_cfg.kwp_per_ev * len(self.ids)
+            kwp = pv_cfg.plant_kwp if pv_cfg.plant_kwp is not None else pv_cfg.kwp_per_ev * len(self.intake.ids)
             if kwp != self.control.plant_kwp:
                 self.control.plant_kwp = kwp
                 self.control._clear_sky = None
@@ -621,23 +475,23 @@ class AggregatorCore:
         slots = np.flatnonzero(flag & self.view.plugged)
         if not slots.size:
             return []
-        return sorted({self._station_of.get(s, self.ids[s]) for s in slots.tolist()})[:MAX_ENTRIES]
+        ids, station_of = self.intake.ids, self.intake.station_of
+        return sorted({station_of.get(s, ids[s]) for s in slots.tolist()})[:MAX_ENTRIES]
 
     def _live_pv_kw(self, now_s: float) -> float:
-        """Live: the latest PV sample's power; a feed silent past its interval is held for `pv_hold_min`,
-        then taken as 0 kW, flagged in telemetry either way."""
+        """Live: the latest PV sample's power, held while its feed is silent (`pv_hold.held_pv_kw`)."""
         pv = self._live_pv
-        if pv is None:
-            self.flags["pv"] = "no PV sample yet: 0 kW"
-            return 0.0
-        silent_min = (now_s - (pv.time + 2 * pv.interval_s)) / 60.0  # a sample is due one interval after its end
-        if silent_min <= 0:
+        # A sample is due one interval after its end.
+        silent_min = 0.0 if pv is None else (now_s - (pv.time + 2 * pv.interval_s)) / 60.0
+        return self._held_pv(None if pv is None else pv.power_kw, silent_min)
+
+    def _held_pv(self, last_kw: float | None, silent_min: float) -> float:
+        kw, flag = held_pv_kw(last_kw, silent_min, self.pv_hold_min)
+        if flag is None:
             self.flags.pop("pv", None)
-            return pv.power_kw
-        held = silent_min <= self.pv_hold_min
-        self.flags["pv"] = (f"feed silent for {silent_min:.0f} min: holding {pv.power_kw:.1f} kW" if held else
-                            f"feed silent for {silent_min:.0f} min (> {self.pv_hold_min:g} held): 0 kW")
-        return pv.power_kw if held else 0.0
+        else:
+            self.flags["pv"] = flag
+        return kw
 
     def _begin_day(self, day: int, k: int) -> None:
         self._day = day
@@ -651,10 +505,7 @@ class AggregatorCore:
         self.control.begin_day(day, forecast)
 
     def _pv_at(self, k: int) -> PVSample:
-        """The PV sample of step k; without one (feed gone) the last one, held for `pv_hold_min`, then 0 kW.
-
-        Either degraded case is flagged in telemetry (`flags["pv"]`) until a sample arrives again.
-        """
+        """The PV sample of step k; without one (feed gone) the last one, held (`pv_hold.held_pv_kw`)."""
         sample = self.pv.get(k)
         if sample is not None:
             self._pv_last = (k, sample)
@@ -662,14 +513,11 @@ class AggregatorCore:
             return sample
         t = self.clock.step_epoch(k)
         if self._pv_last is None:
-            self.flags["pv"] = "no PV sample yet: 0 kW"
-            return PVSample(seq=0, time=t, feed_id="-", power_kw=0.0, interval_s=self.step_min * 60.0)
+            kw = self._held_pv(None, 0.0)
+            return PVSample(seq=0, time=t, feed_id="-", power_kw=kw, interval_s=self.step_min * 60.0)
         k0, last = self._pv_last
-        silent_min = (k - k0) * self.step_min
-        held = silent_min <= self.pv_hold_min
-        self.flags["pv"] = (f"feed silent for {silent_min} min: holding {last.power_kw:.1f} kW" if held else
-                            f"feed silent for {silent_min} min (> {self.pv_hold_min:g} held): 0 kW")
-        return last.model_copy(update={"time": t, "power_kw": last.power_kw if held else 0.0})
+        kw = self._held_pv(last.power_kw, (k - k0) * self.step_min)
+        return last.model_copy(update={"time": t, "power_kw": kw})
 
     def _close_step(self, k: int) -> tuple[Telemetry, DaySummary | None]:
         """Step k has been charged: its fleet power is in the statuses that just arrived."""

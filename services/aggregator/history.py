@@ -241,7 +241,7 @@ class SiteRecorder:
         if gone.any() and (self.orphans or self.open):
             for slot, t, need in zip(idx[gone].tolist(), at_s[gone].tolist(), np.asarray(needed)[gone].tolist(),
                                      strict=True):
-                orphan = self.orphans.pop(core.ids[slot], None)
+                orphan = self.orphans.pop(core.intake.ids[slot], None)
                 if orphan is None and slot in self.open:
                     orphan = (*self.open.pop(slot), 0.0, t, float(self.requested[slot]))
                     self.stay[slot] = 0
@@ -254,7 +254,7 @@ class SiteRecorder:
     def _began(self, core, slots: np.ndarray, at_s: np.ndarray) -> None:
         view, stays = core.view, core.stays
         for slot, t in zip(slots.tolist(), at_s.tolist(), strict=True):
-            ev, station = core.ids[slot], view.station_id[slot] or core.source[slot] or ""
+            ev, station = core.intake.ids[slot], view.station_id[slot] or core.intake.source[slot] or ""
             declared = None if stays.assumed_departure[slot] else self.clock_epoch_s + view.declared_min[slot] * 60.0
             orphan = self.orphans.pop(ev, None)
             if orphan is None and self.stay[slot]:  # still open here: its station went quiet (presence), is back

@@ -23,7 +23,8 @@ from common.learn.training import train
 from common.model.config import Case, Config
 from common.wire.bus import BusConfig, Keys, free_port, open_session
 from common.wire.messages import PVSample
-from services.aggregator.core import PV_HOLD_MIN, AggregatorCore
+from services.aggregator.core import AggregatorCore
+from services.aggregator.pv_hold import PV_HOLD_MIN
 from tests.conftest import kill_all, start_service
 
 

@@ -161,4 +161,4 @@ def test_one_forged_stamp_does_not_lock_an_evs_key(site):
     assert "out_of_order" not in tel["rejected"]
     time.sleep(2 * site.period_s)
     core = site.cores[-1]
-    assert core.view.energy_needed_kwh[core.slot_of["ev-f"]] == 5.0  # the last good status stands
+    assert core.view.energy_needed_kwh[core.intake.slot_of["ev-f"]] == 5.0  # the last good status stands

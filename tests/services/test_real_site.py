@@ -68,7 +68,7 @@ def test_unknown_energy_to_full_soc_and_departure_take_the_site_fallbacks():
     core = _core()
     core.on_status(_status("wallbox", T0, departure=None, need=6.0, to_full=None, soc=None))
     tel = core.control_live(T0, VALID).telemetry
-    v, s = core.view, core.slot_of["wallbox"]
+    v, s = core.view, core.intake.slot_of["wallbox"]
     assert v.energy_to_full_kwh[s] == Config().fleet.battery_kwh  # an empty battery of the assumed size
     assert v.departure_min[s] == pytest.approx(core.clock.minutes(T0) + 8 * 60)  # the default stay
     assert tel.fallbacks == {"departure": 1, "energy_to_full": 1}
@@ -77,7 +77,7 @@ def test_unknown_energy_to_full_soc_and_departure_take_the_site_fallbacks():
     core = _core(config=need_only)
     core.on_status(_status("wallbox", T0, departure=None, need=6.0, to_full=None))
     core.control_live(T0, VALID)
-    s = core.slot_of["wallbox"]
+    s = core.intake.slot_of["wallbox"]
     assert core.view.energy_to_full_kwh[s] == 6.0
     assert core.view.departure_min[s] == pytest.approx(core.clock.minutes(T0) + 120)
     # The default stay runs from when the stay began, not from each status.

@@ -128,7 +128,7 @@ def test_a_joining_aggregator_recovers_the_fleet_view_from_the_station_queryable
     assert core.rejected.snapshot() == {}
     core._apply_pending()
     rep = st.fleet.report()
-    got = np.array([core.slot_of.get(e, -1) for e in st.ids[1:]])
+    got = np.array([core.intake.slot_of.get(e, -1) for e in st.ids[1:]])
     assert (got >= 0).all()
     assert np.array_equal(core.view.plugged[got], rep.plugged[1:])
     plugged = rep.plugged[1:]

@@ -106,7 +106,7 @@ def test_aggregator_learns_unseen_evs_and_grows():
     for i, ev in enumerate(["z-late", "a-early", "m-mid"]):  # three EVs for two slots, out of id order
         core.on_status(_status(ev, t0, t0 + 3600 * (i + 1), 5.0))
     out = core.on_tick(Tick(seq=0, time=t0, step=0, statuses=3))
-    assert core.view.n >= 3 and core.ids == ["z-late", "a-early", "m-mid"]
+    assert core.view.n >= 3 and core.intake.ids == ["z-late", "a-early", "m-mid"]
     assert core.view.tie_rank[:3].tolist() == [2, 0, 1]  # ties by id, not by arrival
     assert sorted(c.ev_id for _, c in out.commands) == ["a-early", "m-mid", "z-late"]
     assert all(c.power_kw == 5.0 for _, c in out.commands)  # uncontrolled

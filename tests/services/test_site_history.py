@@ -214,7 +214,7 @@ def test_a_restarted_recorder_goes_on_with_the_stays_still_open(tmp_path):
     assert len(rows) == 2
     assert rows["a"] == (t0, t0 + 3600, 10.0, 0.0, "served", 0)
     assert rows["b"] == (t0, t0 + 1800, 7.0, 3.0, "left_early", 1)
-    assert core.stays.began_min[core.slot_of["a"]] == (t0 - core.clock.epoch_s) / 60.0  # its plug-in, restored
+    assert core.stays.began_min[core.intake.slot_of["a"]] == (t0 - core.clock.epoch_s) / 60.0  # its plug-in, restored
 
 
 def test_a_station_that_went_quiet_and_came_back_keeps_its_stays(tmp_path):

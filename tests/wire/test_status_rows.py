@@ -210,11 +210,11 @@ def _core():
 def _view(core) -> dict[str, np.ndarray]:
     core._apply_pending()
     v = core.view
-    n = len(core.ids)
-    order = np.argsort(np.array(core.ids))
-    return {"ids": np.array(core.ids)[order], "plugged": v.plugged[:n][order],
+    n = len(core.intake.ids)
+    order = np.argsort(np.array(core.intake.ids))
+    return {"ids": np.array(core.intake.ids)[order], "plugged": v.plugged[:n][order],
             "needed": v.energy_needed_kwh[:n][order], "power": core.power[:n][order],
-            "source": np.array(core.source)[order]}
+            "source": np.array(core.intake.source)[order]}
 
 
 def test_rows_fold_into_the_view_as_the_messages_do() -> None:
@@ -255,7 +255,7 @@ def test_a_dead_stations_pending_rows_are_dropped() -> None:
     core.on_status_rows(batch)
     core.drop_sources({"wb-ev-1"})
     core._apply_pending()
-    assert core.view.plugged[core.slot_of["ev-2"]] and not core.view.plugged[core.slot_of["ev-1"]]
+    assert core.view.plugged[core.intake.slot_of["ev-2"]] and not core.view.plugged[core.intake.slot_of["ev-1"]]
 
 
 # -- commands: the same for `ChargeCommand` and the stations -------------------------------------------------------
