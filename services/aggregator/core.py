@@ -1,24 +1,28 @@
 """The aggregator's loop without the bus: messages in, commands and telemetry out.
 
-It drives `common.control.controller.Controller` with FleetSim's call order, tick by tick:
+It drives `common.control.controller.Controller` with FleetSim's call order, tick by tick (lockstep, `on_tick`):
 
     tick k:  statuses(k) → close step k−1 (fleet power from the statuses' `power_kw`, reward with
              the reference or the PV sample of k−1, PV sample k−1 observed) → close the day /
              begin the next (forecast from the PV sample of k) → departures of tick k counted →
              decide (control step) or admit arrivals → commands.
 
-So `evfleet up --speed 0` and `evfleet simulate` produce the same trajectory. The EVs are learned
-from their statuses: a slot per EV id, in order of first appearance (the simulator's id order);
-the view grows when an EV never seen appears. The purchased curve is what the aggregator was given
-(`ReferenceSchedule` messages, a file): it never reads the fleet's model. Departures, deadline
-misses, early leaves and overstays are measured from the statuses (`services.aggregator.stays`).
+So `evfleet up --speed 0` and `evfleet simulate` produce the same trajectory. Live (`control_live`,
+`admit_live`) makes the same Controller calls at wall-clock instants, on the latest status of every EV.
+
+The EVs are learned from their statuses (`services.aggregator.intake`: a slot per EV id, the three status
+formats held until the step applies them); the purchased curve is what the aggregator was given
+(`ReferenceSchedule` messages, a file): it never reads the fleet's model. A silent PV feed is held, then
+taken as 0 kW (`services.aggregator.pv_hold`); the commands go out per EV or per gateway's columns
+(`services.aggregator.charge_commands`). Departures, deadline misses, early leaves and overstays are measured
+from the statuses (`services.aggregator.stays`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -43,27 +47,14 @@ from common.wire.messages import (
     StatusRows,
     Telemetry,
     Tick,
-    f64_bytes,
-    u8_bytes,
 )
+from services.aggregator.charge_commands import Command, command_messages
 from services.aggregator.intake import StatusIntake
 from services.aggregator.pv_hold import PV_HOLD_MIN, held_pv_kw
 from services.aggregator.stays import Stays
 from services.clock import SimClock
 
 LIVE_DEFAULT_CLASS = 2  # PV case without any forecast: the middle weather class (our choice)
-
-
-class Command(NamedTuple):
-    """A `ChargeCommand`'s fields, built from validated state (the hot path: no model per EV)."""
-
-    v: int
-    seq: int
-    time: float
-    ev_id: str
-    power_kw: float
-    forced: bool
-    valid_until: float
 
 
 @dataclass
@@ -73,11 +64,12 @@ class StepOutput:
     commands: list[tuple[str | None, Command]] = field(default_factory=list)  # (gateway or None, cmd)
     columns: list[dict] = field(default_factory=list)  # ChargeCommandColumns field maps, one per columnar gateway
 
+    telemetry: Telemetry | None = None
+    day_summary: DaySummary | None = None
+
     @property
     def n_commands(self) -> int:
         return len(self.commands) + sum(len(c["ev_id"]) for c in self.columns)
-    telemetry: Telemetry | None = None
-    day_summary: DaySummary | None = None
 
 
 @dataclass
@@ -137,7 +129,6 @@ class AggregatorCore:
         self.commands: Commands | None = None
         self.action = 0
         self._row: dict[str, int] = {}
-        self._columns: list[dict] = []
         self._live_pv: PVSample | None = None  # live: the latest PV sample
         self._seq = 0
         self._day = -1
@@ -158,7 +149,16 @@ class AggregatorCore:
     def view(self) -> FleetView:
         return self.control.view
 
-    # -- inputs ------------------------------------------------------------------------------
+    def use_drivers(self, drivers: StayPredictor | None) -> None:
+        """Plan departures with another driver model from the next decision on (None: the declared ones): a
+        model promoted while the site runs brings its own (`services.aggregator.autonomy`)."""
+        beliefs = None
+        if drivers is not None:
+            d = self.config.drivers
+            beliefs = DepartureBeliefs(drivers, d.quantile, self.calendar, self.view.n, d.priority_quantile)
+        self.control.set_beliefs(beliefs)
+
+    # -- inputs -----------------------------------------------------------------------------------------------
 
     def on_status(self, msg: EVStatus, gateway: str | None = None) -> None:
         self.intake.on_status(msg, gateway)
@@ -207,16 +207,7 @@ class AggregatorCore:
         """Whether the curve lacks any of steps k … k+n−1 (always False in the PV case)."""
         return self.reference is not None and not self.reference.covers(k, n)
 
-    def _flag_reference(self, k: int) -> None:
-        """Telemetry says when the control step runs without a purchased curve (it then follows 0 kW)."""
-        if self.reference is None:
-            return
-        if self.reference.covers(k, self.spc):
-            self.flags.pop("reference", None)
-        else:
-            until = self.reference.known_until(k)
-            self.flags["reference"] = ("no purchased curve for this control step: following 0 kW" if until == k else
-                                       "the purchased curve ends within this control step: 0 kW after it")
+    # -- statuses into the view -------------------------------------------------------------------------------
 
     def _grow(self, n: int) -> None:
         m = self.view.n
@@ -259,7 +250,7 @@ class AggregatorCore:
         if self.history is not None:
             self.history.statuses(self, idx, was, at_min, needed)
 
-    # -- the tick -------------------------------------------------------------------------------
+    # -- lockstep: the tick -----------------------------------------------------------------------------------
 
     def needs_pv(self, tick: Tick) -> bool:
         """Lockstep: a PV-case tick waits for the PV sample of its step (the closing tick only when learning:
@@ -299,10 +290,7 @@ class AggregatorCore:
             self._flag_reference(k)
             d = self.control.decide(now)
             self._finish_learning(d)
-            self.decision = d
-            self.action = int(self.policy.act(d))
-            self.commands = self.control.command(d, self.action)
-            self._flex = band_kw(d.sets, self.view)
+            self._act(d)
             if self.on_transition is not None and self.observe is not None:
                 self._prev = (self._day, i // self.spc, self.observe(d), self.action)
             self._reward_acc = 0.0
@@ -312,186 +300,13 @@ class AggregatorCore:
         else:
             slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now))
         self._row = {"n_plugged": int(np.count_nonzero(self.view.plugged))}
-        self._columns: list[dict] = []
-        out.commands = self._commands_for(slots) if slots.size else []
-        out.columns = self._columns
+        if slots.size:
+            self._command(out, slots)
         for p in [s for s in self.pv if s < k - 1]:
             del self.pv[p]
         if self.reference is not None:
             self.reference.forget_before(k - self.spd)
         return out
-
-    def _take_ended(self) -> tuple[int, int, float]:
-        count, misses, shortfall = self._ended
-        self._ended = [0, 0, 0.0]
-        return int(count), int(misses), float(shortfall)
-
-    def _commands_for(self, slots: np.ndarray, now_s: float | None = None,
-                      until: float | None = None) -> list[tuple[str | None, Command]]:
-        assert self.commands is not None
-        if until is None or now_s is None:
-            assert self.decision is not None
-        if until is None:
-            until = self.clock.epoch(self.decision.now_min + self.validity_min)
-        on, forced, kw = self.commands.on, self.commands.forced, self.commands.power_kw
-        out = []
-        intake = self.intake
-        codes = intake.col_gw[slots]
-        columnar = codes >= 0
-        now = self.clock.epoch(self.decision.now_min) if now_s is None else now_s
-        if columnar.any():
-            for code in np.unique(codes[columnar]).tolist():
-                sel = slots[codes == code]
-                self._seq += 1
-                self._columns.append({
-                    "v": 1, "seq": self._seq, "time": now, "gateway_id": intake.col_names[code],
-                    "ev_id": [intake.ids[s] for s in sel.tolist()],
-                    "power_kw": f64_bytes(np.where(on[sel], kw[sel], 0.0)), "forced": u8_bytes(forced[sel]),
-                    "valid_until": f64_bytes(np.full(sel.size, until)),
-                })
-            slots = slots[~columnar]
-        ids, gateway = intake.ids, intake.gateway
-        seq = self._seq
-        for s, is_on, is_forced, p in zip(slots.tolist(), on[slots].tolist(), forced[slots].tolist(),
-                                         kw[slots].tolist(), strict=True):
-            seq += 1
-            out.append((gateway[s], Command(1, seq, now, ids[s], p if is_on else 0.0, is_forced, until)))
-        self._seq = seq
-        return out
-
-    # -- live (wall clock, no tick) ---------------------------------------------------------------
-
-    def on_pv_live(self, msg: PVSample) -> None:
-        """Live: a PV sample is history as soon as it arrives (feeds publish an interval once it has ended)."""
-        self.control.observe_pv(msg.power_kw)
-        self._live_pv = msg
-        if self.history is not None:
-            self.history.pv(self, msg)
-
-    def use_drivers(self, drivers: StayPredictor | None) -> None:
-        """Plan departures with another driver model from the next decision on (None: the declared ones): a
-        model promoted while the site runs brings its own (`services.aggregator.autonomy`)."""
-        beliefs = None
-        if drivers is not None:
-            d = self.config.drivers
-            beliefs = DepartureBeliefs(drivers, d.quantile, self.calendar, self.view.n, d.priority_quantile)
-        self.control.set_beliefs(beliefs)
-
-    def _live_day(self, now_min: int) -> None:
-        """Live: the local day and its forecast class, and the plant the PV features assume."""
-        day = self.calendar.day_of_min(now_min)
-        pv = self._live_pv
-        forecast = pv.weather_class if pv is not None else None
-        if self.case is Case.pv and forecast is None:
-            forecast = LIVE_DEFAULT_CLASS  # no forecast yet (no feed, or one without it): assume partly cloudy
-        if self.case is Case.pv:
-            # The site's plant: the configured size, else per EV of those the stations report, never the
-            # simulated fleet's size.
-            pv_cfg = self.config.pv
-            kwp = pv_cfg.plant_kwp if pv_cfg.plant_kwp is not None else pv_cfg.kwp_per_ev * len(self.intake.ids)
-            if kwp != self.control.plant_kwp:
-                self.control.plant_kwp = kwp
-                self.control._clear_sky = None
-        if day != self._day or forecast != self.control.forecast_class:
-            self._day = day
-            self.control.begin_day(day, forecast)
-
-    def control_live(self, now_s: float, validity_s: float) -> StepOutput:
-        """Live: one control step at wall time `now_s` on the latest status of every EV.
-
-        The same Controller calls as a lockstep control step (decide → act → command every plugged
-        EV); the telemetry's figures are those of the instant (latest reported power, the reference
-        or the latest PV sample), and commands are valid for `validity_s` seconds.
-        """
-        self._apply_pending(keep_power=True)
-        now_min = int(self.clock.minutes(now_s) // 1)
-        self._live_day(now_min)
-        k = now_min // self.step_min
-        self._flag_reference(k)
-        d = self.control.decide(now_min)
-        self.decision = d
-        self.action = int(self.policy.act(d))
-        self.commands = self.control.command(d, self.action)
-        self._flex = band_kw(d.sets, self.view)
-        self._live_until = now_s + validity_s
-        out = StepOutput()
-        self._columns = []
-        out.commands = self._commands_for(np.flatnonzero(self.commands.commanded), now_s, self._live_until)
-        out.columns = self._columns
-        fleet_kw = float(self.power.sum())
-        charging = self.power > 0
-        signal = self._live_pv_kw(now_s) if self.case is Case.pv else self.control.reference_at(now_min)
-        out.telemetry = self._telemetry(now_s, max(0, k), fleet_kw, signal,
-                                        float(reward(self.case, fleet_kw, signal)),
-                                        int(np.count_nonzero(charging & self.commands.forced)),
-                                        int(np.count_nonzero(self.view.plugged)), int(np.count_nonzero(charging)))
-        if self.reference is not None:
-            self.reference.forget_before(k - self.spd)
-        return out
-
-    def admit_live(self, now_s: float, validity_s: float) -> StepOutput:
-        """Live, between decisions: an EV that has just plugged in gets its command at once — idle until the
-        next decision, or at full power when it is already critical — never the stations' fail-safe."""
-        self._apply_pending(keep_power=True)
-        out = StepOutput()
-        if self.commands is None:
-            self.commands = self.control.no_commands()
-        new = self.view.plugged & ~self.commands.commanded
-        if not new.any():
-            return out
-        now_min = int(self.clock.minutes(now_s) // 1)
-        self._live_day(now_min)
-        slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now_min))
-        until = self._live_until if self._live_until is not None and self._live_until > now_s else now_s + validity_s
-        self._columns = []
-        out.commands = self._commands_for(slots, now_s, until)
-        out.columns = self._columns
-        return out
-
-    def _telemetry(self, time_s: float, step: int, fleet_kw: float, signal: float, r: float, forced: int,
-                   n_plugged: int, n_charging: int) -> Telemetry:
-        d = self.decision
-        assert d is not None
-        t = self.stays.total
-        self._seq += 1
-        limit = self.limit_kw
-        return Telemetry(
-            seq=self._seq, time=time_s, step=step, day=max(0, self._day),
-            state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
-            n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
-            pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced, n_plugged=n_plugged,
-            n_charging=n_charging, policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
-            departures=t.departures, deadline_misses=t.deadline_misses, shortfall_kwh=t.shortfall_kwh,
-            left_early=t.left_early, left_early_kwh=t.left_early_kwh, overstays=t.overstays,
-            fallbacks=self.stays.fallbacks(self.view.plugged),
-            capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
-            headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
-            band_max_kw=self._flex[1], not_following=self._flagged(self.view.not_following),
-            not_drawing=self._flagged(self.view.not_drawing), fixed_kw=d.sets.fixed_kw, learning=dict(self.learning),
-        )
-
-    def _flagged(self, flag: np.ndarray) -> list[str]:
-        """The stations of the plugged EVs the closed loop flags now, sorted (telemetry's first MAX_ENTRIES)."""
-        slots = np.flatnonzero(flag & self.view.plugged)
-        if not slots.size:
-            return []
-        ids, station_of = self.intake.ids, self.intake.station_of
-        return sorted({station_of.get(s, ids[s]) for s in slots.tolist()})[:MAX_ENTRIES]
-
-    def _live_pv_kw(self, now_s: float) -> float:
-        """Live: the latest PV sample's power, held while its feed is silent (`pv_hold.held_pv_kw`)."""
-        pv = self._live_pv
-        # A sample is due one interval after its end.
-        silent_min = 0.0 if pv is None else (now_s - (pv.time + 2 * pv.interval_s)) / 60.0
-        return self._held_pv(None if pv is None else pv.power_kw, silent_min)
-
-    def _held_pv(self, last_kw: float | None, silent_min: float) -> float:
-        kw, flag = held_pv_kw(last_kw, silent_min, self.pv_hold_min)
-        if flag is None:
-            self.flags.pop("pv", None)
-        else:
-            self.flags["pv"] = flag
-        return kw
 
     def _begin_day(self, day: int, k: int) -> None:
         self._day = day
@@ -540,6 +355,11 @@ class AggregatorCore:
         summary = self.records.close_day() if i == self.calendar.steps_in_day(day) - 1 else None
         return tel, summary
 
+    def _take_ended(self) -> tuple[int, int, float]:
+        count, misses, shortfall = self._ended
+        self._ended = [0, 0, 0.0]
+        return int(count), int(misses), float(shortfall)
+
     def _finish_learning(self, nxt: Decision | None) -> None:
         """Emit the transition of the control step that just ended (s' = the new decision's state)."""
         if self._prev is None or self.on_transition is None:
@@ -555,3 +375,154 @@ class AggregatorCore:
     def result(self) -> SimResult:
         """The run's records (the days this core saw, so a partial first day after a restart)."""
         return self.records.result(self.policy.name, self.expected_daily_kwh)
+
+    # -- live: wall clock, no tick ----------------------------------------------------------------------------
+
+    def on_pv_live(self, msg: PVSample) -> None:
+        """Live: a PV sample is history as soon as it arrives (feeds publish an interval once it has ended)."""
+        self.control.observe_pv(msg.power_kw)
+        self._live_pv = msg
+        if self.history is not None:
+            self.history.pv(self, msg)
+
+    def _live_day(self, now_min: int) -> None:
+        """Live: the local day and its forecast class, and the plant the PV features assume."""
+        day = self.calendar.day_of_min(now_min)
+        pv = self._live_pv
+        forecast = pv.weather_class if pv is not None else None
+        if self.case is Case.pv and forecast is None:
+            forecast = LIVE_DEFAULT_CLASS  # no forecast yet (no feed, or one without it): assume partly cloudy
+        if self.case is Case.pv:
+            # The site's plant: the configured size, else per EV of those the stations report, never the
+            # simulated fleet's size.
+            pv_cfg = self.config.pv
+            kwp = pv_cfg.plant_kwp if pv_cfg.plant_kwp is not None else pv_cfg.kwp_per_ev * len(self.intake.ids)
+            if kwp != self.control.plant_kwp:
+                self.control.plant_kwp = kwp
+                self.control._clear_sky = None
+        if day != self._day or forecast != self.control.forecast_class:
+            self._day = day
+            self.control.begin_day(day, forecast)
+
+    def control_live(self, now_s: float, validity_s: float) -> StepOutput:
+        """Live: one control step at wall time `now_s` on the latest status of every EV.
+
+        The same Controller calls as a lockstep control step (decide → act → command every plugged
+        EV); the telemetry's figures are those of the instant (latest reported power, the reference
+        or the latest PV sample), and commands are valid for `validity_s` seconds.
+        """
+        self._apply_pending(keep_power=True)
+        now_min = int(self.clock.minutes(now_s) // 1)
+        self._live_day(now_min)
+        k = now_min // self.step_min
+        self._flag_reference(k)
+        d = self.control.decide(now_min)
+        self._act(d)
+        assert self.commands is not None
+        self._live_until = now_s + validity_s
+        out = StepOutput()
+        self._command(out, np.flatnonzero(self.commands.commanded), now_s, self._live_until)
+        fleet_kw = float(self.power.sum())
+        charging = self.power > 0
+        signal = self._live_pv_kw(now_s) if self.case is Case.pv else self.control.reference_at(now_min)
+        out.telemetry = self._telemetry(now_s, max(0, k), fleet_kw, signal,
+                                        float(reward(self.case, fleet_kw, signal)),
+                                        int(np.count_nonzero(charging & self.commands.forced)),
+                                        int(np.count_nonzero(self.view.plugged)), int(np.count_nonzero(charging)))
+        if self.reference is not None:
+            self.reference.forget_before(k - self.spd)
+        return out
+
+    def admit_live(self, now_s: float, validity_s: float) -> StepOutput:
+        """Live, between decisions: an EV that has just plugged in gets its command at once — idle until the
+        next decision, or at full power when it is already critical — never the stations' fail-safe."""
+        self._apply_pending(keep_power=True)
+        out = StepOutput()
+        if self.commands is None:
+            self.commands = self.control.no_commands()
+        new = self.view.plugged & ~self.commands.commanded
+        if not new.any():
+            return out
+        now_min = int(self.clock.minutes(now_s) // 1)
+        self._live_day(now_min)
+        slots = np.flatnonzero(self.control.admit_arrivals(self.commands, now_min))
+        until = self._live_until if self._live_until is not None and self._live_until > now_s else now_s + validity_s
+        self._command(out, slots, now_s, until)
+        return out
+
+    def _live_pv_kw(self, now_s: float) -> float:
+        """Live: the latest PV sample's power, held while its feed is silent (`pv_hold.held_pv_kw`)."""
+        pv = self._live_pv
+        # A sample is due one interval after its end.
+        silent_min = 0.0 if pv is None else (now_s - (pv.time + 2 * pv.interval_s)) / 60.0
+        return self._held_pv(None if pv is None else pv.power_kw, silent_min)
+
+    # -- what both loops say: decisions, commands, telemetry, flags -------------------------------------------
+
+    def _act(self, d: Decision) -> None:
+        """The policy's action on decision `d`, and the commands it makes."""
+        self.decision = d
+        self.action = int(self.policy.act(d))
+        self.commands = self.control.command(d, self.action)
+        self._flex = band_kw(d.sets, self.view)
+
+    def _command(self, out: StepOutput, slots: np.ndarray, now_s: float | None = None,
+                 until: float | None = None) -> None:
+        """The commands of `slots` into `out`; by default at the decision's time, valid a little over a control step."""
+        assert self.commands is not None
+        if until is None or now_s is None:
+            assert self.decision is not None
+        if until is None:
+            until = self.clock.epoch(self.decision.now_min + self.validity_min)
+        now = self.clock.epoch(self.decision.now_min) if now_s is None else now_s
+        out.commands, out.columns, self._seq = command_messages(self.commands, slots, self.intake, now, until,
+                                                                self._seq)
+
+    def _telemetry(self, time_s: float, step: int, fleet_kw: float, signal: float, r: float, forced: int,
+                   n_plugged: int, n_charging: int) -> Telemetry:
+        d = self.decision
+        assert d is not None
+        t = self.stays.total
+        self._seq += 1
+        limit = self.limit_kw
+        return Telemetry(
+            seq=self._seq, time=time_s, step=step, day=max(0, self._day),
+            state=dict(zip(d.features, d.state.tolist(), strict=True)), action=self.action, n_min=d.n_min,
+            n_max=d.n_max, fleet_kw=fleet_kw, reference_kw=None if self.case is Case.pv else signal,
+            pv_kw=signal if self.case is Case.pv else None, reward=r, forced=forced, n_plugged=n_plugged,
+            n_charging=n_charging, policy=self.policy.name, rejected=self.rejected.snapshot(), flags=dict(self.flags),
+            departures=t.departures, deadline_misses=t.deadline_misses, shortfall_kwh=t.shortfall_kwh,
+            left_early=t.left_early, left_early_kwh=t.left_early_kwh, overstays=t.overstays,
+            fallbacks=self.stays.fallbacks(self.view.plugged),
+            capped=self.commands.n_capped if self.commands is not None else 0, max_kw=limit,
+            headroom_kw=None if limit is None else limit - fleet_kw, band_min_kw=self._flex[0],
+            band_max_kw=self._flex[1], not_following=self._flagged(self.view.not_following),
+            not_drawing=self._flagged(self.view.not_drawing), fixed_kw=d.sets.fixed_kw, learning=dict(self.learning),
+        )
+
+    def _flagged(self, flag: np.ndarray) -> list[str]:
+        """The stations of the plugged EVs the closed loop flags now, sorted (telemetry's first MAX_ENTRIES)."""
+        slots = np.flatnonzero(flag & self.view.plugged)
+        if not slots.size:
+            return []
+        ids, station_of = self.intake.ids, self.intake.station_of
+        return sorted({station_of.get(s, ids[s]) for s in slots.tolist()})[:MAX_ENTRIES]
+
+    def _flag_reference(self, k: int) -> None:
+        """Telemetry says when the control step runs without a purchased curve (it then follows 0 kW)."""
+        if self.reference is None:
+            return
+        if self.reference.covers(k, self.spc):
+            self.flags.pop("reference", None)
+        else:
+            until = self.reference.known_until(k)
+            self.flags["reference"] = ("no purchased curve for this control step: following 0 kW" if until == k else
+                                       "the purchased curve ends within this control step: 0 kW after it")
+
+    def _held_pv(self, last_kw: float | None, silent_min: float) -> float:
+        kw, flag = held_pv_kw(last_kw, silent_min, self.pv_hold_min)
+        if flag is None:
+            self.flags.pop("pv", None)
+        else:
+            self.flags["pv"] = flag
+        return kw

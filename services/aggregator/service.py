@@ -47,7 +47,8 @@ from common.wire.messages import (
     decode,
     pack,
 )
-from services.aggregator.core import AggregatorCore, Command, StepOutput
+from services.aggregator.charge_commands import Command
+from services.aggregator.core import AggregatorCore, StepOutput
 from services.reference_feed.curve import Curve, CurveFeeder
 
 SERVICE = "aggregator"

@@ -56,6 +56,19 @@ def test_live_pv_is_held_then_zero():
     assert core._live_pv_kw(1000.0 + 1200 + (PV_HOLD_MIN + 1) * 60) == 0.0 and "0 kW" in core.flags["pv"]
 
 
+def test_lockstep_and_live_hold_pv_by_one_rule():
+    """The same silence gives the same power and the same flag in both loops (`pv_hold.held_pv_kw`)."""
+    for silent in (30, PV_HOLD_MIN + 10):
+        lock = AggregatorCore(Config().with_fleet_size(4), Case.pv, make_policy("greedy"), None)
+        lock.on_pv(_sample(10, lock, 40.0))
+        lock._pv_at(10)
+        lock_kw = lock._pv_at(10 + int(silent // lock.step_min)).power_kw
+        live = AggregatorCore(Config().with_fleet_size(4), Case.pv, make_policy("greedy"), None)
+        live.on_pv_live(PVSample(seq=1, time=1000.0, feed_id="site", power_kw=40.0, interval_s=600.0))
+        live_kw = live._live_pv_kw(1000.0 + 1200 + silent * 60)
+        assert (lock_kw, lock.flags["pv"]) == (live_kw, live.flags["pv"]), silent
+
+
 def _run(tmp_path: Path, agg_args: list[str], case: str, kill_pv_at: int | None = None,
          days: int = 1) -> tuple[list[dict], int]:
     """Router, aggregator, PV feed and stations as processes; returns (telemetry seen, aggregator exit code)."""

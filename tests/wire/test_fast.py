@@ -223,7 +223,7 @@ def test_pack_makes_msgpacks_bytes(obj: Any) -> None:
 @FUZZ
 @given(cmd=charge_commands())
 def test_a_command_payload_is_the_bytes_of_its_map(cmd: ChargeCommand) -> None:
-    from services.aggregator.core import Command
+    from services.aggregator.charge_commands import Command
 
     fields = cmd.model_dump()
     assert list(Command._fields) == list(fields)  # the aggregator's tuple is the model's order
