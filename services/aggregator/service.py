@@ -38,7 +38,8 @@ from common.wire.columns import EVStatusColumns
 from common.wire.fast import command_payload
 from common.wire.messages import EVStatus, EVStatusBatch, MessageError, PVSample, ReferenceSchedule, Tick, decode, pack
 from common.wire.rows import StatusRows
-from services.aggregator.core import AggregatorCore, Command, StepOutput
+from services.aggregator.charge_commands import Command
+from services.aggregator.core import AggregatorCore, StepOutput
 from services.reference_feed.curve import Curve, CurveFeeder
 
 SERVICE = "aggregator"
