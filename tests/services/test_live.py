@@ -151,7 +151,9 @@ def test_the_closed_loops_flags_reach_the_view_the_commands_and_telemetry():
     out = core.control_live(now, validity_s=90.0)
     (cols,) = out.columns
     kw = dict(zip(cols["ev_id"], np.frombuffer(cols["power_kw"]).tolist(), strict=True))
-    assert kw == {"a": 5.0, "b": 0.0, "c": 0.0}  # 16 kW bought, 11 drawn regardless: a takes the 5 left
+    # 16 kW bought, 11 drawn regardless: a takes the 5 left (to float noise: the curve is read on the site's grid
+    # from a wall-clock `now`, and at some instants the 16 kW comes back as 16.000000000000007)
+    assert kw == pytest.approx({"a": 5.0, "b": 0.0, "c": 0.0}, abs=1e-9)
     t = out.telemetry
     assert (t.not_following, t.not_drawing, t.fixed_kw, t.n_max) == (["CP-3"], ["CP-2"], 11.0, 1)
     assert t.band_min_kw == 11.0 and t.band_max_kw == 22.0
