@@ -13,6 +13,8 @@ For every case and training seed (100 EVs, `Config(seed=S)`) it trains the defau
   load, ramp — `no_ref` (ref_next_h_kwh, ref_block_kwh, ref_day_kwh), `no_due` (due_block_kwh,
   due_1h_kwh, due_2h_kwh, due_4h_kwh), `no_need_room` (need_kwh, room_kwh); pv — `no_pv_latest`
   (pv_latest_kw), `no_clear_sky` (clear_sky_rest_kwh), `no_due` (due_1h/2h/4h_kwh), `no_need_room`;
+- `with_forecast` (pv): the full set plus the optional `forecast_rest_kwh` (the MPC's forecast of the PV
+  energy until midnight), which is in the state but not in the default set;
 - `absolute_action`: the full set, without the action relative to greedy (`relative_action=False`).
 - `no_post`: the full set, without the post-decision inputs (`post_decision=False`: the energy the action
   delivers this step and what it leaves of the need, room and due energies).
@@ -35,7 +37,7 @@ import json
 import statistics
 import time
 
-from common.control.state import all_feature_names
+from common.control.state import OPTIONAL_FEATURES, all_feature_names
 from common.learn.fqi import FittedQIteration
 from common.learn.training import evaluate, train
 from common.model.config import Case, Config
@@ -56,7 +58,8 @@ PV_GROUPS: dict[str, tuple[str, ...]] = {
     "no_due": ("due_1h_kwh", "due_2h_kwh", "due_4h_kwh"),
     "no_need_room": ("need_kwh", "room_kwh"),
 }
-ALL_VARIANTS = ("full", "paper", *dict.fromkeys([*TRACKING_GROUPS, *PV_GROUPS]), "absolute_action", "no_post")
+ALL_VARIANTS = ("full", "paper", *dict.fromkeys([*TRACKING_GROUPS, *PV_GROUPS]), "absolute_action", "no_post",
+                "with_forecast")
 
 
 def groups(case: Case) -> dict[str, tuple[str, ...]]:
@@ -73,6 +76,11 @@ def variant_params(name: str, case: Case, base: dict) -> tuple[dict | None, str]
         return {**base, "relative_action": False}, ""
     if name == "no_post":
         return {**base, "post_decision": False}, ""
+    if name == "with_forecast":
+        if case is not Case.pv:
+            return None, "a pv variant"
+        full = set(FittedQIteration(**base).feature_names(case)) | set(OPTIONAL_FEATURES)
+        return {**base, "features": tuple(n for n in all_feature_names(case) if n in full)}, ""
     group = groups(case).get(name)
     if group is None:
         return None, f"not a {case.value} variant"

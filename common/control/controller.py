@@ -146,7 +146,8 @@ class Controller:
             signal = np.full(self.spc, self.pv.latest_kw())
             clear = self.clear_sky_kw()[i:]
             ahead = clear * self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1]
-            values += pv_ahead(self.pv.latest_kw(), clear, self.step_h)
+            values += pv_ahead(self.pv.latest_kw(), clear, self.step_h,
+                               self.config.pv.class_clear_sky_index[int(self.forecast_class) - 1])
             due = due_kwh_within(self.view, sets, self.step_min, DUE_WINDOWS_MIN)
         else:
             values = state_values(self.view, sets, self.config, self.case, minute_of_day=wall)

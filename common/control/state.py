@@ -21,7 +21,10 @@ BASE_FEATURES: tuple[str, ...] = ("t", "n_min", "n_max", "T", "Fr_ave", "Fr_2", 
 PV_FEATURES: tuple[str, ...] = ("I1", "I2")
 # Foresight (docs/design.md §4.1): what the signal ahead and the plugged fleet hold, beyond the paper's state.
 TRACKING_AHEAD: tuple[str, ...] = ("ref_next_h_kwh", "ref_block_kwh", "ref_day_kwh", "due_block_kwh")
-PV_AHEAD: tuple[str, ...] = ("pv_latest_kw", "clear_sky_rest_kwh")
+PV_AHEAD: tuple[str, ...] = ("pv_latest_kw", "clear_sky_rest_kwh", "forecast_rest_kwh")
+# In every decision's state but read by a learner only when its `features` name them: measured not to earn
+# a place in the default set (docs/results/features.md), kept so that the study can be run again.
+OPTIONAL_FEATURES: tuple[str, ...] = ("forecast_rest_kwh",)
 FLEET_AHEAD: tuple[str, ...] = ("need_kwh", "room_kwh", "due_1h_kwh", "due_2h_kwh", "due_4h_kwh")
 DUE_HOURS: tuple[float, ...] = (1.0, 2.0, 4.0)
 DUE_WINDOWS_MIN: tuple[float, ...] = tuple(h * 60.0 for h in DUE_HOURS)
@@ -44,6 +47,11 @@ def foresight_names(case: Case) -> tuple[str, ...]:
 def all_feature_names(case: Case) -> tuple[str, ...]:
     """Every feature of a `Decision.state`: the paper's state, then the foresight features."""
     return feature_names(case) + foresight_names(case)
+
+
+def default_feature_names(case: Case) -> tuple[str, ...]:
+    """evfleet's learner's inputs (`features="evfleet"`): every feature of the state but the optional ones."""
+    return tuple(n for n in all_feature_names(case) if n not in OPTIONAL_FEATURES)
 
 
 def whole_steps_min(energy_kwh: np.ndarray, power_kw: np.ndarray, step_min: int) -> np.ndarray:
@@ -264,9 +272,11 @@ def tracking_ahead(reference_ahead_kw: np.ndarray, step_h: float, due_block_kwh:
             float(due_block_kwh)]
 
 
-def pv_ahead(latest_kw: float, clear_sky_rest_kw: np.ndarray, step_h: float) -> list[float]:
-    """(pv_latest_kw, clear_sky_rest_kwh): the last PV sample, and the plant's clear-sky energy until midnight."""
-    return [float(latest_kw), float(np.sum(clear_sky_rest_kw) * step_h)]
+def pv_ahead(latest_kw: float, clear_sky_rest_kw: np.ndarray, step_h: float, index: float = 1.0) -> list[float]:
+    """(pv_latest_kw, clear_sky_rest_kwh, forecast_rest_kwh): the last PV sample, the plant's clear-sky energy
+    until midnight, and that energy times the day's forecast class's clear-sky index (the MPC's forecast)."""
+    rest = float(np.sum(clear_sky_rest_kw) * step_h)
+    return [float(latest_kw), rest, rest * float(index)]
 
 
 def due_kwh(view: FleetView, sets: FleetSets, step_min: int, within_min: float) -> float:

@@ -45,7 +45,7 @@ from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
 
 from common.control.beliefs import DRIVER_FEATURES
 from common.control.policy import Decision, Policy, PolicyStream
-from common.control.state import all_feature_names, feature_names
+from common.control.state import all_feature_names, default_feature_names, feature_names
 from common.learn.experience import Experience
 from common.learn.forest import FlatForest
 from common.learn.qfunction import QFunction, margin_for, post_columns, state_action_rows, window_bounds
@@ -262,7 +262,7 @@ class FittedQIteration:
         """The state features this learner reads in `case`."""
         extra = DRIVER_FEATURES if self.driver_features else ()
         if self.features == "evfleet":
-            return all_feature_names(case) + extra
+            return default_feature_names(case) + extra
         if self.features == "paper":
             return feature_names(case) + extra
         if isinstance(self.features, str):

@@ -130,3 +130,48 @@ def test_predicted_power_accounts_for_filling_up_and_leaving(config) -> None:
     order = priority_order(s, view).tolist()
     assert order == [1, 0, 2]  # laxity 10, 100, 300
     np.testing.assert_allclose(kw, [[0, 0], [5, 0], [8, 0], [13, 5]])
+
+
+def test_the_pv_forecast_feature_is_the_clear_sky_rest_at_the_forecast_class() -> None:
+    """`forecast_rest_kwh`: the plant's clear-sky energy until midnight times the day's forecast class's clear-sky
+    index (the MPC's forecast, docs/design.md §4.1); it moves with the class, `clear_sky_rest_kwh` does not."""
+    from common.control.state import all_feature_names
+    from common.model.config import Case, Config
+    from common.sim.simulator import FleetSim
+
+    cfg = Config(seed=1).with_fleet_size(6)  # its first three days' forecast classes: 3, 2, 1
+    names = all_feature_names(Case.pv)
+    sim = FleetSim(cfg, Case.pv)
+    d = sim.reset()
+    seen = set()
+    for _ in range(3 * 72):
+        state = dict(zip(names, d.state, strict=True))
+        cls = sim.control.forecast_class
+        index = cfg.pv.class_clear_sky_index[int(cls) - 1]
+        assert state["forecast_rest_kwh"] == pytest.approx(state["clear_sky_rest_kwh"] * index, rel=1e-12, abs=1e-12)
+        seen.add(cls)
+        d, _, _ = sim.step(d.n_max)
+    assert seen == {1, 2, 3} and len(names) == len(d.state)
+
+
+def test_the_forecast_is_optional_and_the_feature_study_can_add_it() -> None:
+    """In the state, not in evfleet's default inputs (models trained before read what they read); the study's
+    `with_forecast` variant is the default set plus it, in the state's order."""
+    import importlib.util
+    from pathlib import Path
+
+    from common.control.state import OPTIONAL_FEATURES, all_feature_names
+    from common.learn.fqi import FittedQIteration
+    from common.model.config import Case
+
+    default = FittedQIteration().feature_names(Case.pv)
+    assert "forecast_rest_kwh" in all_feature_names(Case.pv) and not set(OPTIONAL_FEATURES) & set(default)
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_features.py"
+    spec = importlib.util.spec_from_file_location("bench_features", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    params, _ = bench.variant_params("with_forecast", Case.pv, {})
+    names = params["features"]
+    assert [n for n in names if n != "forecast_rest_kwh"] == list(default) and "forecast_rest_kwh" in names
+    assert FittedQIteration(features=names).feature_names(Case.pv) == names
+    assert bench.variant_params("with_forecast", Case.load, {})[0] is None
