@@ -227,6 +227,17 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
         session.close()
 
 
+def undeclare_all(*entities: object) -> None:
+    """Undeclare what a service declared, at its end: each entity, None or a list of them (tokens, subscribers)."""
+    for e in entities:
+        if e is None:
+            continue
+        if isinstance(e, list | tuple):
+            undeclare_all(*e)
+        else:
+            e.undeclare()  # type: ignore[attr-defined]
+
+
 def settle_heap() -> None:
     """For a service about to enter its loop: what it has built so far (imports, models, configuration) is kept
     out of the garbage collector's walks from now on (`gc.freeze`). A step of 10,000 per-EV messages makes enough

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.model.config import Case, Config
-from common.wire.bus import BusConfig, Inbox, Keys, open_session, put, subscribe
+from common.wire.bus import BusConfig, Inbox, Keys, open_session, put, subscribe, undeclare_all
 from common.wire.columns import ChargeCommandColumns
 from common.wire.messages import ChargeCommand, ChargeCommandBatch, pack
 from services.charger_sim.service import SERVICE, LastStatuses, Stations, _drain
@@ -80,13 +80,6 @@ def run_live_stations(config: Config, bus: BusConfig, opts: LiveStationOptions) 
                 stats["statuses"] += len(items)
                 inbox.new_window(t_k)
         finally:
-            for t in tokens:
-                t.undeclare()
-            if reference is not None:
-                reference.undeclare()
-            queryable.undeclare()
-            for s in subs:
-                s.undeclare()
-    st.write_sessions(opts.days, opts.sessions_out)
-    stats["rejected"] = st.rejected.snapshot()
+            undeclare_all(tokens, reference, queryable, subs)
+    st.finish(opts.days, opts.sessions_out, stats)
     return stats

@@ -45,6 +45,7 @@ from common.wire.bus import (
     rows_on_own_keys,
     settle_heap,
     subscribe,
+    undeclare_all,
     wait_alive,
 )
 from common.wire.columns import ChargeCommandColumns, f64_bytes, u8_bytes
@@ -197,6 +198,11 @@ class Stations:
         self.fleet.tick()
         return kw
 
+    def finish(self, days: int, out_dir: Path | None, stats: dict) -> None:
+        """At the run's end: the sessions files (a replay) and the refusals into `stats`."""
+        self.write_sessions(days, out_dir)
+        stats["rejected"] = self.rejected.snapshot()
+
     def write_sessions(self, days: int, out_dir: Path | None) -> None:
         """A sessions replay: the real-driver figures of the run into `out_dir` (`sessions.csv`, `sessions.json`)."""
         if out_dir is not None and isinstance(self.fleet, SessionFleet):
@@ -316,19 +322,8 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                 if on_step is not None:
                     on_step(k, total)
         finally:
-            for t in tokens:
-                t.undeclare()
-            agg.undeclare()
-            clock_pub.undeclare()
-            if reference is not None:
-                reference.undeclare()
-            if status_pub is not None:
-                status_pub.undeclare()
-            queryable.undeclare()
-            for s in subs:
-                s.undeclare()
-    st.write_sessions(opts.days, opts.sessions_out)
-    stats["rejected"] = st.rejected.snapshot()
+            undeclare_all(tokens, agg, clock_pub, reference, status_pub, queryable, subs)
+    st.finish(opts.days, opts.sessions_out, stats)
     stats["accepted"] = inbox.accepted
     if latencies:
         ms = np.asarray(latencies) * 1000.0
