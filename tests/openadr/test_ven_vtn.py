@@ -166,7 +166,10 @@ def test_a_skewed_clock_moves_the_events_onto_ours_flagged(bus, ven):
         assert -902 <= offset <= -899  # the HTTP Date's whole seconds
         # The 4 kW over t0 + 2 steps … + 1 step of the VTN's clock, 900 s later on ours: across two of our steps.
         assert moved.start == t0 + 3 * STEP and moved.values_kw[0] + moved.values_kw[1] == pytest.approx(4.0)
-        assert moved.values_kw[0] == pytest.approx(4.0 * (-offset - 600) / 600)
+        # The event starts |offset| − 600 s into our step t0 + 3 steps and covers the rest of it (the test read the
+        # covered part as the uncovered one, which agrees only at exactly 900 s: it failed whenever the Date's whole
+        # seconds gave 899 or 901).
+        assert moved.values_kw[0] == pytest.approx(4.0 * (600 - (-offset - 600)) / 600)
     assert ven.finish()["clock_skew"] == 1
 
 
