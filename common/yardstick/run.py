@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -89,6 +90,7 @@ class PolicyRun:
     soc: np.ndarray | None = None  # (control steps of the reported days, n_evs), at each decision
     simulated: bool = True
     drivers: dict | None = None  # a sessions replay: the real-driver figures of the reported days (§9.6)
+    decision_ms: float | None = None  # median wall time of the policy's decision on the reported days
 
     @property
     def total_reward(self) -> float:
@@ -107,10 +109,14 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
     decision = sim.reset()
     warmup = control_steps(config, warmup_days)
     socs: list[np.ndarray] = []
-    for k in range(control_steps(config, warmup_days + days)):
+    took = np.empty(control_steps(config, warmup_days + days))  # each decision's time (`policy.act`), s
+    for k in range(took.size):
         if record_soc and k >= warmup:
             socs.append(sim.fleet.soc.copy())
-        decision, _, _ = sim.step(policy.act(decision))
+        t0 = time.perf_counter()
+        action = policy.act(decision)
+        took[k] = time.perf_counter() - t0
+        decision, _, _ = sim.step(action)
     kept = sim.days[warmup_days:]
     trace = {c: np.concatenate([t[c] for t in sim.traces[warmup_days:]]) for c in TRACE_COLUMNS}
     p = config.fleet.charge_power_kw
@@ -127,6 +133,7 @@ def run_policy(config: Config, case: Case, policy: Policy, days: int, name: str 
         fleet_kw=trace["fleet_kw"], signal_kw=trace["signal_kw"], forced_kw=trace["forced"] * p,
         n_max_kw=trace["n_max"] * p, horizon_reward=float(sum(d.reward for d in sim.days)),
         soc=np.array(socs) if record_soc else None, drivers=drivers,
+        decision_ms=1000.0 * float(np.median(took[warmup:])) if took.size > warmup else None,
     )
 
 
@@ -191,7 +198,7 @@ class PolicyRow:
     on_off_multiple: float | None  # tracking: squared error / the on/off bound's (PV: None)
     vs_greedy_mean: float | None  # paired per-day difference to greedy (reward, or PV utilisation)
     vs_greedy_std: float | None
-    decision_ms: float | None  # median time of a decision (policies that measure it: mpc)
+    decision_ms: float | None  # median wall time of a decision on the reported days (None: an oracle's schedule)
     horizon_reward: float
 
     def as_dict(self) -> dict:
@@ -331,7 +338,6 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
         gap = float(cont.objective - sol.objective)
         runs["oracle_on_off"] = on_off_bound_run(sol, config)
         runs["oracle_on_off_schedule"] = _schedule_run(sol, config)
-    timing: dict[str, float] = {}
     contenders: list[tuple[str, Policy, StayPredictor | None]] = [
         *((n, p, drivers) for n, p in driver_policies.items()), *((n, p, None) for n, p in policies.items())]
     for b in baselines:
@@ -341,14 +347,11 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
     for name, pol, drv in contenders:
         starting(name)
         runs[name] = run_policy(config, case, pol, days, name, record_soc, drv)
-        solve = getattr(pol, "solve_seconds", None)
-        if solve:
-            timing[name] = 1000.0 * float(np.median(solve))
     if on_progress is not None:
         on_progress("done", done, total)
     oracle = runs["oracle"]
     on_off_run, greedy = runs.get("oracle_on_off"), runs.get("greedy")
-    rows = [summarise(r, oracle, on_off_run, greedy, timing.get(n)) for n, r in runs.items()]
+    rows = [summarise(r, oracle, on_off_run, greedy, r.decision_ms) for r in runs.values()]
     tol = 1e-6 * max(1.0, abs(cont.objective))
     bound = cont.objective
     violations = [n for n, r in runs.items() if n != "oracle" and r.horizon_reward > bound + tol]

@@ -42,6 +42,43 @@ def _fmt(x: float | None, spec: str = ",.1f") -> str:
     return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
 
+BOUND_ROWS = ("oracle", "oracle_on_off", "oracle_on_off_schedule")  # not contenders: what they are measured by
+
+
+def split_rows(ev: CaseEvaluation) -> tuple[list, list]:
+    """(the bounds in their order, the contenders best first: the reward, or PV utilisation in the PV case)."""
+    bounds = [r for r in ev.rows if r.name in BOUND_ROWS]
+    key = (lambda r: r.pv_utilisation_mean) if ev.case is Case.pv else (lambda r: r.reward_mean)
+    contenders = sorted((r for r in ev.rows if r.name not in BOUND_ROWS),
+                        key=lambda r: -math.inf if key(r) is None else key(r), reverse=True)
+    return bounds, contenders
+
+
+def is_tie(mean: float, std: float, n: int) -> bool:
+    """A paired mean difference within its noise: |mean| ≤ 2 standard errors (std over the n days)."""
+    return abs(mean) <= 2.0 * std / math.sqrt(max(n, 1))
+
+
+def _row_cells(r, pv: bool, days: int) -> list[str]:
+    cells = [r.name, f"{_fmt(r.reward_mean)} ± {_fmt(r.reward_std)}"]
+    scale = 100.0 if pv else 1.0
+    if pv:
+        cells.append(f"{_fmt(r.pv_utilisation_mean, '.1%')} ± {_fmt(r.pv_utilisation_std, '.1%')}")
+        cells.append(_fmt(r.share_of_oracle, ".1%"))
+    else:
+        cells.append("—" if r.on_off_multiple is None else f"{r.on_off_multiple:.2f}×")
+    if r.name == "greedy":
+        delta = "0"
+    elif r.vs_greedy_mean is None:
+        delta = "—"
+    else:
+        m, sd = scale * r.vs_greedy_mean, scale * r.vs_greedy_std
+        delta = f"{m:+.2f} ± {sd:.2f}" if pv else f"{m:+,.0f} ± {sd:,.0f}"
+        if r.name not in BOUND_ROWS and is_tie(m, sd, days):
+            delta += " (tie)"
+    return [*cells, delta, _fmt(r.forced_per_day), str(r.deadline_misses), _fmt(r.decision_ms, ".2f")]
+
+
 def format_markdown(ev: CaseEvaluation) -> str:
     pv = ev.case is Case.pv
     unit = "kW·steps (Σ min(PV, P))" if pv else "kW² (−Σ (P_ref − P)²)"
@@ -58,19 +95,13 @@ def format_markdown(ev: CaseEvaluation) -> str:
             "share of oracle" if pv else "× on/off bound's error",
             "Δ greedy", "forced EV-steps / day", "deadline misses", "decision ms"]
     head = [h for h in head if h is not None]
-    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in ev.rows:
-        cells = [r.name, f"{_fmt(r.reward_mean)} ± {_fmt(r.reward_std)}"]
-        if pv:
-            cells.append(f"{_fmt(r.pv_utilisation_mean, '.1%')} ± {_fmt(r.pv_utilisation_std, '.1%')}")
-            cells.append(_fmt(r.share_of_oracle, ".1%"))
-            delta = "—" if r.vs_greedy_mean is None else f"{100 * r.vs_greedy_mean:+.2f} ± {100 * r.vs_greedy_std:.2f}"
-        else:
-            cells.append("—" if r.on_off_multiple is None else f"{r.on_off_multiple:.2f}×")
-            delta = "—" if r.vs_greedy_mean is None else f"{r.vs_greedy_mean:+,.0f} ± {r.vs_greedy_std:,.0f}"
-        cells += ["0" if r.name == "greedy" else delta, _fmt(r.forced_per_day), str(r.deadline_misses),
-                  _fmt(r.decision_ms, ".1f")]
-        lines.append("| " + " | ".join(cells) + " |")
+    bounds, contenders = split_rows(ev)
+    lines.append(f"Bounds, then the contenders best first. A Δ greedy within its noise (|mean| ≤ 2 std / √days, "
+                 f"{_plural(ev.days, 'day')} here) is a tie. Decision ms: the median wall time of a decision.")
+    for title, rows in (("Bounds", bounds), ("Contenders", contenders)):
+        if rows:
+            lines += ["", f"**{title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            lines += ["| " + " | ".join(_row_cells(r, pv, ev.days)) + " |" for r in rows]
     lines.append("")
     if ev.on_off_bound is not None:
         lines += on_off_lines(ev)

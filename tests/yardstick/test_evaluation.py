@@ -93,6 +93,28 @@ def test_no_policy_beats_the_continuous_oracle_on_the_same_days(case, tiny_model
     assert rows["latest"].forced_per_day > 0 and rows["oracle"].forced_per_day is None
 
 
+def test_results_md_puts_the_bounds_apart_sorts_the_contenders_names_ties_and_times_every_decision() -> None:
+    from common.yardstick.tables import BOUND_ROWS, is_tie, split_rows
+
+    ev = evaluate_policies(TINY.with_overrides(seed=1021), Case.load, 2, {})
+    md = format_markdown(ev)
+    bounds_at, contenders_at = md.index("**Bounds**"), md.index("**Contenders**")
+    table = md[contenders_at:].split("\n\n")[1].splitlines()[2:]  # the contenders' rows, in their order
+    names = [line.split("|")[1].strip() for line in table]
+    rewards = {r.name: r.reward_mean for r in ev.rows}
+    assert bounds_at < contenders_at and not set(names) & set(BOUND_ROWS)
+    assert names == sorted(names, key=lambda n: -rewards[n]) and set(names) == set(rewards) - set(BOUND_ROWS)
+    assert [r.name for r in split_rows(ev)[0]] == list(BOUND_ROWS)
+    rows = {r.name: r for r in ev.rows}
+    for line, name in zip(table, names, strict=True):  # a tie is said exactly when the difference is in its noise
+        r = rows[name]
+        tie = name != "greedy" and is_tie(r.vs_greedy_mean, r.vs_greedy_std, 2)
+        assert ("(tie)" in line) == tie, line
+        assert r.decision_ms is not None and r.decision_ms >= 0.0, name  # every contender's decision is timed
+    assert rows["oracle"].decision_ms is None
+    assert is_tie(5.0, 10.0, 4) and not is_tie(11.0, 10.0, 4) and is_tie(0.0, 0.0, 1)
+
+
 def test_run_policy_reports_the_days_after_the_warm_up_and_each_evs_soc() -> None:
     run = run_policy(TINY, Case.ramp, make_policy("uncontrolled"), 2)
     spc = TINY.time.controls_per_day
