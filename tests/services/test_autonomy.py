@@ -51,11 +51,16 @@ class Telemetry:
         with self._lock:
             self.items.append(msgpack.unpackb(sample.payload.to_bytes()))
 
-    def wait(self, until, timeout: float) -> dict:
+    def mark(self) -> int:
+        with self._lock:
+            return len(self.items)
+
+    def wait(self, until, timeout: float, since: int = 0) -> dict:
+        """The latest telemetry from the `since`-th on (a `mark`) that meets `until`."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._lock:
-                hit = next((t for t in reversed(self.items) if until(t)), None)
+                hit = next((t for t in reversed(self.items[since:]) if until(t)), None)
             if hit is not None:
                 return hit
             time.sleep(0.05)
@@ -131,11 +136,12 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
         assert promoted, (tmp_path / "agg.log").read_text()
         last = f"m{promoted[-1][1]}"
         tel.wait(lambda t: t["policy"] == f"fqi {last}", 10)  # the promoted model drives
+        mark = tel.mark()  # what follows the rollback: the model rolled back to may have driven before
         rb = _evfleet("model", "rollback", db_path)
         assert rb.returncode == 0, rb.stderr
         back = "greedy" if len(promoted) == 1 else f"m{promoted[-2][1]}"
         assert f"{back} drives again (was {last})" in rb.stdout
-        seen = tel.wait(lambda t: t["policy"] == ("greedy" if back == "greedy" else f"fqi {back}"), 10)
+        seen = tel.wait(lambda t: t["policy"] == ("greedy" if back == "greedy" else f"fqi {back}"), 10, mark)
         assert seen["learning"]["model"].startswith(f"{back} (rollback from {last}")
         agg.send_signal(signal.SIGTERM)
         assert agg.wait(30) == 130
