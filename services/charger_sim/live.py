@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.model.config import Case, Config
-from common.wire.bus import BusConfig, Inbox, Keys, open_session, put, subscribe, undeclare_all
+from common.wire.bus import BusConfig, Inbox, Keys, open_session, subscribe, undeclare_all
 from common.wire.columns import ChargeCommandColumns
-from common.wire.messages import ChargeCommand, ChargeCommandBatch, pack
-from services.charger_sim.service import SERVICE, LastStatuses, Stations, _drain
+from common.wire.messages import ChargeCommand, ChargeCommandBatch
+from services.charger_sim.service import SERVICE, LastStatuses, Stations, _drain, publish_per_ev
 from services.clock import SiteClock
 from services.reference_feed.service import ReferencePublisher
 
@@ -71,13 +71,8 @@ def run_live_stations(config: Config, bus: BusConfig, opts: LiveStationOptions) 
                 stats["departures"] += departed.count
                 stats["deadline_misses"] += departed.misses
                 stats["shortfall_kwh"] += departed.shortfall_kwh
-                fields = st.status_fields(seq)
-                seq += len(fields)
-                items = [(keys.status(f["ev_id"]), pack(f)) for f in fields]
-                last.items = items
-                for key, payload in items:
-                    put(session, key, payload)
-                stats["statuses"] += len(items)
+                seq, n = publish_per_ev(session, keys, st, seq, last)
+                stats["statuses"] += n
                 inbox.new_window(t_k)
         finally:
             undeclare_all(tokens, reference, queryable, subs)

@@ -211,6 +211,16 @@ class Stations:
             write_sessions_files(self.fleet, self.config, days, out_dir)
 
 
+def publish_per_ev(session, keys: Keys, st: Stations, seq: int, last: LastStatuses) -> tuple[int, int]:
+    """Every EV's status on its own key (the per-EV path), kept whole for the queryable: (next seq, statuses)."""
+    fields = st.status_fields(seq)
+    items = [(keys.status(f["ev_id"]), pack(f)) for f in fields]
+    last.items = items
+    for key, payload in items:
+        put(session, key, payload)
+    return seq + len(fields), len(items)
+
+
 class LastStatuses:
     """What was last published, for the queryable: (key, payload) pairs, swapped whole each step."""
 
@@ -283,13 +293,7 @@ def run_charger_sim(config: Config, bus: BusConfig, opts: SimOptions,
                     seq += 1
                     n_status = 1
                 else:
-                    fields = st.status_fields(seq)
-                    seq += len(fields)
-                    items = [(keys.status(f["ev_id"]), pack(f)) for f in fields]
-                    last.items = items
-                    for key, payload in items:
-                        put(session, key, payload)
-                    n_status = len(fields)
+                    seq, n_status = publish_per_ev(session, keys, st, seq, last)
                 stats["statuses"] += st.n
                 tick = Tick(seq=seq, time=st.clock.step_epoch(k), step=k, end=k == total, departures=departed.count,
                             deadline_misses=departed.misses, shortfall_kwh=departed.shortfall_kwh,
