@@ -206,11 +206,8 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[
     ws = f"ws://127.0.0.1:{free_port()}"
     gw_config = opts.out / "logs" / "ocpp_gateway.json"  # logs/: the run's result files stay those of `simulate`
     gw_config.parent.mkdir(parents=True, exist_ok=True)
-    # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0). Nor is a
-    # station's message rate limited: in lockstep the simulator's acks pace them, and a loaded machine that stalls
-    # the gateway hands it a backlog at once (the default 200-message burst refused one: a flaky test under load).
-    gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True, "rate_per_s": 1e5,
-                                     "burst": 1_000_000}) + "\n", encoding="utf-8")
+    # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0).
+    gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True}) + "\n", encoding="utf-8")
     gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
                    *[a for e in endpoints for a in ("--connect", e)],
                    "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))

@@ -144,7 +144,9 @@ class StationLink(ChargePoint):
     def __init__(self, gw: Gateway, st: Station, ws: ServerConnection) -> None:
         super().__init__(st.id, ws, response_timeout=gw.config.response_timeout_s)
         self.gw, self.st = gw, st
-        self.bucket = Bucket(gw.config.rate_per_s, gw.config.burst)
+        # In lockstep the simulator's acks pace the (simulated) stations, and a gateway stalled by a loaded machine
+        # gets their backlog at once: no rate limit there (the burst of 200 refused one, a flaky test under load).
+        self.bucket = None if gw.opts.lockstep else Bucket(gw.config.rate_per_s, gw.config.burst)
         self._reason: str | None = None  # the reason of the CALLERROR about to go out (ours), else its code
         self.setup: asyncio.Task | None = None  # what is sent after boot (defaults, configuration)
         self.clearing: dict[int, asyncio.Task] = {}  # 1.6: a ClearChargingProfile in flight, per connector
@@ -169,7 +171,7 @@ class StationLink(ChargePoint):
         except (ValueError, UnicodeDecodeError):
             msg = None
         unique = msg[1] if isinstance(msg, list) and len(msg) > 1 and isinstance(msg[1], str) else "-1"
-        if not self.bucket.take():
+        if self.bucket is not None and not self.bucket.take():
             if isinstance(msg, list) and msg and msg[0] == 2:
                 self._reason = "flood"
                 await self._send(json.dumps([4, unique, "GenericError", "rate limited: too many messages", {}]))
