@@ -163,10 +163,13 @@ def run_live(config: Config, bus: BusConfig, case: Case, policy: Policy, opts: L
                 # After the drain: statuses a dead station sent before dying are dropped with it.
                 watch.apply(core, presence, time.monotonic())
                 feed_file()
-                _publish(session, keys, core.control_live(now() if t_grid is None else t_grid, validity_s), pubs)
-                steps += 1
+                out = core.control_live(now() if t_grid is None else t_grid, validity_s)
+                # Recorded (the site's history, one transaction) before it goes out: a stop between the two must
+                # not leave commands out that the history never saw (only kill -9 loses the step in flight).
                 if opts.on_control is not None:
                     opts.on_control(core, started - t_next, time.monotonic() - started)
+                _publish(session, keys, out, pubs)
+                steps += 1
                 if on_step is not None:
                     on_step(core)
                 t_next += period
