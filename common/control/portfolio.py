@@ -65,10 +65,13 @@ def _fill(out: np.ndarray, room: np.ndarray, weights: np.ndarray, amount: float,
     open_ = (room > 1e-12) & (weights > 0)
     while amount > 1e-9 and open_.any():
         w = np.where(open_, weights, 0.0)
-        take = np.minimum(amount * w / w.sum(), room)
+        take = np.minimum(amount * (w / w.sum()), room)  # the shares first: subnormal weights times kW underflow
+        moved = float(take.sum())
+        if moved <= 0.0:  # nothing moves (every share rounds to 0): stop rather than spin
+            break
         out += sign * take
         room -= take
-        amount -= float(take.sum())
+        amount -= moved
         open_ &= room > 1e-12
     return amount
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import queue
+import subprocess
+import sys
 import threading
 import time
 
@@ -80,6 +82,18 @@ def test_the_split_sums_to_the_curve_and_stays_in_every_band_when_it_can(rows, t
         assert np.all(out <= lo + 1e-9)
     else:
         assert np.all(out >= hi - 1e-9)
+
+
+def test_subnormal_needs_do_not_stall_the_split():
+    # Hypothesis found it: shares of subnormal weights times a fraction of a kW underflow to 0, and the
+    # water-filling moved nothing forever. In a child process, so a stall fails here instead of hanging the suite.
+    code = ("import numpy as np; from common.control.portfolio import split_kw; "
+            "o = split_kw(5.9, np.zeros(2), np.array([10.0, 0.5]), np.array([5e-324, 5e-324]), np.array([0.5, 0.5]), "
+            "need_weight=1.0); print(repr(float(o.sum())), repr(float(o[1])))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+    total, second = map(float, done.stdout.split())
+    assert total == pytest.approx(5.9) and second <= 0.5 + 1e-9
 
 
 def _telemetry(seq: int, time_s: float, lo: float, hi: float, need: float) -> Telemetry:
