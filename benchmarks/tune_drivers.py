@@ -7,11 +7,16 @@ model, once per candidate, and once on declared departures), then runs, on each 
 Sundays before them; the Sunday is the warm-up day, Monday to Friday are reported), every candidate
 (`drivers.quantile`, `drivers.priority_quantile`) with greedy, MPC and the learner, and the declared
 baselines, and the all-knowing on/off oracle: its own schedule and its count per control step replayed with
-least-laxity dispatch (how much a count policy could gain at all). Prints per candidate the paired figures the
+least-laxity dispatch (how much a count policy could gain at all), and its schedule when every early leaver must
+get what charging at once would give him (`horizon_for(early_targets=True)`: the least tracking error that
+serving early leavers costs a controller that knew everything). Prints per candidate the paired figures the
 issue judges by — the left-early gap closed (between greedy on declared departures and charging at once) and
 the tracking error on the day-ahead curve as a multiple of greedy's and MPC's on declared departures and of
-greedy's and MPC's with the same driver model — and writes them to `OUT/tune_drivers.json` and `.md`. The
-defaults tune on the summer 2019 Caltech file (bundled), never on the 2020 file the results are reported on.
+greedy's and MPC's with the same driver model — and writes them to `OUT/tune_drivers.json` and `.md`. Also
+greedy with a perfect driver model (`common.yardstick.hindsight`): planning with the real departures, and
+ranking by them only (what "who" alone could give). `--fleet` sets fleet settings, e.g. `{"sessions_profile":
+"at_once"}` (the day-ahead curve's profile). The defaults tune on the summer 2019 Caltech file (bundled), never
+on the 2020 file the results are reported on.
 """
 
 from __future__ import annotations
@@ -34,22 +39,24 @@ from common.learn.training import train  # noqa: E402
 from common.model.bundled import CALTECH_SESSIONS_2019  # noqa: E402
 from common.model.config import Case, Config, parse_config  # noqa: E402
 from common.model.sessions import build_replay, resolve_sessions  # noqa: E402
+from common.yardstick.hindsight import KnownStays  # noqa: E402
 from common.yardstick.oracle import OraclePolicy, solve_oracle  # noqa: E402
 from common.yardstick.run import WARMUP_DAYS, run_policy  # noqa: E402
-from common.yardstick.sessions import horizon_for  # noqa: E402
+from common.yardstick.sessions import horizon_for, oracle_drivers  # noqa: E402
 
 TUNING_FILE = CALTECH_SESSIONS_2019  # the summer 2019 Caltech file, bundled: never the 2020 one results are reported on
 WEEKS = ("2019-06-30", "2019-07-07", "2019-07-14", "2019-07-21", "2019-07-28", "2019-08-04", "2019-08-11",
          "2019-08-18", "2019-08-25")
-CANDIDATES = ((0.5, None), (0.3, None), (0.3, 0.05), (0.2, 0.05), (0.15, 0.05), (0.1, 0.05), (0.1, None))
+CANDIDATES = ((0.95, 0.1), (0.5, None), (0.3, None), (0.3, 0.05), (0.2, 0.05), (0.15, 0.05), (0.1, 0.05), (0.1, None))
 REPORTED_DAYS = 5
+FLEET: dict = {}  # --fleet: fleet settings over the defaults (e.g. the day-ahead curve's profile)
 
 
 def config_for(path: Path, start: str, seed: int, quantile: float | None = None,
                priority: float | None = None) -> Config:
     data = Config().model_dump(mode="json")
     data["seed"] = seed
-    data["fleet"] |= {"source": "sessions", "sessions_file": str(path), "sessions_start": start}
+    data["fleet"] |= FLEET | {"source": "sessions", "sessions_file": str(path), "sessions_start": start}
     if quantile is not None:
         data["drivers"] = {"quantile": quantile, "priority_quantile": priority}
     return resolve_sessions(parse_config(data))
@@ -74,8 +81,10 @@ def main() -> None:
     ap.add_argument("--learner", default="{}", help="JSON of FittedQIteration parameters (e.g. trust margin)")
     ap.add_argument("--epochs", type=int, default=1, help="passes over the training days (the sessions replay "
                     "does not depend on the controller, so a site can replay its history more than once)")
+    ap.add_argument("--fleet", default="{}", help='JSON of fleet settings, e.g. {"sessions_profile": "at_once"}')
     args = ap.parse_args()
     global CANDIDATES
+    FLEET.update(json.loads(args.fleet))
     if args.candidates:
         CANDIDATES = tuple((float(q), None if p.lower() == "none" else float(p))
                            for q, p in (c.split("/") for c in args.candidates.split(",")))
@@ -123,19 +132,34 @@ def main() -> None:
             f = runs["fqi+drivers"][0]
             rows[key]["fqi+drivers"]["tracking_vs_same"].append(
                 f / min(runs["greedy+drivers"][0], runs["mpc+drivers"][0]))
+        # A perfect driver model, with greedy's count rule: planning with the real departures, and ranking by them
+        # with the count planned on the declared ones (what "who" alone could give).
+        for name, who_only, q in (("greedy, real departures", False, 0.5), ("greedy, real departures ranking only",
+                                                                              True, 0.95)):
+            kc = config_for(args.file, week, args.seed + 1000, q, 0.1)
+            per[name] = figures(run_policy(kc, case, make_policy("greedy"), REPORTED_DAYS, name, False,
+                                           KnownStays(eh.take(np.flatnonzero(eh.replayed)), model, who_only)))
         # The all-knowing on/off oracle: its own schedule, and its count of charging EVs per control step replayed
         # with least-laxity dispatch (what a count policy could do if it knew everything).
         solution = solve_oracle(ec, case, WARMUP_DAYS + REPORTED_DAYS, on_off=True,
                                 horizon=horizon_for(ec, case, WARMUP_DAYS + REPORTED_DAYS))
         per["oracle counts"] = figures(run_policy(ec, case, OraclePolicy(solution), REPORTED_DAYS, "o", False))
-        schedule = -float(np.sum(solution.reward_per_day[WARMUP_DAYS:]))
         decl = rows.setdefault("declared", {})
-        for n in ("fqi", "mpc", "oracle counts"):
+        for n in ("fqi", "mpc", "uncontrolled", "greedy, real departures", "greedy, real departures ranking only",
+                  "oracle counts"):
             r = decl.setdefault(n, {"tracking_vs_greedy": [], "gap_closed": []})
             r["tracking_vs_greedy"].append(per[n][0] / g_err)
             r["gap_closed"].append((g_left - per[n][1]) / gap if gap > 0 else None)
-        r = decl.setdefault("oracle schedule", {"tracking_vs_greedy": [], "gap_closed": []})
-        r["tracking_vs_greedy"].append(schedule / g_err)
+        # Its schedule, and the same program with every early leaver's request at his real departure (lowered to
+        # what his station gives over the stay: what charging at once gives him): the least tracking error a
+        # controller that knew everything could have while serving early leavers as charging at once does.
+        serving = solve_oracle(ec, case, WARMUP_DAYS + REPORTED_DAYS, on_off=True,
+                               horizon=horizon_for(ec, case, WARMUP_DAYS + REPORTED_DAYS, early_targets=True))
+        for n, sol in (("oracle schedule", solution), ("oracle schedule serving early leavers", serving)):
+            r = decl.setdefault(n, {"tracking_vs_greedy": [], "gap_closed": []})
+            r["tracking_vs_greedy"].append(-float(np.sum(sol.reward_per_day[WARMUP_DAYS:])) / g_err)
+            left = oracle_drivers(sol, ec, WARMUP_DAYS)["left_early_kwh"]
+            r["gap_closed"].append((g_left - left) / gap if gap > 0 else None)
         print(f"week {week} done ({time.time() - t0:.0f} s)", flush=True)
     lines = [f"# Tuning the driver model's quantiles ({args.case} case)", "",
              f"`python benchmarks/tune_drivers.py` on {args.file.name}: trained on {args.train_days} days from "

@@ -41,6 +41,7 @@ def habits(days: int = 21, stations: int = 10, seed: int = 3, start: datetime = 
 
 def habits_config(tmp_path, start: str | None = None, **sections) -> Config:
     path = write_csv(tmp_path / "habits.csv.gz", habits())
-    data = {"fleet": {"source": "sessions", "sessions_file": str(path), **({"sessions_start": start} if start else {})},
-            **sections}
+    fleet = {"source": "sessions", "sessions_file": str(path), **({"sessions_start": start} if start else {}),
+             **sections.pop("fleet", {})}
+    data = {"fleet": fleet, **sections}
     return resolve_sessions(parse_config(data))

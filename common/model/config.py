@@ -290,6 +290,10 @@ class FleetConfig(_Model):
         "case's shape (what no operator knows the day before).")
     sessions_history_days: int = Field(default=28, ge=1, le=366, description="Sessions: the day-ahead curve and "
                                        "the PV plant read the site's days within this many days before.")
+    sessions_profile: Literal["at_once", "stay"] = Field(
+        default="at_once", description="Sessions: where the day-ahead curve puts an earlier stay's energy. "
+        "'at_once': where the site's meter read it with the stay charged at once at its station's power; "
+        "'stay': spread evenly over the stay (docs/design.md §9.7).")
 
     @model_validator(mode="after")
     def _shares(self) -> FleetConfig:
@@ -558,6 +562,8 @@ class Config(_Model):
         for key in _FLEET_SOURCE_KEYS:  # the sessions source's keys, while at their defaults
             if data["fleet"][key] == _FLEET_SOURCE_DEFAULTS[key]:
                 del data["fleet"][key]
+        if self.fleet.source != "sessions" or self.fleet.sessions_profile == "stay":  # the curve before the key
+            del data["fleet"]["sessions_profile"]
         for key in ("declared_error_mean_h", "declared_error_sd_h"):
             if data["commute"][key] == 0.0:
                 del data["commute"][key]

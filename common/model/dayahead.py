@@ -10,11 +10,13 @@ history only (`SessionTable`, the file's sessions before and during the replay):
 - **The same kind of day.** Weekdays (Monday to Friday) from weekdays, weekends from weekends; a window
   without a day of its kind takes every day of the window; a window without any day buys nothing
   (`no_history` says which days).
-- **Where the site has drivers.** Each session's energy — what it takes charged at once: its request
-  within what its station gives over its real stay (`SessionTable.taken_kwh`) — is spread evenly over
-  its real stay, on the wall clock of its day. The curve is the mean of these days' profiles: it buys
-  the energy the site's drivers took, at the hours they were plugged in, and nothing where the site has
-  had nobody plugged in.
+- **Where the site's meter read it.** Each session's energy — what it takes charged at once: its request
+  within what its station gives over its real stay (`SessionTable.taken_kwh`) — is put where a meter
+  would have read it with the stay charged at once, at its station's full power from the plug-in until
+  the energy is in (`fleet.sessions_profile = "at_once"`, the default), or spread evenly over the real
+  stay (`"stay"`), on the wall clock of its day. The curve is the mean of these days' profiles: it buys
+  the energy the site's drivers took, when they took it, and nothing where the site has had nobody
+  plugged in.
 
 The ramp case offers its ramp-down on the same curve: `ramp.drop_fraction` of it over the drop window,
 the energy taken out spread over the rest of the day in proportion (the day buys what the load case
@@ -58,8 +60,12 @@ def _day_profile(config: Config, table: SessionTable, known: np.ndarray, k: int)
     step, spd = config.time.sim_step_min, config.time.steps_per_day
     lo_day, hi_day = cal.day_start_min(k), cal.day_start_min(k + 1)
     sel = known & (table.arrive_min < hi_day) & (table.depart_min > lo_day)
-    arr, dep = table.arrive_min[sel], table.depart_min[sel]
-    kw = table.taken_kwh[sel] / ((dep - arr) / 60.0)
+    arr, dep, taken = table.arrive_min[sel], table.depart_min[sel], table.taken_kwh[sel]
+    if config.fleet.sessions_profile == "at_once":  # the meter's reading: full power from plug-in until it is in
+        dep = np.minimum(dep, arr + 60.0 * taken / np.maximum(table.max_kw[sel], 1e-9))
+        took = dep > arr  # a stay that took nothing reads nothing
+        arr, dep, taken = arr[took], dep[took], taken[took]
+    kw = taken / ((dep - arr) / 60.0)
     lo = lo_day + np.arange(cal.steps_in_day(k)) * step
     overlap = np.clip(np.minimum(lo[None, :] + step, dep[:, None]) - np.maximum(lo[None, :], arr[:, None]), 0, None)
     per_step = (kw[:, None] * overlap / step).sum(axis=0)

@@ -27,8 +27,13 @@ from common.yardstick.oracle import Horizon, OracleSolution, build_horizon
 ORACLE_LABEL = "oracle (real departures)"
 
 
-def sessions_horizon(config: Config, case: Case, days: int) -> Horizon:
-    """The replay's truth over `days` local days from the epoch, one oracle EV per session that arrives in it."""
+def sessions_horizon(config: Config, case: Case, days: int, early_targets: bool = False) -> Horizon:
+    """The replay's truth over `days` local days from the epoch, one oracle EV per session that arrives in it.
+
+    A driver who leaves before the declared departure has no target (no policy can promise one); with
+    `early_targets` he has his request at his real departure, lowered to what his station gives over the stay:
+    each early leaver gets what charging at once would give him, and the oracle's error is the least a
+    controller that serves early leavers as well as charging at once could have."""
     case = Case(case)
     r = build_replay(config)
     spd, step = config.time.steps_per_day, config.time.sim_step_min
@@ -56,17 +61,18 @@ def sessions_horizon(config: Config, case: Case, days: int) -> Horizon:
         capacity_kwh=capacity, power_kw=config.fleet.charge_power_kw, signal_kw=np.asarray(signal, dtype=np.float64),
         initial_kwh=capacity - req, stay_ev=np.arange(sel.size), stay_start=start.astype(np.int64),
         stay_end=end.astype(np.int64), stay_deadline=r.depart_min[sel] // step < n_steps,
-        stay_target_kwh=np.where(r.depart_min[sel] < r.declared_min[sel], capacity - req, capacity),
+        stay_target_kwh=np.where((r.depart_min[sel] < r.declared_min[sel]) & (not early_targets), capacity - req,
+                                 capacity),
         stay_trip_kwh=np.zeros(sel.size),
         stay_first=np.ones(sel.size, dtype=bool), ev_max_kw=r.max_kw[r.slot[sel]].copy(),
         ev_modulating=np.zeros(sel.size, dtype=bool),
     )
 
 
-def horizon_for(config: Config, case: Case, days: int) -> Horizon:
-    """The oracle's horizon of the configuration's fleet source."""
+def horizon_for(config: Config, case: Case, days: int, early_targets: bool = False) -> Horizon:
+    """The oracle's horizon of the configuration's fleet source (`early_targets`: `sessions_horizon`'s)."""
     if config.fleet.source == "sessions":
-        return sessions_horizon(config, case, days)
+        return sessions_horizon(config, case, days, early_targets)
     return build_horizon(config, case, days)
 
 

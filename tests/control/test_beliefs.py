@@ -97,12 +97,15 @@ def _replay(cfg, drivers):
     return fleet_drivers(fleet, cfg, 0, 7), sum(s.deadline_misses for s in sim.days)
 
 
-def test_early_leavers_are_served_and_nobody_who_stays_is_left_short(tmp_path):
-    cfg = habits_config(tmp_path, start="2020-05-18", drivers={"max_iter": 30, "quantile": 0.3})
+@pytest.mark.parametrize("profile, kept", [("stay", 0.5), ("at_once", 0.6)])
+def test_early_leavers_are_served_and_nobody_who_stays_is_left_short(tmp_path, profile, kept):
+    # On the curve bought as charged at once, greedy on declared departures already gives early leavers more.
+    cfg = habits_config(tmp_path, start="2020-05-18", drivers={"max_iter": 30, "quantile": 0.3},
+                        fleet={"sessions_profile": profile})
     model = fit_site_model(cfg, build_replay(cfg).history, 0.0, ("stay_h",))
     declared, misses_declared = _replay(cfg, None)
     believed, misses_believed = _replay(cfg, model)
     assert declared["drivers_left_early"] > 10 and declared["left_early_kwh"] > 50  # the site has early leavers
-    assert believed["left_early_kwh"] < 0.5 * declared["left_early_kwh"]
+    assert believed["left_early_kwh"] < kept * declared["left_early_kwh"]
     # The promise stays the declared one: no stay that lasted to its declared departure is left short.
     assert believed["controller_kwh"] == 0 and misses_believed == misses_declared == 0

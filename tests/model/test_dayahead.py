@@ -21,9 +21,10 @@ def _cfg(tmp_path, sessions, name="s.csv.gz", **fleet):
                                                      "sessions_start": "2020-05-18", **fleet}}))
 
 
-def test_no_day_reads_its_own_sessions_or_later(tmp_path):
+@pytest.mark.parametrize("profile", ["stay", "at_once"])
+def test_no_day_reads_its_own_sessions_or_later(tmp_path, profile):
     sessions = habits(days=21)
-    cfg = _cfg(tmp_path, sessions)  # day 0 is Monday 2020-05-18: two weeks of history before it
+    cfg = _cfg(tmp_path, sessions, sessions_profile=profile)  # day 0: Monday 2020-05-18, two weeks before it
     table = build_replay(cfg).history
     curve = [dayahead.day_ahead_profile(cfg, table, d).copy() for d in range(4)]
     assert all(c.sum() > 0 for c in curve)
@@ -34,7 +35,7 @@ def test_no_day_reads_its_own_sessions_or_later(tmp_path):
     later = [g for g in sessions if g.arrival >= cut]
     doubled = kept + later + [g.__class__(g.session_id + "x", g.station.replace("CA-", "CB-"), g.arrival, g.departure,
                                   g.requested, g.declared, g.delivered) for g in later]
-    other = _cfg(tmp_path, doubled, "t.csv.gz")
+    other = _cfg(tmp_path, doubled, "t.csv.gz", sessions_profile=profile)
     t2 = build_replay(other).history
     for d in range(3):
         assert np.array_equal(dayahead.day_ahead_profile(other, t2, d), curve[d]), d
@@ -110,3 +111,24 @@ def test_a_stay_still_plugged_at_midnight_is_not_known_yet(tmp_path):
     # Day 3 knows it (it left at 10:00 on day 2): its evening on day 1 is bought.
     more = dayahead.day_ahead_profile(cfg, table, 3) - dayahead.day_ahead_profile(base, base_table, 3)
     assert more[20 * 6:].sum() > 0 and np.all(more[: 20 * 6] >= -1e-12)
+
+
+def test_the_metered_profile_puts_each_stays_energy_at_full_power_from_its_plug_in(tmp_path):
+    # One station, a stay of 2–3.5 h a day from about 08:00 asking 8–16 kWh at 5 kW: the meter read 5 kW from the
+    # plug-in until the request was in.
+    one = habits(days=21, stations=1)
+    cfg = _cfg(tmp_path, one)  # the default
+    spread = _cfg(tmp_path, one, "spread.csv.gz", sessions_profile="stay")
+    assert cfg.fleet.sessions_profile == "at_once" and spread.fleet.sessions_profile == "stay"
+    table = build_replay(cfg).history
+    metered = dayahead.day_ahead_profile(cfg, table, 0)
+    even = dayahead.day_ahead_profile(spread, build_replay(spread).history, 0)
+    step_h = cfg.time.sim_step_min / 60.0
+    assert metered.sum() * step_h == pytest.approx(even.sum() * step_h)  # the same energy, bought earlier
+    assert metered.max() <= 5.0 + 1e-9 and metered.max() > even.max()
+    first = np.flatnonzero(metered > 0)[0]
+    assert first == np.flatnonzero(even > 0)[0]  # from the first plug-in on, not before anyone is there
+    cum_m, cum_e = np.cumsum(metered), np.cumsum(even)
+    assert np.all(cum_m >= cum_e - 1e-9) and cum_m[first + 12] > cum_e[first + 12]
+    assert cfg.digest() != spread.digest()  # a model trained on one curve is not taken for the other's
+    assert parse_config({}).digest() == parse_config({"fleet": {"sessions_profile": "stay"}}).digest()  # commute

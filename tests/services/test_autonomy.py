@@ -70,9 +70,13 @@ def _evfleet(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def _site(ep: str, origin: float) -> list[str]:
+def _site(ep: str, origin: float, tmp_path) -> list[str]:
+    # The curve spread over each stay: on these days a night of learning finds room over greedy on it (on the
+    # metered default, 20 trees of 3 days do not); the mechanism under test is the same on either curve.
+    config = tmp_path / "site.json"
+    config.write_text(json.dumps({"fleet": {"sessions_profile": "stay"}}))
     return ["--site", SITE, "--connect", ep, "--sessions", SESSIONS, "--start", START, "--clock-speed", repr(SPEED),
-            "--clock-origin", repr(origin)]
+            "--clock-origin", repr(origin), "--config", str(config)]
 
 
 SETTLE = ["--settle", "0.03"]  # the aggregator decides once the stations' statuses of the instant are in
@@ -121,11 +125,12 @@ def test_three_days_of_a_site_learning_by_itself(tmp_path):
     with _bus(tmp_path) as (ep, procs, tel):
         origin = time.time() + 8.0  # the site's clock reads the replay's first midnight then
         agg = start_service("aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg",
-                            "--trees", "20", "--iterations", "20", "--bad-night", "1", *SETTLE, *_site(ep, origin),
+                            "--trees", "20", "--iterations", "20", "--bad-night", "1", *SETTLE,
+                            *_site(ep, origin, tmp_path),
                             log=tmp_path / "agg.log")
         procs.append(agg)
         sim = start_service("charger-sim", "--live", "--days", "3", "--case", "load", "--sessions-out",
-                            tmp_path / "sim", "--stats", tmp_path / "sim.json", *_site(ep, origin),
+                            tmp_path / "sim", "--stats", tmp_path / "sim.json", *_site(ep, origin, tmp_path),
                             log=tmp_path / "sim.log")
         procs.append(sim)
         assert sim.wait(120) == 0, (tmp_path / "sim.log").read_text()

@@ -23,7 +23,7 @@ def test_kill_9_mid_day_and_restart(tmp_path):
     db_path = tmp_path / "agg" / "site.sqlite"
     with _bus(tmp_path) as (ep, procs, tel):
         origin = time.time() + 8.0
-        site = _site(ep, origin)
+        site = _site(ep, origin, tmp_path)
         agg_args = ["aggregator", "--live", "--learn", "--case", "load", "--out", tmp_path / "agg", "--trees", "10",
                     "--iterations", "10", *SETTLE, *site]
         first = start_service(*agg_args, log=tmp_path / "agg1.log")

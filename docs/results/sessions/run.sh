@@ -1,7 +1,8 @@
 #!/bin/bash
 # The results of docs/results/sessions/README.md, from a fresh clone (docs/design.md §9.6, §9.7):
 #   bash docs/results/sessions/run.sh [EVFLEET]      (EVFLEET: the command, default `.venv/bin/evfleet`)
-# 1. Tunes the driver model's planning quantile on the summer 2019 Caltech file (tune_drivers.md/json).
+# 1. Tunes the driver model's planning quantile on the summer 2019 Caltech file (tune_drivers.md/json; stay/: the
+#    same on the day-ahead curve spread over each stay).
 # 2. On the 2020 file (bundled; never tuned on): for each held-out week, trains evfleet's learner on every day of
 #    the file before it (with the driver model, and on declared departures), evaluates every policy on the week
 #    (one warm-up day, then the weekdays) on the day-ahead curve, and keeps results.md / results.json /
@@ -17,7 +18,14 @@ M=out/sessions-models
 R=docs/results/sessions
 mkdir -p "$M" "$R"
 rm -f "$R"/*.md.tmp
+# The same grid on the curve spread over each stay (the default before the metered one), for comparison, beside it.
+mkdir -p "$R/stay"
+$PYTHON benchmarks/tune_drivers.py --out "$R/stay" --fleet '{"sessions_profile": "stay"}' > "$M/tune_stay.log" &
+stay=$!
+trap 'kill $stay 2>/dev/null' INT TERM EXIT
 $PYTHON benchmarks/tune_drivers.py --out "$R" > "$M/tune.log"
+wait $stay
+trap - INT TERM EXIT
 week() {  # case, name, training days from Feb 1, evaluation start, reported days
   local case=$1 name=$2 days=$3 start=$4 report=$5
   $EVFLEET train --case "$case" --sessions $F --start 2020-02-01 --days "$days" --out "$M/train_${name}" \
