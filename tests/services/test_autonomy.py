@@ -33,7 +33,9 @@ pytestmark = pytest.mark.slow
 SITE = "auto"
 SESSIONS = "common/model/data/acn_caltech_2020-02-01_2020-05-31.csv.gz"
 START = "2020-02-25"  # Tue–Thu: on these days greedy leaves room that a night of learning finds
-SPEED = 7200.0  # 20 simulated minutes in 1/6 s: a local day in 12 s
+# 20 simulated minutes in 2/9 s: a local day in 16 s. At 7,200× with a 0.03 s settle, a loaded CI machine held
+# statuses past the settle: the recorded days differed from run to run and every night's candidate lost to greedy.
+SPEED = 5400.0
 PERIOD_S = 20 * 60 / SPEED
 
 
@@ -79,7 +81,7 @@ def _site(ep: str, origin: float, tmp_path) -> list[str]:
             "--clock-origin", repr(origin), "--config", str(config)]
 
 
-SETTLE = ["--settle", "0.03"]  # the aggregator decides once the stations' statuses of the instant are in
+SETTLE = ["--settle", "0.05"]  # the aggregator decides once the stations' statuses of the instant are in
 
 
 def _nights(db_path, n: int, timeout: float) -> list[tuple]:
