@@ -485,6 +485,9 @@ class Inbox:
         self.rejected.log = self.log
         self.accepted = 0
         self.name = name
+        # Per source, the seq of a message applied from a recovery query's reply: its copy on the subscription,
+        # when it comes after, is the same message once more, not a rejection (`recovered`).
+        self._echo: dict[str, int] = {}
         self._sim_gone = False  # sim mode: the simulator's token went away (`on_simulator`)
         self._bulk: list[tuple[zenoh.Subscriber, type[Message] | tuple[type[Message], ...], str]] = []
         self._ready: deque[tuple[str, str, Message]] = deque()  # drained from the channels, admitted
@@ -494,6 +497,17 @@ class Inbox:
     def reject(self, reason: str, source: str, detail: str) -> None:
         """Count and log one rejected sample (a reply of a recovery query too)."""
         self.rejected.add(reason, 1, source, detail)
+
+    def recovered(self, source: str, seq: int) -> None:
+        """A message of `source` was applied from a recovery query's reply: its copy on the subscription, should
+        it still come, is dropped without counting it as a duplicate (a loaded machine delivers it late)."""
+        self._echo[source] = seq
+
+    def _echoed(self, source: str, seq: int, reason: str) -> bool:
+        if reason == "duplicate" and self._echo.get(source) == seq:
+            del self._echo[source]
+            return True
+        return False
 
     def admit(self, key: str, data: bytes, model: type[Message] | tuple[type[Message], ...]) -> Message | None:
         """The decoded message, or None when rejected (counted and logged)."""
@@ -521,7 +535,8 @@ class Inbox:
         """The order check and the flood cap of one decoded message; a rejection is counted and logged."""
         reason = self.guard.order(key, seq, t)
         if reason is not None:
-            self.reject(reason, key, self._order_detail(seq, t))
+            if not self._echoed(key, seq, reason):
+                self.reject(reason, key, self._order_detail(seq, t))
             return False
         if not self.guard.count_valid(key):
             self.reject("flood", key, self._flood_detail())
@@ -552,7 +567,9 @@ class Inbox:
         bad = [i for i, r in enumerate(reasons) if r is not None]
         for i in bad:
             r = reasons[i]
-            self.reject(r, keys[i], self._flood_detail() if r == "flood" else self._order_detail(rows.seq[i], times[i]))
+            if not self._echoed(keys[i], int(rows.seq[i]), r):
+                self.reject(r, keys[i], self._flood_detail() if r == "flood" else
+                            self._order_detail(rows.seq[i], times[i]))
         n = len(keys) - len(bad)
         self.accepted += n
         if n:

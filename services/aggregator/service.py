@@ -313,7 +313,8 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
     `at` (lockstep), or whatever they hold (None: live, at start and on rejoin) — and apply those not yet seen.
 
     Returns how many status messages that added (the lockstep count). Replies pass the same
-    checks as published samples; one already received is skipped without counting it as rejected.
+    checks as published samples; one already received is skipped without counting it as rejected, and the
+    subscription's copy of one applied here, should it come after, is dropped uncounted too (`Inbox.recovered`).
     """
     added = 0
     for selector in (keys.all_status, keys.all_gateway_status):
@@ -331,6 +332,7 @@ def recover_statuses(session: zenoh.Session, keys: Keys, inbox: Inbox, core: Agg
             if (at is not None and msg.time != at) or inbox.guard.order(key, msg.seq, msg.time) is not None:
                 continue  # another instant, or already received on the subscription
             added += sum(take_statuses(core, tag, key, msg).values())
+            inbox.recovered(key, msg.seq)
     return added
 
 

@@ -75,6 +75,24 @@ def test_inbox_counts_every_reason_and_passes_only_valid_new_messages():
     assert len(lines) == sum(inbox.rejected.snapshot().values())  # one per reason: all different so far
 
 
+def test_the_subscriptions_copy_of_a_recovered_status_is_not_a_rejection_but_a_second_one_is():
+    # The aggregator asked the stations for a status (recover_statuses) and applied the reply; the same status
+    # then comes on the subscription, late on a loaded machine: one message, not a duplicate to count.
+    inbox = Inbox("t")
+    status = _status(4, 600.0)
+    assert inbox.guard.order(KEY, status.seq, status.time) is None  # the reply, applied
+    inbox.recovered(KEY, status.seq)
+    assert inbox.admit(KEY, encode(status), EVStatus) is None  # its copy: dropped, uncounted
+    assert inbox.rejected.snapshot().get("duplicate", 0) == 0
+    assert inbox.admit(KEY, encode(status), EVStatus) is None  # once more: that is a duplicate
+    assert inbox.rejected.snapshot()["duplicate"] == 1
+    other = "evfleet/s/ev/ev-2/status"
+    assert inbox.guard.order(other, 7, 600.0) is None
+    inbox.recovered(other, 7)
+    assert inbox.admit(other, encode(_status(6, 590.0, ev_id="ev-2")), EVStatus) is None  # older: still counted
+    assert inbox.rejected.snapshot()["out_of_order"] == 1
+
+
 def test_rejection_log_is_bounded_per_reason_and_counts_what_it_skipped():
     now = [0.0]
     lines: list[str] = []
