@@ -45,3 +45,22 @@ def habits_config(tmp_path, start: str | None = None, **sections) -> Config:
              **sections.pop("fleet", {})}
     data = {"fleet": fleet, **sections}
     return resolve_sessions(parse_config(data))
+
+
+def greedy_week(cfg: Config, drivers=None) -> tuple[dict, int]:
+    """Seven days of greedy on the replay of `cfg` (planning with `drivers` when given): its real-driver figures
+    and its deadline misses."""
+    from common.control.registry import make_policy
+    from common.model.config import Case
+    from common.model.sessions import SessionFleet
+    from common.sim.simulator import FleetSim, control_steps
+    from common.yardstick.sessions import fleet_drivers
+
+    fleet = SessionFleet(cfg)
+    sim = FleetSim(cfg, Case.load, fleet, drivers)
+    policy = make_policy("greedy")
+    policy.reset(cfg, Case.load)
+    d = sim.reset()
+    for _ in range(control_steps(cfg, 7)):
+        d, _, _ = sim.step(policy.act(d))
+    return fleet_drivers(fleet, cfg, 0, 7), sum(s.deadline_misses for s in sim.days)

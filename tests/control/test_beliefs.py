@@ -9,14 +9,11 @@ import pytest
 from common.control.beliefs import DRIVER_FEATURES, DepartureBeliefs, arriving_kwh
 from common.control.controller import Controller
 from common.control.observation import FleetView
-from common.control.registry import make_policy
 from common.learn.drivers import fit_site_model
 from common.model.config import Case, parse_config
-from common.model.sessions import SessionFleet, build_replay
+from common.model.sessions import build_replay
 from common.model.station_report import Report
-from common.sim.simulator import FleetSim, control_steps
-from common.yardstick.sessions import fleet_drivers
-from tests.drivers_data import habits_config
+from tests.drivers_data import greedy_week, habits_config
 
 
 class Fixed:
@@ -86,25 +83,14 @@ def test_leaving_and_arriving_energies_are_the_learners_inputs():
     assert Controller(cfg, Case.load, 3).features[-1] not in DRIVER_FEATURES
 
 
-def _replay(cfg, drivers):
-    fleet = SessionFleet(cfg)
-    sim = FleetSim(cfg, Case.load, fleet, drivers)
-    policy = make_policy("greedy")
-    policy.reset(cfg, Case.load)
-    d = sim.reset()
-    for _ in range(control_steps(cfg, 7)):
-        d, _, _ = sim.step(policy.act(d))
-    return fleet_drivers(fleet, cfg, 0, 7), sum(s.deadline_misses for s in sim.days)
-
-
 @pytest.mark.parametrize("profile, kept", [("stay", 0.5), ("at_once", 0.6)])
 def test_early_leavers_are_served_and_nobody_who_stays_is_left_short(tmp_path, profile, kept):
     # On the curve bought as charged at once, greedy on declared departures already gives early leavers more.
     cfg = habits_config(tmp_path, start="2020-05-18", drivers={"max_iter": 30, "quantile": 0.3},
                         fleet={"sessions_profile": profile})
     model = fit_site_model(cfg, build_replay(cfg).history, 0.0, ("stay_h",))
-    declared, misses_declared = _replay(cfg, None)
-    believed, misses_believed = _replay(cfg, model)
+    declared, misses_declared = greedy_week(cfg, None)
+    believed, misses_believed = greedy_week(cfg, model)
     assert declared["drivers_left_early"] > 10 and declared["left_early_kwh"] > 50  # the site has early leavers
     assert believed["left_early_kwh"] < kept * declared["left_early_kwh"]
     # The promise stays the declared one: no stay that lasted to its declared departure is left short.

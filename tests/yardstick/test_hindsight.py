@@ -8,24 +8,12 @@ from common.control.beliefs import stay_facts
 from common.control.registry import make_policy
 from common.learn.drivers import fit_site_model
 from common.model.config import Case
-from common.model.sessions import SessionFleet, build_replay
-from common.sim.simulator import FleetSim, control_steps
+from common.model.sessions import build_replay
 from common.yardstick.hindsight import KnownStays
 from common.yardstick.oracle import solve_oracle
 from common.yardstick.run import run_policy
-from common.yardstick.sessions import fleet_drivers, horizon_for, oracle_drivers
-from tests.drivers_data import habits_config
-
-
-def _week(cfg, drivers):
-    fleet = SessionFleet(cfg)
-    sim = FleetSim(cfg, Case.load, fleet, drivers)
-    policy = make_policy("greedy")
-    policy.reset(cfg, Case.load)
-    d = sim.reset()
-    for _ in range(control_steps(cfg, 7)):
-        d, _, _ = sim.step(policy.act(d))
-    return fleet_drivers(fleet, cfg, 0, 7), sum(s.deadline_misses for s in sim.days)
+from common.yardstick.sessions import horizon_for, oracle_drivers
+from tests.drivers_data import greedy_week, habits_config
 
 
 def test_its_quantiles_are_the_real_stays_and_ranking_only_keeps_the_declared_above_the_median(tmp_path):
@@ -50,9 +38,9 @@ def test_planning_with_the_real_departures_serves_early_leavers_better_than_the_
     table = build_replay(cfg).history
     model = fit_site_model(cfg, table, 0.0, ("stay_h",))
     perfect = KnownStays(table.take(np.flatnonzero(table.replayed)), model)
-    declared, _ = _week(cfg, None)
-    fitted, _ = _week(cfg, model)
-    best, misses = _week(cfg, perfect)
+    declared, _ = greedy_week(cfg, None)
+    fitted, _ = greedy_week(cfg, model)
+    best, misses = greedy_week(cfg, perfect)
     assert perfect.unknown == 0  # every replayed stay was found by its station and plug-in minute
     assert declared["left_early_kwh"] > 50
     assert best["left_early_kwh"] <= fitted["left_early_kwh"] < declared["left_early_kwh"]
