@@ -49,14 +49,14 @@ WEEKS = ("2019-06-30", "2019-07-07", "2019-07-14", "2019-07-21", "2019-07-28", "
          "2019-08-18", "2019-08-25")
 CANDIDATES = ((0.95, 0.1), (0.5, None), (0.3, None), (0.3, 0.05), (0.2, 0.05), (0.15, 0.05), (0.1, 0.05), (0.1, None))
 REPORTED_DAYS = 5
-FLEET: dict = {}  # --fleet: fleet settings over the defaults (e.g. the day-ahead curve's profile)
 
 
 def config_for(path: Path, start: str, seed: int, quantile: float | None = None,
-               priority: float | None = None) -> Config:
+               priority: float | None = None, fleet: dict | None = None) -> Config:
+    """The replay of `path` from `start` (`fleet`: fleet settings over the defaults, `--fleet`)."""
     data = Config().model_dump(mode="json")
     data["seed"] = seed
-    data["fleet"] |= FLEET | {"source": "sessions", "sessions_file": str(path), "sessions_start": start}
+    data["fleet"] |= (fleet or {}) | {"source": "sessions", "sessions_file": str(path), "sessions_start": start}
     if quantile is not None:
         data["drivers"] = {"quantile": quantile, "priority_quantile": priority}
     return resolve_sessions(parse_config(data))
@@ -84,7 +84,12 @@ def main() -> None:
     ap.add_argument("--fleet", default="{}", help='JSON of fleet settings, e.g. {"sessions_profile": "at_once"}')
     args = ap.parse_args()
     global CANDIDATES
-    FLEET.update(json.loads(args.fleet))
+    try:
+        fleet = json.loads(args.fleet)
+        if not isinstance(fleet, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        sys.exit(f"tune_drivers: --fleet {args.fleet!r} is not a JSON object of fleet settings ({exc})")
     if args.candidates:
         CANDIDATES = tuple((float(q), None if p.lower() == "none" else float(p))
                            for q, p in (c.split("/") for c in args.candidates.split(",")))
@@ -94,21 +99,21 @@ def main() -> None:
     case = Case(args.case)
     weeks = args.weeks.split(",")
     t0 = time.time()
-    base = config_for(args.file, args.train_start, args.seed)
+    base = config_for(args.file, args.train_start, args.seed, fleet=fleet)
     history = build_replay(base).history
     assert history is not None
     declared = train(base, case, args.train_days, FittedQIteration(random_state=args.seed, **extra),
                      epochs=args.epochs).model.q_function()
     learned = {}
     for q, qp in CANDIDATES:
-        tc = config_for(args.file, args.train_start, args.seed, q, qp)
+        tc = config_for(args.file, args.train_start, args.seed, q, qp, fleet=fleet)
         learner = FittedQIteration(random_state=args.seed, driver_features=True, **extra)
         learned[(q, qp)] = train(tc, case, args.train_days, learner, drivers=CrossFitted(tc, history, args.train_days),
                                  epochs=args.epochs).model.q_function()
         print(f"trained the learner for quantile {q}, priority {qp} ({time.time() - t0:.0f} s)", flush=True)
     rows: dict[str, dict] = {}
     for week in weeks:
-        ec = config_for(args.file, week, args.seed + 1000)
+        ec = config_for(args.file, week, args.seed + 1000, fleet=fleet)
         eh = build_replay(ec).history
         assert eh is not None
         per = {n: figures(run_policy(ec, case, make_policy(n), REPORTED_DAYS, n, False))
@@ -118,7 +123,7 @@ def main() -> None:
         g_err, g_left = per["greedy"]
         gap = g_left - per["uncontrolled"][1]
         for q, qp in CANDIDATES:
-            cc = config_for(args.file, week, args.seed + 1000, q, qp)
+            cc = config_for(args.file, week, args.seed + 1000, q, qp, fleet=fleet)
             key = f"{q}/{qp}"
             runs = {n: figures(run_policy(cc, case, pol, REPORTED_DAYS, n, False, model)) for n, pol in (
                 ("greedy+drivers", make_policy("greedy")), ("mpc+drivers", make_policy("mpc")),
@@ -136,7 +141,7 @@ def main() -> None:
         # with the count planned on the declared ones (what "who" alone could give).
         for name, who_only, q in (("greedy, real departures", False, 0.5), ("greedy, real departures ranking only",
                                                                               True, 0.95)):
-            kc = config_for(args.file, week, args.seed + 1000, q, 0.1)
+            kc = config_for(args.file, week, args.seed + 1000, q, 0.1, fleet=fleet)
             per[name] = figures(run_policy(kc, case, make_policy("greedy"), REPORTED_DAYS, name, False,
                                            KnownStays(eh.take(np.flatnonzero(eh.replayed)), model, who_only)))
         # The all-knowing on/off oracle: its own schedule, and its count of charging EVs per control step replayed
