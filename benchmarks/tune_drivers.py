@@ -14,9 +14,10 @@ issue judges by — the left-early gap closed (between greedy on declared depart
 the tracking error on the day-ahead curve as a multiple of greedy's and MPC's on declared departures and of
 greedy's and MPC's with the same driver model — and writes them to `OUT/tune_drivers.json` and `.md`. Also
 greedy with a perfect driver model (`common.yardstick.hindsight`): planning with the real departures, and
-ranking by them only (what "who" alone could give). `--fleet` sets fleet settings, e.g. `{"sessions_profile":
-"at_once"}` (the day-ahead curve's profile). The defaults tune on the summer 2019 Caltech file (bundled), never
-on the 2020 file the results are reported on.
+ranking by them only (what "who" alone could give); and the MPC planning with them and with the arrivals the
+driver model expects (`mpc+drivers` always plans for those: `Decision.arrivals_kwh`). `--fleet` sets fleet
+settings, e.g. `{"sessions_profile": "at_once"}` (the day-ahead curve's profile). The defaults tune on the summer
+2019 Caltech file (bundled), never on the 2020 file the results are reported on.
 """
 
 from __future__ import annotations
@@ -144,6 +145,11 @@ def main() -> None:
             kc = config_for(args.file, week, args.seed + 1000, q, 0.1, fleet=fleet)
             per[name] = figures(run_policy(kc, case, make_policy("greedy"), REPORTED_DAYS, name, False,
                                            KnownStays(eh.take(np.flatnonzero(eh.replayed)), model, who_only)))
+        # And the MPC planning with them, for the arrivals the driver model expects (not the day's own): what the
+        # best departures are worth to a controller that plans ahead without knowing the day.
+        kc = config_for(args.file, week, args.seed + 1000, 0.5, None, fleet=fleet)
+        per["mpc, real departures"] = figures(run_policy(kc, case, make_policy("mpc"), REPORTED_DAYS, "mpc", False,
+                                                         KnownStays(eh.take(np.flatnonzero(eh.replayed)), model)))
         # The all-knowing on/off oracle: its own schedule, and its count of charging EVs per control step replayed
         # with least-laxity dispatch (what a count policy could do if it knew everything).
         solution = solve_oracle(ec, case, WARMUP_DAYS + REPORTED_DAYS, on_off=True,
@@ -151,7 +157,7 @@ def main() -> None:
         per["oracle counts"] = figures(run_policy(ec, case, OraclePolicy(solution), REPORTED_DAYS, "o", False))
         decl = rows.setdefault("declared", {})
         for n in ("fqi", "mpc", "uncontrolled", "greedy, real departures", "greedy, real departures ranking only",
-                  "oracle counts"):
+                  "mpc, real departures", "oracle counts"):
             r = decl.setdefault(n, {"tracking_vs_greedy": [], "gap_closed": []})
             r["tracking_vs_greedy"].append(per[n][0] / g_err)
             r["gap_closed"].append((g_left - per[n][1]) / gap if gap > 0 else None)

@@ -87,10 +87,16 @@ class StayPredictor(Protocol):
 
 def arriving_kwh(profile: np.ndarray, weekend: bool, from_h: float, to_h: float) -> float:
     """The energy of an hourly profile (`StayPredictor.arrivals_kwh`) between two wall-clock hours of a day."""
+    return float(_hourly_energy(profile, weekend, np.array([from_h]), np.array([to_h]))[0])
+
+
+def _hourly_energy(profile: np.ndarray, weekend: bool, from_h: np.ndarray, to_h: np.ndarray) -> np.ndarray:
+    """Per span [from_h[i], to_h[i]] of wall-clock hours (cut at midnight), the energy of the profile's row."""
     row = np.asarray(profile, dtype=np.float64)[1 if weekend else 0]
-    lo, hi = np.arange(24.0), np.arange(1.0, 25.0)
-    overlap = np.clip(np.minimum(hi, min(to_h, 24.0)) - np.maximum(lo, from_h), 0.0, 1.0)
-    return float((row * overlap).sum())
+    lo = np.arange(24.0)
+    overlap = np.clip(np.minimum(lo[None, :] + 1.0, np.minimum(to_h, 24.0)[:, None])
+                      - np.maximum(lo[None, :], from_h[:, None]), 0.0, 1.0)
+    return overlap @ row
 
 
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
@@ -174,6 +180,15 @@ class DepartureBeliefs:
         profile = self.predictor.arrivals_kwh()
         arriving = [arriving_kwh(profile, weekend, hour, hour + h) for h in ARRIVING_HOURS]
         return self.leaving_kwh(view, now_min) + arriving + [arriving_kwh(profile, weekend, hour, 24.0)]
+
+    def arrivals_ahead(self, now_min: float, steps: int, step_min: int) -> np.ndarray:
+        """kWh the drivers are expected to bring in each of the next `steps` simulation steps (`arrivals_kwh` of
+        today's kind of day, by the wall-clock hour each step covers; a step past midnight brings nothing)."""
+        cal = self.calendar
+        hour = cal.minute_of_day(now_min) / 60.0
+        weekend = cal.date_of(cal.day_of_min(now_min)).weekday() >= 5
+        start = hour + np.arange(steps) * step_min / 60.0
+        return _hourly_energy(self.predictor.arrivals_kwh(), weekend, start, start + step_min / 60.0)
 
     def leaving_kwh(self, view: FleetView, now_min: float, within_h: tuple[float, ...] = LEAVING_HOURS) -> list[float]:
         """For each of `within_h`: Σ over plugged EVs of the energy each still needs × the chance it leaves within

@@ -165,8 +165,9 @@ class Controller:
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4); the
         # mean as np.mean takes it.
         self.view.target_kw = float(np.add.reduce(signal)) / signal.size
+        arrivals = None if self.beliefs is None else self.beliefs.arrivals_ahead(now_min, rest, self.step_min)
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,
-                        ahead, rest)
+                        ahead, rest, arrivals)
 
     def command(self, decision: Decision, action: int) -> Commands:
         """Dispatch `action` (the least-laxity EVs, U first); every plugged EV gets a command with its kW limit."""

@@ -3,7 +3,10 @@
 Every control step it solves one program over the EVs plugged in now — their declared departures
 and energy needs, no knowledge of future arrivals — against the signal known ahead: the purchased
 reference (load, ramp: a QP, Clarabel) or a PV forecast (pv: an LP, HiGHS), over the rest of the
-day by default. It then applies only the first control step, as a count through the usual
+day by default. With a driver model (`mpc+drivers`) it plans with the departures the site believes
+and for the stays it expects: each block's expected arrivals (`Decision.arrivals_kwh`, the driver
+model's mean energy by hour of arrival) as one more EV that must take them. Without them the plan
+spreads the plugged EVs' energy over a curve that later arrivals will fill. It then applies only the first control step, as a count through the usual
 dispatch: the `a ∈ H_t` whose predicted fleet power over the step scores best against the plan's
 (closest to it when tracking; covering its PV use with the fewest EVs in the PV case).
 
@@ -51,13 +54,23 @@ class MPC(Policy):
     horizon_h: hours ahead the program plans; None: to the end of the day (at least one control step).
     fine_steps: simulation steps at full resolution at the start of the horizon.
     coarse_min: block length after them, minutes.
+    arrivals: plan for the stays the site expects too, when the decision carries them (`Decision.arrivals_kwh`,
+        from a driver model): each block's expected energy as one more EV, plugged from the next control step
+        after it arrives until the horizon's end, which must take it all.
+    arrival_h: the hours such an EV takes at least to charge (its power is its energy over them): a block's
+        arrivals are several EVs, each at its station's power until its request is in.
     """
 
     name = "mpc"
 
     def __init__(self, horizon_h: float | None = None, fine_steps: int = 6, coarse_min: int = 60,
-                 margin_steps: int = 2, persistence_h: float = 2.0) -> None:
+                 margin_steps: int = 2, persistence_h: float = 2.0, arrivals: bool = True,
+                 arrival_h: float = 1.5) -> None:
+        if arrival_h <= 0:
+            raise ValueError(f"arrival_h must be positive, not {arrival_h}")
         self.horizon_h = horizon_h
+        self.arrivals = arrivals
+        self.arrival_h = arrival_h
         self.margin_steps = margin_steps
         self.persistence_h = persistence_h
         self.fine_steps = fine_steps
@@ -140,12 +153,14 @@ class MPC(Policy):
         # An EV whose need is out of reach even at full power takes all it can (dispatch makes it critical).
         reach = np.bincount(ev_i, weights=cap * energy, minlength=evs.size)
         need = np.minimum(need, reach)
+        if self.arrivals and d.arrivals_kwh is not None:
+            ev_i, blk, cap, energy, need, room = self._expected(d, starts, lens, ev_i, blk, cap, energy, need, room)
         # Non-followers draw a fixed load (d.sets.fixed_kw): the program shares out the rest, and adds it back.
         fixed = d.sets.fixed_kw
         limit = self._config.site.max_kw
         if fixed:
             signal = np.maximum(signal - fixed, 0.0)
-        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, evs.size,
+        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, room.size,
                            None if limit is None else d.sets.free_kw)
         if fixed:
             plan = plan + fixed
@@ -154,6 +169,34 @@ class MPC(Policy):
         out = np.zeros(d.signal_kw.size)
         out[: fine.size] = plan[fine]
         return out
+
+    def _expected(self, d: Decision, starts: np.ndarray, lens: np.ndarray, ev_i: np.ndarray, blk: np.ndarray,
+                  cap: np.ndarray, energy: np.ndarray, need: np.ndarray, room: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The program's EVs with the expected arrivals appended: one EV per block that brings energy, which
+        plugs in at the next control step after the block (no arrival is commanded before the next decision) and
+        must take all of it by the horizon's end, at most at its energy over `arrival_h` (kW)."""
+        total = int(starts[-1] + lens[-1])
+        steps = np.zeros(total)
+        known = np.asarray(d.arrivals_kwh, dtype=np.float64)[:total]
+        steps[: known.size] = known
+        brought = np.add.reduceat(steps, starts)
+        new = np.flatnonzero(brought > 1e-9)
+        if new.size == 0:
+            return ev_i, blk, cap, energy, need, room
+        plug = np.maximum(starts[new] + lens[new], d.signal_kw.size)  # steps from now each arrival EV plugs in
+        ends = (starts + lens).astype(np.float64)
+        frac = np.clip(ends[None, :] - plug[:, None], 0.0, lens[None, :]) / lens[None, :]  # (arrival EVs, blocks)
+        a_i, a_blk = np.nonzero(frac > 0)
+        a_cap = brought[new][a_i] / self.arrival_h * frac[a_i, a_blk]
+        a_energy = lens[a_blk] * (d.step_min / 60.0)
+        reach = np.bincount(a_i, weights=a_cap * a_energy, minlength=new.size)
+        keep = reach > 0  # an arrival EV with no block left in the horizon is dropped
+        index = np.cumsum(keep) - 1 + room.size
+        ok = keep[a_i]
+        return (np.concatenate([ev_i, index[a_i[ok]]]), np.concatenate([blk, a_blk[ok]]),
+                np.concatenate([cap, a_cap[ok]]), np.concatenate([energy, a_energy[ok]]),
+                np.concatenate([need, np.minimum(brought[new], reach)[keep]]),
+                np.concatenate([room, brought[new][keep]]))
 
     def act(self, decision: Decision) -> int:
         """The count whose predicted power scores best against the plan, by the case's own reward (tracking:
@@ -202,32 +245,34 @@ class MPC(Policy):
             res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
             if res.status != 0:
                 raise MPCError(f"HiGHS: {res.message}")
-            return np.bincount(blk, weights=res.x[:m], minlength=nb)
-        import clarabel
+            x = res.x[:m]
+        else:
+            import clarabel
 
-        # y_b − Σ_i p_ib = 0; minimise Σ len·(y − ref)² = Σ len·y² − 2·len·ref·y + const.
-        link = sp.csc_matrix((np.concatenate([-np.ones(m), np.ones(nb)]),
-                              (np.concatenate([blk, ar(nb)]), np.concatenate([ar(m), m + ar(nb)]))),
-                             shape=(nb, m + nb))
-        bounds_up = sp.csc_matrix((np.ones(m), (ar(m), ar(m))), shape=(m, m + nb))
-        a = sp.vstack([link, -e_rows, e_rows, bounds_up, -bounds_up]).tocsc()
-        b = np.concatenate([np.zeros(nb), -need, room, cap, np.zeros(m)])
-        n_rows = 2 * n_evs + 2 * m
-        if cap_rows is not None:
-            a = sp.vstack([a, cap_rows]).tocsc()
-            b = np.concatenate([b, np.full(nb, limit_kw)])
-            n_rows += nb
-        w = lens.astype(np.float64)
-        p_mat = sp.csc_matrix((2.0 * w, (m + ar(nb), m + ar(nb))), shape=(m + nb, m + nb))
-        q = np.concatenate([np.zeros(m), -2.0 * w * signal])
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.max_iter = 400
-        cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(n_rows)]
-        sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
-        if str(sol.status) not in ("Solved", "AlmostSolved"):
-            raise MPCError(f"Clarabel: {sol.status}")
-        return np.asarray(sol.x)[m:]
+            # y_b − Σ_i p_ib = 0; minimise Σ len·(y − ref)² = Σ len·y² − 2·len·ref·y + const.
+            link = sp.csc_matrix((np.concatenate([-np.ones(m), np.ones(nb)]),
+                                  (np.concatenate([blk, ar(nb)]), np.concatenate([ar(m), m + ar(nb)]))),
+                                 shape=(nb, m + nb))
+            bounds_up = sp.csc_matrix((np.ones(m), (ar(m), ar(m))), shape=(m, m + nb))
+            a = sp.vstack([link, -e_rows, e_rows, bounds_up, -bounds_up]).tocsc()
+            b = np.concatenate([np.zeros(nb), -need, room, cap, np.zeros(m)])
+            n_rows = 2 * n_evs + 2 * m
+            if cap_rows is not None:
+                a = sp.vstack([a, cap_rows]).tocsc()
+                b = np.concatenate([b, np.full(nb, limit_kw)])
+                n_rows += nb
+            w = lens.astype(np.float64)
+            p_mat = sp.csc_matrix((2.0 * w, (m + ar(nb), m + ar(nb))), shape=(m + nb, m + nb))
+            q = np.concatenate([np.zeros(m), -2.0 * w * signal])
+            settings = clarabel.DefaultSettings()
+            settings.verbose = False
+            settings.max_iter = 400
+            cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(n_rows)]
+            sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
+            if str(sol.status) not in ("Solved", "AlmostSolved"):
+                raise MPCError(f"Clarabel: {sol.status}")
+            x = np.asarray(sol.x)[:m]
+        return np.bincount(blk, weights=x, minlength=nb)
 
 
 def decision_seconds(policy: MPC) -> float:

@@ -39,6 +39,9 @@ class Decision:
     # class is not known yet). What MPC plans against.
     ahead_kw: np.ndarray | None = None
     steps_to_midnight: int | None = None  # simulation steps until the site's local midnight (None: a 24-h day)
+    # With a driver model: the energy (kWh) drivers are expected to bring in each simulation step from now until
+    # midnight (`DepartureBeliefs.arrivals_ahead`): the stays the site expects, which an MPC can plan for.
+    arrivals_kwh: np.ndarray | None = None
 
     @property
     def n_min(self) -> int:

@@ -80,6 +80,13 @@ def test_leaving_and_arriving_energies_are_the_learners_inputs():
     control.view = view
     d = control.decide(420)
     assert d.features[-len(DRIVER_FEATURES):] == DRIVER_FEATURES and d.state.size == len(d.features)
+    # What the MPC plans for: the same profile per simulation step until midnight (30 kWh between 8:00 and 9:00).
+    step = cfg.time.sim_step_min
+    assert d.arrivals_kwh is not None and d.arrivals_kwh.size == d.steps_to_midnight
+    at = (480 - 420) // step
+    np.testing.assert_allclose(d.arrivals_kwh[at : at + 60 // step], 30.0 * step / 60)
+    assert d.arrivals_kwh.sum() == pytest.approx(30.0)
+    assert control.decide(8 * 60 + 30).arrivals_kwh.sum() == pytest.approx(15.0)
     assert Controller(cfg, Case.load, 3).features[-1] not in DRIVER_FEATURES
 
 

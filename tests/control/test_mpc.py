@@ -17,7 +17,7 @@ NOW = 600  # 10:00 of day 0
 
 
 def _decision(rows: list[dict], case: Case, ahead: np.ndarray, signal: np.ndarray | None = None,
-              i2: float = 3.0) -> Decision:
+              i2: float = 3.0, arrivals: np.ndarray | None = None) -> Decision:
     view = make_view(rows)
     sets = fleet_sets(view, NOW, CFG)
     names = all_feature_names(case)
@@ -25,7 +25,8 @@ def _decision(rows: list[dict], case: Case, ahead: np.ndarray, signal: np.ndarra
     if case is Case.pv:
         state[names.index("I2")] = i2
     signal = ahead[:2] if signal is None else signal
-    return Decision(case, 0, NOW, state, names, sets, view, np.asarray(signal, float), 10, np.asarray(ahead, float))
+    return Decision(case, 0, NOW, state, names, sets, view, np.asarray(signal, float), 10, np.asarray(ahead, float),
+                    arrivals_kwh=arrivals)
 
 
 def test_the_qp_follows_a_reference_the_fleet_can_follow() -> None:
@@ -68,6 +69,23 @@ def test_it_knows_only_the_evs_plugged_now() -> None:
     np.testing.assert_allclose(with_away, alone, atol=1e-6)  # the EV on the road brings no room
     np.testing.assert_allclose(alone, [0.3, 0.3], atol=1e-3)  # 3 kWh over the 10 h it stays
     assert len(mpc.solve_seconds) == 2
+
+
+def test_with_the_arrivals_it_expects_it_leaves_them_the_curve_they_will_fill() -> None:
+    # One EV with 3 kWh of room for 10 h under a flat 40 kW curve: alone it spreads them (0.3 kW). When drivers
+    # are expected to bring the curve's energy from the next hour on, the hour before is the plugged EV's: 3 kW.
+    here = {"departure": NOW + 600, "needed": 0.0, "to_full": 3.0}
+    ahead = np.full(84, 40.0)
+    arriving = np.concatenate([np.zeros(5), np.full(79, 40.0 * 10 / 60)])  # kWh per 10-min step, from 11:00 on
+    mpc = MPC(margin_steps=0, arrival_h=0.25)
+    mpc.reset(CFG, Case.load)
+    np.testing.assert_allclose(mpc.plan(_decision([here], Case.load, ahead, arrivals=arriving)), [3.0, 3.0],
+                               atol=1e-3)
+    np.testing.assert_allclose(mpc.plan(_decision([here], Case.load, ahead)), [0.3, 0.3], atol=1e-3)
+    ignoring = MPC(margin_steps=0, arrivals=False)
+    ignoring.reset(CFG, Case.load)
+    np.testing.assert_allclose(ignoring.plan(_decision([here], Case.load, ahead, arrivals=arriving)), [0.3, 0.3],
+                               atol=1e-3)
 
 
 @pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
