@@ -38,7 +38,7 @@ from common.learn.drivers import CrossFitted, fit_site_model  # noqa: E402
 from common.learn.fqi import FittedQIteration, FQIPolicy  # noqa: E402
 from common.learn.training import train  # noqa: E402
 from common.model.bundled import CALTECH_SESSIONS_2019  # noqa: E402
-from common.model.config import Case, Config, parse_config  # noqa: E402
+from common.model.config import Case, Config, ConfigError, parse_config  # noqa: E402
 from common.model.sessions import build_replay, resolve_sessions  # noqa: E402
 from common.yardstick.hindsight import KnownStays  # noqa: E402
 from common.yardstick.oracle import OraclePolicy, solve_oracle  # noqa: E402
@@ -100,7 +100,10 @@ def main() -> None:
     case = Case(args.case)
     weeks = args.weeks.split(",")
     t0 = time.time()
-    base = config_for(args.file, args.train_start, args.seed, fleet=fleet)
+    try:
+        base = config_for(args.file, args.train_start, args.seed, fleet=fleet)
+    except ConfigError as exc:
+        sys.exit(f"tune_drivers: --fleet {args.fleet!r}: {exc}")
     history = build_replay(base).history
     assert history is not None
     declared = train(base, case, args.train_days, FittedQIteration(random_state=args.seed, **extra),
