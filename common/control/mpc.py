@@ -6,9 +6,10 @@ reference (load, ramp: a QP, Clarabel) or a PV forecast (pv: an LP, HiGHS), over
 day by default. With a driver model (`mpc+drivers`) it plans with the departures the site believes
 and for the stays it expects: each block's expected arrivals (`Decision.arrivals_kwh`, the driver
 model's mean energy by hour of arrival) as one more EV that must take them. Without them the plan
-spreads the plugged EVs' energy over a curve that later arrivals will fill. It then applies only the first control step, as a count through the usual
-dispatch: the `a ∈ H_t` whose predicted fleet power over the step scores best against the plan's
-(closest to it when tracking; covering its PV use with the fewest EVs in the PV case).
+spreads the plugged EVs' energy over a curve that later arrivals will fill. It then applies only
+the first control step, as a count through the usual dispatch: the `a ∈ H_t` whose predicted fleet
+power over the step scores best against the plan's (closest to it when tracking; covering its PV
+use with the fewest EVs in the PV case).
 
 **The program.** Per EV `i` and horizon block `b`, a power `p_ib ∈ [0, P_i · f_ib]` (`f_ib` the part
 of the block before the EV leaves). Energy `Σ_b p_ib · len_b` is at most the EV's room to full and
