@@ -206,8 +206,11 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[
     ws = f"ws://127.0.0.1:{free_port()}"
     gw_config = opts.out / "logs" / "ocpp_gateway.json"  # logs/: the run's result files stay those of `simulate`
     gw_config.parent.mkdir(parents=True, exist_ok=True)
-    # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0).
-    gw_config.write_text(json.dumps({"gateway_id": "ocpp", "allow_unknown": True}) + "\n", encoding="utf-8")
+    # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0). A replay's
+    # EVs are its stations' stays and its id tokens its drivers (`ocpp_station.id_token`): the gateway names the
+    # EVs by their EVSE, so that a driver seen at two stations stays two of the simulator's EVs.
+    gw = {"gateway_id": "ocpp", "allow_unknown": True} | ({"ev_id": "evse"} if opts.sessions is not None else {})
+    gw_config.write_text(json.dumps(gw) + "\n", encoding="utf-8")
     gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
                    *[a for e in endpoints for a in ("--connect", e)],
                    "--stats", str(opts.out / "logs" / "ocpp_gateway_stats.json"))

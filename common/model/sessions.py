@@ -48,6 +48,7 @@ import numpy as np
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.model.config import Config, ConfigError, parse_config
+from common.model.driver_ids import driver_key
 from common.model.fleet import NO_DEPARTURES, WORK, Departures, Fleet
 from common.model.history import SessionTable
 from common.model.station_report import ENERGY_EPS_KWH, Report
@@ -92,6 +93,13 @@ class SessionRecord(BaseModel):
     @classmethod
     def _id_text(cls, v: object) -> object:
         return str(v) if isinstance(v, int) and not isinstance(v, bool) else v
+
+    @field_validator("user_id")
+    @classmethod
+    def _driver_key(cls, v: str | None) -> str | None:
+        # The driver as the wire names them (`EVStatus.driver_id`), so that a replay through the stations plans
+        # with the same drivers as in process: ACN's digits as they are, anything else as its stable hash.
+        return driver_key(v)
 
     @field_validator("arrival", "departure", "declared_departure", mode="before")
     @classmethod

@@ -88,7 +88,8 @@ class EVStatusColumns(Message):
     Numbers are msgpack `bin` of n little-endian float64 (`plugged`, `modulating`: n uint8, 0 or 1); NaN
     stands for null (a departure not declared, an energy to full or SOC a station cannot read). Each EV
     at most once; the checks of `EVStatus` hold per index. `min_power_kw` and `modulating` may be left
-    out (0 kW, on/off). A gateway that sends these receives `ChargeCommandColumns`.
+    out (0 kW, on/off), and `driver_id` (a list of ids or null, as `ev_id`; absent: none known). A gateway
+    that sends these receives `ChargeCommandColumns`.
     """
 
     kind: ClassVar[str] = "ev_status_columns"
@@ -113,12 +114,16 @@ class EVStatusColumns(Message):
     not_drawing: bytes | None = Field(default=None, description="n uint8 (0/1) as msgpack bin: the EV takes nothing "
                                       "under a positive limit while it still needs energy (SuspendedEV); absent: "
                                       "all 0.")
+    driver_id: list[Id | None] | None = Field(default=None, max_length=MAX_BATCH, description="`EVStatus.driver_id` "
+                                              "per index (null: not known); absent: none known.")
 
     @model_validator(mode="after")
     def _check_columns(self) -> EVStatusColumns:
         ids = self.ev_id
         n = len(ids)
         _check_lengths(ids, self.station_id, "station_id")
+        if self.driver_id is not None:
+            _check_lengths(ids, self.driver_id, "driver_id")
         check_unique(ids, "ev_id")
         plugged = _bool_column(self.plugged, n, "plugged")
         needed = _bounded_column(self.energy_needed_kwh, n, "energy_needed_kwh", MAX_EV_KWH)

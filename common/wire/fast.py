@@ -71,6 +71,7 @@ class StatusFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, gc=
     min_power_kw: _Power = 0.0
     modulating: bool = False
     soc: _Soc | None = None
+    driver_id: str | None = None
 
 
 class CommandFields(msgspec.Struct, forbid_unknown_fields=True, gc=False):
@@ -160,6 +161,7 @@ _COMMAND = msgspec.msgpack.Decoder(CommandFields)
 def _status_ok(s: StatusFields) -> bool:
     """`EVStatus`'s own checks beyond its fields' (its ids, `_check_powers`, `_check_stay`)."""
     return (valid_id(s.ev_id) and valid_id(s.station_id) and s.min_power_kw <= s.max_power_kw
+            and (s.driver_id is None or valid_id(s.driver_id))
             and not (s.plugged and s.energy_to_full_kwh is not None
                      and s.energy_needed_kwh > s.energy_to_full_kwh + ENERGY_TOL_KWH))
 
@@ -247,7 +249,7 @@ def command_batch(data: bytes | bytearray | memoryview) -> ChargeCommandBatch | 
 
 _STATUS_NUMS = ("time", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
                 "min_power_kw", "soc")
-_STATUS_COLS = ("seq", "ev_id", "station_id", "plugged", "modulating", *_STATUS_NUMS)
+_STATUS_COLS = ("seq", "ev_id", "station_id", "plugged", "modulating", "driver_id", *_STATUS_NUMS)
 _COMMAND_COLS = ("seq", "time", "ev_id", "power_kw", "forced", "valid_until")
 
 
@@ -268,6 +270,10 @@ def status_rows(keys: list[str], datas: list[bytes]) -> StatusRows | None:
     c = _columns(_STATUS, _STATUS_COLS, datas)
     if c is None or not (valid_ids(ev_id := c["ev_id"]) and valid_ids(station := c["station_id"])):
         return None
+    drivers = c["driver_id"]
+    named = [d for d in drivers if d is not None]
+    if named and not valid_ids(named):
+        return None
     nums = {name: np.array(c[name], dtype=np.float64) for name in _STATUS_NUMS}  # None → NaN
     plugged = np.array(c["plugged"], dtype=bool)
     if np.count_nonzero(nums["min_power_kw"] > nums["max_power_kw"]):
@@ -275,7 +281,7 @@ def status_rows(keys: list[str], datas: list[bytes]) -> StatusRows | None:
     if np.count_nonzero(plugged & (nums["energy_needed_kwh"] > nums["energy_to_full_kwh"] + ENERGY_TOL_KWH)):
         return None  # NaN (not known): no check, as in the model
     return StatusRows(keys=keys, seq=c["seq"], ev_id=ev_id, station_id=station, plugged=plugged,
-                      modulating=np.array(c["modulating"], dtype=bool), **nums)
+                      modulating=np.array(c["modulating"], dtype=bool), driver_id=drivers, **nums)
 
 
 def command_rows(keys: list[str], datas: list[bytes]) -> CommandRows | None:

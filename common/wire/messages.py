@@ -24,7 +24,7 @@ within msgpack's int64; lists and maps have a size cap.
 
 What a real station may not know is `null`, never a guess on the wire (docs/design.md §9): the
 declared departure (the site's default stay applies), `energy_to_full_kwh` (the site's fallback),
-`soc`. A departure already past is a driver who stays on: accepted, and served as due now.
+`soc`, `driver_id`. A departure already past is a driver who stays on: accepted, and served as due now.
 """
 
 from __future__ import annotations
@@ -204,6 +204,11 @@ class EVStatus(Message):
     modulating: bool = Field(default=False, description="The station follows a kW limit between `min_power_kw` "
                              "and `max_power_kw`; false: it charges at `max_power_kw` or not at all.")
     soc: float | None = Field(default=None, ge=0, le=1, description="0–1, or null where the station cannot read it.")
+    driver_id: Id | None = Field(default=None, description="The driver's id or token where the station knows one "
+                                 "(a replay's userID, an OCPP idToken / 1.6 idTag), one key-expression chunk: a "
+                                 "token that is not one goes as its stable hash "
+                                 "(`common.model.driver_ids.driver_key`). "
+                                 "Sent while plugged; what was known at plug-in is what counts. Null: not known.")
 
     @model_validator(mode="after")
     def _check_plugged(self) -> EVStatus:

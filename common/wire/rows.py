@@ -46,6 +46,7 @@ class StatusRows(Rows):
     min_power_kw: np.ndarray
     modulating: np.ndarray
     soc: np.ndarray
+    driver_id: list[str | None]  # None: not known
 
 
 @dataclass(frozen=True)

@@ -221,10 +221,11 @@ class AggregatorCore:
     def _take(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
               needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
               modulating: np.ndarray, soc: np.ndarray, station: list[str] | None = None,
-              loop: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+              loop: tuple[np.ndarray, np.ndarray] | None = None, driver: list[str | None] | None = None) -> None:
         """Statuses of the slots `idx` into the view (NaN: null), stays measured, the site's fallbacks applied;
         `station`: their stations' ids; `loop`: the closed loop's (not_following, not_drawing), None where the
-        sender has none."""
+        sender has none; `driver`: their drivers' ids (None: none known; the view keeps a stay's from its
+        plug-in)."""
         epoch = self.clock.epoch_s
         view = self.view
         was = view.plugged[idx] & view.known[idx]
@@ -236,7 +237,7 @@ class AggregatorCore:
         self._ended[2] += ended.shortfall_kwh
         view.apply(Report(plugged=plugged, departure_min=departure, energy_needed_kwh=needed,
                           energy_to_full_kwh=to_full, max_power_kw=max_kw, soc=soc, min_power_kw=min_kw,
-                          modulating=modulating, station_id=station, power_kw=power,
+                          modulating=modulating, station_id=station, driver_id=driver, power_kw=power,
                           not_following=None if loop is None else loop[0],
                           not_drawing=None if loop is None else loop[1]), idx, at_min)
         self.power[idx] = power

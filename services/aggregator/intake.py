@@ -26,7 +26,8 @@ class Take(Protocol):
     def __call__(self, idx: np.ndarray, time_s: np.ndarray, plugged: np.ndarray, departure_s: np.ndarray,
                  needed: np.ndarray, to_full: np.ndarray, power: np.ndarray, max_kw: np.ndarray, min_kw: np.ndarray,
                  modulating: np.ndarray, soc: np.ndarray, station: list[str] | None = None,
-                 loop: tuple[np.ndarray, np.ndarray] | None = None) -> None: ...
+                 loop: tuple[np.ndarray, np.ndarray] | None = None,
+                 driver: list[str | None] | None = None) -> None: ...
 
 
 ROW_FIELDS = ("time", "plugged", "departure", "energy_needed_kwh", "energy_to_full_kwh", "power_kw", "max_power_kw",
@@ -161,6 +162,7 @@ class StatusIntake:
         idx = np.concatenate([i for i, _ in batches])
         cols = {name: np.concatenate([getattr(r, name) for _, r in batches]) for name in ROW_FIELDS}
         stations = [s for _, r in batches for s in r.station_id]
+        drivers = [d for _, r in batches for d in r.driver_id]
         # The latest row of each EV (unique over the reversed order keeps the last occurrence), unless a message
         # of its own came after it (still in `_pending`: an earlier one was dropped as the row came).
         _, first = np.unique(idx[::-1], return_index=True)
@@ -171,7 +173,8 @@ class StatusIntake:
             idx = idx[last]
             cols = {k: v[last] for k, v in cols.items()}
             stations = [stations[i] for i in last.tolist()]
-        take(idx, *(cols[name] for name in ROW_FIELDS), stations)
+            drivers = [drivers[i] for i in last.tolist()]
+        take(idx, *(cols[name] for name in ROW_FIELDS), stations, driver=drivers)
 
     def _apply_statuses(self, take: Take) -> None:
         if not self._pending:
@@ -191,6 +194,7 @@ class StatusIntake:
             np.array([m.modulating for m in msgs], dtype=bool),
             np.array([nan if m.soc is None else m.soc for m in msgs], dtype=np.float64),
             [m.station_id for m in msgs],
+            driver=[m.driver_id for m in msgs],
         )
 
     def _apply_columns(self, take: Take) -> None:
@@ -204,5 +208,5 @@ class StatusIntake:
             take(idx, np.full(n, msg.time), msg.column("plugged"), msg.column("departure"),
                  msg.column("energy_needed_kwh"), msg.column("energy_to_full_kwh"), msg.column("power_kw"),
                  msg.column("max_power_kw"), msg.column("min_power_kw"), msg.column("modulating"),
-                 msg.column("soc"), msg.station_id, loop)
+                 msg.column("soc"), msg.station_id, loop, driver=msg.driver_id)
         self._pending_cols = []

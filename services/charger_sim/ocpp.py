@@ -6,7 +6,8 @@ gateway (`evfleet ocpp-gateway`), and the commands reach them as SetChargingProf
 
 1. events (departures, arrivals) → for every station with news its OCPP messages, stamped with the step's
    simulated time, each answered by the gateway before the next: an arrival is StatusNotification
-   Occupied, TransactionEvent Started (CablePluggedIn, the EV's id token) and NotifyEVChargingNeeds
+   Occupied, TransactionEvent Started (CablePluggedIn, the id token of
+   `ocpp_station.id_token`: the EV's own, or a replay's driver) and NotifyEVChargingNeeds
    (departure, energy, the EV's max power: ISO 15118); a plugged EV a TransactionEvent Updated
    (MeterValuePeriodic: Power.Active.Import, Energy.Active.Import.Register, SoC); a departure
    TransactionEvent Ended (EVDeparted) and StatusNotification Available;
@@ -56,6 +57,7 @@ from services.charger_sim.ocpp_station import (
     Messages,
     Msg,
     SimHolds,
+    id_token,
     schedule_kw,
     soc_of,
 )
@@ -347,12 +349,14 @@ class Messages201(Messages):
               "ev_max_current": 100, "ev_max_voltage": 400}
         if soc is not None:  # a recorded session's battery is unknown (docs/design.md §9.6)
             dc["state_of_charge"] = round(soc * 100.0)
+        token = id_token(fl.st, rep, i, "2.0.1")
         return [
             Msg(cp, call.StatusNotification(timestamp=ts, connector_status="Occupied", evse_id=1, connector_id=1)),
             Msg(cp, call.TransactionEvent(
                 event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn", seq_no=0,
                 transaction_info={"transaction_id": cp.tx, "charging_state": "EVConnected"},
-                evse={"id": 1, "connector_id": 1}, id_token={"id_token": fl.st.ids[i], "type": "Local"},
+                evse={"id": 1, "connector_id": 1}, id_token=None if token is None else {"id_token": token,
+                                                                                      "type": "Local"},
                 meter_value=self._meter(cp, ts, float(fl.st.fleet.power_kw[i]), soc),
                 custom_data=fl.ext(rep, i, full=True))),
             # ISO 15118 needs; the simulated EVs send DC parameters, which carry power in W (AC ones carry

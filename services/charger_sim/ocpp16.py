@@ -2,10 +2,10 @@
 
 The fleet, the steps and the physics are `ocpp.OcppFleet`'s; this is what a 1.6 charge point says and keeps
 (over `ocpp_station`'s state, shared with 2.0.1's).
-Per step, for an EV that plugs in: StatusNotification Preparing, StartTransaction (idTag the EV id; the
-gateway answers the transactionId), the evfleet extension over DataTransfer, StatusNotification (Charging,
-SuspendedEV or SuspendedEVSE), MeterValues; for a plugged EV: MeterValues (Power.Active.Import,
-Energy.Active.Import.Register, Current.Import per phase, SoC), the extension, and a StatusNotification when
+Per step, for an EV that plugs in: StatusNotification Preparing, StartTransaction (idTag
+`ocpp_station.id_token`: the EV id, or a replay's driver; the gateway answers the transactionId), the evfleet
+extension over DataTransfer, StatusNotification (Charging, SuspendedEV or SuspendedEVSE), MeterValues; for a
+plugged EV: MeterValues (Power.Active.Import, Energy.Active.Import.Register, Current.Import per phase, SoC), the extension, and a StatusNotification when
 its state changed; for one that leaves: the extension (what the stay lacked), StopTransaction
 (EVDisconnected, with the last interval's meter values) and StatusNotification Available.
 
@@ -26,7 +26,16 @@ from ocpp.routing import on
 from ocpp.v16 import ChargePoint, call, call_result
 from ocpp.v16.enums import Action
 
-from services.charger_sim.ocpp_station import SIM_VOLTAGE_V, Messages, Msg, Owner, SimHolds, schedule_kw, soc_of
+from services.charger_sim.ocpp_station import (
+    SIM_VOLTAGE_V,
+    Messages,
+    Msg,
+    Owner,
+    SimHolds,
+    id_token,
+    schedule_kw,
+    soc_of,
+)
 from services.ocpp_gateway.site import VENDOR, parse_time
 
 MAX_STACK_LEVEL = 3
@@ -198,7 +207,8 @@ class Messages16(Messages):
         def started(res: object) -> None:
             cp.tx = getattr(res, "transaction_id", None)
 
-        start = Msg(cp, call.StartTransaction(connector_id=1, id_tag=fl.st.ids[i],
+        # idTag is required in 1.6: a replay's session without a driver sends an empty one (no driver).
+        start = Msg(cp, call.StartTransaction(connector_id=1, id_tag=id_token(fl.st, rep, i, "1.6") or "",
                                               meter_start=round(cp.register_kwh * 1000.0), timestamp=ts), started)
         return [*self._status(cp, "Preparing", ts), start, *self._extension(cp, rep, i, full=True, departure=True),
                 *self._status(cp, cp.offer_state(now, fl.takes(i)), ts),

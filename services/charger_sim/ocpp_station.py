@@ -8,8 +8,12 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
+from common.model.driver_ids import driver_key
+from common.model.sessions import SessionFleet
+
 CAR_LIMIT_SOC = 0.8  # a not-drawing EV's car takes nothing from this SOC on (a charge limit set in the car)
 SIM_VOLTAGE_V = 230.0  # the simulated stations' phase voltage (A limits → kW)
+ID_TOKEN_MAX = {"2.0.1": 36, "1.6": 20}  # IdTokenType.idToken string[0..36]; 1.6 IdToken CiString20Type
 
 
 class Owner(Protocol):
@@ -110,3 +114,12 @@ def soc_of(rep: Any, i: int) -> float | None:
     """EV `i`'s SoC, or None where the fleet cannot tell (NaN)."""
     v = float(rep.soc[i])
     return v if v == v else None
+
+
+def id_token(st: Any, rep: Any, i: int, version: str) -> str | None:
+    """The id token EV i's station sends when its stay starts: in a sessions replay the session's driver (the
+    replay's user id; one longer than the protocol allows as its stable hash, `driver_key`), or none where the
+    file names none; else the simulated car's own card, its EV id (which the gateway takes as the EV id)."""
+    if not isinstance(st.fleet, SessionFleet):
+        return st.ids[i]
+    return driver_key(rep.driver_id[i], ID_TOKEN_MAX[version]) if rep.driver_id is not None else None

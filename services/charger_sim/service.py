@@ -32,6 +32,7 @@ import zenoh
 from common.model.config import Case, Config
 from common.model.fleet import HOME, TO_WORK
 from common.model.sessions import SessionFleet, make_fleet
+from common.model.station_report import Report
 from common.wire.bus import (
     ROWS,
     BusConfig,
@@ -78,6 +79,12 @@ class SimOptions:
     # none for pv.
     reference_case: Case | None = None
     sessions_out: Path | None = None  # a sessions replay: where its real-driver figures go (docs/design.md §9.6)
+
+
+def plugged_drivers(rep: Report) -> list[str | None]:
+    """The drivers of the report's EVs as the wire sends them: while plugged (the replay's user id), else null."""
+    assert rep.driver_id is not None
+    return [d if p else None for d, p in zip(rep.driver_id, rep.plugged.tolist(), strict=True)]
 
 
 class Stations:
@@ -162,7 +169,7 @@ class Stations:
             "power_kw": f64_bytes(f.power_kw), "max_power_kw": f64_bytes(rep.max_power_kw),
             "min_power_kw": f64_bytes(rep.min_power_kw), "modulating": u8_bytes(rep.modulating),
             "soc": f64_bytes(np.where(plugged, rep.soc, np.nan)),
-        }
+        } | ({} if rep.driver_id is None else {"driver_id": plugged_drivers(rep)})
 
     def status_fields(self, seq0: int) -> list[dict]:
         """Every EV's status now, as field maps (built column-wise: 10,000 EVs per step)."""
@@ -175,6 +182,7 @@ class Stations:
         needed, full = rep.energy_needed_kwh.tolist(), rep.energy_to_full_kwh.tolist()
         power, pmax, soc = f.power_kw.tolist(), rep.max_power_kw.tolist(), rep.soc.tolist()
         pmin, modulating = rep.min_power_kw.tolist(), rep.modulating.tolist()
+        drivers = plugged_drivers(rep) if rep.driver_id is not None else [None] * self.n
         out = []
         for i, ev in enumerate(self.ids):
             p = plugged[i]
@@ -183,6 +191,7 @@ class Stations:
                 "departure": dep[i] if p else None, "energy_needed_kwh": needed[i], "energy_to_full_kwh": full[i],
                 "power_kw": power[i], "max_power_kw": pmax[i], "min_power_kw": pmin[i], "modulating": modulating[i],
                 "soc": soc[i] if p and soc[i] == soc[i] else None,  # NaN: a station that cannot read it
+                "driver_id": drivers[i],
             })
         return out
 

@@ -15,6 +15,11 @@ The evfleet vendor extension: a station may add `customData` `{"vendorId": "org.
 customData on every message). The simulated stations do, because the standard fields cannot carry
 the simulator's numbers exactly (energyAmount is an integer of Wh, evMaxCurrent of A); a real station
 does not, and the standard fields are used.
+
+A transaction's id token (2.0.1 `idToken.idToken`, from Started or the first event that has one; 1.6
+`idTag`) is its driver, `driver_id` of the EV's statuses while plugged: the token where it is a valid wire
+id, else its stable hash (an eMAID's `*`, a non-ASCII token: `common.model.driver_ids`); an empty one (2.0.1
+NoAuthorization) names none.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from common.model.driver_ids import driver_key
 from common.wire.columns import f64_bytes, u8_bytes
 from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, valid_id
 from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, OcppStation
@@ -195,6 +201,7 @@ class EV:
     min_kw: float = 0.0
     modulating: bool = False
     soc: float = NAN
+    driver_id: str | None = None  # the driver of the stay (its id token), while plugged
     not_following: bool = False  # the closed loop's flags (follow.py)
     not_drawing: bool = False
     evse: Evse | None = None  # where it is plugged now
@@ -227,6 +234,7 @@ class Evse:
     exact: dict[str, float | bool] = field(default_factory=dict)  # the evfleet extension
     sent: tuple[float, float] | None = None  # the TxProfile (limit kW, validTo) the station holds for tx_id
     token: IdTokenEntry | None = None  # the transaction's id token, where the config lists it (its defaults)
+    driver_id: str | None = None  # the transaction's id token as a driver id (`driver_key`), None: no token yet
     assumed: set[str] = field(default_factory=set)
     counted: set[str] = field(default_factory=set)  # … of which a batch has carried (counted once per stay)
     out_of_service: bool = False  # Faulted or Unavailable: it delivers nothing now
@@ -348,9 +356,12 @@ class Site:
                           f"transaction {tx}: {timestamp} is older than the EVSE's last message")
         samples = read_samples(meter_value, st.entry)
         ext = _extension(custom_data)
+        token = id_token.get("id_token") if isinstance(id_token, dict) else None
+        token = token if isinstance(token, str) else None
         if e.tx_id != tx:  # Started, or a transaction we first hear of (the gateway restarted): it begins here
-            token = id_token.get("id_token") if isinstance(id_token, dict) else None
-            self.begin(e, tx, t, token if isinstance(token, str) else None, samples)
+            self.begin(e, tx, t, token, samples)
+        elif e.driver_id is None:  # a token presented after plug-in (an Updated, triggerReason Authorized)
+            e.driver_id = driver_key(token)
         e.seq_no, e.last_time = seq_no, t
         self.meter(e, samples, t)
         e.exact.update(ext)
@@ -470,6 +481,7 @@ class Site:
         e.departure = e.need_kwh = e.need_at_kwh = e.capacity_kwh = e.ev_max_kw = e.ev_min_kw = None
         e.exact, e.sent, e.assumed, e.counted, e.soc = {}, None, set(), set(), NAN
         e.occupied, e.token, e.out_of_service = True, token, False
+        e.driver_id = driver_key(id_token)
         e.loop.begin(t)
         if other is None:
             other = self.evs[ev_id] = EV(ev_id, st.id)
@@ -486,10 +498,11 @@ class Site:
             ev.plugged = False
             ev.departure = ev.to_full = ev.soc = NAN
             ev.not_following = ev.not_drawing = False
+            ev.driver_id = None
             ev.evse = None
             ev.changed = True
         if not keep_tx:
-            e.tx_id = e.ev_id = None
+            e.tx_id = e.ev_id = e.driver_id = None
             e.sent = None
             e.occupied = e.out_of_service = False
             e.exact = {}
@@ -582,6 +595,7 @@ class Site:
         ev.min_kw = min(low, high)
         ev.modulating = bool(x["modulating"]) if "modulating" in x else entry.modulating
         ev.soc = e.soc if e.occupied else NAN
+        ev.driver_id = e.driver_id if e.occupied else None
         if e.out_of_service:
             ev.max_kw = ev.min_kw = 0.0  # out of V until the connector is back
         loop = e.loop
@@ -617,6 +631,9 @@ class Site:
         if any(r.not_following or r.not_drawing for r in rows):  # only when the closed loop has something to say
             loop = {"not_following": u8_bytes(np.array([r.not_following for r in rows])),
                     "not_drawing": u8_bytes(np.array([r.not_drawing for r in rows]))}
+        drivers = [r.driver_id for r in rows]
+        if any(d is not None for d in drivers):  # only when a station has told one
+            loop["driver_id"] = drivers
         return loop | {
             "v": 1, "seq": seq, "time": time_s, "gateway_id": gateway_id, "ev_id": ids,
             "station_id": [r.station_id for r in rows], "plugged": u8_bytes(np.array([r.plugged for r in rows])),

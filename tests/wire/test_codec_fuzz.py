@@ -129,7 +129,7 @@ def ev_fields(draw: st.DrawFn, time: float | None = None) -> dict[str, Any]:
     return {"time": t, "plugged": plugged, "departure": departure, "energy_needed_kwh": needed,
             "energy_to_full_kwh": to_full, "power_kw": draw(ev_kw), "max_power_kw": high,
             "min_power_kw": draw(st.floats(min_value=0, max_value=high)), "modulating": draw(st.booleans()),
-            "soc": draw(st.none() | st.floats(min_value=0, max_value=1))}
+            "soc": draw(st.none() | st.floats(min_value=0, max_value=1)), "driver_id": draw(st.none() | ids)}
 
 
 @st.composite
@@ -194,6 +194,8 @@ def status_columns(draw: st.DrawFn) -> EVStatusColumns:
     if draw(st.booleans()):  # the station-kind columns may be left out
         optional = {"min_power_kw": _f64([r["min_power_kw"] for r in rows]),
                     "modulating": u8_bytes(np.array([r["modulating"] for r in rows], dtype=bool))}
+    if draw(st.booleans()):  # and the drivers
+        optional["driver_id"] = [r["driver_id"] for r in rows]
     return EVStatusColumns(
         seq=draw(seqs), time=t, gateway_id=draw(ids), ev_id=evs, station_id=[draw(ids) for _ in evs],
         plugged=u8_bytes(np.array([r["plugged"] for r in rows], dtype=bool)),

@@ -49,6 +49,8 @@ def _edges(name: str) -> st.SearchStrategy[Any]:
     an id's pattern; a flag's look-alikes."""
     if name in _IDS:
         return _bad_ids
+    if name == "driver_id":  # an id, or null
+        return _bad_ids | st.sampled_from([None, 7, "d-1"])
     if name in _FLAGS:
         return st.sampled_from([True, False, 0, 1, None, "true", b"\x01", 1.0])
     if name == "v":
