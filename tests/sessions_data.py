@@ -6,7 +6,7 @@ import csv
 import gzip
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime, timedelta
 from email.utils import format_datetime
 from pathlib import Path
@@ -30,6 +30,7 @@ class Gen:
     requested: float | None  # None: no user input
     declared: datetime | None
     delivered: float
+    user: str | None = None  # the driver (ACN's userID), where the file names one
 
 
 def generate(start: datetime = datetime(2020, 5, 4, tzinfo=LA), days: int = 3, stations: int = 6,
@@ -57,6 +58,12 @@ def generate(start: datetime = datetime(2020, 5, 4, tzinfo=LA), days: int = 3, s
     return out
 
 
+def with_users(sessions: list[Gen], drivers: int = 5) -> list[Gen]:
+    """The sessions with drivers' ids (ACN's userID: digits), a few drivers over every station; every seventh
+    session names none."""
+    return [replace(g, user=None if k % 7 == 6 else f"{(k * 3) % drivers:09d}") for k, g in enumerate(sessions)]
+
+
 def _iso(t: datetime) -> str:
     return t.isoformat(sep=" ")
 
@@ -68,14 +75,14 @@ def csv_rows(sessions: list[Gen]) -> list[list[str]]:
         # As the bundled file: an unclaimed session's request and declared departure are the truth filled in.
         rows.append([_iso(g.arrival), _iso(g.departure), str(g.requested if claimed else g.delivered),
                      str(g.delivered), g.station, g.session_id, _iso(g.declared if claimed else g.departure),
-                     str(claimed)])
+                     str(claimed)] + ([g.user or ""] if any(s.user is not None for s in sessions) else []))
     return rows
 
 
 def write_csv(path: Path, sessions: list[Gen], bad: list[list[str]] = (), gz: bool = True) -> Path:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(HEADER)
+    w.writerow(HEADER + (["user_id"] if any(g.user is not None for g in sessions) else []))
     for r in csv_rows(sessions):
         w.writerow(r)
     for r in bad:
@@ -90,7 +97,7 @@ def json_item(g: Gen) -> dict:
         UTC), usegmt=True), "disconnectTime": format_datetime(g.departure.astimezone(UTC),
                                                                           usegmt=True),
             "doneChargingTime": None, "kWhDelivered": g.delivered, "sessionID": g.session_id, "siteID": "0002",
-            "spaceID": "X", "stationID": g.station, "timezone": "America/Los_Angeles", "userID": None,
+            "spaceID": "X", "stationID": g.station, "timezone": "America/Los_Angeles", "userID": g.user,
             "userInputs": None}
     if g.requested is not None:
         item["userInputs"] = [{"WhPerMile": 250, "kWhRequested": g.requested / 2, "milesRequested": 20,

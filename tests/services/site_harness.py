@@ -98,6 +98,17 @@ def recorded_sessions(db_path) -> list[tuple]:
         db.close()
 
 
+def recorded_drivers(db_path) -> list[tuple[float, str | None]]:
+    """(plug-in epoch s, driver id) of every stay a site history recorded, sorted."""
+    from services.aggregator.history import closed_stays, connect
+
+    db = connect(db_path, create=False)
+    try:
+        return sorted(((s.plugged_s, s.driver_id) for s in closed_stays(db)), key=lambda r: (r[0], r[1] or ""))
+    finally:
+        db.close()
+
+
 def same_sessions(mine: list[tuple], theirs: list[tuple], stations: bool = True) -> None:
     """`stations` False: the aggregator knows the stations by other ids (the OCPP charge points' of `up --stations
     ocpp`): compared without them."""

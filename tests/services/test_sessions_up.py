@@ -11,8 +11,8 @@ from datetime import datetime
 
 import pytest
 
-from tests.services.site_harness import produced_sessions, recorded_sessions, same_sessions
-from tests.sessions_data import LA, generate, write_csv, write_json
+from tests.services.site_harness import produced_sessions, recorded_drivers, recorded_sessions, same_sessions
+from tests.sessions_data import LA, generate, with_users, write_csv, write_json
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +24,7 @@ def _evfleet(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("case, fmt, stations", [("load", "csv", "sim"), ("pv", "json", "sim"),
                                                   ("ramp", "csv", "ocpp")])
 def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
-    sessions = generate(start=datetime(2020, 5, 4, tzinfo=LA), days=2, stations=8, seed=11)
+    sessions = with_users(generate(start=datetime(2020, 5, 4, tzinfo=LA), days=2, stations=8, seed=11))
     path = (write_csv(tmp_path / "s.csv.gz", sessions) if fmt == "csv"
             else write_json(tmp_path / "s.json", sessions))
     sim, up = tmp_path / "sim", tmp_path / "up"
@@ -43,6 +43,17 @@ def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
     assert summary["total"]["departures"] == block["sessions"]
     # The aggregator's own history of the run: the stays the stations produced (issue 23).
     same_sessions(recorded_sessions(up / "site.sqlite"), produced_sessions(up / "sessions.csv"), stations == "sim")
+    _same_drivers(up, sessions)
+
+
+def _same_drivers(up, sessions) -> None:
+    """The history knows each stay's driver as the file names it: the replay's user ids came over the bus."""
+    recorded = recorded_drivers(up / "site.sqlite")
+    assert any(d is not None for _, d in recorded) and any(d is None for _, d in recorded)
+    # A stay begins at the step nearest its arrival; one back to back with the stay before, a step later.
+    for t, driver in recorded:
+        users = {g.user for g in sessions if -300 <= t - g.arrival.timestamp() <= 900}
+        assert users and driver in users, (t, driver, users)
 
 
 def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
@@ -64,9 +75,8 @@ def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
 def test_up_equals_simulate_with_the_driver_model(tmp_path):
     """The aggregator plans with the same driver model as the simulator (`up` fits it once and hands it over)."""
     from tests.drivers_data import habits
-    from tests.sessions_data import write_csv
 
-    path = write_csv(tmp_path / "h.csv.gz", habits(days=16))
+    path = write_csv(tmp_path / "h.csv.gz", with_users(habits(days=16)))
     cfg = tmp_path / "small.toml"
     cfg.write_text("[drivers]\nmax_iter = 20\n")
     sim, up, plain = tmp_path / "sim", tmp_path / "up", tmp_path / "plain"
@@ -79,6 +89,7 @@ def test_up_equals_simulate_with_the_driver_model(tmp_path):
     for name in ("trace.csv", "summary.json", "sessions.csv"):
         assert (up / name).read_text() == (sim / name).read_text(), name
     assert (up / "drivers.npz").is_file()
+    _same_drivers(up, with_users(habits(days=16)))
     c = _evfleet("simulate", *args, "--out", str(plain))
     assert c.returncode == 0, c.stderr + c.stdout
     assert (plain / "trace.csv").read_text() != (sim / "trace.csv").read_text()  # it did plan otherwise
