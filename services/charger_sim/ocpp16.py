@@ -5,9 +5,9 @@ The fleet, the steps and the physics are `ocpp.OcppFleet`'s; this is what a 1.6 
 Per step, for an EV that plugs in: StatusNotification Preparing, StartTransaction (idTag
 `ocpp_station.id_token`: the EV id, or a replay's driver; the gateway answers the transactionId), the evfleet
 extension over DataTransfer, StatusNotification (Charging, SuspendedEV or SuspendedEVSE), MeterValues; for a
-plugged EV: MeterValues (Power.Active.Import, Energy.Active.Import.Register, Current.Import per phase, SoC), the extension, and a StatusNotification when
-its state changed; for one that leaves: the extension (what the stay lacked), StopTransaction
-(EVDisconnected, with the last interval's meter values) and StatusNotification Available.
+plugged EV: MeterValues (Power.Active.Import, Energy.Active.Import.Register, Current.Import per phase, SoC), the
+extension, and a StatusNotification when its state changed; for one that leaves: the extension (what the stay
+lacked), StopTransaction (EVDisconnected, with the last interval's meter values) and StatusNotification Available.
 
 Each charge point checks a SetChargingProfile as a conformant 1.6 one does (§3.13, §5.16) and refuses one that
 breaks a rule (`profiles_rejected`): purposes per connector, a TxProfile only in a transaction and with its

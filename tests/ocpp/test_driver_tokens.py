@@ -48,7 +48,10 @@ def test_a_replays_drivers_reach_the_gateways_batch_as_the_simulator_reports_the
         st.fleet.advance_events()
         for msgs in fleet.messages():
             for cp, payload, then in msgs:
-                out = handle(site, version, cp.id, payload() if callable(payload) else payload)
+                payload = payload() if callable(payload) else payload
+                token = getattr(payload, "id_tag", None) or (getattr(payload, "id_token", None) or {}).get("id_token")
+                assert token is None or len(token) <= ID_TOKEN_MAX[version]  # what a real gateway's schema takes
+                out = handle(site, version, cp.id, payload)
                 if then is not None:
                     then(SimpleNamespace(transaction_id=out))
         if site.evs:
