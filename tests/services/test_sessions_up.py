@@ -1,6 +1,8 @@
 """`evfleet up --sessions FILE --speed 0` equals `evfleet simulate --sessions FILE` byte for byte (docs/design.md
 §9.6): the replay through the simulated stations, with real early leavers, overstays and misses measured by the
-aggregator from the statuses."""
+aggregator from the statuses.
+
+`simulate` runs in process (the CLI's own code, without an interpreter's start and imports); `up` as a process."""
 
 from __future__ import annotations
 
@@ -21,16 +23,18 @@ def _evfleet(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=240)
 
 
-@pytest.mark.parametrize("case, fmt, stations", [("load", "csv", "sim"), ("pv", "json", "sim"),
-                                                  ("ramp", "csv", "ocpp")])
-def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
-    sessions = generate(start=datetime(2020, 5, 4, tzinfo=LA), days=2, stations=8, seed=11)
+# One day holds what is checked (15 sessions: 10 drivers leave early, 5 overstay); one case replays two, across a
+# midnight.
+@pytest.mark.parametrize("case, fmt, stations, days", [("load", "csv", "sim", 2), ("pv", "json", "sim", 1),
+                                                        ("ramp", "csv", "ocpp", 1)])
+def test_up_equals_simulate_on_a_replay(case, fmt, stations, days, tmp_path, cli):
+    sessions = generate(start=datetime(2020, 5, 4, tzinfo=LA), days=days, stations=8, seed=11)
     path = (write_csv(tmp_path / "s.csv.gz", sessions) if fmt == "csv"
             else write_json(tmp_path / "s.json", sessions))
     sim, up = tmp_path / "sim", tmp_path / "up"
     args = ["--case", case, "--policy", "greedy", "--sessions", str(path), "--seed", "2"]
-    a = _evfleet("simulate", *args, "--out", str(sim))
-    assert a.returncode == 0, a.stderr + a.stdout
+    a = cli("simulate", *args, "--out", sim)
+    assert a.code == 0, a.err + a.out
     b = _evfleet("up", *args, "--speed", "0", "--stations", stations, "--out", str(up))
     assert b.returncode == 0, b.stderr + b.stdout
     assert "real drivers" in b.stdout
@@ -45,15 +49,15 @@ def test_up_equals_simulate_on_a_replay(case, fmt, stations, tmp_path):
     same_sessions(recorded_sessions(up / "site.sqlite"), produced_sessions(up / "sessions.csv"), stations == "sim")
 
 
-def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
+def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path, cli):
     """On a fresh clone: the bundled ACN sessions through the services, a pre-lockdown weekday (71 sessions)."""
     from common.model.bundled import CALTECH_SESSIONS
 
     sim, up = tmp_path / "sim", tmp_path / "up"
     args = ["--case", "load", "--policy", "greedy", "--sessions", str(CALTECH_SESSIONS), "--start", "2020-03-02",
             "--days", "1"]
-    a = _evfleet("simulate", *args, "--out", str(sim))
-    assert a.returncode == 0, a.stderr + a.stdout
+    a = cli("simulate", *args, "--out", sim)
+    assert a.code == 0, a.err + a.out
     b = _evfleet("up", *args, "--speed", "0", "--out", str(up))
     assert b.returncode == 0, b.stderr + b.stdout
     for name in ("trace.csv", "summary.json", "sessions.csv"):
@@ -61,7 +65,7 @@ def test_up_equals_simulate_on_the_bundled_caltech_file(tmp_path):
     assert json.loads((up / "summary.json").read_text())["sessions"]["sessions"] > 20
 
 
-def test_up_equals_simulate_with_the_driver_model(tmp_path):
+def test_up_equals_simulate_with_the_driver_model(tmp_path, cli):
     """The aggregator plans with the same driver model as the simulator (`up` fits it once and hands it over)."""
     from tests.drivers_data import habits
     from tests.sessions_data import write_csv
@@ -72,13 +76,13 @@ def test_up_equals_simulate_with_the_driver_model(tmp_path):
     sim, up, plain = tmp_path / "sim", tmp_path / "up", tmp_path / "plain"
     args = ["--case", "load", "--policy", "greedy", "--sessions", str(path), "--start", "2020-05-18", "--days", "2",
             "--config", str(cfg)]
-    a = _evfleet("simulate", *args, "--drivers", "fit", "--out", str(sim))
-    assert a.returncode == 0, a.stderr + a.stdout
+    a = cli("simulate", *args, "--drivers", "fit", "--out", sim)
+    assert a.code == 0, a.err + a.out
     b = _evfleet("up", *args, "--drivers", "fit", "--speed", "0", "--out", str(up))
     assert b.returncode == 0, b.stderr + b.stdout
     for name in ("trace.csv", "summary.json", "sessions.csv"):
         assert (up / name).read_text() == (sim / name).read_text(), name
     assert (up / "drivers.npz").is_file()
-    c = _evfleet("simulate", *args, "--out", str(plain))
-    assert c.returncode == 0, c.stderr + c.stdout
+    c = cli("simulate", *args, "--out", plain)
+    assert c.code == 0, c.err + c.out
     assert (plain / "trace.csv").read_text() != (sim / "trace.csv").read_text()  # it did plan otherwise

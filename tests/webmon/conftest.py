@@ -1,14 +1,9 @@
-"""Helpers of the web monitor's tests: telemetry and statuses built by hand, the CLI in process."""
+"""Helpers of the web monitor's tests: telemetry and statuses built by hand (the CLI in process: tests/conftest.py)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import pytest
-
 from common.model.config import Config
 from common.wire.messages import Telemetry
-from services.cli import main
 from services.monitor import BusEvent
 
 EPOCH = Config().time.calendar().epoch_s  # simulated step k starts at EPOCH + 600 k
@@ -27,27 +22,3 @@ def telemetry(step: int, fleet: float, pv: float | None = 10.0, reference: float
 def event(tag: str, message: object, at: float = 1e9) -> BusEvent:
     return BusEvent(tag, f"evfleet/t/{tag}", message, at)
 
-
-@dataclass
-class Outcome:
-    code: int
-    out: str
-    err: str
-
-    @property
-    def err_lines(self) -> list[str]:
-        return [line for line in self.err.splitlines() if line.strip()]
-
-
-@pytest.fixture
-def cli(capsys):
-    """`cli("report", DIR)` → exit code, stdout, stderr: `services.cli.main` as the console entry point runs it."""
-
-    def run(*args: object) -> Outcome:
-        with pytest.raises(SystemExit) as exc:
-            main([str(a) for a in args])
-        cap = capsys.readouterr()
-        code = exc.value.code
-        return Outcome(code if isinstance(code, int) else (0 if code is None else 1), cap.out, cap.err)
-
-    return run
