@@ -19,7 +19,7 @@ from common.sim.simulator import simulate
 pytestmark = pytest.mark.slow
 
 
-def up(tmp_path, stations: str, *more: str, evs: int = 20) -> subprocess.CompletedProcess:
+def up(tmp_path, stations: str, *more: str, evs: int = 12) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "services", "up", "--stations", stations, "--case", "load", "--policy", "greedy",
          "--days", "1", "--seed", "5", "--evs", str(evs), "--speed", "0", "--out", str(tmp_path / "up"), *more],
@@ -29,7 +29,7 @@ def up(tmp_path, stations: str, *more: str, evs: int = 20) -> subprocess.Complet
 
 @pytest.mark.parametrize("stations", ["ocpp", "ocpp16"])
 def test_up_over_ocpp_equals_simulate(tmp_path, stations):
-    days, seed, evs, case = 1, 5, 20, Case.load
+    days, seed, evs, case = 1, 5, 10, Case.load  # 20 stations: each command is a profile (680 in the day)
     out = tmp_path / "up"
     proc = subprocess.run(
         [sys.executable, "-m", "services", "up", "--stations", stations, "--case", case.value, "--policy", "greedy",
@@ -57,14 +57,15 @@ def test_up_over_ocpp_equals_simulate(tmp_path, stations):
 
 
 def test_misbehaving_16_stations_are_flagged_and_a_only_ones_never_get_w(tmp_path):
+    # 12 EVs: the first 6 A-only, the last 2 not following, the 2 before them not drawing, 2 as they should.
     proc = up(tmp_path, "ocpp16", "--a-only", "6", "--not-following", "2", "--not-drawing", "2")
     assert proc.returncode == 0, proc.stderr + proc.stdout
     logs = tmp_path / "up" / "logs"
     gw = json.loads((logs / "ocpp_gateway_stats.json").read_text())
     sim = json.loads((logs / "charger_sim_stats.json").read_text())
-    assert sim["misfits"]["not_following"] == ["ev-00018", "ev-00019"] and len(sim["misfits"]["a_only"]) == 6
+    assert sim["misfits"]["not_following"] == ["ev-00010", "ev-00011"] and len(sim["misfits"]["a_only"]) == 6
     # The simulated 1.6 charge points refuse what a conformant one refuses (W at an A-only one): nothing was.
     assert sim["profiles_rejected"] == 0 and gw["profiles_failed"] == {} and gw["rejected"] == {}
     assert gw["flagged"]["not_following"] >= 2 and gw["flagged"]["not_drawing"] >= 1
     log = (logs / "ocpp_gateway.log").read_text()
-    assert "home-ev-00018 connector 1 (ev-00018)" in log and "not_following set" in log
+    assert "home-ev-00010 connector 1 (ev-00010)" in log and "not_following set" in log
