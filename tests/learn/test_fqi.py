@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -252,25 +250,22 @@ def test_tampered_or_corrupt_files_are_refused(saved, tmp_path) -> None:
         assert "\n" not in str(exc.value)
 
 
-def _evfleet(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=600)
-
-
-def test_cli_train_then_simulate(tmp_path) -> None:
+def test_cli_train_then_simulate(tmp_path, cli) -> None:
+    # In process (tests/conftest.py `cli`): the console entry point's code, without four interpreters' imports.
     out = tmp_path / "m"
-    r = _evfleet("train", "--case", "ramp", "--days", "2", "--evs", "10", "--trees", "5", "--out", str(out))
-    assert r.returncode == 0, r.stderr
+    r = cli("train", "--case", "ramp", "--days", "2", "--evs", "10", "--trees", "5", "--out", str(out))
+    assert r.code == 0, r.err
     for f in ("model.npz", "training_log.csv", "training.png", "snapshots/day_000.npz"):
         assert (out / f).stat().st_size > 0
     log = (out / "training_log.csv").read_text().splitlines()
     assert log[0].startswith("day,epsilon,reward") and len(log) == 3
-    sim = _evfleet("simulate", "--case", "ramp", "--model", str(out / "model.npz"), "--evs", "10", "--days", "1",
-                   "--out", str(tmp_path / "s"))
-    assert sim.returncode == 0, sim.stderr
+    sim = cli("simulate", "--case", "ramp", "--model", str(out / "model.npz"), "--evs", "10", "--days", "1",
+              "--out", str(tmp_path / "s"))
+    assert sim.code == 0, sim.err
     assert json.loads((tmp_path / "s" / "summary.json").read_text())["policy"] == "fqi"
-    wrong = _evfleet("simulate", "--case", "pv", "--model", str(out / "model.npz"), "--out", str(tmp_path / "w"))
-    assert wrong.returncode == 2
-    assert wrong.stderr.strip().endswith("the model was trained for the ramp case, not pv")
-    assert len(wrong.stderr.strip().splitlines()) == 1
-    nomodel = _evfleet("simulate", "--policy", "fqi", "--out", str(tmp_path / "n"))
-    assert nomodel.returncode == 2 and "--model" in nomodel.stderr
+    wrong = cli("simulate", "--case", "pv", "--model", str(out / "model.npz"), "--out", str(tmp_path / "w"))
+    assert wrong.code == 2
+    assert wrong.err.strip().endswith("the model was trained for the ramp case, not pv")
+    assert len(wrong.err.strip().splitlines()) == 1
+    nomodel = cli("simulate", "--policy", "fqi", "--out", str(tmp_path / "n"))
+    assert nomodel.code == 2 and "--model" in nomodel.err
