@@ -92,3 +92,14 @@ def cli(capsys):
         return Outcome(code if isinstance(code, int) else (0 if code is None else 1), cap.out, cap.err)
 
     return run
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The files with a slow test first, then those with a hypothesis test (seconds each), each file's tests kept
+    together and in order: under `--dist loadfile` the last files handed out set how long one worker runs on alone,
+    and a quick file's tail is a short one."""
+    rank: dict[Path, int] = {}
+    for item in items:
+        heavy = 0 if item.get_closest_marker("slow") else 1 if getattr(item.obj, "is_hypothesis_test", False) else 2
+        rank[item.path] = min(rank.get(item.path, 2), heavy)
+    items.sort(key=lambda item: rank[item.path])
