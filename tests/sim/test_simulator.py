@@ -140,8 +140,8 @@ def _evfleet(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=300)
 
 
-def test_cli_simulate_writes_files_and_is_byte_identical(tmp_path: Path) -> None:
-    runs = []
+def test_cli_simulate_writes_files_and_is_byte_identical(tmp_path: Path, cli) -> None:
+    runs = []  # two processes of their own: what a fresh interpreter (another hash seed) writes is the same
     for name in ("a", "b"):
         out = tmp_path / name
         r = _evfleet("simulate", "--case", "pv", "--policy", "greedy", "--days", "3", "--seed", "1",
@@ -160,8 +160,8 @@ def test_cli_simulate_writes_files_and_is_byte_identical(tmp_path: Path) -> None
     with (a / "trace.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 3 * 144 and "pv_kw" in rows[0]
-    other = _evfleet("simulate", "--case", "pv", "--days", "3", "--seed", "2", "--out", str(tmp_path / "c"))
-    assert other.returncode == 0
+    other = cli("simulate", "--case", "pv", "--days", "3", "--seed", "2", "--out", tmp_path / "c")  # in process
+    assert other.code == 0, other.err
     assert not filecmp.cmp(a / "summary.json", tmp_path / "c" / "summary.json", shallow=False)
 
 
