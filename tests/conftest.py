@@ -95,11 +95,18 @@ def cli(capsys):
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """The files with a slow test first, then those with a hypothesis test (seconds each), each file's tests kept
-    together and in order: under `--dist loadfile` the last files handed out set how long one worker runs on alone,
-    and a quick file's tail is a short one."""
+    """The files with a slow test first, then those with a hypothesis test (seconds each), then the paced ones, then
+    the rest, each file's tests kept together and in order: under `--dist loadfile` the last files handed out set how
+    long one worker runs on alone, and a quick file's tail is a short one. A `paced` file (its services run at
+    thousands of times the wall's pace, so a loaded machine changes the days it records) runs beside quick files,
+    not beside another end-to-end run: started first, the three-day autonomy test's candidates all lost to greedy."""
     rank: dict[Path, int] = {}
     for item in items:
-        heavy = 0 if item.get_closest_marker("slow") else 1 if getattr(item.obj, "is_hypothesis_test", False) else 2
-        rank[item.path] = min(rank.get(item.path, 2), heavy)
+        if item.get_closest_marker("paced"):
+            heavy = 2
+        elif item.get_closest_marker("slow"):
+            heavy = 0
+        else:
+            heavy = 1 if getattr(item.obj, "is_hypothesis_test", False) else 3
+        rank[item.path] = min(rank.get(item.path, 3), heavy)
     items.sort(key=lambda item: rank[item.path])

@@ -28,7 +28,7 @@ from common.wire.bus import BusConfig, free_port, open_session
 from tests.conftest import kill_all, start_service
 from tests.services.site_harness import produced_sessions, same_sessions
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.paced]
 
 SITE = "auto"
 SESSIONS = "common/model/data/acn_caltech_2020-02-01_2020-05-31.csv.gz"

@@ -16,7 +16,7 @@ from tests.conftest import start_service
 from tests.services.site_harness import produced_sessions
 from tests.services.test_autonomy import SETTLE, START, _bus, _evfleet, _nights, _site
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.paced]
 
 
 def test_kill_9_mid_day_and_restart(tmp_path):
