@@ -11,6 +11,7 @@ the same calls, so the same trajectory. Time of day and day boundaries are the s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -165,7 +166,7 @@ class Controller:
         # What a modulating marginal EV fills up to: the signal over the control step (dispatch, §3.4); the
         # mean as np.mean takes it.
         self.view.target_kw = float(np.add.reduce(signal)) / signal.size
-        arrivals = None if self.beliefs is None else self.beliefs.arrivals_ahead(now_min, rest, self.step_min)
+        arrivals = None if self.beliefs is None else partial(self.beliefs.arrivals_ahead, now_min, rest, self.step_min)
         return Decision(self.case, self.day, now_min, state, self.features, sets, self.view, signal, self.step_min,
                         ahead, rest, arrivals)
 

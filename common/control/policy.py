@@ -8,6 +8,7 @@ built from — and returns how many EVs charge. It never sees the simulator. Pol
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -39,9 +40,15 @@ class Decision:
     # class is not known yet). What MPC plans against.
     ahead_kw: np.ndarray | None = None
     steps_to_midnight: int | None = None  # simulation steps until the site's local midnight (None: a 24-h day)
-    # With a driver model: the energy (kWh) drivers are expected to bring in each simulation step from now until
-    # midnight (`DepartureBeliefs.arrivals_ahead`): the stays the site expects, which an MPC can plan for.
-    arrivals_kwh: np.ndarray | None = None
+    # With a driver model: how to get the energy (kWh) drivers are expected to bring in each simulation step from
+    # now until midnight (`DepartureBeliefs.arrivals_ahead`), read as `arrivals_kwh` by the policies that plan for
+    # the stays the site expects (MPC); computed only when one does (most decisions never read it).
+    expected_arrivals: Callable[[], np.ndarray] | None = None
+
+    @cached_property
+    def arrivals_kwh(self) -> np.ndarray | None:
+        """kWh expected to plug in per simulation step from now until midnight (None: no driver model)."""
+        return None if self.expected_arrivals is None else self.expected_arrivals()
 
     @property
     def n_min(self) -> int:

@@ -26,7 +26,7 @@ def _decision(rows: list[dict], case: Case, ahead: np.ndarray, signal: np.ndarra
         state[names.index("I2")] = i2
     signal = ahead[:2] if signal is None else signal
     return Decision(case, 0, NOW, state, names, sets, view, np.asarray(signal, float), 10, np.asarray(ahead, float),
-                    arrivals_kwh=arrivals)
+                    expected_arrivals=None if arrivals is None else lambda: arrivals)
 
 
 def test_the_qp_follows_a_reference_the_fleet_can_follow() -> None:
