@@ -84,16 +84,20 @@ def main() -> None:
                     "does not depend on the controller, so a site can replay its history more than once)")
     ap.add_argument("--fleet", default="{}", help='JSON of fleet settings, e.g. {"sessions_profile": "at_once"}')
     args = ap.parse_args()
-    global CANDIDATES
     try:
         fleet = json.loads(args.fleet)
         if not isinstance(fleet, dict):
             raise ValueError("not a JSON object")
     except ValueError as exc:
         sys.exit(f"tune_drivers: --fleet {args.fleet!r} is not a JSON object of fleet settings ({exc})")
+    candidates = CANDIDATES
     if args.candidates:
-        CANDIDATES = tuple((float(q), None if p.lower() == "none" else float(p))
-                           for q, p in (c.split("/") for c in args.candidates.split(",")))
+        try:
+            candidates = tuple((float(q), None if p.lower() == "none" else float(p))
+                               for q, p in (c.split("/") for c in args.candidates.split(",")))
+        except ValueError:
+            sys.exit(f"tune_drivers: --candidates {args.candidates!r}: give quantile/priority pairs, "
+                     "e.g. 0.2/0.05,0.3/none")
     extra = json.loads(args.learner)
     if not args.file.is_file():
         sys.exit(f"tune_drivers: {args.file} does not exist")
@@ -109,7 +113,7 @@ def main() -> None:
     declared = train(base, case, args.train_days, FittedQIteration(random_state=args.seed, **extra),
                      epochs=args.epochs).model.q_function()
     learned = {}
-    for q, qp in CANDIDATES:
+    for q, qp in candidates:
         tc = config_for(args.file, args.train_start, args.seed, q, qp, fleet=fleet)
         learner = FittedQIteration(random_state=args.seed, driver_features=True, **extra)
         learned[(q, qp)] = train(tc, case, args.train_days, learner, drivers=CrossFitted(tc, history, args.train_days),
@@ -126,7 +130,7 @@ def main() -> None:
         model = fit_site_model(ec, eh, 0.0)
         g_err, g_left = per["greedy"]
         gap = g_left - per["uncontrolled"][1]
-        for q, qp in CANDIDATES:
+        for q, qp in candidates:
             cc = config_for(args.file, week, args.seed + 1000, q, qp, fleet=fleet)
             key = f"{q}/{qp}"
             runs = {n: figures(run_policy(cc, case, pol, REPORTED_DAYS, n, False, model)) for n, pol in (
