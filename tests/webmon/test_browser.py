@@ -301,7 +301,11 @@ def test_the_portfolio_page_shows_every_site_and_their_total(tmp_path) -> None:
                 errors: list[str] = []
                 page.on("pageerror", lambda e: errors.append(str(e)))
                 page.goto(url)
-                page.wait_for_selector("#conn[data-state=waiting]", timeout=20_000)
+                # 'waiting' lasts QUIET_S after the monitor starts: a browser slower than that to show the page
+                # (a loaded machine) finds it already 'quiet', which must still say that nothing has come yet
+                page.wait_for_selector("#conn[data-state=waiting], #conn[data-state=quiet]", timeout=20_000)
+                if page.get_attribute("#conn", "data-state") == "quiet":
+                    assert page.inner_text("#quiet").startswith("No telemetry yet")
                 assert page.eval_on_selector_all("#sites .site-card", "cs => cs.length") == 0
                 time.sleep(0.3)  # the monitor's subscription reaches the router
 
