@@ -109,6 +109,21 @@ def recorded_drivers(db_path) -> list[tuple[float, str | None]]:
         db.close()
 
 
+def recorded_outcomes(db_path) -> dict[str, tuple[int, float]]:
+    """Per outcome the aggregator gave a stay (served, left_early, deadline_miss): (stays, kWh short)."""
+    from services.aggregator.history import closed_stays, connect
+
+    db = connect(db_path, create=False)
+    try:
+        out: dict[str, tuple[int, float]] = {}
+        for s in closed_stays(db):
+            n, kwh = out.get(s.outcome, (0, 0.0))
+            out[s.outcome] = (n + 1, kwh + s.short_kwh)
+        return out
+    finally:
+        db.close()
+
+
 def same_sessions(mine: list[tuple], theirs: list[tuple], stations: bool = True) -> None:
     """`stations` False: the aggregator knows the stations by other ids (the OCPP charge points' of `up --stations
     ocpp`): compared without them."""

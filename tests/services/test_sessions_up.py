@@ -13,7 +13,13 @@ from datetime import datetime
 
 import pytest
 
-from tests.services.site_harness import produced_sessions, recorded_drivers, recorded_sessions, same_sessions
+from tests.services.site_harness import (
+    produced_sessions,
+    recorded_drivers,
+    recorded_outcomes,
+    recorded_sessions,
+    same_sessions,
+)
 from tests.sessions_data import LA, generate, with_users, write_csv, write_json
 
 pytestmark = pytest.mark.slow
@@ -48,6 +54,12 @@ def test_up_equals_simulate_on_a_replay(case, fmt, stations, days, tmp_path, cli
     # The aggregator's own history of the run: the stays the stations produced (issue 23).
     same_sessions(recorded_sessions(up / "site.sqlite"), produced_sessions(up / "sessions.csv"), stations == "sim")
     _same_drivers(up, sessions)
+    # What the aggregator judged of each stay from the statuses alone is what the stations' sessions say.
+    outcomes = recorded_outcomes(up / "site.sqlite")
+    assert outcomes["left_early"][0] == block["left_early"] > 0
+    assert outcomes["left_early"][1] == pytest.approx(block["left_early_kwh"], abs=1e-6)
+    assert outcomes.get("served", (0, 0.0))[0] == block["served"]
+    assert sum(kwh for _, kwh in outcomes.values()) == pytest.approx(block["shortfall_kwh"], abs=1e-6)
 
 
 def _same_drivers(up, sessions) -> None:
