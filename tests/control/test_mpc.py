@@ -88,6 +88,21 @@ def test_with_the_arrivals_it_expects_it_leaves_them_the_curve_they_will_fill() 
                                atol=1e-3)
 
 
+def test_the_plan_counts_what_dispatch_forces_within_the_margin() -> None:
+    # Due in 20 min with 20 min of charging at 5 kW to go: critical, so dispatch charges it through the control step
+    # whatever the plan. Inside the 2-step margin the program would not see it and would plan the curve without it.
+    rows = [{"departure": NOW + 20, "needed": 5.0 * 20 / 60, "to_full": 10.0},
+            {"departure": NOW + 600, "needed": 0.0, "to_full": 5.0}]
+    mpc = MPC()
+    mpc.reset(CFG, Case.load)
+    d = _decision(rows, Case.load, np.full(84, 6.0))
+    assert d.sets.critical.tolist() == [True, False]
+    plan = mpc.plan(d)
+    # The forced 5 kW now; the other's 5 kWh go to the hours where the curve lacks all 6 kW (not 0.5 kW now and then
+    # as if the forced EV were not there).
+    np.testing.assert_allclose(plan, [5.0, 5.0], atol=1e-3)
+
+
 @pytest.mark.parametrize("case", [Case.load, Case.ramp, Case.pv])
 def test_whole_runs_stay_feasible_and_meet_every_target(case) -> None:
     cfg = Config(seed=3).with_fleet_size(25)
