@@ -50,6 +50,7 @@ class UpOptions:
     ack_timeout_s: float | None = None  # the stations' wait for an ack (None: charger-sim's, an hour with learn)
     start_timeout_s: float | None = None  # the stations' wait for the other services at the start (None: 60 s)
     sessions: Path | None = None  # --sessions: a recorded-sessions replay is the fleet (docs/design.md §9.6)
+    replay: bool = False  # the fleet is a sessions replay (from --sessions or the config file's fleet.source)
     start: date | None = None  # --start: its first day
     drivers: str | None = None  # --drivers: the aggregator's driver model (fit, none, or a drivers.npz)
     # The purchased curve: "sim" (the simulator publishes the case's), a curve file (the aggregator's --reference),
@@ -209,7 +210,8 @@ def _with_ocpp(commands: dict[str, list[str]], opts: UpOptions, endpoints: list[
     # The simulated station ids are not listed: any id is let in (a loopback demo, security profile 0). A replay's
     # EVs are its stations' stays and its id tokens its drivers (`ocpp_station.id_token`): the gateway names the
     # EVs by their EVSE, so that a driver seen at two stations stays two of the simulator's EVs.
-    gw = {"gateway_id": "ocpp", "allow_unknown": True} | ({"ev_id": "evse"} if opts.sessions is not None else {})
+    replay = opts.replay or opts.sessions is not None
+    gw = {"gateway_id": "ocpp", "allow_unknown": True} | ({"ev_id": "evse"} if replay else {})
     gw_config.write_text(json.dumps(gw) + "\n", encoding="utf-8")
     gateway = _cmd("ocpp-gateway", "--listen", ws, "--lockstep", "--config", str(gw_config), "--site", opts.site,
                    *[a for e in endpoints for a in ("--connect", e)],

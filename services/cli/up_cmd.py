@@ -206,7 +206,8 @@ def up(
     learner = (regressor, trees, iterations, gamma) if learn else None
     opts = UpOptions(case=case, policy=policy, model=model, days=days, speed=speed, out=out_dir, seed=seed,
                      evs=evs, batch=batch, port=port or free_port(), config=config, learn=learner,
-                     sessions=sessions, start=start.date() if start is not None else None, drivers=drivers)
+                     sessions=sessions, start=start.date() if start is not None else None, drivers=drivers,
+                     replay=cfg.fleet.source == "sessions")
     opts.stations = stations
     opts.misfits = misfits
     if reference != "sim":

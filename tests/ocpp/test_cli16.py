@@ -45,3 +45,33 @@ def test_up_hands_the_version_and_the_misfits_to_the_simulated_stations(tmp_path
     assert sim[sim.index("--protocol") + 1] == "ocpp16"
     assert sim[sim.index("--a-only") + 1] == "3" and sim[sim.index("--not-drawing") + 1] == "2"
     assert "--not-following" not in sim and "ocpp_gateway" in cmds
+
+
+def test_a_replay_from_the_config_file_has_the_gateway_name_the_evs_by_their_evse(tmp_path, monkeypatch):
+    """A replay's id tokens are its drivers, so the gateway keys EVs by EVSE: whether the replay comes from
+    `--sessions` or only from the config file's `fleet.source`."""
+    import json
+
+    from common.model.bundled import CALTECH_SESSIONS
+
+    seen: dict[str, UpOptions] = {}
+
+    def captured(opts: UpOptions, **_: object) -> None:
+        seen["opts"] = opts
+        raise KeyboardInterrupt  # stop here: `up` reports an interrupt and exits 130
+
+    monkeypatch.setattr("services.runner.run_services", captured)
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(f'[fleet]\nsource = "sessions"\nsessions_file = "{CALTECH_SESSIONS}"\n'
+                   'sessions_start = "2020-03-02"\n')
+    with pytest.raises(SystemExit) as exc:
+        main(["up", "--config", str(cfg), "--stations", "ocpp", "--policy", "greedy", "--drivers", "none", "--days",
+              "1", "--speed", "0", "--out", str(tmp_path / "up")])
+    assert exc.value.code == 130
+    opts = seen["opts"]
+    assert opts.sessions is None and opts.replay
+    gateway = tmp_path / "up" / "logs" / "ocpp_gateway.json"
+    for replay, ev_id in ((True, "evse"), (False, None)):
+        opts.replay = replay
+        service_commands(opts, 7447)
+        assert json.loads(gateway.read_text()).get("ev_id") == ev_id
