@@ -138,7 +138,8 @@ class MPC(Policy):
             self.solve_seconds.append(time.perf_counter() - t0)
             return np.full(d.signal_kw.size, d.sets.fixed_kw)
         signal = self._signal(d, starts, lens)
-        # Steps each EV is still here, from now (its declared departure; whole steps, as dispatch counts them).
+        # Steps each EV is still here, from now (the departure dispatch plans with: the declared one, or a driver
+        # model's belief; whole steps, as dispatch counts them), less the margin.
         here = np.maximum(0.0, (view.departure_min[evs] - d.now_min) / d.step_min - self.margin_steps)
         # Dispatch charges a critical EV through the control step whatever its margin (or a believed departure
         # that has come): when tracking, the program counts its draw there instead of planning the curve without

@@ -86,42 +86,35 @@ def produced_sessions(sessions_csv) -> list[tuple]:
                        float(r["delivered_kwh"])) for r in csv.DictReader(f))
 
 
-def recorded_sessions(db_path) -> list[tuple]:
-    """The same of the stays a site history recorded (what `evfleet history export` writes), sorted."""
+def recorded_stays(db_path) -> list:
+    """The closed stays of a site history (`services.aggregator.history.StayRow`), by station, then plug-in."""
     from services.aggregator.history import closed_stays, connect
 
     db = connect(db_path, create=False)
     try:
-        return sorted((s.station_id, s.plugged_s, s.unplugged_s, s.requested_kwh, s.delivered_kwh)
-                      for s in closed_stays(db))
+        return closed_stays(db)
     finally:
         db.close()
+
+
+def recorded_sessions(db_path) -> list[tuple]:
+    """The same of the stays a site history recorded (what `evfleet history export` writes), sorted."""
+    return sorted((s.station_id, s.plugged_s, s.unplugged_s, s.requested_kwh, s.delivered_kwh)
+                  for s in recorded_stays(db_path))
 
 
 def recorded_drivers(db_path) -> list[tuple[float, str | None]]:
     """(plug-in epoch s, driver id) of every stay a site history recorded, sorted."""
-    from services.aggregator.history import closed_stays, connect
-
-    db = connect(db_path, create=False)
-    try:
-        return sorted(((s.plugged_s, s.driver_id) for s in closed_stays(db)), key=lambda r: (r[0], r[1] or ""))
-    finally:
-        db.close()
+    return sorted(((s.plugged_s, s.driver_id) for s in recorded_stays(db_path)), key=lambda r: (r[0], r[1] or ""))
 
 
 def recorded_outcomes(db_path) -> dict[str, tuple[int, float]]:
     """Per outcome the aggregator gave a stay (served, left_early, deadline_miss): (stays, kWh short)."""
-    from services.aggregator.history import closed_stays, connect
-
-    db = connect(db_path, create=False)
-    try:
-        out: dict[str, tuple[int, float]] = {}
-        for s in closed_stays(db):
-            n, kwh = out.get(s.outcome, (0, 0.0))
-            out[s.outcome] = (n + 1, kwh + s.short_kwh)
-        return out
-    finally:
-        db.close()
+    out: dict[str, tuple[int, float]] = {}
+    for s in recorded_stays(db_path):
+        n, kwh = out.get(s.outcome, (0, 0.0))
+        out[s.outcome] = (n + 1, kwh + s.short_kwh)
+    return out
 
 
 def same_sessions(mine: list[tuple], theirs: list[tuple], stations: bool = True) -> None:
