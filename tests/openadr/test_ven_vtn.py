@@ -165,11 +165,16 @@ def test_a_skewed_clock_moves_the_events_onto_ours_flagged(bus, ven):
         offset = float(re.search(r"clock is ([-+]\d+) s from ours", moved.flag)[1])
         assert -902 <= offset <= -899  # the HTTP Date's whole seconds
         # The 4 kW over t0 + 2 steps … + 1 step of the VTN's clock, 900 s later on ours: across two of our steps.
-        assert moved.start == t0 + 3 * STEP and moved.values_kw[0] + moved.values_kw[1] == pytest.approx(4.0)
+        # When the event came before the skew was measured, it was first placed on the VTN's times: the moved
+        # schedule then begins at that step, withdrawn (0 kW) — a CI run saw [0, 2, 2] from t0 + 2 steps.
+        kw = {round(moved.start + i * STEP): v for i, v in enumerate(moved.values_kw)}
+        first, second = round(t0 + 3 * STEP), round(t0 + 4 * STEP)
+        assert min(kw) >= t0 + 2 * STEP and all(v == 0.0 for k, v in kw.items() if k < first), kw
+        assert kw[first] + kw[second] == pytest.approx(4.0)
         # The event starts |offset| − 600 s into our step t0 + 3 steps and covers the rest of it (the test read the
         # covered part as the uncovered one, which agrees only at exactly 900 s: it failed whenever the Date's whole
         # seconds gave 899 or 901).
-        assert moved.values_kw[0] == pytest.approx(4.0 * (600 - (-offset - 600)) / 600)
+        assert kw[first] == pytest.approx(4.0 * (600 - (-offset - 600)) / 600)
     assert ven.finish()["clock_skew"] == 1
 
 
