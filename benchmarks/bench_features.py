@@ -38,7 +38,7 @@ import statistics
 import time
 
 from common.control.state import OPTIONAL_FEATURES, all_feature_names
-from common.learn.fqi import FittedQIteration
+from common.learn.fqi import FittedQIteration, learner_params
 from common.learn.training import evaluate, train
 from common.model.config import Case, Config
 from common.sim.records import DaySummary
@@ -188,16 +188,10 @@ def main() -> None:
     args = ap.parse_args()
     if report := sorted(set(args.seeds) & set(REPORT_SEEDS)):
         ap.error(f"seeds {report} are report seeds: the feature study is tuning, use seeds ≥ 100")
-    params = json.loads(args.params)
-    if not isinstance(params, dict):
-        ap.error("--params must be a JSON object")
-    params.pop("random_state", None)
-    if isinstance(params.get("features"), list):
-        params["features"] = tuple(params["features"])
     try:
-        FittedQIteration(**params)
-    except TypeError as exc:
-        ap.error(f"--params: {exc}")
+        params = learner_params(args.params)
+    except ValueError as exc:
+        ap.error(str(exc))
     variants = ["full", *[v for v in dict.fromkeys(args.variants) if v != "full"]]
     rows: list[dict] = []
     summaries: list[dict] = []

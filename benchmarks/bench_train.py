@@ -29,7 +29,7 @@ import json
 import statistics
 import time
 
-from common.learn.fqi import FittedQIteration
+from common.learn.fqi import FittedQIteration, learner_params
 from common.learn.training import evaluate, train
 from common.model.config import Case, Config
 from common.sim.records import DaySummary
@@ -149,12 +149,10 @@ def main() -> None:
     args = ap.parse_args()
     case = Case(args.case)
     days = args.days or PROTOCOL_DAYS[case]
-    params = json.loads(args.params)
-    if not isinstance(params, dict):
-        ap.error("--params must be a JSON object")
-    params.pop("random_state", None)
-    if isinstance(params.get("features"), list):
-        params["features"] = tuple(params["features"])
+    try:
+        params = learner_params(args.params)
+    except ValueError as exc:
+        ap.error(str(exc))
     learners = ["default"] if args.no_exact else ["default", "exact"]
     rows: list[dict] = []
     summary: dict = {}

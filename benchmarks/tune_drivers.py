@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from common.control.registry import make_policy  # noqa: E402
 from common.learn.drivers import CrossFitted, fit_site_model  # noqa: E402
-from common.learn.fqi import FittedQIteration, FQIPolicy  # noqa: E402
+from common.learn.fqi import FittedQIteration, FQIPolicy, learner_params  # noqa: E402
 from common.learn.training import train  # noqa: E402
 from common.model.bundled import CALTECH_SESSIONS_2019  # noqa: E402
 from common.model.config import Case, Config, ConfigError, parse_config  # noqa: E402
@@ -98,7 +98,10 @@ def main() -> None:
         except ValueError:
             sys.exit(f"tune_drivers: --candidates {args.candidates!r}: give quantile/priority pairs, "
                      "e.g. 0.2/0.05,0.3/none")
-    extra = json.loads(args.learner)
+    try:
+        extra = learner_params(args.learner, "--learner")
+    except ValueError as exc:
+        sys.exit(f"tune_drivers: {exc}")
     if not args.file.is_file():
         sys.exit(f"tune_drivers: {args.file} does not exist")
     case = Case(args.case)

@@ -496,6 +496,27 @@ class FQIPolicy(Policy):
         return a
 
 
+def learner_params(text: str, what: str = "--params") -> dict:
+    """`FittedQIteration` parameters from a JSON object (a benchmark's option): a list of features becomes the
+    tuple the learner takes, `random_state` is dropped (the caller seeds). Anything else than an object of known
+    parameter names is a ValueError that says, in one line, what `what` got wrong."""
+    import json
+
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{what} {text!r} is not JSON ({exc})") from None
+    if not isinstance(params, dict):
+        raise ValueError(f"{what} {text!r} is not a JSON object of learner parameters")
+    params.pop("random_state", None)
+    if isinstance(params.get("features"), list):
+        params["features"] = tuple(params["features"])
+    unknown = sorted(set(params) - set(FittedQIteration().get_params()))
+    if unknown:
+        raise ValueError(f"{what}: FittedQIteration has no parameter {', '.join(map(repr, unknown))}")
+    return params
+
+
 def load_policy(path: object, config: Config, case: Case) -> FQIPolicy:
     """A greedy FQI policy from a model file, checked against the case and its features."""
     from pathlib import Path

@@ -43,3 +43,23 @@ def test_report_seeds_are_refused() -> None:
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tune_learner.py"), "--seeds", "0", "100"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "report seeds" in r.stderr
+
+
+@pytest.mark.parametrize("text, says", [("{bad", "is not JSON"), ("[1]", "not a JSON object"),
+                                        ('{"nope": 1}', "no parameter 'nope'")])
+def test_learner_parameters_from_json_say_what_is_wrong(text: str, says: str) -> None:
+    from common.learn.fqi import learner_params
+
+    with pytest.raises(ValueError, match=says):
+        learner_params(text)
+    assert learner_params('{"gamma": 0.9, "features": ["t"], "random_state": 3}') == {"gamma": 0.9,
+                                                                                      "features": ("t",)}
+
+
+@pytest.mark.parametrize("script, option", [("tune_drivers.py", "--learner"), ("bench_train.py", "--params"),
+                                            ("bench_features.py", "--params")])
+def test_a_benchmark_given_bad_learner_json_exits_with_one_line(script: str, option: str) -> None:
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), option, "{bad"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "is not JSON" in r.stderr.strip().splitlines()[-1]  # argparse's usage may come before the one line
