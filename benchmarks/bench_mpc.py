@@ -18,7 +18,10 @@ power prediction, so every timing gets a decision of its own):
 - `fqi`: `QFunction.best(decision)` of a trained default learner, r̂ included (what acting costs);
 - `forest`: the same look-up with r̂ already computed (the Q-function's own part);
 - `mpc`: `MPC().act(decision)` — build and solve the program, then pick the count; `solve` is its
-  `MPC.solve_seconds` entry (build and solve, without the count's selection).
+  `MPC.solve_seconds` entry (build and solve, without the count's selection);
+- `envelope`: `MPC(program="envelope").act(decision)` — the same program on the fleet's energy envelope (a
+  power per block instead of per EV and block), timed in this process, interleaved with the look-ups; tracking
+  cases only (the PV case keeps the per-EV LP).
 
 Each figure is the best of `--repeats` at an instant (the MPC at fleets of more than 1,000 EVs:
 `--large-repeats`), so that a burst of load from another job does not count; p50 and p90 are over the
@@ -195,6 +198,8 @@ def time_instants(case: Case, n_evs: int, seed: int, hours: list[float], day: in
     """One row per instant: the wall time of each method there (seconds, best of the repeats)."""
     config = Config(seed=seed).with_fleet_size(n_evs)
     sim = FleetSim(config, case)
+    env = MPC(program="envelope")
+    env.reset(config, case)
     decision, k = sim.reset(), 0
     worker = MPCWorker(n_evs, case, seed)
     rows: list[dict] = []
@@ -207,7 +212,7 @@ def time_instants(case: Case, n_evs: int, seed: int, hours: list[float], day: in
             row: dict = {"case": case.value, "n_evs": n_evs, "seed": seed, "day": day, "hour": hour,
                          "now_min": decision.now_min, "n_min": decision.n_min, "n_max": decision.n_max,
                          "n_plugged": int(np.count_nonzero(decision.view.plugged))}
-            t_decide, t_greedy, t_fqi, t_forest, t_paper = [], [], [], [], []
+            t_decide, t_greedy, t_fqi, t_forest, t_paper, t_env = [], [], [], [], [], []
             for _ in range(repeats):  # the methods interleaved, so that a burst of load hits them alike
                 t_decide.append(best_of(1, decide))
                 d = decide()
@@ -217,8 +222,13 @@ def time_instants(case: Case, n_evs: int, seed: int, hours: list[float], day: in
                 t_forest.append(best_of(1, lambda d=d: q.best(d)))  # r̂ is cached in d now
                 if q_paper is not None:
                     t_paper.append(best_of(1, lambda d=d: q_paper.best(d)))
+                if case is not Case.pv:  # the PV case keeps the per-EV LP (common/control/mpc.py)
+                    d = decide()
+                    t_env.append(best_of(1, lambda d=d: env.act(d)))
             row |= {"decide_s": min(t_decide), "greedy_s": min(t_greedy), "fqi_s": min(t_fqi),
                     "forest_s": min(t_forest), "paper_s": min(t_paper) if t_paper else None,
+                    "envelope_s": min(t_env) if t_env else None,
+                    "envelope_action": env.act(decide()) if t_env else None,
                     "fqi_action": q.best(decide()), "greedy_action": decide().greedy_action}
             reply = None if mpc_stopped else worker.time(k, mpc_repeats, timeout_s)
             if reply is None:
@@ -250,7 +260,7 @@ def _pct(xs: list[float], p: float) -> float:
     return float(np.percentile(xs, p)) if xs else float("nan")
 
 
-METHODS = ("decide", "greedy", "fqi", "forest", "paper", "mpc", "solve")
+METHODS = ("decide", "greedy", "fqi", "forest", "paper", "mpc", "solve", "envelope")
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -263,6 +273,9 @@ def summarise(rows: list[dict]) -> dict:
     e2e = [r["ratio_end_to_end"] for r in rows if "ratio_end_to_end" in r]
     out["ratio_p50"], out["ratio_min"] = _pct(ratios, 50), min(ratios) if ratios else float("nan")
     out["ratio_end_to_end_p50"] = _pct(e2e, 50)
+    both = [r for r in rows if r.get("envelope_action") is not None and r.get("mpc_action") is not None]
+    same = sum(r["envelope_action"] == r["mpc_action"] for r in both)
+    out["envelope_same_action"] = same / len(both) if both else None
     return out
 
 
@@ -275,14 +288,19 @@ def _hhmm(minute: int) -> str:
     return f"{m // 60:02d}:{m % 60:02d}"
 
 
+def columns(paper: bool) -> list[str]:
+    """The methods a table shows, in order."""
+    return ["decide", "greedy", "fqi", "forest"] + (["paper"] if paper else []) + ["mpc", "solve", "envelope"]
+
+
 def print_row_header(paper: bool) -> None:
-    cols = ["decide", "greedy", "fqi", "forest"] + (["paper"] if paper else []) + ["mpc", "solve"]
+    cols = columns(paper)
     print(f"{'case':<5} {'EVs':>6} {'time':>5} {'H_t':>12} " + " ".join(f"{c + ' ms':>10}" for c in cols)
           + f" {'mpc/fqi':>9}  note", flush=True)
 
 
 def print_row(r: dict, paper: bool) -> None:
-    cols = ["decide", "greedy", "fqi", "forest"] + (["paper"] if paper else []) + ["mpc", "solve"]
+    cols = columns(paper)
     ratio = f"{r['ratio']:,.0f}×" if "ratio" in r else "—"
     bounds = f"[{r['n_min']}, {r['n_max']}]"
     print(f"{r['case']:<5} {r['n_evs']:>6} {_hhmm(r['now_min']):>5} {bounds:>12} "
@@ -291,7 +309,7 @@ def print_row(r: dict, paper: bool) -> None:
 
 
 def print_summary(summaries: list[dict], paper: bool) -> None:
-    cols = ["decide", "greedy", "fqi", "forest"] + (["paper"] if paper else []) + ["mpc", "solve"]
+    cols = columns(paper)
     print("\nms per decision, p50 / p90 over the instants (each the best of its repeats); "
           "MPC / FQI: median of the per-instant ratios")
     print(f"{'case':<5} {'EVs':>6} {'n':>3} " + " ".join(f"{c:>15}" for c in cols)
@@ -302,6 +320,11 @@ def print_summary(summaries: list[dict], paper: bool) -> None:
         print(f"{s['case']:<5} {s['n_evs']:>6} {s['mpc_instants']:>3} " + " ".join(f"{c:>15}" for c in cells)
               + f" {(f'{r:,.0f}×' if r == r else '—'):>9} {(f'{e:,.1f}×' if e == e else '—'):>7}")
     print("e2e: (decide + mpc) / (decide + fqi), per instant, median. n: instants with an MPC timing.")
+    same = [f"{s['case']} {s['n_evs']}: {s['envelope_same_action']:.0%}" for s in summaries
+            if s.get("envelope_same_action") is not None]
+    if same:
+        print("envelope: the count the MPC's envelope program chose equals the per-EV program's at " + ", ".join(same)
+              + " of the instants.")
 
 
 def main() -> None:

@@ -20,6 +20,16 @@ so that the plan takes grid energy only where a target needs it; `F` is the late
 the first control step (persistence, as greedy uses) and clear sky × the forecast class's mean
 clear-sky index after it (`Decision.ahead_kw`): no knowledge of the real PV ahead.
 
+**The envelope program** (`program="envelope"`, tracking cases, *our choice*): the same program on the fleet's
+energy envelope, one power per block instead of one per EV and block. Per EV and span of blocks, what it can take
+in the span (its room to full, or all it could take there at full power, whichever is less) and what it must
+(its need less what it could take outside the span); summed over the EVs, the fleet's energy in each span from
+the start and to the end must lie between the two sums, and its power in a block within the sum of the EVs' caps
+there. Every schedule of the per-EV program is in it (a relaxation: the fleet may move energy between two EVs'
+windows), and it has two dozen variables whatever the fleet: a decision at 10,000 EVs takes milliseconds instead
+of seconds (benchmarks/bench_mpc.py). The PV case keeps the per-EV LP: when it takes grid energy for a target is
+a tie there, which the envelope's vertex breaks differently (earlier), and the per-EV LP's is the measured one.
+
 **Move blocking** (*our choice*): the first `fine_steps` simulation steps are blocks of their own;
 after that, blocks of `coarse_min` minutes. The far future only has to be roughly right, and this
 keeps the program small: 100 EVs over a whole day is about 2,600 variables instead of 14,400.
@@ -41,6 +51,8 @@ from common.model.rewards import reward
 
 GRID_COST = 1e-4  # PV case: per kWh charged; small beside one kWh of PV used (weight 1), so it only breaks ties
 EARLIER_PV = 0.999  # PV case: weight of PV used one step later relative to now (ties go to the sure PV of now)
+PROGRAMS = ("per_ev", "envelope")
+ENVELOPE_TOL_KWH = 1e-6  # the envelope's bounds a hair apart: float sums of the same energies are not infeasible
 
 
 class MPCError(RuntimeError):
@@ -60,15 +72,20 @@ class MPC(Policy):
         after it arrives until the horizon's end, which must take it all.
     arrival_h: the hours such an EV takes at least to charge (its power is its energy over them): a block's
         arrivals are several EVs, each at its station's power until its request is in.
+    program: "per_ev" (a power per EV and block) or "envelope" (tracking cases: a power per block within the
+        fleet's energy envelope, at a cost that does not grow with the fleet; the PV case keeps the per-EV LP).
     """
 
     name = "mpc"
 
     def __init__(self, horizon_h: float | None = None, fine_steps: int = 6, coarse_min: int = 60,
                  margin_steps: int = 2, persistence_h: float = 2.0, arrivals: bool = True,
-                 arrival_h: float = 1.5) -> None:
+                 arrival_h: float = 1.5, program: str = "per_ev") -> None:
         if arrival_h <= 0:
             raise ValueError(f"arrival_h must be positive, not {arrival_h}")
+        if program not in PROGRAMS:
+            raise ValueError(f"unknown program {program!r}; choose one of {', '.join(PROGRAMS)}")
+        self.program = program
         self.horizon_h = horizon_h
         self.arrivals = arrivals
         self.arrival_h = arrival_h
@@ -168,8 +185,12 @@ class MPC(Policy):
         limit = self._config.site.max_kw
         if fixed:
             signal = np.maximum(signal - fixed, 0.0)
-        plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, room.size,
-                           None if limit is None else d.sets.free_kw)
+        limit_kw = None if limit is None else d.sets.free_kw
+        if self.program == "envelope" and d.case is not Case.pv:
+            spans, low, high, block_cap = envelope(ev_i, blk, cap, energy, need, room, lens.size)
+            plan = self._solve_envelope(spans, low, high, block_cap, signal, lens, d.step_min / 60.0, limit_kw)
+        else:
+            plan = self._solve(d.case, ev_i, blk, cap, energy, need, room, signal, lens, room.size, limit_kw)
         if fixed:
             plan = plan + fixed
         self.solve_seconds.append(time.perf_counter() - t0)
@@ -281,6 +302,60 @@ class MPC(Policy):
                 raise MPCError(f"Clarabel: {sol.status}")
             x = np.asarray(sol.x)[:m]
         return np.bincount(blk, weights=x, minlength=nb)
+
+    @staticmethod
+    def _solve_envelope(spans: np.ndarray, low: np.ndarray, high: np.ndarray, block_cap: np.ndarray,
+                        signal: np.ndarray, lens: np.ndarray, step_h: float,
+                        limit_kw: float | None = None) -> np.ndarray:
+        """Fleet kW per block within the envelope (`envelope`): x_b ∈ [0, cap_b] (and the site limit), and the energy
+        of each span of blocks [j, k] (Σ_{j≤b≤k} len_b·step_h·x_b) within [low, high]; the tracking QP of `_solve`."""
+        nb = signal.size
+        w = lens * step_h  # kWh per kW of x over its block
+        top = block_cap if limit_kw is None else np.minimum(block_cap, limit_kw)
+        blocks = np.arange(nb)
+        inside = (blocks[None, :] >= spans[:, :1]) & (blocks[None, :] <= spans[:, 1:])
+        rows = np.where(inside, w[None, :], 0.0)
+        lo_b, hi_b = low - ENVELOPE_TOL_KWH, np.maximum(high, low) + ENVELOPE_TOL_KWH
+        import clarabel
+
+        # Two dozen columns: the constraint matrix is built dense and converted once (scipy's sparse stacking
+        # cost more than the solve).
+        eye = np.eye(nb)
+        a = sp.csc_matrix(np.vstack([-rows, rows, eye, -eye]))
+        b = np.concatenate([-lo_b, hi_b, top, np.zeros(nb)])
+        p_mat = sp.csc_matrix((2.0 * lens.astype(np.float64), (blocks, blocks)), shape=(nb, nb))
+        q = -2.0 * lens * signal
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.max_iter = 400
+        sol = clarabel.DefaultSolver(p_mat, q, a, b, [clarabel.NonnegativeConeT(b.size)], settings).solve()
+        if str(sol.status) not in ("Solved", "AlmostSolved"):
+            raise MPCError(f"Clarabel: {sol.status}")
+        return np.clip(np.asarray(sol.x), 0.0, top)
+
+
+def envelope(ev_i: np.ndarray, blk: np.ndarray, cap: np.ndarray, energy: np.ndarray, need: np.ndarray,
+             room: np.ndarray, n_blocks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The fleet's energy envelope of the per-EV program's pairs (EV `ev_i` may take up to `cap` kW in block `blk`,
+    `energy` kWh per kW there; it takes at least `need` and at most `room` kWh in all): for each span of blocks
+    [j, k] (`spans`, rows (j, k): from the first block to each block, and from each block to the last), the least
+    energy the EVs must take in it (each its need less what it could take outside it) and the most they can (each
+    its room or what it could take in it, whichever is less); and the most power they can take in each block.
+    The spans from the start bound what the fleet can have taken by a time, those to the end what it can still take
+    after one (an EV that leaves takes its room with it). Every span would bound it tighter still, at n²/2 rows
+    instead of 2n: on two synthetic load days (seed 3, 25 EVs) every span took the per-EV program's action at every
+    step, these spans at 98.6 % of them (and tracked a little better); at 100 EVs (seed 4) both took all of them."""
+    n = need.size
+    reach = np.bincount(ev_i * n_blocks + blk, weights=cap * energy, minlength=n * n_blocks).reshape(n, n_blocks)
+    so_far = np.concatenate([np.zeros((n, 1)), np.cumsum(reach, axis=1)], axis=1)  # before each block, and in all
+    last = np.arange(n_blocks)
+    j = np.concatenate([np.zeros(n_blocks, dtype=np.int64), last[1:]])  # from the start, and to the end
+    k = np.concatenate([last, np.full(n_blocks - 1, n_blocks - 1)])
+    spans = np.column_stack([j, k])
+    within = so_far[:, k + 1] - so_far[:, j]  # (EVs, spans): what each EV could take in each span
+    high = np.minimum(within, room[:, None]).sum(axis=0)
+    low = np.maximum(0.0, need[:, None] - (so_far[:, -1:] - within)).sum(axis=0)
+    return spans, low, high, np.bincount(blk, weights=cap, minlength=n_blocks)
 
 
 def decision_seconds(policy: MPC) -> float:
