@@ -159,11 +159,9 @@ class MPC(Policy):
         # model's belief; whole steps, as dispatch counts them), less the margin.
         here = np.maximum(0.0, (view.departure_min[evs] - d.now_min) / d.step_min - self.margin_steps)
         # Dispatch charges a critical EV through the control step whatever its margin (or a believed departure
-        # that has come): when tracking, the program counts its draw there instead of planning the curve without
-        # it (on real drivers with a driver model, many stays are due within the margin). The PV program keeps the
-        # one the reproduced tables were made with (docs/results): counting them there is for their next run.
-        if d.case is not Case.pv:
-            here = np.where(d.sets.critical[evs], np.maximum(here, d.signal_kw.size), here)
+        # that has come): the program counts its draw there instead of planning the signal without it (on real
+        # drivers with a driver model, many stays are due within the margin).
+        here = np.where(d.sets.critical[evs], np.maximum(here, d.signal_kw.size), here)
         frac = np.clip(here[:, None] - starts[None, :], 0.0, lens[None, :]) / lens[None, :]  # (EVs, blocks)
         ev_i, blk = np.nonzero(frac > 0)
         cap = view.max_power_kw[evs][ev_i] * frac[ev_i, blk]

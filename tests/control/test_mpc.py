@@ -175,3 +175,15 @@ def test_the_envelope_program_plans_on_the_envelope_when_tracking_only(case, cal
         mpc.reset(CFG, case)
         mpc.plan(_decision(rows, case, np.full(84, 5.0), signal=np.full(2, 5.0)))
     assert len(seen) == calls  # the per-EV program never reads it; the PV case keeps the per-EV LP
+
+
+def test_the_pv_plan_counts_what_dispatch_forces_within_the_margin() -> None:
+    # No PV ahead; an EV due in 20 min with 20 min of charging at 5 kW to go is critical: dispatch charges it through
+    # the control step. The LP plans that draw (from the grid, the target's) instead of leaving it out of the program
+    # because its deadline is within the 2-step margin.
+    rows = [{"departure": NOW + 20, "needed": 5.0 * 20 / 60, "to_full": 10.0}]
+    mpc = MPC()
+    mpc.reset(CFG, Case.pv)
+    d = _decision(rows, Case.pv, np.zeros(84), signal=np.zeros(2))
+    assert d.sets.critical.tolist() == [True]
+    np.testing.assert_allclose(mpc.plan(d), [5.0, 5.0], atol=1e-3)
