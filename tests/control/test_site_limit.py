@@ -8,7 +8,7 @@ import pytest
 
 from common.control.controller import Controller
 from common.control.dispatch import commanded_kw, dispatch
-from common.control.mpc import MPC
+from common.control.mpc import MPC, PROGRAMS
 from common.control.registry import make_policy
 from common.control.state import fleet_sets
 from common.model.config import Case, Config, parse_config
@@ -84,9 +84,10 @@ def test_the_oracle_keeps_the_fleet_under_the_limit():
         solve_oracle(limited(3.5, seed=2, fleet={"n_evs": 10}), Case.load, 1)
 
 
-def test_mpc_plans_and_acts_under_the_limit():
+@pytest.mark.parametrize("program", PROGRAMS)
+def test_mpc_plans_and_acts_under_the_limit(program):
     cfg = limited(15.0, seed=1, fleet={"n_evs": 20})
-    mpc = MPC()
+    mpc = MPC(program=program)
     r = simulate(cfg, mpc, 1, Case.load)
     assert r.trace["fleet_kw"].max() <= 15.0 + 1e-9
     assert mpc.failures == 0
@@ -153,3 +154,20 @@ def test_evaluate_says_in_one_line_when_the_limit_leaves_the_oracle_no_schedule(
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "site.max_kw 3.5 kW" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("program", PROGRAMS)
+def test_the_mpc_plans_within_the_limit(program):
+    # Six EVs with room for 10 h under a 30 kW curve; the site takes 12 kW: the plan is the limit, not the curve.
+    from common.control.policy import Decision
+    from common.control.state import all_feature_names, fleet_sets
+    from tests.conftest import make_view
+
+    cfg = limited(12.0)
+    view = make_view([{"departure": NOW + 600, "needed": 0.0, "to_full": 30.0} for _ in range(6)])
+    names = all_feature_names(Case.load)
+    d = Decision(Case.load, 0, NOW, np.zeros(len(names)), names, fleet_sets(view, NOW, cfg), view, np.full(2, 30.0), 10,
+                 np.full(84, 30.0))
+    mpc = MPC(margin_steps=0, program=program)
+    mpc.reset(cfg, Case.load)
+    np.testing.assert_allclose(mpc.plan(d), [12.0, 12.0], atol=1e-2)
