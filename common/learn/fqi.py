@@ -37,6 +37,7 @@ take plus a small random offset (evfleet's: most data lands near good actions).
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,6 +54,31 @@ from common.model.config import Case, Config
 
 REGRESSORS = ("extra_trees", "random_forest")
 EXPLORATIONS = ("incumbent", "uniform")
+
+# scikit-learn 1.9's threaded ensemble fits race on the global warning filters (a worker's `catch_warnings` +
+# `resetwarnings` while another dispatch reads them: scikit-learn#32631), and under load each lost race prints
+# "`sklearn.utils.parallel.delayed` should be used with …": 69,336 lines in one run of the sessions results. It
+# says nothing about the fit. The filters themselves are what the race empties, so the message is dropped where
+# warnings are shown instead; every other warning is shown as before.
+SPURIOUS_PARALLEL_WARNING = "`sklearn.utils.parallel.delayed` should be used with `sklearn.utils.parallel.Parallel`"
+
+
+def drop_spurious_parallel_warning() -> None:
+    """Show every warning but scikit-learn's spurious parallel one (installed once, at import)."""
+    shown = warnings.showwarning
+    if getattr(shown, "drops_spurious_parallel_warning", False):
+        return
+
+    def show(message, category, filename, lineno, file=None, line=None):  # the stdlib hook's signature
+        if issubclass(category, UserWarning) and SPURIOUS_PARALLEL_WARNING in str(message):
+            return
+        shown(message, category, filename, lineno, file, line)
+
+    show.drops_spurious_parallel_warning = True  # type: ignore[attr-defined]
+    warnings.showwarning = show
+
+
+drop_spurious_parallel_warning()
 
 
 def epsilon(day: int, eps0: float = 0.05, c0: float = 0.025, start: float = 1.0) -> float:

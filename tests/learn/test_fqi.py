@@ -269,3 +269,17 @@ def test_cli_train_then_simulate(tmp_path, cli) -> None:
     assert len(wrong.err.strip().splitlines()) == 1
     nomodel = cli("simulate", "--policy", "fqi", "--out", str(tmp_path / "n"))
     assert nomodel.code == 2 and "--model" in nomodel.err
+
+
+def test_the_spurious_parallel_warning_is_dropped_and_every_other_shown() -> None:
+    # In a process of its own: pytest shows warnings through a hook of its own while a test runs.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import warnings, common.learn.fqi as f; warnings.warn(f.SPURIOUS_PARALLEL_WARNING + ' to make it', "
+            "UserWarning); f.drop_spurious_parallel_warning(); warnings.warn('a real one', UserWarning)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "a real one" in r.stderr and "sklearn.utils.parallel.delayed" not in r.stderr
