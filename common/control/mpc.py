@@ -291,14 +291,7 @@ class MPC(Policy):
             w = lens.astype(np.float64)
             p_mat = sp.csc_matrix((2.0 * w, (m + ar(nb), m + ar(nb))), shape=(m + nb, m + nb))
             q = np.concatenate([np.zeros(m), -2.0 * w * signal])
-            settings = clarabel.DefaultSettings()
-            settings.verbose = False
-            settings.max_iter = 400
-            cones = [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(n_rows)]
-            sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
-            if str(sol.status) not in ("Solved", "AlmostSolved"):
-                raise MPCError(f"Clarabel: {sol.status}")
-            x = np.asarray(sol.x)[:m]
+            x = _clarabel(p_mat, q, a, b, [clarabel.ZeroConeT(nb), clarabel.NonnegativeConeT(n_rows)])[:m]
         return np.bincount(blk, weights=x, minlength=nb)
 
     @staticmethod
@@ -323,13 +316,21 @@ class MPC(Policy):
         b = np.concatenate([-lo_b, hi_b, top, np.zeros(nb)])
         p_mat = sp.csc_matrix((2.0 * lens.astype(np.float64), (blocks, blocks)), shape=(nb, nb))
         q = -2.0 * lens * signal
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.max_iter = 400
-        sol = clarabel.DefaultSolver(p_mat, q, a, b, [clarabel.NonnegativeConeT(b.size)], settings).solve()
-        if str(sol.status) not in ("Solved", "AlmostSolved"):
-            raise MPCError(f"Clarabel: {sol.status}")
-        return np.clip(np.asarray(sol.x), 0.0, top)
+        return np.clip(_clarabel(p_mat, q, a, b, [clarabel.NonnegativeConeT(b.size)]), 0.0, top)
+
+
+def _clarabel(p_mat: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, b: np.ndarray, cones: list) -> np.ndarray:
+    """Clarabel's solution of min ½xᵀPx + qᵀx s.t. b − Ax ∈ cones, quietly and within 400 iterations; anything
+    but solved is an `MPCError`."""
+    import clarabel
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = 400
+    sol = clarabel.DefaultSolver(p_mat, q, a, b, cones, settings).solve()
+    if str(sol.status) not in ("Solved", "AlmostSolved"):
+        raise MPCError(f"Clarabel: {sol.status}")
+    return np.asarray(sol.x)
 
 
 def envelope(ev_i: np.ndarray, blk: np.ndarray, cap: np.ndarray, energy: np.ndarray, need: np.ndarray,
