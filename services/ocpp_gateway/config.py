@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.model.config import DEFAULT_TIMEZONE
+from common.model.driver_ids import token_key
 from common.wire.messages import Id
 from services.files import read_table, validation_line
 
@@ -111,7 +112,8 @@ class GatewayConfig(_Model):
                                 "defaults); off: refused with HTTP 404.")
     station: OcppStation = Field(default_factory=lambda: OcppStation(id="default"),
                                   description="What an unlisted station (allow_unknown) is taken to be.")
-    id_tokens: dict[str, IdTokenEntry] = Field(default_factory=dict, description="Per idToken value.")
+    id_tokens: dict[str, IdTokenEntry] = Field(default_factory=dict, description="Per idToken value, in any "
+                                               "case (OCPP's id tokens are case-insensitive).")
     defaults: Assumptions = Field(default_factory=lambda: Assumptions(energy_kwh=10.0),
                                   description="The last resort for every station (10 kWh: a day's commute).")
     ev_id: Literal["id_token", "evse"] = Field(default="id_token", description="EV id: the transaction's idToken "
@@ -151,6 +153,19 @@ class GatewayConfig(_Model):
         except Exception:
             raise ValueError(f"unknown time zone {v!r}") from None
         return v
+
+    @field_validator("id_tokens")
+    @classmethod
+    def _fold_tokens(cls, v: dict[str, IdTokenEntry]) -> dict[str, IdTokenEntry]:
+        """Keyed as the gateway compares tokens (`token_key`); two keys that differ only in case are one token."""
+        out: dict[str, IdTokenEntry] = {}
+        first: dict[str, str] = {}
+        for token, entry in v.items():
+            key = token_key(token)
+            if key in first:
+                raise ValueError(f"{first[key]!r} and {token!r} are one token (OCPP's id tokens are case-insensitive)")
+            first[key], out[key] = token, entry
+        return out
 
     @field_validator("credentials", "tls_cert", "tls_key")
     @classmethod

@@ -33,7 +33,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from common.model.driver_ids import driver_key
+from common.model.driver_ids import driver_key, token_key
 from common.wire.columns import f64_bytes, u8_bytes
 from common.wire.messages import MAX_EV_KW, MAX_EV_KWH, MAX_TIME_S, valid_id
 from services.ocpp_gateway.config import Assumptions, GatewayConfig, IdTokenEntry, OcppStation
@@ -460,11 +460,13 @@ class Site:
         return e
 
     def _ev_id(self, st: Station, e: Evse, token: str | None) -> tuple[str, IdTokenEntry | None]:
-        entry = self.config.id_tokens.get(token) if token is not None else None
+        # Id tokens are case-insensitive (OCPP's CiString): one card read in either case by two stations is one EV.
+        key = token_key(token) if isinstance(token, str) else None
+        entry = self.config.id_tokens.get(key) if key is not None else None
         if entry is not None and entry.ev_id is not None:
             return entry.ev_id, entry
-        if self.config.ev_id == "id_token" and isinstance(token, str) and valid_id(token):
-            return token, entry
+        if self.config.ev_id == "id_token" and key is not None and valid_id(key):
+            return key, entry
         return f"{st.id}-{e.evse_id}", entry
 
     def begin(self, e: Evse, tx: str, t: float, id_token: str | None, samples: dict[str, float]) -> None:

@@ -8,6 +8,7 @@ from dataclasses import replace
 from datetime import datetime
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from common.model.config import parse_config
@@ -86,9 +87,9 @@ def test_201_the_transactions_token_is_the_driver_while_it_lasts():
     _tx201(site, "Started", 0, None, state="EVConnected")  # plugged in before the card
     assert _driver(site) is None
     _tx201(site, "Updated", 1, "04A2B3C4D5E6F7", t=T0 + 5)  # the card, after plug-in
-    assert _driver(site) == "04A2B3C4D5E6F7"
+    assert _driver(site) == "04a2b3c4d5e6f7"  # in lower case: tokens are case-insensitive
     _tx201(site, "Updated", 2, "another", t=T0 + 10)  # the transaction's driver stands
-    assert _driver(site) == "04A2B3C4D5E6F7"
+    assert _driver(site) == "04a2b3c4d5e6f7"
     _tx201(site, "Ended", 3, None, state="Idle", t=T0 + 20)
     assert _driver(site) is None  # unplugged: null
     for token, driver in [("DE*ABC*C123456*7", driver_key("DE*ABC*C123456*7")), ("", None), ("tok-2", "tok-2")]:
@@ -104,10 +105,35 @@ def test_16_the_id_tag_is_the_driver_of_the_transaction():
     st.version = "1.6"
     tx = v16.start_transaction(site, st, connector_id=1, id_tag="TAG-17", meter_start=0, timestamp=format_time(T0))
     b = _batch(site)
-    assert b.ev_id == ["TAG-17"] and b.driver_id == ["TAG-17"]  # id_token mode: the tag is the EV and the driver
+    assert b.ev_id == ["tag-17"] and b.driver_id == ["tag-17"]  # id_token mode: the tag is the EV and the driver
     v16.stop_transaction(site, st, meter_stop=1000, timestamp=format_time(T0 + 60), transaction_id=tx)
     assert _batch(site).driver_id is None
     site = Site(GatewayConfig(stations=[OcppStation(id="cs")], ev_id="evse"))
     st = site.station("cs")
     v16.start_transaction(site, st, connector_id=1, id_tag="", meter_start=0, timestamp=format_time(T0))
     assert _batch(site).driver_id is None  # an empty idTag (a replay's session without a driver) names none
+
+
+def test_a_token_is_one_driver_and_one_ev_in_either_case():
+    """OCPP's id tokens are case-insensitive (1.6 idTag CiString20Type, 2.0.1 idToken): a card listed in upper case
+    and read in lower case is the listed card, and one card read in two cases by two stations is one EV."""
+    cfg = GatewayConfig(stations=[OcppStation(id="a"), OcppStation(id="b")],
+                        id_tokens={"04A2B3C4": {"ev_id": "car-1", "energy_kwh": 7.0}})
+    site = Site(cfg)
+    st = site.station("a")
+    st.version = "1.6"
+    v16.start_transaction(site, st, connector_id=1, id_tag="04a2b3c4", meter_start=0, timestamp=format_time(T0))
+    b = _batch(site)
+    assert b.ev_id == ["car-1"] and b.driver_id == ["04a2b3c4"]
+    assert np.frombuffer(b.energy_needed_kwh, "<f8")[0] == pytest.approx(7.0)  # the listed card's assumption
+    site = Site(cfg)
+    for sid, token, t in (("a", "0A1B2C3D", T0), ("b", "0a1b2c3d", T0 + 600)):
+        st = site.station(sid)
+        site.transaction_event(st, event_type="Started", timestamp=format_time(t), trigger_reason="Authorized",
+                               seq_no=0, transaction_info={"transaction_id": f"tx-{sid}", "charging_state": "Charging"},
+                               evse={"id": 1, "connector_id": 1}, id_token={"id_token": token, "type": "ISO14443"})
+    b = _batch(site, T0 + 600)
+    assert b.ev_id == ["0a1b2c3d"] and b.station_id == ["b"]  # the EV moved to b: one EV, not two
+    assert driver_key("DE*ABC*C123456*7") == driver_key("de*abc*c123456*7")
+    with pytest.raises(ValueError, match="are one token"):
+        GatewayConfig(id_tokens={"AB12": {}, "ab12": {}})

@@ -111,10 +111,11 @@ def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_vers
                     {"value": "7.2", "measurand": "Current.Import", "phase": p, "unit": "A"} for p in ("L1", "L2",
                                                                                                        "L3")]}]}
                 assert (await ca.call("MeterValues", meter))[0] == 3
-                await asyncio.to_thread(wait_row, out, "CARD-7", lambda r: r["plugged"] and
+                # the idTag is the EV id, in lower case (OCPP tokens are case-insensitive)
+                await asyncio.to_thread(wait_row, out, "card-7", lambda r: r["plugged"] and
                                         r["power_kw"] == pytest.approx(4.968))
                 n = len(ca.profiles)
-                command(z, "gw16", "CARD-7", 5.0)
+                command(z, "gw16", "card-7", 5.0)
                 await ca.settled(len(ca.calls) + 1)
                 assert len(ca.profiles) == n + 1
                 tx_profile = ca.profiles[-1]
@@ -130,7 +131,7 @@ def test_boot_units_profiles_transaction_and_bad_input_on_a_gateway_of_both_vers
                 assert stop[0] == 3
                 await ca.settled(n + 1)
                 assert ca.calls[n] == ("ClearChargingProfile", {"id": prof["chargingProfileId"]})
-                await asyncio.to_thread(wait_row, out, "CARD-7", lambda r: not r["plugged"])
+                await asyncio.to_thread(wait_row, out, "card-7", lambda r: not r["plugged"])
                 # Bad input: 1.6's CALLERROR codes, and the connection goes on.
                 assert (await cw.send_raw("hello"))[:3] == [4, "-1", "FormationViolation"]
                 assert (await cw.send_raw('[9, "x2", {}]'))[:3] == [4, "x2", "FormationViolation"]

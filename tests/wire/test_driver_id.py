@@ -88,6 +88,7 @@ def test_a_driver_key_is_a_wire_id_stable_and_itself_where_it_can_be(text):
     assert valid_id(key)  # the module's alphabet is the wire's (common.wire.messages._ID_PATTERN)
     assert key == driver_key(text)
     assert (key == text) == (len(text) <= MAX_DRIVER_ID and bool(__import__("re").fullmatch(_ID_PATTERN, text)))
+    assert driver_key(text.upper()) == key  # case-insensitive, as OCPP's id tokens are
     for limit in (20, 36):  # OCPP 1.6 idTag, 2.0.1 idToken
         short = driver_key(text, limit)
         assert len(short) <= limit and valid_id(short)
