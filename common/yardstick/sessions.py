@@ -188,10 +188,17 @@ def calibration_markdown(c: dict) -> str:
             cells.append(f"{p['pinball']:.3f} · {p['pinball_declared']:.3f} · {cov}")
         lines.append("| " + " | ".join(cells) + " |")
     skill = "; ".join(f"{names[t]}: mean pinball {c[t]['pinball']:.3f} against {c[t]['pinball_declared']:.3f} "
-                      f"declared ({_pct(c[t]['skill'])} better), coverage off by {_pct(c[t]['coverage_error'])} "
+                      f"declared ({_skill(c[t]['skill'])}), coverage off by {_pct(c[t]['coverage_error'])} "
                       "on average" for t in targets)
     return "\n".join(lines) + "\n\n" + skill + ".\n"
 
 
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{x:.0%}"
+
+
+def _skill(x: float | None) -> str:
+    """A pinball skill (1 − model / declared) in words: a model worse than the declarations says so."""
+    if x is None:
+        return "—"
+    return f"{x:.0%} better" if x >= 0 else f"{-x:.0%} worse"
