@@ -409,7 +409,9 @@ def _coo(rows: list[np.ndarray], cols: list[np.ndarray], vals: list[np.ndarray],
 
 
 def _per_day(h: Horizon, values: np.ndarray) -> np.ndarray:
-    return values.reshape(h.days, -1).sum(axis=1)
+    """Per local day (a replay's horizon keeps the calendar's 23- and 25-hour days; a commute's has 24-hour ones)."""
+    cal = h.config.time.calendar()
+    return np.add.reduceat(values, [cal.day_start_step(d) for d in range(h.days)])
 
 
 def _pv_utilisation(h: Horizon, fleet_kw: np.ndarray) -> np.ndarray | None:

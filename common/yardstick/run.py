@@ -36,12 +36,13 @@ tracking cases, PV utilisation in the PV case); > 0 is better than greedy.
 
 **The bound.** The continuous oracle bounds the reward of any policy over the whole horizon it
 was solved on (warm-up included); `bound_violations` lists every policy above it there (a bug in
-one or the other). On the reported days alone a policy could in principle beat it by having spent
-more on day 0; that is reported too (`beats_oracle_on_reported_days`). The on/off bound is of the
-whole-step program, whose EVs draw P at every step on: a simulated fleet's part-steps that fill a
-battery lie outside it, so it is checked, not proved: every row above it over the horizon (the
-replay among them) is listed in `above_on_off_bound` (on a small fleet it happens, see
-`common.yardstick.oracle`).
+one or the other); the on/off program's own row is not a policy's (its EVs draw P through the step
+that fills them, more than a battery takes) and can lie above it, its replayed schedule cannot. On the
+reported days alone a policy could in principle beat it by having spent more on day 0; that is
+reported too (`beats_oracle_on_reported_days`). The on/off bound is of the whole-step program, whose
+EVs draw P at every step on: a simulated fleet's part-steps that fill a battery lie outside it, so it
+is checked, not proved: every row above it over the horizon (the replay among them) is listed in
+`above_on_off_bound` (on a small fleet it happens, see `common.yardstick.oracle`).
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ def on_off_bound_run(solution: OracleSolution, config: Config) -> PolicyRun:
     on/off fleet; over the whole horizon `horizon_reward` is the program's objective)."""
     if solution.model_fleet_kw is None or solution.model_reward_per_day is None:
         raise ValueError("not an on/off oracle solution")
-    skip = WARMUP_DAYS * config.time.steps_per_day
+    skip = _warmup_steps(config)
     run = oracle_run(solution, config)
     pv = solution.model_pv_utilisation_per_day
     return dataclasses.replace(
@@ -163,16 +164,21 @@ def on_off_bound(solution: OracleSolution, config: Config) -> dict:
     return {"objective": solution.objective, "objective_bound": solution.objective_bound,
             "mip_gap": solution.mip_gap, "status": solution.status, "max_fractionality": solution.max_fractionality,
             "horizon_days": solution.days,
-            "replay": solution.replay_loss(WARMUP_DAYS * config.time.steps_per_day)}
+            "replay": solution.replay_loss(_warmup_steps(config))}
+
+
+def _warmup_steps(config: Config) -> int:
+    """Simulation steps of the warm-up days (local days: a daylight-saving switch makes one 23 or 25 hours)."""
+    return config.time.calendar().day_start_step(WARMUP_DAYS)
 
 
 def oracle_run(solution: OracleSolution, config: Config) -> PolicyRun:
     """An oracle solution's own figures on the reported days (the continuous one: the bound)."""
-    spd = config.time.steps_per_day
-    skip = WARMUP_DAYS * spd
+    cal = config.time.calendar()
+    skip = _warmup_steps(config)
     per_day_miss = np.zeros(solution.days, dtype=np.int64)
     for m in solution.misses:
-        per_day_miss[min(m.departure_step // spd, solution.days - 1)] += 1
+        per_day_miss[min(cal.day_of_min(m.departure_step * solution.step_min), solution.days - 1)] += 1
     pv = None
     if solution.case is Case.pv and solution.pv_utilisation_per_day is not None:
         pv = np.asarray(solution.pv_utilisation_per_day, dtype=float)[WARMUP_DAYS:]
@@ -354,7 +360,9 @@ def evaluate_policies(config: Config, case: Case, days: int, policies: dict[str,
     rows = [summarise(r, oracle, on_off_run, greedy, r.decision_ms) for r in runs.values()]
     tol = 1e-6 * max(1.0, abs(cont.objective))
     bound = cont.objective
-    violations = [n for n, r in runs.items() if n != "oracle" and r.horizon_reward > bound + tol]
+    # The on/off program's own figures are not a fleet's: its EVs draw P through the step that fills them, so where
+    # part-steps matter (a replay's stations) it can track better than any physics; its replay is checked.
+    violations = [n for n, r in runs.items() if n not in ("oracle", "oracle_on_off") and r.horizon_reward > bound + tol]
     beats = [n for n, r in runs.items() if n != "oracle" and r.total_reward > oracle.total_reward + tol]
     ev = CaseEvaluation(case, days, config.seed, config.fleet.n_evs, config.digest(), runs, rows, gap, seconds,
                         violations, beats)

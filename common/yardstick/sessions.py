@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.model.config import Case, Config, ConfigError
+from common.model.config import Case, Config
 from common.model.sessions import SessionFleet, build_replay, drivers_summary, outcomes
 from common.sim.simulator import simulated_reference
 from common.yardstick.oracle import Horizon, OracleSolution, build_horizon
@@ -36,14 +36,9 @@ def sessions_horizon(config: Config, case: Case, days: int, early_targets: bool 
     controller that serves early leavers as well as charging at once could have."""
     case = Case(case)
     r = build_replay(config)
-    spd, step = config.time.steps_per_day, config.time.sim_step_min
+    step = config.time.sim_step_min
     cal = config.time.calendar()
-    short = [d for d in range(days) if cal.steps_in_day(d) != spd]
-    if short:
-        raise ConfigError(f"the oracle needs 24-hour days, and local day {short[0]} of this horizon has "
-                          f"{cal.day_minutes(short[0]) // 60} hours (a daylight-saving switch): choose a --start "
-                          "or a number of days that crosses none")
-    n_steps = days * spd
+    n_steps = cal.day_start_step(days)  # local days: 23 or 25 hours across a daylight-saving switch
     sel = np.flatnonzero(r.arrive_min < n_steps * step)
     req = r.request_kwh[sel]
     capacity = float(req.max()) if sel.size else 1.0
@@ -53,7 +48,7 @@ def sessions_horizon(config: Config, case: Case, days: int, early_targets: bool 
         from common.model.pv import make_pv_source
 
         source = make_pv_source(config)
-        signal = np.concatenate([source.day(d).kw for d in range(days)])
+        signal = np.concatenate([cal.fit_day(source.day(d).kw, d) for d in range(days)])  # as the simulator does
     else:
         signal = simulated_reference(config, case, 0, days)[2][:n_steps]
     return Horizon(
@@ -80,7 +75,7 @@ def oracle_drivers(solution: OracleSolution, config: Config, from_day: int) -> d
     """The real-driver figures of an oracle schedule over its days from `from_day` on."""
     r = build_replay(config)
     cal, step = config.time.calendar(), config.time.sim_step_min
-    sel = np.flatnonzero(r.arrive_min < solution.days * config.time.steps_per_day * step)
+    sel = np.flatnonzero(r.arrive_min < cal.day_start_min(solution.days))
     delivered = np.zeros(r.n_sessions)
     delivered[sel] = np.asarray(solution.power_kw.sum(axis=1)).ravel() * step / 60.0
     o = outcomes(r, delivered, step, cal.day_start_min(from_day), cal.day_start_min(solution.days))

@@ -134,6 +134,14 @@ def _gap(b: dict) -> str:
     return f"MIP gap {b['mip_gap']:.2%} ({b['status']})"
 
 
+def _continuous(gap: float | None) -> str:
+    """Where the on/off program's optimum lies against the continuous oracle's."""
+    if gap is None or gap >= 0:
+        return f"{_fmt(gap, ',.0f')} below the continuous bound"
+    return (f"{_fmt(-gap, ',.0f')} above the continuous bound: its EVs draw P through the step that fills them, "
+            "which no battery takes, so its own figures are not bounded by the continuous program (its replay is)")
+
+
 def on_off_lines(ev: CaseEvaluation) -> list[str]:
     """What the on/off bound is, how well it is proved, and why its replayed schedule loses."""
     b = ev.on_off_bound
@@ -142,7 +150,7 @@ def on_off_lines(ev: CaseEvaluation) -> list[str]:
     unit = "kW·steps of PV used" if pv else "kW²"
     lines = [f"On/off oracle (the bound of an on/off fleet): the on/off program's optimum is "
              f"{_fmt(b['objective'], ',.0f')} {unit} over the {b['horizon_days']}-day horizon (warm-up included), "
-             f"{_gap(b)}; {_fmt(ev.oracle_on_off_gap, ',.0f')} below the continuous bound. Its row is the program's "
+             f"{_gap(b)}; {_continuous(ev.oracle_on_off_gap)}. Its row is the program's "
              "own figures on the reported days (every EV on draws P for the step)."]
     r = b.get("replay")
     if r:

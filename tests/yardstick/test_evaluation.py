@@ -180,3 +180,42 @@ def test_on_a_small_fleet_the_part_steps_beat_the_on_off_bound() -> None:
     assert loss["replay_reward_short_steps"] > loss["model_reward_short_steps"]  # where they differ, the replay wins
     assert {"oracle_on_off_schedule", "greedy"} <= set(ev.above_on_off_bound)
     assert not ev.bound_violations  # the continuous oracle stays the bound
+
+
+def test_on_a_replay_the_whole_step_program_may_pass_the_continuous_bound_and_is_not_a_violation() -> None:
+    """On the bundled Caltech file (stations of 7 kW and less, batteries that fill mid-step) the on/off program counts
+    a full step at P where a battery takes less: its own optimum is above the continuous oracle's. That is the
+    model's, not a fleet's: the check lists no violation, the paragraph says why, and the replay stays bounded."""
+    from common.model.bundled import CALTECH_SESSIONS
+    from common.model.config import parse_config
+    from common.model.sessions import resolve_sessions
+
+    cfg = resolve_sessions(parse_config({"seed": 1000, "fleet": {
+        "source": "sessions", "sessions_file": str(CALTECH_SESSIONS), "sessions_start": "2020-02-24"}}))
+    ev = evaluate_policies(cfg, Case.load, 1, {}, baselines=("greedy",), record_soc=False)
+    assert ev.oracle_on_off_gap < 0  # the whole-step optimum above the continuous one
+    assert ev.runs["oracle_on_off"].horizon_reward > ev.runs["oracle"].horizon_reward
+    assert not ev.bound_violations
+    assert ev.runs["oracle_on_off_schedule"].horizon_reward <= ev.runs["oracle"].horizon_reward
+    text = format_markdown(ev)
+    assert "above the continuous bound: its EVs draw P through the step that fills them" in text
+    assert "Bound check (whole horizon, warm-up included): OK" in text
+
+
+@pytest.mark.parametrize("case", [Case.load, Case.pv])
+def test_a_replay_is_evaluated_across_a_daylight_saving_switch_oracles_included(case) -> None:
+    """A week of a real site's sessions may hold a switch (2020-03-08 has 23 hours in Los Angeles): the oracles
+    solve the calendar's days as the simulator lives them, so `evaluate --sessions` runs there instead of refusing."""
+    from common.model.bundled import CALTECH_SESSIONS
+    from common.model.config import parse_config
+    from common.model.sessions import resolve_sessions
+
+    cfg = resolve_sessions(parse_config({"seed": 1000, "fleet": {
+        "source": "sessions", "sessions_file": str(CALTECH_SESSIONS), "sessions_start": "2020-03-07"}}))
+    ev = evaluate_policies(cfg, case, 2, {}, baselines=("greedy",), record_soc=False)
+    steps = (23 + 24) * 60 // cfg.time.sim_step_min  # the reported days, March 8 and 9
+    for name in ("oracle", "oracle_on_off", "oracle_on_off_schedule", "greedy"):
+        assert ev.runs[name].fleet_kw.size == steps, name
+    np.testing.assert_array_equal(ev.runs["oracle"].signal_kw, ev.runs["greedy"].signal_kw)  # the same curve or PV
+    assert not ev.bound_violations
+    assert ev.runs["greedy"].horizon_reward <= ev.runs["oracle"].horizon_reward
