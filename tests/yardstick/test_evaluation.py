@@ -182,16 +182,21 @@ def test_on_a_small_fleet_the_part_steps_beat_the_on_off_bound() -> None:
     assert not ev.bound_violations  # the continuous oracle stays the bound
 
 
-def test_on_a_replay_the_whole_step_program_may_pass_the_continuous_bound_and_is_not_a_violation() -> None:
-    """On the bundled Caltech file (stations of 7 kW and less, batteries that fill mid-step) the on/off program counts
-    a full step at P where a battery takes less: its own optimum is above the continuous oracle's. That is the
-    model's, not a fleet's: the check lists no violation, the paragraph says why, and the replay stays bounded."""
+def _caltech_2020(start: str) -> Config:
+    """The bundled 2020 Caltech file replayed from `start` (evaluation seed 1000)."""
     from common.model.bundled import CALTECH_SESSIONS
     from common.model.config import parse_config
     from common.model.sessions import resolve_sessions
 
-    cfg = resolve_sessions(parse_config({"seed": 1000, "fleet": {
-        "source": "sessions", "sessions_file": str(CALTECH_SESSIONS), "sessions_start": "2020-02-24"}}))
+    return resolve_sessions(parse_config({"seed": 1000, "fleet": {
+        "source": "sessions", "sessions_file": str(CALTECH_SESSIONS), "sessions_start": start}}))
+
+
+def test_on_a_replay_the_whole_step_program_may_pass_the_continuous_bound_and_is_not_a_violation() -> None:
+    """On the bundled Caltech file (stations of 7 kW and less, batteries that fill mid-step) the on/off program counts
+    a full step at P where a battery takes less: its own optimum is above the continuous oracle's. That is the
+    model's, not a fleet's: the check lists no violation, the paragraph says why, and the replay stays bounded."""
+    cfg = _caltech_2020("2020-02-24")
     ev = evaluate_policies(cfg, Case.load, 1, {}, baselines=("greedy",), record_soc=False)
     assert ev.oracle_on_off_gap < 0  # the whole-step optimum above the continuous one
     assert ev.runs["oracle_on_off"].horizon_reward > ev.runs["oracle"].horizon_reward
@@ -206,12 +211,7 @@ def test_on_a_replay_the_whole_step_program_may_pass_the_continuous_bound_and_is
 def test_a_replay_is_evaluated_across_a_daylight_saving_switch_oracles_included(case) -> None:
     """A week of a real site's sessions may hold a switch (2020-03-08 has 23 hours in Los Angeles): the oracles
     solve the calendar's days as the simulator lives them, so `evaluate --sessions` runs there instead of refusing."""
-    from common.model.bundled import CALTECH_SESSIONS
-    from common.model.config import parse_config
-    from common.model.sessions import resolve_sessions
-
-    cfg = resolve_sessions(parse_config({"seed": 1000, "fleet": {
-        "source": "sessions", "sessions_file": str(CALTECH_SESSIONS), "sessions_start": "2020-03-07"}}))
+    cfg = _caltech_2020("2020-03-07")
     ev = evaluate_policies(cfg, case, 2, {}, baselines=("greedy",), record_soc=False)
     steps = (23 + 24) * 60 // cfg.time.sim_step_min  # the reported days, March 8 and 9
     for name in ("oracle", "oracle_on_off", "oracle_on_off_schedule", "greedy"):
