@@ -32,6 +32,7 @@ import numpy as np
 
 from common.control.observation import FleetView
 from common.model.config import Calendar
+from common.model.driver_ids import token_key
 
 # The learner's inputs from the driver model (docs/design.md §4.1, §9.7): the energy likely to leave within the
 # next hours, and the energy drivers are expected to bring in the next hours and until midnight.
@@ -60,14 +61,16 @@ class StayFacts:
 
 def stay_facts(calendar: Calendar, arrival_min: np.ndarray, declared_min: np.ndarray, request_kwh: np.ndarray,
                station: list[str | None], driver: list[str | None]) -> StayFacts:
-    """`StayFacts` of stays plugged in at simulated minutes `arrival_min` (the site's local time)."""
+    """`StayFacts` of stays plugged in at simulated minutes `arrival_min` (the site's local time). Drivers are
+    compared in lower case (`common.model.driver_ids`): a status from another gateway may name one in either."""
     arrival = np.asarray(arrival_min, dtype=np.float64)
     days = [calendar.day_of_min(float(m)) for m in arrival.tolist()]
     hour = np.array([calendar.minute_of_day(float(m)) / 60.0 for m in arrival.tolist()], dtype=np.float64)
     weekday = np.array([calendar.date_of(d).weekday() for d in days], dtype=np.float64)
     return StayFacts(arrival, hour.reshape(arrival.shape), weekday.reshape(arrival.shape),
                      (np.asarray(declared_min, dtype=np.float64) - arrival) / 60.0,
-                     np.asarray(request_kwh, dtype=np.float64), list(station), list(driver))
+                     np.asarray(request_kwh, dtype=np.float64), list(station),
+                     [None if d is None else token_key(d) for d in driver])
 
 
 class StayPredictor(Protocol):

@@ -141,3 +141,20 @@ def test_training_days_are_predicted_by_models_that_did_not_see_them(site):
             (table.depart_min <= cf.edges[-1]) & ~((table.arrive_min >= lo) & (table.arrive_min < hi))))
         facts = dm.table_facts(table, cal, fold)
         np.testing.assert_array_equal(cf.stay_quantiles(facts), model.stay_quantiles(facts))
+
+
+def test_a_live_driver_is_known_in_either_case(site):
+    """The site's history names a driver in lower case (`driver_key`); a status from another gateway may name him in
+    upper case: the facts fold it, so the model still reads his priors."""
+    import copy
+
+    from common.control.beliefs import stay_facts
+
+    cfg, _, model = site
+    model = copy.copy(model)
+    model.drivers_ = {"04a2b3c4": dm.Prior(12, 3.5, 0.4)}
+    facts = stay_facts(cfg.time.calendar(), np.array([600.0, 610.0]), np.array([1100.0, 1100.0]),
+                       np.array([10.0, 10.0]), ["CA-1", "CA-1"], ["04A2B3C4", "04a2b3c4"])
+    x = dm.prediction_design(model, facts)
+    cols = [dm.FEATURES.index(f) for f in ("driver_stay_h", "driver_ratio", "driver_n")]
+    np.testing.assert_allclose(x[:, cols], [[3.5, 0.4, 12], [3.5, 0.4, 12]])
