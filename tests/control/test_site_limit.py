@@ -9,12 +9,14 @@ import pytest
 from common.control.controller import Controller
 from common.control.dispatch import commanded_kw, dispatch
 from common.control.mpc import MPC, PROGRAMS
+from common.control.policy import Decision
 from common.control.registry import make_policy
-from common.control.state import fleet_sets
+from common.control.state import all_feature_names, fleet_sets
 from common.model.config import Case, Config, parse_config
 from common.model.station_report import Report
 from common.sim.simulator import simulate
 from common.yardstick.oracle import OracleError, solve_oracle
+from tests.conftest import make_view
 
 NOW = 600
 
@@ -159,10 +161,6 @@ def test_evaluate_says_in_one_line_when_the_limit_leaves_the_oracle_no_schedule(
 @pytest.mark.parametrize("program", PROGRAMS)
 def test_the_mpc_plans_within_the_limit(program):
     # Six EVs with room for 10 h under a 30 kW curve; the site takes 12 kW: the plan is the limit, not the curve.
-    from common.control.policy import Decision
-    from common.control.state import all_feature_names, fleet_sets
-    from tests.conftest import make_view
-
     cfg = limited(12.0)
     view = make_view([{"departure": NOW + 600, "needed": 0.0, "to_full": 30.0} for _ in range(6)])
     names = all_feature_names(Case.load)
